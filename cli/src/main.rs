@@ -1,0 +1,166 @@
+//! `wavecrab`: the command-line front door.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+use wavecrab_sim::{run, Report, RunOptions, Scenario};
+
+#[derive(Parser)]
+#[command(name = "wavecrab", version, about = "Terrain-adaptive wave-crab gait for walking robots")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run a scenario offline: the gait engine in lockstep with a simulated robot.
+    Sim {
+        /// Scenario file (TOML).
+        #[arg(long)]
+        scenario: PathBuf,
+        /// Tick rate, Hz (default: the scenario's, else 1000).
+        #[arg(long)]
+        tick_hz: Option<f64>,
+        /// Locomotion cycles (default: the scenario's, else 3).
+        #[arg(long)]
+        cycles: Option<u32>,
+        /// Write the JSON report to PATH, or to standard output with `-`.
+        #[arg(long, value_name = "PATH|-")]
+        json: Option<String>,
+        /// Write an SVG of LSM versus time and the gait diagram.
+        #[arg(long, value_name = "PATH.svg")]
+        plot: Option<PathBuf>,
+    },
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Sim { scenario, tick_hz, cycles, json, plot } => match sim(&scenario, tick_hz, cycles, json, plot) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(SimError::Input(msg)) => {
+                eprintln!("{msg}");
+                ExitCode::from(2)
+            }
+            Err(SimError::Other(e)) => {
+                eprintln!("error: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
+    }
+}
+
+enum SimError {
+    /// Bad input: nothing ran (exit 2).
+    Input(String),
+    Other(anyhow::Error),
+}
+
+impl From<anyhow::Error> for SimError {
+    fn from(e: anyhow::Error) -> Self {
+        SimError::Other(e)
+    }
+}
+
+fn load_scenario(path: &Path) -> Result<Scenario, SimError> {
+    let src = std::fs::read_to_string(path)
+        .map_err(|e| SimError::Input(format!("{}: cannot read the scenario: {e}", path.display())))?;
+    Scenario::from_toml_str(&src, &path.display().to_string()).map_err(|e| SimError::Input(e.to_string()))
+}
+
+fn sim(
+    path: &Path,
+    tick_hz: Option<f64>,
+    cycles: Option<u32>,
+    json: Option<String>,
+    plot: Option<PathBuf>,
+) -> Result<(), SimError> {
+    let scenario = load_scenario(path)?;
+    let tick_hz = tick_hz.unwrap_or(scenario.tick_hz);
+    if !(tick_hz.is_finite() && (10.0..=100_000.0).contains(&tick_hz)) {
+        return Err(SimError::Input(format!("--tick-hz must be from 10 to 100000, got {tick_hz}")));
+    }
+    let cycles = cycles.unwrap_or(scenario.cycles);
+    if cycles == 0 || cycles > 250 {
+        return Err(SimError::Input(format!("--cycles must be from 1 to 250, got {cycles}")));
+    }
+    let report = run(&scenario, RunOptions { tick_hz, cycles });
+    let to_stdout = json.as_deref() == Some("-");
+    let summary = human_summary(&report);
+    if to_stdout {
+        eprint!("{summary}");
+    } else {
+        print!("{summary}");
+    }
+    if let Some(dest) = json {
+        let text = serde_json::to_string_pretty(&report).context("encoding the report")?;
+        if dest == "-" {
+            let mut out = std::io::stdout().lock();
+            writeln!(out, "{text}").context("writing the report")?;
+        } else {
+            std::fs::write(&dest, text + "\n").with_context(|| format!("writing {dest}"))?;
+        }
+    }
+    if let Some(svg) = plot {
+        let text = wavecrab_sim::plot::svg(&report);
+        std::fs::write(&svg, text).with_context(|| format!("writing {}", svg.display()))?;
+    }
+    Ok(())
+}
+
+fn human_summary(r: &Report) -> String {
+    use std::fmt::Write as _;
+    let mut s = String::new();
+    let p = &r.params;
+    let _ = writeln!(
+        s,
+        "scenario {}: {} legs, beta {}, v0 {} mm/s, R0 {} mm, T0 {:.6} s, {} Hz",
+        r.scenario, p.legs, p.duty_factor, p.speed_mm_s, p.stroke_mm, p.period_s, r.tick_hz
+    );
+    for c in &r.cycles {
+        let _ = writeln!(s, "  cycle {}: min LSM {:.3} mm at {}", c.index, c.min_lsm_mm, c.min_lsm_event);
+    }
+    for c in &r.controls {
+        match c.kind {
+            "hollow" => {
+                let _ = writeln!(
+                    s,
+                    "  hollow control, leg {} at {:.3} s (cycle {}): {} steps to stroke {:.3} mm, h_e {:.3} mm",
+                    c.leg,
+                    c.t_s,
+                    c.cycle,
+                    c.steps.unwrap_or(0),
+                    c.stroke_mm,
+                    c.h_e_mm.unwrap_or(0.0)
+                );
+            }
+            _ => {
+                let _ = writeln!(
+                    s,
+                    "  protrusion control, leg {} at {:.3} s (cycle {}): stroke {:.3} mm, t_m {:.4} s",
+                    c.leg,
+                    c.t_s,
+                    c.cycle,
+                    c.stroke_mm,
+                    c.t_m_s.unwrap_or(0.0)
+                );
+            }
+        }
+    }
+    let m = &r.summary;
+    let _ = writeln!(
+        s,
+        "  walked {:.1} mm in {:.3} s: mean speed {:.4} mm/s (commanded {} mm/s)",
+        m.distance_mm, m.duration_s, m.mean_speed_mm_s, m.commanded_speed_mm_s
+    );
+    if let Some(stop) = m.stop {
+        let _ = writeln!(s, "  STOPPED: {}", stop.describe());
+    } else if !m.completed {
+        let _ = writeln!(s, "  did not complete the requested cycles");
+    }
+    s
+}

@@ -1,0 +1,1115 @@
+//! The terrain-adaptive gait as a deterministic state machine.
+//!
+//! [`Core`] is analytic between events: the gait clock `g(t)` and the body travel `s(t)` are
+//! piecewise linear, every foot position is a closed-form function of them, and events
+//! (lift-off, end of transfer, hollow-control steps, contacts) are processed at their exact
+//! times, not at tick boundaries. [`Engine`] steps a `Core` at a fixed tick. Contact reports
+//! reach it late (the plant or the contact monitor sees a touch-down only after it happened),
+//! so the engine keeps a *committed* state at the horizon up to which all contacts are known
+//! and re-derives the current state from it every tick. Decisions therefore never depend on
+//! the tick rate or on reporting latency within the window.
+//!
+//! No heap allocation, no clock, no I/O.
+
+use serde::Serialize;
+
+use crate::gait::Gait;
+use crate::geometry::{Vec2, Vec3};
+use crate::params::GaitParams;
+use crate::timing::{Subphase, TransferPlan};
+use crate::{control, hollow, protrusion, stability, MAX_LEGS};
+
+/// Events one tick can hold.
+pub const MAX_EVENTS_PER_TICK: usize = 32;
+/// Contact reports waiting for the committed state to reach them.
+pub const MAX_PENDING_CONTACTS: usize = 64;
+/// Largest reporting latency the engine absorbs exactly, in ticks.
+pub const MAX_LATENCY_TICKS: u32 = 16;
+
+/// A foot touched the ground: reported by the plant or the contact monitor.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ContactReport {
+    /// Leg, 1-based.
+    pub leg: u8,
+    /// When the foot touched down, s (interpolated, not rounded to a tick).
+    pub t_s: f64,
+    /// Where, body frame, mm.
+    pub pos_mm: Vec3,
+}
+
+/// Why the vehicle stopped.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopReason {
+    /// Another hollow-control step would break eq (12) or R_max.
+    StrokeLimit,
+    /// Another step would take the foot below the kinematic limit of eq (21).
+    KinematicLimit,
+    /// Another step would make the LSM zero or negative.
+    Stability,
+    /// The foot reached its kinematic limit without finding ground: the hole is too deep.
+    Deadlock,
+}
+
+impl StopReason {
+    /// A sentence for operators.
+    pub fn describe(self) -> &'static str {
+        match self {
+            StopReason::StrokeLimit => "another hollow-control step would exceed R_max (eq 12)",
+            StopReason::KinematicLimit => {
+                "another hollow-control step would pass the kinematic limit h_e,max (eq 21)"
+            }
+            StopReason::Stability => "another hollow-control step would make the LSM zero or negative",
+            StopReason::Deadlock => {
+                "deadlock: the foot reached its kinematic limit (eq 21) without finding ground"
+            }
+        }
+    }
+}
+
+/// Which equation gave an early-contact time.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EarlyBranch {
+    /// Contact during placement, eq (25).
+    Placement,
+    /// Contact during transfer-forward, eq (26).
+    TransferForward,
+    /// Touch-down inside a hollow-control step: the rest of the step (interpretation 3).
+    HollowStep,
+}
+
+/// What happened.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(rename_all = "snake_case", tag = "kind")]
+pub enum EventKind {
+    /// A support phase ended (Section 7's `fs`).
+    LiftOff {
+        /// The leg's stroke over the support phase that ended, mm.
+        stroke_mm: f64,
+    },
+    /// A transfer ended on the ground (`ft`), on time or early.
+    TouchDown {
+        /// Whether it was early (a protrusion).
+        early: bool,
+    },
+    /// A transfer ended in the air (`nc`): hollow control starts.
+    NoContact,
+    /// A leg in its extra-transfer phase touched the ground (`c`).
+    Contact,
+    /// The hollow-control step in which the contact happened ended; the gait clock runs again.
+    ExtraTransferEnd,
+    /// One hollow-control step started.
+    HollowStep {
+        /// Steps so far.
+        step: u32,
+        /// Stroke the step leads to, R_n, mm.
+        stroke_mm: f64,
+    },
+    /// A hollow control finished (or ended in a deadlock).
+    HollowControl {
+        /// Stroke when the leg reached the ground, R_n, mm.
+        stroke_mm: f64,
+        /// Stroke before it, R_(n-1), mm.
+        prev_stroke_mm: f64,
+        /// Descent eq (19) allows for R_n − R_(n−1), mm.
+        h_e_mm: f64,
+        /// Number of dR increments.
+        steps: u32,
+        /// When the leg ended its transfer in the air, s.
+        start_t_s: f64,
+    },
+    /// Protrusion control on a leg that landed early (eqs 24-27).
+    ProtrusionControl {
+        /// New stroke of the leg, eq (24), mm.
+        stroke_mm: f64,
+        /// Early-contact time t_m, s.
+        t_m_s: f64,
+        /// Which equation gave t_m.
+        branch: EarlyBranch,
+    },
+    /// Velocity control (eqs 13-16) changed the period and speed; μ = 1 restores them.
+    VelocityControl {
+        /// Factor μ relative to T0.
+        mu: f64,
+        /// New period, s.
+        period_s: f64,
+        /// New body speed, mm/s.
+        speed_mm_s: f64,
+    },
+    /// The vehicle stopped.
+    Stop {
+        /// Why.
+        reason: StopReason,
+    },
+    /// The vehicle moves again after a stop: the leg found ground.
+    Resume,
+}
+
+/// An event with its time and the LSM just before and just after it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Event {
+    /// Time, s.
+    pub t_s: f64,
+    /// Gait time (cycles since the start; frozen during hollow control).
+    pub gait_time: f64,
+    /// Leg, 1-based (0 when no leg is concerned).
+    pub leg: u8,
+    /// What happened.
+    #[serde(flatten)]
+    pub kind: EventKind,
+    /// LSM just before, mm.
+    pub lsm_before_mm: f64,
+    /// LSM just after, mm.
+    pub lsm_after_mm: f64,
+}
+
+impl Event {
+    /// The locomotion cycle the event belongs to: cycle k covers gait time (k−1, k]
+    /// (interpretation 12).
+    pub fn cycle(&self) -> u32 {
+        cycle_of(self.gait_time)
+    }
+}
+
+/// Cycle k covers gait time (k−1, k].
+pub fn cycle_of(gait_time: f64) -> u32 {
+    (gait_time - 1e-9).ceil().max(0.0) as u32
+}
+
+/// A fixed-capacity list of events (no allocation).
+#[derive(Debug, Clone, Copy)]
+pub struct EventBuf {
+    items: [Event; MAX_EVENTS_PER_TICK],
+    len: usize,
+    /// Events that did not fit (never expected; reported, not hidden).
+    pub dropped: u32,
+}
+
+impl Default for EventBuf {
+    fn default() -> Self {
+        Self {
+            items: [Event {
+                t_s: 0.0,
+                gait_time: 0.0,
+                leg: 0,
+                kind: EventKind::Resume,
+                lsm_before_mm: 0.0,
+                lsm_after_mm: 0.0,
+            }; MAX_EVENTS_PER_TICK],
+            len: 0,
+            dropped: 0,
+        }
+    }
+}
+
+impl EventBuf {
+    fn push(&mut self, e: Event) {
+        if self.len < MAX_EVENTS_PER_TICK {
+            self.items[self.len] = e;
+            self.len += 1;
+        } else {
+            self.dropped += 1;
+        }
+    }
+
+    fn clear(&mut self) {
+        self.len = 0;
+    }
+
+    /// The events, oldest first.
+    pub fn as_slice(&self) -> &[Event] {
+        &self.items[..self.len]
+    }
+}
+
+/// What a leg is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum LegState {
+    /// On the ground.
+    #[default]
+    Support,
+    /// In the air, on its transfer trajectory.
+    Transfer,
+    /// In the air after its transfer ended without contact (hollow control).
+    ExtraTransfer,
+}
+
+/// What the gait as a whole is doing.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum GaitMode {
+    /// Periodic walking.
+    #[default]
+    Walking,
+    /// Hollow control in progress: gait clock stopped, body moving.
+    HollowControl,
+    /// The vehicle is stopped while a leg looks for ground.
+    Stopped,
+    /// Deadlock: nothing moves until an operator intervenes.
+    Halted,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Leg {
+    Support {
+        /// Where the foot touched down.
+        td_pos: Vec3,
+        /// Body travel at touch-down.
+        td_s: f64,
+        /// Gait time of lift-off.
+        liftoff_g: f64,
+        /// Gait time at which the next transfer ends.
+        next_end_g: f64,
+        /// Backward shift from hollow controls on other legs (eq 22), mm.
+        hollow_shift: f64,
+        /// Extra support travel from protrusion control, t_m v0 (eq 27), mm.
+        protrusion_ext: f64,
+    },
+    Transfer {
+        plan: TransferPlan,
+        g_lift: f64,
+        g_end: f64,
+    },
+    Extra {
+        t_nc: f64,
+        g_nc: f64,
+        end: Vec3,
+    },
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Hollow {
+    leg: usize,
+    t_nc: f64,
+    r_prev: f64,
+    r_n: f64,
+    steps: u32,
+    step_end_t: f64,
+    s_start: f64,
+    contact_t: Option<f64>,
+    stopped: Option<StopReason>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Mode {
+    Walking,
+    Hollow(Hollow),
+    Halted(StopReason),
+}
+
+/// The analytic gait state at one instant.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Core {
+    g: Gait,
+    t: f64,
+    t_ref: f64,
+    g_ref: f64,
+    s_ref: f64,
+    /// dg/dt, 1/s (0 while the clock is stopped).
+    rate: f64,
+    /// Body speed, mm/s.
+    v: f64,
+    /// Velocity-control factor and the gait time until which it holds.
+    mu: f64,
+    mu_until_g: f64,
+    legs: [Leg; MAX_LEGS],
+    mode: Mode,
+    ignored_contacts: u32,
+}
+
+#[derive(Clone, Copy, PartialEq, PartialOrd)]
+enum Next {
+    Contact(usize),
+    TransferEnd(usize),
+    VelocityEnd,
+    StepEnd,
+    KinematicLimit,
+    LiftOff(usize),
+}
+
+impl Core {
+    /// The state at t = 0: every leg where its phase puts it, leg 1 just placed
+    /// (interpretation 12).
+    pub fn new(g: Gait) -> Self {
+        let p = &g.p;
+        let mut legs = [Leg::Extra { t_nc: 0.0, g_nc: 0.0, end: Vec3::zeros() }; MAX_LEGS];
+        for (i, leg) in legs.iter_mut().enumerate().take(g.legs) {
+            let phi_l = (-g.phase[i]).rem_euclid(1.0);
+            let g_td = -phi_l;
+            let end = g.flp_r0_mm[i];
+            if phi_l <= p.duty_factor {
+                *leg = Leg::Support {
+                    td_pos: end,
+                    td_s: g_td * g.travel_per_cycle_mm,
+                    liftoff_g: g_td + p.duty_factor,
+                    next_end_g: g_td + 1.0,
+                    hollow_shift: 0.0,
+                    protrusion_ext: 0.0,
+                };
+            } else {
+                let rear = g.centre_mm[i] - g.dir * (p.stroke_mm / 2.0);
+                let start = Vec3::new(rear.x, rear.y, -p.base_height_mm);
+                let dur = (1.0 - p.duty_factor) * p.period_s;
+                let top = -p.base_height_mm + p.clearance_mm;
+                let plan = TransferPlan::new(start, end, top, dur, p.vz_mm_s, f64::INFINITY)
+                    .unwrap_or_else(|_| unreachable_plan(start, end, top, dur, p.vz_mm_s));
+                *leg = Leg::Transfer { plan, g_lift: g_td + p.duty_factor, g_end: g_td + 1.0 };
+            }
+        }
+        Self {
+            g,
+            t: 0.0,
+            t_ref: 0.0,
+            g_ref: 0.0,
+            s_ref: 0.0,
+            rate: 1.0 / p.period_s,
+            v: p.speed_mm_s,
+            mu: 1.0,
+            mu_until_g: 0.0,
+            legs,
+            mode: Mode::Walking,
+            ignored_contacts: 0,
+        }
+    }
+
+    /// Current time, s.
+    pub fn time(&self) -> f64 {
+        self.t
+    }
+
+    /// Gait time at `t`.
+    pub fn gait_time_at(&self, t: f64) -> f64 {
+        self.g_ref + (t - self.t_ref) * self.rate
+    }
+
+    /// Body travel along the direction of motion at `t`, mm.
+    pub fn travel_at(&self, t: f64) -> f64 {
+        self.s_ref + (t - self.t_ref) * self.v
+    }
+
+    fn t_of_g(&self, g: f64) -> f64 {
+        if self.rate > 0.0 {
+            self.t_ref + (g - self.g_ref) / self.rate
+        } else {
+            f64::INFINITY
+        }
+    }
+
+    fn rebase(&mut self, t: f64) {
+        self.g_ref = self.gait_time_at(t);
+        self.s_ref = self.travel_at(t);
+        self.t_ref = t;
+    }
+
+    fn period(&self) -> f64 {
+        self.mu * self.g.p.period_s
+    }
+
+    /// Foot position of leg `i` (0-based) at time `t` (not earlier than the last event).
+    pub fn foot(&self, i: usize, t: f64) -> Vec3 {
+        match self.legs[i] {
+            Leg::Support { td_pos, td_s, .. } => {
+                let xy = td_pos.xy() - self.g.dir * (self.travel_at(t) - td_s);
+                Vec3::new(xy.x, xy.y, td_pos.z)
+            }
+            Leg::Transfer { plan, g_lift, g_end } => {
+                let u = (self.gait_time_at(t) - g_lift) / (g_end - g_lift);
+                plan.position(u * plan.duration_s)
+            }
+            Leg::Extra { t_nc, end, .. } => {
+                let z = (end.z - self.g.p.vz_mm_s * (t - t_nc)).max(self.g.p.min_foot_z_mm);
+                Vec3::new(end.x, end.y, z)
+            }
+        }
+    }
+
+    /// LSM at time `t`, with support feet moved a further `extra_mm` back.
+    fn lsm_shifted(&self, t: f64, extra_mm: f64) -> f64 {
+        let mut feet = [Vec2::zeros(); MAX_LEGS];
+        let mut k = 0;
+        for i in 0..self.g.legs {
+            if matches!(self.legs[i], Leg::Support { .. }) {
+                feet[k] = self.foot(i, t).xy() - self.g.dir * extra_mm;
+                k += 1;
+            }
+        }
+        stability::lsm(&feet[..k], self.g.dir)
+    }
+
+    /// LSM at time `t`.
+    pub fn lsm_at(&self, t: f64) -> f64 {
+        self.lsm_shifted(t, 0.0)
+    }
+
+    /// What leg `i` is doing.
+    pub fn leg_state(&self, i: usize) -> LegState {
+        match self.legs[i] {
+            Leg::Support { .. } => LegState::Support,
+            Leg::Transfer { .. } => LegState::Transfer,
+            Leg::Extra { .. } => LegState::ExtraTransfer,
+        }
+    }
+
+    /// Local phase φ_L of leg `i` at `t`: [0, β] in support, (β, 1) in transfer, 1 beyond.
+    pub fn local_phase(&self, i: usize, t: f64) -> f64 {
+        let beta = self.g.p.duty_factor;
+        let g = self.gait_time_at(t);
+        match self.legs[i] {
+            Leg::Support { next_end_g, .. } => (g - (next_end_g - 1.0)).clamp(0.0, beta),
+            Leg::Transfer { g_lift, g_end, .. } => beta + (1.0 - beta) * ((g - g_lift) / (g_end - g_lift)).clamp(0.0, 1.0),
+            Leg::Extra { .. } => 1.0,
+        }
+    }
+
+    /// What the gait is doing.
+    pub fn mode(&self) -> GaitMode {
+        match self.mode {
+            Mode::Walking => GaitMode::Walking,
+            Mode::Hollow(h) if h.stopped.is_some() => GaitMode::Stopped,
+            Mode::Hollow(_) => GaitMode::HollowControl,
+            Mode::Halted(_) => GaitMode::Halted,
+        }
+    }
+
+    /// The gait's stroke: R_n during hollow control, else R0 plus twice the largest hollow
+    /// shift among the support legs (interpretation 10).
+    pub fn stroke_mm(&self) -> f64 {
+        match self.mode {
+            Mode::Hollow(h) => h.r_n,
+            _ => self.g.p.stroke_mm + 2.0 * self.max_hollow_shift(),
+        }
+    }
+
+    /// Current period, s, and body speed, mm/s.
+    pub fn period_and_speed(&self) -> (f64, f64) {
+        (self.period(), self.v)
+    }
+
+    /// Contact reports that did not apply (a leg already in support, or in its liftoff
+    /// subphase).
+    pub fn ignored_contacts(&self) -> u32 {
+        self.ignored_contacts
+    }
+
+    fn max_hollow_shift(&self) -> f64 {
+        let mut m: f64 = 0.0;
+        for leg in &self.legs[..self.g.legs] {
+            if let Leg::Support { hollow_shift, .. } = leg {
+                m = m.max(*hollow_shift);
+            }
+        }
+        m
+    }
+
+    fn event(&self, t: f64, leg: usize, kind: EventKind, before: f64, after: f64) -> Event {
+        Event {
+            t_s: t,
+            gait_time: self.gait_time_at(t),
+            leg: leg as u8,
+            kind,
+            lsm_before_mm: before,
+            lsm_after_mm: after,
+        }
+    }
+
+    /// Effective time of contact report `c` for the current leg state.
+    fn contact_time(&self, c: &ContactReport) -> f64 {
+        let i = c.leg as usize - 1;
+        match self.legs[i] {
+            Leg::Transfer { g_end, .. } => {
+                let t_end = self.t_of_g(g_end);
+                if c.t_s >= t_end - self.g.on_time_s {
+                    t_end
+                } else {
+                    c.t_s
+                }
+            }
+            _ => c.t_s,
+        }
+        .max(self.t)
+    }
+
+    fn next_event(&self, contacts: &[ContactReport], consumed: u64) -> Option<(f64, Next)> {
+        let mut best: Option<(f64, Next)> = None;
+        let mut consider = |t: f64, n: Next| {
+            if !t.is_finite() {
+                return;
+            }
+            match best {
+                Some((bt, bn)) if t > bt + 1e-12 || (t >= bt - 1e-12 && n >= bn) => {}
+                _ => best = Some((t, n)),
+            }
+        };
+        for (k, c) in contacts.iter().enumerate() {
+            if consumed & (1 << k) == 0 {
+                consider(self.contact_time(c), Next::Contact(k));
+            }
+        }
+        if matches!(self.mode, Mode::Halted(_)) {
+            return best;
+        }
+        for i in 0..self.g.legs {
+            match self.legs[i] {
+                Leg::Transfer { g_end, .. } => consider(self.t_of_g(g_end), Next::TransferEnd(i)),
+                Leg::Support { liftoff_g, .. } => consider(self.t_of_g(liftoff_g), Next::LiftOff(i)),
+                Leg::Extra { .. } => {}
+            }
+        }
+        if self.mu != 1.0 {
+            consider(self.t_of_g(self.mu_until_g), Next::VelocityEnd);
+        }
+        if let Mode::Hollow(h) = self.mode {
+            if h.stopped.is_none() {
+                consider(h.step_end_t, Next::StepEnd);
+            } else {
+                consider(h.t_nc + self.g.h_e_max_mm / self.g.p.vz_mm_s, Next::KinematicLimit);
+            }
+        }
+        best
+    }
+
+    /// Advances to `t_to`, processing every event up to it in time order. Contacts are known
+    /// up to `horizon`: the end of a transfer is not decided (contact or none) before
+    /// `horizon` covers it, so the state may stop short of `t_to`; the next call goes on.
+    /// Bit `k` of `consumed` marks `contacts[k]` as used.
+    pub fn advance(
+        &mut self,
+        t_to: f64,
+        horizon: f64,
+        contacts: &[ContactReport],
+        consumed: &mut u64,
+        events: &mut EventBuf,
+    ) {
+        while let Some((t_e, next)) = self.next_event(contacts, *consumed) {
+            if t_e > t_to {
+                break;
+            }
+            if let Next::TransferEnd(_) = next {
+                if t_e + self.g.on_time_s > horizon {
+                    // A touch-down report may still come for this instant.
+                    return;
+                }
+            }
+            let t_e = t_e.max(self.t);
+            self.t = t_e;
+            match next {
+                Next::Contact(k) => {
+                    *consumed |= 1 << k;
+                    self.on_contact(&contacts[k], t_e, events);
+                }
+                Next::TransferEnd(i) => self.on_transfer_end(i, t_e, events),
+                Next::LiftOff(i) => self.on_liftoff(i, t_e, events),
+                Next::VelocityEnd => self.set_mu(1.0, t_e, events),
+                Next::StepEnd => self.on_step_end(t_e, events),
+                Next::KinematicLimit => self.on_deadlock(t_e, events),
+            }
+        }
+        self.t = self.t.max(t_to);
+    }
+
+    fn set_mu(&mut self, mu: f64, t: f64, events: &mut EventBuf) {
+        self.rebase(t);
+        self.mu = mu;
+        let (period, speed) = control::slowed_gait(self.g.p.period_s, self.g.p.speed_mm_s, mu);
+        if !matches!(self.mode, Mode::Hollow(_)) {
+            self.rate = 1.0 / period;
+        }
+        let stopped = matches!(self.mode, Mode::Hollow(Hollow { stopped: Some(_), .. }) | Mode::Halted(_));
+        if !stopped {
+            self.v = speed;
+        }
+        let l = self.lsm_at(t);
+        events.push(self.event(t, 0, EventKind::VelocityControl { mu, period_s: period, speed_mm_s: speed }, l, l));
+    }
+
+    fn on_liftoff(&mut self, i: usize, t: f64, events: &mut EventBuf) {
+        let Leg::Support { next_end_g, hollow_shift, protrusion_ext, .. } = self.legs[i] else {
+            return;
+        };
+        let p = self.g.p;
+        let before = self.lsm_at(t);
+        let start = self.foot(i, t);
+        let end = self.g.flp_r0_mm[i];
+        let top = start.z.max(-p.base_height_mm) + p.clearance_mm;
+        let g_now = self.gait_time_at(t);
+        let span = next_end_g - g_now;
+        // Eq (9) solved for v_xy; velocity control (eqs 13-16) when it exceeds v_xy,max.
+        let mut plan = TransferPlan::new(start, end, top, span * self.period(), p.vz_mm_s, p.vxy_max_mm_s);
+        if let Err(need) = plan {
+            let mu = self.mu * need.mu;
+            self.set_mu(mu, t, events);
+            self.mu_until_g = self.mu_until_g.max(next_end_g);
+            plan = TransferPlan::new(start, end, top, span * self.period(), p.vz_mm_s, p.vxy_max_mm_s);
+        }
+        let plan = plan.unwrap_or_else(|_| unreachable_plan(start, end, top, span * self.period(), p.vz_mm_s));
+        if self.mu != 1.0 {
+            self.mu_until_g = self.mu_until_g.max(next_end_g);
+        }
+        self.legs[i] = Leg::Transfer { plan, g_lift: g_now, g_end: next_end_g };
+        let after = self.lsm_at(t);
+        let stroke = p.stroke_mm + 2.0 * (hollow_shift + protrusion_ext);
+        events.push(self.event(t, i + 1, EventKind::LiftOff { stroke_mm: stroke }, before, after));
+    }
+
+    fn touch_down(&mut self, i: usize, pos: Vec3, t: f64, liftoff_g: f64, next_end_g: f64, ext: f64) {
+        self.legs[i] = Leg::Support {
+            td_pos: pos,
+            td_s: self.travel_at(t),
+            liftoff_g,
+            next_end_g,
+            hollow_shift: 0.0,
+            protrusion_ext: ext,
+        };
+    }
+
+    fn on_contact(&mut self, c: &ContactReport, t: f64, events: &mut EventBuf) {
+        let i = c.leg as usize - 1;
+        let p = self.g.p;
+        let beta = p.duty_factor;
+        match self.legs[i] {
+            Leg::Support { .. } => self.ignored_contacts += 1,
+            Leg::Transfer { plan, g_lift, g_end } => {
+                let t_end = self.t_of_g(g_end);
+                let before = self.lsm_at(t);
+                if t >= t_end - 1e-12 {
+                    // On time: placed exactly where the transfer ends.
+                    self.touch_down(i, plan.end_mm, t, g_end + beta, g_end + 1.0, 0.0);
+                    let after = self.lsm_at(t);
+                    events.push(self.event(t, i + 1, EventKind::TouchDown { early: false }, before, after));
+                    return;
+                }
+                let g_c = self.gait_time_at(t);
+                let tau = (g_c - g_lift) / (g_end - g_lift) * plan.duration_s;
+                let (t_m, branch) = match plan.subphase(tau) {
+                    Subphase::Liftoff => {
+                        self.ignored_contacts += 1;
+                        return;
+                    }
+                    Subphase::TransferForward => (
+                        protrusion::early_time_forward(plan.end_mm, c.pos_mm, p.vz_mm_s, plan.vxy_mm_s),
+                        EarlyBranch::TransferForward,
+                    ),
+                    Subphase::Placement => {
+                        (protrusion::early_time_placement(plan.end_mm, c.pos_mm, p.vz_mm_s), EarlyBranch::Placement)
+                    }
+                };
+                let pos = c.pos_mm;
+                let ext = t_m * p.speed_mm_s;
+                // Rear limit: eq (27), never beyond the stroke R_max allows.
+                let limit = (-p.stroke_mm / 2.0 - ext).max(-self.g.r_max_mm / 2.0);
+                let allowed = self.g.along(i, pos.xy()) - limit;
+                let scheduled = (g_end - g_c + beta) * self.g.travel_per_cycle_mm;
+                let liftoff_g = if allowed < scheduled - 1e-6 {
+                    g_c + allowed / self.g.travel_per_cycle_mm
+                } else {
+                    g_end + beta
+                };
+                self.touch_down(i, pos, t, liftoff_g, g_end + 1.0, ext);
+                let after = self.lsm_at(t);
+                events.push(self.event(t, i + 1, EventKind::TouchDown { early: true }, before, after));
+                let stroke = protrusion::protrusion_stroke(p.stroke_mm, t_m, p.speed_mm_s);
+                events.push(self.event(
+                    t,
+                    i + 1,
+                    EventKind::ProtrusionControl { stroke_mm: stroke, t_m_s: t_m, branch },
+                    after,
+                    after,
+                ));
+            }
+            Leg::Extra { g_nc, end, .. } => {
+                let Mode::Hollow(mut h) = self.mode else {
+                    self.ignored_contacts += 1;
+                    return;
+                };
+                let before = self.lsm_at(t);
+                let z = c.pos_mm.z.clamp(p.min_foot_z_mm, end.z);
+                let running = h.stopped.is_none();
+                let t_m = if running { (h.step_end_t - t).max(0.0) } else { 0.0 };
+                let ext = t_m * self.v;
+                self.touch_down(i, Vec3::new(end.x, end.y, z), t, g_nc + beta, g_nc + 1.0, ext);
+                let after = self.lsm_at(t);
+                events.push(self.event(t, i + 1, EventKind::Contact, before, after));
+                h.contact_t = Some(t);
+                self.mode = Mode::Hollow(h);
+                if running {
+                    if t_m > self.g.on_time_s {
+                        let stroke = protrusion::protrusion_stroke(p.stroke_mm, t_m, p.speed_mm_s);
+                        events.push(self.event(
+                            t,
+                            i + 1,
+                            EventKind::ProtrusionControl { stroke_mm: stroke, t_m_s: t_m, branch: EarlyBranch::HollowStep },
+                            after,
+                            after,
+                        ));
+                    }
+                } else {
+                    self.finish_hollow(t, events);
+                    events.push(self.event(t, i + 1, EventKind::Resume, after, after));
+                }
+            }
+        }
+    }
+
+    fn on_transfer_end(&mut self, i: usize, t: f64, events: &mut EventBuf) {
+        let Leg::Transfer { plan, g_end, .. } = self.legs[i] else {
+            return;
+        };
+        // No touch-down by the end of the transfer: hollow control over leg i (Section 5).
+        let lsm = self.lsm_at(t);
+        let r_prev = self.g.p.stroke_mm + 2.0 * self.max_hollow_shift();
+        self.legs[i] = Leg::Extra { t_nc: t, g_nc: g_end, end: plan.end_mm };
+        self.rebase(t);
+        self.rate = 0.0;
+        events.push(self.event(t, i + 1, EventKind::NoContact, lsm, lsm));
+        self.mode = Mode::Hollow(Hollow {
+            leg: i,
+            t_nc: t,
+            r_prev,
+            r_n: r_prev,
+            steps: 0,
+            step_end_t: t,
+            s_start: self.travel_at(t),
+            contact_t: None,
+            stopped: None,
+        });
+        self.next_step_or_stop(t, events);
+    }
+
+    /// Checks whether one more step of dR is allowed (Fig 7's conditions) and starts it, or
+    /// stops the vehicle.
+    fn next_step_or_stop(&mut self, t: f64, events: &mut EventBuf) {
+        let Mode::Hollow(mut h) = self.mode else {
+            return;
+        };
+        let p = self.g.p;
+        let d_r = p.stroke_step_mm;
+        let r_next = h.r_n + d_r;
+        let step_s = d_r / 2.0 / self.v; // eq (18) for one step
+        let descent = p.vz_mm_s * (t + step_s - h.t_nc);
+        let reason = if !control::stroke_allowed(r_next, self.g.stroke_bounds_mm) || self.support_leg_beyond_rmax(t, d_r / 2.0)
+        {
+            Some(StopReason::StrokeLimit)
+        } else if descent > self.g.h_e_max_mm + 1e-9 {
+            Some(StopReason::KinematicLimit)
+        } else if self.lsm_shifted(t, d_r / 2.0) <= 0.0 {
+            Some(StopReason::Stability)
+        } else {
+            None
+        };
+        let lsm = self.lsm_at(t);
+        match reason {
+            None => {
+                h.steps += 1;
+                h.r_n = r_next;
+                h.step_end_t = t + step_s;
+                self.mode = Mode::Hollow(h);
+                events.push(self.event(t, h.leg + 1, EventKind::HollowStep { step: h.steps, stroke_mm: r_next }, lsm, lsm));
+            }
+            Some(reason) => {
+                h.stopped = Some(reason);
+                self.mode = Mode::Hollow(h);
+                self.rebase(t);
+                self.v = 0.0;
+                events.push(self.event(t, h.leg + 1, EventKind::Stop { reason }, lsm, lsm));
+            }
+        }
+    }
+
+    /// Whether moving the support feet `extra_mm` further back would take one of them past
+    /// the rear end of the R_max stroke before its lift-off.
+    fn support_leg_beyond_rmax(&self, t: f64, extra_mm: f64) -> bool {
+        let g_now = self.gait_time_at(t);
+        (0..self.g.legs).any(|i| match self.legs[i] {
+            Leg::Support { liftoff_g, .. } => {
+                let at_lift = self.g.along(i, self.foot(i, t).xy())
+                    - (liftoff_g - g_now) * self.g.travel_per_cycle_mm
+                    - extra_mm;
+                at_lift < -self.g.r_max_mm / 2.0 - 1e-9
+            }
+            _ => false,
+        })
+    }
+
+    fn on_step_end(&mut self, t: f64, events: &mut EventBuf) {
+        let Mode::Hollow(h) = self.mode else {
+            return;
+        };
+        if h.contact_t.is_some() {
+            let l = self.lsm_at(t);
+            events.push(self.event(t, h.leg + 1, EventKind::ExtraTransferEnd, l, l));
+            self.finish_hollow(t, events);
+        } else {
+            self.next_step_or_stop(t, events);
+        }
+    }
+
+    /// Ends hollow control: the support legs keep the shift they travelled (eq 22), the gait
+    /// clock and the body move on.
+    fn finish_hollow(&mut self, t: f64, events: &mut EventBuf) {
+        let Mode::Hollow(h) = self.mode else {
+            return;
+        };
+        let shift = self.travel_at(t) - h.s_start;
+        for (i, leg) in self.legs[..self.g.legs].iter_mut().enumerate() {
+            if i == h.leg {
+                continue;
+            }
+            if let Leg::Support { hollow_shift, .. } = leg {
+                *hollow_shift += shift;
+            }
+        }
+        let p = self.g.p;
+        let h_e = hollow::descent_for_stroke(h.r_n, h.r_prev, p.vz_mm_s, p.speed_mm_s);
+        let l = self.lsm_at(t);
+        events.push(self.event(
+            t,
+            h.leg + 1,
+            EventKind::HollowControl { stroke_mm: h.r_n, prev_stroke_mm: h.r_prev, h_e_mm: h_e, steps: h.steps, start_t_s: h.t_nc },
+            l,
+            l,
+        ));
+        self.rebase(t);
+        self.rate = 1.0 / self.period();
+        self.v = p.speed_mm_s / self.mu;
+        self.mode = Mode::Walking;
+    }
+
+    fn on_deadlock(&mut self, t: f64, events: &mut EventBuf) {
+        let Mode::Hollow(h) = self.mode else {
+            return;
+        };
+        let p = self.g.p;
+        let l = self.lsm_at(t);
+        let h_e = hollow::descent_for_stroke(h.r_n, h.r_prev, p.vz_mm_s, p.speed_mm_s);
+        events.push(self.event(
+            t,
+            h.leg + 1,
+            EventKind::HollowControl { stroke_mm: h.r_n, prev_stroke_mm: h.r_prev, h_e_mm: h_e, steps: h.steps, start_t_s: h.t_nc },
+            l,
+            l,
+        ));
+        events.push(self.event(t, h.leg + 1, EventKind::Stop { reason: StopReason::Deadlock }, l, l));
+        // Freeze the foot where it is.
+        let foot = self.foot(h.leg, t);
+        self.legs[h.leg] = Leg::Extra { t_nc: t, g_nc: 0.0, end: foot };
+        self.rebase(t);
+        self.rate = 0.0;
+        self.v = 0.0;
+        self.mode = Mode::Halted(StopReason::Deadlock);
+    }
+}
+
+/// A transfer whose vertical moves alone exceed its time: move at v_z and the rest as fast
+/// as the plan allows. Only reached when velocity control could not fix the timing.
+fn unreachable_plan(start: Vec3, end: Vec3, top: f64, dur: f64, vz: f64) -> TransferPlan {
+    let d_z1 = (top - start.z).max(0.0);
+    let d_z3 = (top - end.z).max(0.0);
+    let scale = dur / ((d_z1 + d_z3) / vz + 1e-9).max(dur);
+    TransferPlan {
+        start_mm: start,
+        end_mm: end,
+        top_z_mm: top,
+        duration_s: dur,
+        liftoff_s: d_z1 / vz * scale,
+        forward_s: 0.0,
+        vxy_mm_s: f64::INFINITY,
+        vz_mm_s: vz,
+    }
+}
+
+/// Per-tick output of the engine.
+#[derive(Debug, Clone, Copy)]
+pub struct TickOutput {
+    /// Tick number (1 for the first step).
+    pub tick: u64,
+    /// Time of the setpoints, s.
+    pub t_s: f64,
+    /// Gait time at `t_s`.
+    pub gait_time: f64,
+    /// Number of legs in use.
+    pub legs: usize,
+    /// Foot setpoints, body frame, mm (legs beyond `legs` are zero).
+    pub setpoints_mm: [Vec3; MAX_LEGS],
+    /// What each leg is doing.
+    pub leg_state: [LegState; MAX_LEGS],
+    /// Local phase of each leg.
+    pub local_phase: [f64; MAX_LEGS],
+    /// The gait's stroke, mm.
+    pub stroke_mm: f64,
+    /// Current period, s.
+    pub period_s: f64,
+    /// Current body speed, mm/s.
+    pub speed_mm_s: f64,
+    /// LSM at `t_s`, mm.
+    pub lsm_mm: f64,
+    /// Body travel since the start along the direction of motion, mm.
+    pub travel_mm: f64,
+    /// What the gait is doing.
+    pub mode: GaitMode,
+    /// Events that became final this tick (they lag by the latency window).
+    pub events: EventBuf,
+}
+
+/// Counters that make silent loss visible.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct EngineStats {
+    /// Contact reports dropped because the pending queue was full.
+    pub contacts_dropped: u32,
+    /// Contact reports older than the committed state (applied late).
+    pub contacts_late: u32,
+    /// Contact reports that did not apply to the leg's state.
+    pub contacts_ignored: u32,
+    /// Events that did not fit in one tick's buffer.
+    pub events_dropped: u32,
+}
+
+/// The engine stepped at a fixed tick.
+#[derive(Debug, Clone)]
+pub struct Engine {
+    gait: Gait,
+    dt_s: f64,
+    latency_ticks: u32,
+    tick: u64,
+    committed: Core,
+    pending: [ContactReport; MAX_PENDING_CONTACTS],
+    pending_len: usize,
+    out: TickOutput,
+    scratch: EventBuf,
+    stats: EngineStats,
+}
+
+impl Engine {
+    /// An engine at `tick_hz`, absorbing contact reports that arrive up to `latency_ticks`
+    /// ticks after the instant they describe (1 for a plant stepped after the engine).
+    pub fn new(params: GaitParams, tick_hz: f64, latency_ticks: u32) -> Self {
+        let gait = Gait::new(params);
+        let core = Core::new(gait);
+        let mut e = Self {
+            gait,
+            dt_s: 1.0 / tick_hz,
+            latency_ticks: latency_ticks.min(MAX_LATENCY_TICKS),
+            tick: 0,
+            committed: core,
+            pending: [ContactReport { leg: 1, t_s: 0.0, pos_mm: Vec3::zeros() }; MAX_PENDING_CONTACTS],
+            pending_len: 0,
+            out: TickOutput {
+                tick: 0,
+                t_s: 0.0,
+                gait_time: 0.0,
+                legs: gait.legs,
+                setpoints_mm: [Vec3::zeros(); MAX_LEGS],
+                leg_state: [LegState::Support; MAX_LEGS],
+                local_phase: [0.0; MAX_LEGS],
+                stroke_mm: 0.0,
+                period_s: 0.0,
+                speed_mm_s: 0.0,
+                lsm_mm: 0.0,
+                travel_mm: 0.0,
+                mode: GaitMode::Walking,
+                events: EventBuf::default(),
+            },
+            scratch: EventBuf::default(),
+            stats: EngineStats::default(),
+        };
+        let c = e.committed;
+        e.fill(&c, 0.0);
+        e
+    }
+
+    /// The derived gait constants.
+    pub fn gait(&self) -> &Gait {
+        &self.gait
+    }
+
+    /// Tick period, s.
+    pub fn dt_s(&self) -> f64 {
+        self.dt_s
+    }
+
+    /// The output of the last step (or the initial pose before the first).
+    pub fn output(&self) -> &TickOutput {
+        &self.out
+    }
+
+    /// Loss and misuse counters.
+    pub fn stats(&self) -> EngineStats {
+        let mut s = self.stats;
+        s.contacts_ignored = self.committed.ignored_contacts();
+        s
+    }
+
+    /// Advances one tick with the contact reports that arrived since the last step.
+    pub fn step(&mut self, contacts: &[ContactReport]) -> &TickOutput {
+        for c in contacts {
+            if c.leg == 0 || c.leg as usize > self.gait.legs || !c.t_s.is_finite() || !c.pos_mm.iter().all(|v| v.is_finite()) {
+                self.stats.contacts_dropped += 1;
+                continue;
+            }
+            if self.pending_len == MAX_PENDING_CONTACTS {
+                self.stats.contacts_dropped += 1;
+                continue;
+            }
+            if c.t_s < self.committed.time() {
+                self.stats.contacts_late += 1;
+            }
+            // Keep the queue sorted by time.
+            let mut k = self.pending_len;
+            while k > 0 && self.pending[k - 1].t_s > c.t_s {
+                self.pending[k] = self.pending[k - 1];
+                k -= 1;
+            }
+            self.pending[k] = *c;
+            self.pending_len += 1;
+        }
+        self.tick += 1;
+        let t_now = self.tick as f64 * self.dt_s;
+        let horizon = self.tick.saturating_sub(self.latency_ticks as u64) as f64 * self.dt_s;
+
+        // Commit up to the horizon: these events are final.
+        self.out.events.clear();
+        let mut consumed = 0u64;
+        let pending = &self.pending[..self.pending_len];
+        self.committed.advance(horizon, horizon, pending, &mut consumed, &mut self.out.events);
+        self.stats.events_dropped += self.out.events.dropped;
+        self.out.events.dropped = 0;
+        if consumed != 0 {
+            let mut w = 0;
+            for r in 0..self.pending_len {
+                if consumed & (1 << r) == 0 {
+                    self.pending[w] = self.pending[r];
+                    w += 1;
+                }
+            }
+            self.pending_len = w;
+        }
+
+        // The present, from the committed state and what is known since.
+        let mut now = self.committed;
+        let mut used = 0u64;
+        self.scratch.clear();
+        now.advance(t_now, f64::INFINITY, &self.pending[..self.pending_len], &mut used, &mut self.scratch);
+        self.fill(&now, t_now);
+        self.out.tick = self.tick;
+        &self.out
+    }
+
+    fn fill(&mut self, core: &Core, t: f64) {
+        let o = &mut self.out;
+        o.t_s = t;
+        o.gait_time = core.gait_time_at(t);
+        for i in 0..self.gait.legs {
+            o.setpoints_mm[i] = core.foot(i, t);
+            o.leg_state[i] = core.leg_state(i);
+            o.local_phase[i] = core.local_phase(i, t);
+        }
+        o.stroke_mm = core.stroke_mm();
+        let (period, speed) = core.period_and_speed();
+        o.period_s = period;
+        o.speed_mm_s = speed;
+        o.lsm_mm = core.lsm_at(t);
+        o.travel_mm = core.travel_at(t);
+        o.mode = core.mode();
+    }
+}

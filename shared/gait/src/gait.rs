@@ -1,0 +1,85 @@
+//! Constants of one gait derived once from validated parameters: leg centres, phases, limits.
+
+use crate::geometry::{self, Vec2, Vec3};
+use crate::params::GaitParams;
+use crate::{control, hollow, timing, MAX_LEGS};
+
+/// Everything the engine derives from [`GaitParams`] before it runs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Gait {
+    /// The parameters.
+    pub p: GaitParams,
+    /// Number of legs.
+    pub legs: usize,
+    /// Direction of motion in the body frame.
+    pub dir: Vec2,
+    /// Working-area centres C_i (eq 3), index 0 = leg 1.
+    pub centre_mm: [Vec2; MAX_LEGS],
+    /// Relative phases φ_i of the wave gait.
+    pub phase: [f64; MAX_LEGS],
+    /// FLP-R0 of each leg on the base plane: where every transfer ends (eq 23).
+    pub flp_r0_mm: [Vec3; MAX_LEGS],
+    /// R_max from the largest working area (eq 4).
+    pub r_max_mm: f64,
+    /// Kinematic limit of the extra descent, eq (21).
+    pub h_e_max_mm: f64,
+    /// Bounds of eq (12).
+    pub stroke_bounds_mm: (f64, f64),
+    /// Body travel per unit of gait time, v0 T0 = R0 / β, mm.
+    pub travel_per_cycle_mm: f64,
+    /// A touch-down this close in time to the planned end of a transfer is on time, s.
+    pub on_time_s: f64,
+}
+
+impl Gait {
+    /// Derives the gait constants.
+    pub fn new(p: GaitParams) -> Self {
+        let legs = p.legs;
+        let n = p.half_legs();
+        let dir = geometry::direction(p.crab_angle_rad);
+        let mut centre = [Vec2::zeros(); MAX_LEGS];
+        let mut phase = [0.0; MAX_LEGS];
+        let mut flp = [Vec3::zeros(); MAX_LEGS];
+        for i in 0..legs {
+            centre[i] = geometry::leg_centre(i + 1, n, Vec2::from(p.pitch_mm));
+            phase[i] = timing::wave_phase(i + 1, p.duty_factor);
+            let f = geometry::flp(centre[i], p.crab_angle_rad, p.stroke_mm);
+            flp[i] = Vec3::new(f.x, f.y, -p.base_height_mm);
+        }
+        let r_max = p.max_stroke_mm();
+        Self {
+            p,
+            legs,
+            dir,
+            centre_mm: centre,
+            phase,
+            flp_r0_mm: flp,
+            r_max_mm: r_max,
+            h_e_max_mm: hollow::max_descent(p.min_foot_z_mm, p.base_height_mm),
+            stroke_bounds_mm: control::stroke_bounds(
+                p.stroke_mm,
+                p.period_s,
+                p.duty_factor,
+                p.min_return_time_s(),
+                r_max,
+            ),
+            travel_per_cycle_mm: p.speed_mm_s * p.period_s,
+            on_time_s: p.touchdown_tolerance_mm / p.vz_mm_s,
+        }
+    }
+
+    /// Whether a foot setpoint of leg `leg` (0-based) lies in its largest working volume:
+    /// the largest working area around C_i and z within [H_min, H_min + R_z]. NaN is outside.
+    pub fn in_working_volume(&self, leg: usize, p: Vec3) -> bool {
+        let tol = 1e-6;
+        p.iter().all(|c| c.is_finite())
+            && geometry::in_area(p.xy(), self.centre_mm[leg], Vec2::from(self.p.max_working_area_mm), tol)
+            && p.z >= self.p.min_foot_z_mm - tol
+            && p.z <= self.p.min_foot_z_mm + self.p.working_height_mm + tol
+    }
+
+    /// Position of `p` along the direction of motion relative to the leg's centre, mm.
+    pub fn along(&self, leg: usize, p: Vec2) -> f64 {
+        (p - self.centre_mm[leg]).dot(&self.dir)
+    }
+}

@@ -1,0 +1,434 @@
+//! Gait parameters: a raw TOML table (kebab-case keys, units in the names, defaults from the
+//! paper's Section 7 robot) validated into [`GaitParams`], with one error per problem naming
+//! the file, line and key.
+
+use core::fmt;
+use core::ops::Range;
+
+use serde::Deserialize;
+use toml::Spanned;
+
+use crate::geometry::{self, Vec2};
+use crate::{control, hollow, timing, MAX_LEGS};
+
+/// The `[gait]` table as written. Every key is optional; the default is the Section 7 robot.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, rename_all = "kebab-case")]
+pub struct RawGait {
+    /// Number of legs, 2n (default 4; even, 4..=8).
+    pub legs: Option<Spanned<i64>>,
+    /// Duty factor β (default 0.77); must exceed 3/(2n) (3/4 for a quadruped).
+    pub duty_factor: Option<Spanned<f64>>,
+    /// Crab angle α in degrees, counter-clockwise from the body x axis (default 0).
+    pub crab_angle_deg: Option<Spanned<f64>>,
+    /// Body speed v0, mm/s (default 9).
+    pub speed_mm_s: Option<Spanned<f64>>,
+    /// Initial stroke R0, mm (default: the stroke of the working area, eq 4).
+    pub stroke_mm: Option<Spanned<f64>>,
+    /// Constrained working area [R_x, R_y], mm (default [500, 200]).
+    pub working_area_mm: Option<Spanned<[f64; 2]>>,
+    /// Largest constrained working area [R_x, R_y], mm, that bounds R_max (default [600, 300]).
+    pub max_working_area_mm: Option<Spanned<[f64; 2]>>,
+    /// Height of the working volume R_z, mm (default 314).
+    pub working_height_mm: Option<Spanned<f64>>,
+    /// Pitch strokes [P_x, P_y], mm (default [700, 100]).
+    pub pitch_mm: Option<Spanned<[f64; 2]>>,
+    /// Depth H0 of the base plane below the body origin, mm (default 400).
+    pub base_height_mm: Option<Spanned<f64>>,
+    /// Lowest reachable foot z H_min, mm, negative (default -491).
+    pub min_foot_z_mm: Option<Spanned<f64>>,
+    /// Foot clearance h of the transfer above the base plane, mm (default 50).
+    pub clearance_mm: Option<Spanned<f64>>,
+    /// Vertical foot speed v_z in transfer, mm/s (default 35).
+    pub vz_mm_s: Option<Spanned<f64>>,
+    /// Vertical axis speed limit v_z,max, mm/s (default 50).
+    pub vz_max_mm_s: Option<Spanned<f64>>,
+    /// Horizontal foot speed limit v_xy,max, mm/s (default 100).
+    pub vxy_max_mm_s: Option<Spanned<f64>>,
+    /// Stroke increment dR of one hollow-control step, mm (default 4).
+    pub stroke_step_mm: Option<Spanned<f64>>,
+    /// A touch-down within this height of the planned end of a transfer is on time, mm
+    /// (default 0.001).
+    pub touchdown_tolerance_mm: Option<Spanned<f64>>,
+}
+
+/// Validated gait parameters, in the units their names give (angles in radians).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct GaitParams {
+    /// Number of legs, 2n.
+    pub legs: usize,
+    /// Duty factor β.
+    pub duty_factor: f64,
+    /// Crab angle α, rad.
+    pub crab_angle_rad: f64,
+    /// Body speed v0, mm/s.
+    pub speed_mm_s: f64,
+    /// Initial stroke R0, mm.
+    pub stroke_mm: f64,
+    /// Period T0 = R0 / (β v0), s.
+    pub period_s: f64,
+    /// Constrained working area [R_x, R_y], mm.
+    pub working_area_mm: [f64; 2],
+    /// Largest working area [R_x, R_y], mm.
+    pub max_working_area_mm: [f64; 2],
+    /// Working-volume height R_z, mm.
+    pub working_height_mm: f64,
+    /// Pitch strokes [P_x, P_y], mm.
+    pub pitch_mm: [f64; 2],
+    /// Base-plane depth H0, mm.
+    pub base_height_mm: f64,
+    /// Lowest foot z H_min, mm.
+    pub min_foot_z_mm: f64,
+    /// Transfer clearance h, mm.
+    pub clearance_mm: f64,
+    /// Vertical transfer speed v_z, mm/s.
+    pub vz_mm_s: f64,
+    /// Vertical speed limit, mm/s.
+    pub vz_max_mm_s: f64,
+    /// Horizontal speed limit, mm/s.
+    pub vxy_max_mm_s: f64,
+    /// Hollow-control stroke step dR, mm.
+    pub stroke_step_mm: f64,
+    /// Touch-down tolerance, mm.
+    pub touchdown_tolerance_mm: f64,
+}
+
+impl GaitParams {
+    /// The Section 7 robot and gait.
+    pub fn section7() -> Self {
+        match Self::from_raw(&RawGait::default(), "", "<defaults>", "gait") {
+            Ok(p) => p,
+            Err(e) => panic!("built-in defaults are invalid: {e}"),
+        }
+    }
+
+    /// Stroke allowed by the largest working area for the crab angle, R_max (eq 4).
+    pub fn max_stroke_mm(&self) -> f64 {
+        geometry::stroke_of_area(self.crab_angle_rad, Vec2::from(self.max_working_area_mm))
+    }
+
+    /// Minimum return time for stroke R0 at the speed limits, eq (6).
+    pub fn min_return_time_s(&self) -> f64 {
+        timing::min_return_time(self.clearance_mm, self.stroke_mm, self.vz_max_mm_s, self.vxy_max_mm_s)
+    }
+
+    /// Half the number of legs, n.
+    pub fn half_legs(&self) -> usize {
+        self.legs / 2
+    }
+
+    /// Parses a standalone parameter file holding a `[gait]` table.
+    pub fn from_toml_str(src: &str, file: &str) -> Result<Self, ConfigErrors> {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Doc {
+            #[serde(default)]
+            gait: RawGait,
+        }
+        let doc: Doc = toml::from_str(src).map_err(|e| ConfigErrors::from_toml(&e, src, file))?;
+        Self::from_raw(&doc.gait, src, file, "gait")
+    }
+
+    /// Validates a raw table; `src` and `file` locate errors, `table` prefixes key names.
+    pub fn from_raw(raw: &RawGait, src: &str, file: &str, table: &str) -> Result<Self, ConfigErrors> {
+        let mut v = Validator { src, file, table, errors: Vec::new() };
+        let legs_raw = v.get(&raw.legs, "legs", 4);
+        let legs = if legs_raw < 4 || legs_raw % 2 != 0 || legs_raw as usize > MAX_LEGS {
+            v.fail(&raw.legs, "legs", format!("must be an even number from 4 to {MAX_LEGS}, got {legs_raw}"));
+            4
+        } else {
+            legs_raw as usize
+        };
+        let n = legs / 2;
+        let beta = v.get(&raw.duty_factor, "duty-factor", 0.77);
+        let beta_min = 3.0 / (2.0 * n as f64);
+        if !(beta.is_finite() && beta > beta_min && beta < 1.0) {
+            v.fail(
+                &raw.duty_factor,
+                "duty-factor",
+                format!(
+                    "must be above {beta_min} and below 1 for {legs} legs (static stability of the wave gait with a straight extra-transfer), got {beta}"
+                ),
+            );
+        }
+        let alpha_deg = v.get(&raw.crab_angle_deg, "crab-angle-deg", 0.0);
+        v.finite(&raw.crab_angle_deg, "crab-angle-deg", alpha_deg);
+        let alpha = alpha_deg.to_radians();
+        let v0 = v.positive(&raw.speed_mm_s, "speed-mm-s", 9.0);
+        let area = v.positive_pair(&raw.working_area_mm, "working-area-mm", [500.0, 200.0]);
+        let max_area = v.positive_pair(&raw.max_working_area_mm, "max-working-area-mm", [600.0, 300.0]);
+        if max_area[0] < area[0] || max_area[1] < area[1] {
+            v.fail(
+                &raw.max_working_area_mm,
+                "max-working-area-mm",
+                format!("must contain the working area {area:?}, got {max_area:?}"),
+            );
+        }
+        let rz = v.positive(&raw.working_height_mm, "working-height-mm", 314.0);
+        let pitch = v.positive_pair(&raw.pitch_mm, "pitch-mm", [700.0, 100.0]);
+        let h0 = v.positive(&raw.base_height_mm, "base-height-mm", 400.0);
+        let h_min = v.get(&raw.min_foot_z_mm, "min-foot-z-mm", -491.0);
+        v.finite(&raw.min_foot_z_mm, "min-foot-z-mm", h_min);
+        if h_min.is_finite() && h0.is_finite() && hollow::max_descent(h_min, h0) <= 0.0 {
+            v.fail(
+                &raw.min_foot_z_mm,
+                "min-foot-z-mm",
+                format!("must lie below the base plane at -{h0} mm (eq 21: h_e,max > 0), got {h_min}"),
+            );
+        }
+        let clearance = v.positive(&raw.clearance_mm, "clearance-mm", 50.0);
+        if h_min.is_finite() && rz.is_finite() && -h0 + clearance > h_min + rz {
+            v.fail(
+                &raw.clearance_mm,
+                "clearance-mm",
+                format!(
+                    "lifts the foot to {} mm, above the working volume's top at {} mm",
+                    -h0 + clearance,
+                    h_min + rz
+                ),
+            );
+        }
+        let vz = v.positive(&raw.vz_mm_s, "vz-mm-s", 35.0);
+        let vz_max = v.positive(&raw.vz_max_mm_s, "vz-max-mm-s", 50.0);
+        if vz > vz_max {
+            v.fail(&raw.vz_mm_s, "vz-mm-s", format!("exceeds vz-max-mm-s ({vz_max}), got {vz}"));
+        }
+        let vxy_max = v.positive(&raw.vxy_max_mm_s, "vxy-max-mm-s", 100.0);
+        let d_r = v.positive(&raw.stroke_step_mm, "stroke-step-mm", 4.0);
+        let tol = v.positive(&raw.touchdown_tolerance_mm, "touchdown-tolerance-mm", 0.001);
+
+        let area_stroke = geometry::stroke_of_area(alpha, Vec2::from(area));
+        let r_max = geometry::stroke_of_area(alpha, Vec2::from(max_area));
+        let r0 = match raw.stroke_mm {
+            Some(_) => v.positive(&raw.stroke_mm, "stroke-mm", area_stroke),
+            None => area_stroke,
+        };
+        if r0.is_finite() && r_max.is_finite() && r0 > r_max + 1e-9 {
+            v.fail(
+                &raw.stroke_mm,
+                "stroke-mm",
+                format!("exceeds R_max = {r_max:.3} mm of the largest working area at this crab angle (eq 4), got {r0}"),
+            );
+        } else if r0.is_finite() && r0 > area_stroke + 1e-9 {
+            v.fail(
+                &raw.stroke_mm,
+                "stroke-mm",
+                format!("leaves the working area: its stroke at this crab angle is {area_stroke:.3} mm (eq 4), got {r0}"),
+            );
+        }
+        let period = r0 / (beta * v0);
+        let t_r_min = timing::min_return_time(clearance, r0, vz_max, vxy_max);
+        let t_min = timing::min_period(t_r_min, beta);
+        if v.errors.is_empty() && period < t_min {
+            v.fail(
+                &raw.speed_mm_s,
+                "speed-mm-s",
+                format!(
+                    "gives a period T0 = R0/(beta v0) = {period:.3} s, below the eq 8 bound of {t_min:.3} s (at most {:.3} mm/s)",
+                    r0 / (beta * t_min)
+                ),
+            );
+        }
+        if v.errors.is_empty() {
+            let bounds = control::stroke_bounds(r0, period, beta, t_r_min, r_max);
+            if !control::stroke_allowed(r0, bounds) {
+                v.fail(&raw.stroke_mm, "stroke-mm", format!("breaks eq 12: must lie in [{:.3}, {:.3}] mm", bounds.0, bounds.1));
+            }
+        }
+        if !v.errors.is_empty() {
+            return Err(ConfigErrors(v.errors));
+        }
+        Ok(Self {
+            legs,
+            duty_factor: beta,
+            crab_angle_rad: geometry::normalise_angle(alpha),
+            speed_mm_s: v0,
+            stroke_mm: r0,
+            period_s: period,
+            working_area_mm: area,
+            max_working_area_mm: max_area,
+            working_height_mm: rz,
+            pitch_mm: pitch,
+            base_height_mm: h0,
+            min_foot_z_mm: h_min,
+            clearance_mm: clearance,
+            vz_mm_s: vz,
+            vz_max_mm_s: vz_max,
+            vxy_max_mm_s: vxy_max,
+            stroke_step_mm: d_r,
+            touchdown_tolerance_mm: tol,
+        })
+    }
+}
+
+/// One problem in a configuration file: where it is and what is wrong.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigError {
+    /// The file as the user named it.
+    pub file: String,
+    /// 1-based line, 0 when unknown.
+    pub line: usize,
+    /// 1-based column, 0 when unknown.
+    pub column: usize,
+    /// The dotted key, e.g. `gait.duty-factor`.
+    pub key: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}:{}:{}: key `{}`: {}", self.file, self.line, self.column, self.key, self.message)
+    }
+}
+
+/// Every problem found in one file.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigErrors(pub Vec<ConfigError>);
+
+impl fmt::Display for ConfigErrors {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        for (i, e) in self.0.iter().enumerate() {
+            if i > 0 {
+                writeln!(f)?;
+            }
+            write!(f, "{e}")?;
+        }
+        Ok(())
+    }
+}
+
+impl std::error::Error for ConfigErrors {}
+
+impl ConfigErrors {
+    /// Converts a TOML syntax or type error, locating it in `src`.
+    pub fn from_toml(e: &toml::de::Error, src: &str, file: &str) -> Self {
+        let (line, column) = e.span().map(|s| line_col(src, s.start)).unwrap_or((0, 0));
+        let key = e
+            .message()
+            .split('`')
+            .nth(1)
+            .map(str::to_owned)
+            .unwrap_or_else(|| key_at(src, line));
+        ConfigErrors(vec![ConfigError {
+            file: file.to_owned(),
+            line,
+            column,
+            key,
+            message: e.message().trim().to_owned(),
+        }])
+    }
+
+    /// A single error at a span of `src`.
+    pub fn at(src: &str, file: &str, span: Option<Range<usize>>, key: &str, message: String) -> ConfigError {
+        let (line, column) = span.map(|s| line_col(src, s.start)).unwrap_or((0, 0));
+        ConfigError { file: file.to_owned(), line, column, key: key.to_owned(), message }
+    }
+}
+
+/// 1-based line and column of byte offset `at` in `src`.
+pub fn line_col(src: &str, at: usize) -> (usize, usize) {
+    let at = at.min(src.len());
+    let before = &src[..at];
+    let line = before.matches('\n').count() + 1;
+    let col = before.rfind('\n').map_or(at, |nl| at - nl - 1) + 1;
+    (line, col)
+}
+
+fn key_at(src: &str, line: usize) -> String {
+    src.lines()
+        .nth(line.saturating_sub(1))
+        .and_then(|l| l.split('=').next())
+        .map(|k| k.trim().to_owned())
+        .unwrap_or_default()
+}
+
+struct Validator<'a> {
+    src: &'a str,
+    file: &'a str,
+    table: &'a str,
+    errors: Vec<ConfigError>,
+}
+
+impl Validator<'_> {
+    fn get<T: Copy>(&mut self, v: &Option<Spanned<T>>, _key: &str, default: T) -> T {
+        v.as_ref().map_or(default, |s| *s.get_ref())
+    }
+
+    fn fail<T>(&mut self, v: &Option<Spanned<T>>, key: &str, message: String) {
+        let span = v.as_ref().map(|s| s.span());
+        let full = if self.table.is_empty() { key.to_owned() } else { format!("{}.{key}", self.table) };
+        let message = if span.is_none() { format!("{message} (from the default; set it explicitly)") } else { message };
+        self.errors.push(ConfigErrors::at(self.src, self.file, span, &full, message));
+    }
+
+    fn finite(&mut self, v: &Option<Spanned<f64>>, key: &str, x: f64) {
+        if !x.is_finite() {
+            self.fail(v, key, format!("must be a finite number, got {x}"));
+        }
+    }
+
+    fn positive(&mut self, v: &Option<Spanned<f64>>, key: &str, default: f64) -> f64 {
+        let x = self.get(v, key, default);
+        if !(x.is_finite() && x > 0.0) {
+            self.fail(v, key, format!("must be a positive finite number, got {x}"));
+        }
+        x
+    }
+
+    fn positive_pair(&mut self, v: &Option<Spanned<[f64; 2]>>, key: &str, default: [f64; 2]) -> [f64; 2] {
+        let x = self.get(v, key, default);
+        if !x.iter().all(|c| c.is_finite() && *c > 0.0) {
+            self.fail(v, key, format!("must be two positive finite numbers, got {x:?}"));
+        }
+        x
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_section7() {
+        let p = GaitParams::section7();
+        assert_eq!(p.legs, 4);
+        assert_eq!(p.stroke_mm, 500.0);
+        // Interpretation 13: T0 = R0 / (beta v0) exactly.
+        assert!((p.period_s - 72.150072).abs() < 1e-6);
+        assert_eq!(p.max_stroke_mm(), 600.0);
+    }
+
+    #[test]
+    fn each_problem_names_line_and_key() {
+        let src = "[gait]\nduty-factor = 0.7\nstroke-mm = 700.0\nclearance-mm = nan\n";
+        let e = GaitParams::from_toml_str(src, "bad.toml").unwrap_err();
+        let text = e.to_string();
+        assert!(text.contains("bad.toml:2:15: key `gait.duty-factor`"), "{text}");
+        assert!(text.contains("bad.toml:3:13: key `gait.stroke-mm`: exceeds R_max"), "{text}");
+        assert!(text.contains("bad.toml:4:16: key `gait.clearance-mm`"), "{text}");
+        assert_eq!(e.0.len(), 3);
+    }
+
+    #[test]
+    fn too_fast_for_eq8() {
+        let src = "[gait]\nspeed-mm-s = 40.0\n";
+        let e = GaitParams::from_toml_str(src, "f.toml").unwrap_err();
+        assert!(e.to_string().contains("f.toml:2:14: key `gait.speed-mm-s`: gives a period"), "{e}");
+    }
+
+    #[test]
+    fn unknown_and_mistyped_keys() {
+        let e = GaitParams::from_toml_str("[gait]\nduty = 0.8\n", "u.toml").unwrap_err();
+        assert!(e.to_string().starts_with("u.toml:2:1: key `duty`"), "{e}");
+        let e = GaitParams::from_toml_str("[gait]\nlegs = \"four\"\n", "t.toml").unwrap_err();
+        assert!(e.to_string().starts_with("t.toml:2:8:"), "{e}");
+    }
+
+    #[test]
+    fn hexapod_allows_lower_duty_factor() {
+        let p = GaitParams::from_toml_str("[gait]\nlegs = 6\nduty-factor = 0.6\n", "h.toml").unwrap();
+        assert_eq!(p.half_legs(), 3);
+        assert!(GaitParams::from_toml_str("[gait]\nlegs = 6\nduty-factor = 0.5\n", "h.toml").is_err());
+    }
+}

@@ -1,0 +1,189 @@
+//! A simulated robot for the offline simulator: each foot follows its setpoint under per-axis
+//! speed limits, stops on the terrain, and reports the exact (interpolated) time and place of
+//! every touch-down.
+
+use wavecrab_gait::{ContactReport, Gait, Vec2, Vec3, MAX_LEGS};
+
+use crate::terrain::Terrain;
+
+/// Axis speed limits of the simulated legs.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct PlantLimits {
+    /// Per horizontal axis, mm/s.
+    pub vxy_max_mm_s: f64,
+    /// Vertical axis, mm/s.
+    pub vz_max_mm_s: f64,
+}
+
+/// Contacts found in one plant step.
+#[derive(Debug, Clone, Copy)]
+pub struct Contacts {
+    items: [ContactReport; MAX_LEGS],
+    len: usize,
+}
+
+impl Contacts {
+    /// The contacts, in leg order.
+    pub fn as_slice(&self) -> &[ContactReport] {
+        &self.items[..self.len]
+    }
+}
+
+/// The simulated legs.
+#[derive(Debug, Clone)]
+pub struct Plant {
+    legs: usize,
+    base_z: f64,
+    cell_centre: [Vec2; MAX_LEGS],
+    half_cell: f64,
+    terrain: Terrain,
+    limits: PlantLimits,
+    foot: [Vec3; MAX_LEGS],
+    on_ground: [bool; MAX_LEGS],
+    stand_z: [f64; MAX_LEGS],
+    foothold: [usize; MAX_LEGS],
+}
+
+const EPS_MM: f64 = 1e-9;
+
+impl Plant {
+    /// A plant whose feet start at `start` (the engine's initial setpoints); feet that start
+    /// on the base plane stand on it.
+    pub fn new(gait: &Gait, terrain: Terrain, limits: PlantLimits, start: &[Vec3]) -> Self {
+        let base_z = -gait.p.base_height_mm;
+        let mut p = Self {
+            legs: gait.legs,
+            base_z,
+            cell_centre: [Vec2::zeros(); MAX_LEGS],
+            half_cell: terrain.cell_mm / 2.0,
+            terrain,
+            limits,
+            foot: [Vec3::zeros(); MAX_LEGS],
+            on_ground: [false; MAX_LEGS],
+            stand_z: [base_z; MAX_LEGS],
+            foothold: [0; MAX_LEGS],
+        };
+        for i in 0..gait.legs {
+            p.cell_centre[i] = gait.flp_r0_mm[i].xy();
+            p.foot[i] = start[i];
+            let on = (start[i].z - base_z).abs() < 1e-6;
+            p.on_ground[i] = on;
+            p.foothold[i] = if on { 0 } else { 1 };
+        }
+        p
+    }
+
+    /// Foot positions, body frame, mm.
+    pub fn feet(&self) -> &[Vec3] {
+        &self.foot[..self.legs]
+    }
+
+    /// Whether each foot is on the ground.
+    pub fn on_ground(&self) -> &[bool] {
+        &self.on_ground[..self.legs]
+    }
+
+    /// Ground of the cell under leg `i`'s current foothold target.
+    fn cell_z(&self, i: usize) -> f64 {
+        self.base_z + self.terrain.height(i, self.foothold[i])
+    }
+
+    /// Moves every foot toward its setpoint over `(t0_s, t0_s + dt_s]` and returns the
+    /// touch-downs in that interval.
+    pub fn step(&mut self, t0_s: f64, dt_s: f64, setpoints: &[Vec3]) -> Contacts {
+        let mut out = Contacts {
+            items: [ContactReport { leg: 0, t_s: 0.0, pos_mm: Vec3::zeros() }; MAX_LEGS],
+            len: 0,
+        };
+        let dxy = self.limits.vxy_max_mm_s * dt_s;
+        let dz = self.limits.vz_max_mm_s * dt_s;
+        for i in 0..self.legs {
+            let sp = setpoints[i];
+            let old = self.foot[i];
+            let d = sp - old;
+            let new = old + Vec3::new(d.x.clamp(-dxy, dxy), d.y.clamp(-dxy, dxy), d.z.clamp(-dz, dz));
+            if self.on_ground[i] {
+                if new.z > self.stand_z[i] + 1e-6 {
+                    self.on_ground[i] = false;
+                    self.foothold[i] += 1;
+                    self.foot[i] = new;
+                } else {
+                    self.foot[i] = Vec3::new(new.x, new.y, self.stand_z[i]);
+                }
+                continue;
+            }
+            match self.first_contact(i, old, new) {
+                Some((u, z)) => {
+                    let at = old + (new - old) * u;
+                    let pos = Vec3::new(at.x, at.y, z);
+                    self.on_ground[i] = true;
+                    self.stand_z[i] = z;
+                    self.foot[i] = pos;
+                    out.items[out.len] = ContactReport { leg: (i + 1) as u8, t_s: t0_s + u * dt_s, pos_mm: pos };
+                    out.len += 1;
+                }
+                None => self.foot[i] = new,
+            }
+        }
+        out
+    }
+
+    /// First fraction `u` of the segment `a → b` at which the foot meets the ground, with
+    /// the height it meets it at. The ground is the cell's inside the cell of the leg's
+    /// foothold and the base plane elsewhere; entering ground higher than the foot (the side
+    /// of a protrusion, the wall of a hole) is a contact at the entry point.
+    fn first_contact(&self, i: usize, a: Vec3, b: Vec3) -> Option<(f64, f64)> {
+        let cell = self.cell_z(i);
+        let pieces = match self.cell_interval(i, a.xy(), b.xy()) {
+            Some((u_in, u_out)) => [(0.0, u_in, self.base_z), (u_in, u_out, cell), (u_out, 1.0, self.base_z)],
+            None => [(0.0, 1.0, self.base_z), (1.0, 0.0, 0.0), (1.0, 0.0, 0.0)],
+        };
+        let descending = b.z < a.z - 1e-12;
+        for (u0, u1, ground) in pieces {
+            if u1 <= u0 {
+                // Empty, or the segment only touches the cell's edge.
+                continue;
+            }
+            let z0 = a.z + (b.z - a.z) * u0;
+            let z1 = a.z + (b.z - a.z) * u1;
+            if z0 <= ground + EPS_MM {
+                if u0 > 0.0 || descending {
+                    return Some((u0, z0.min(ground)));
+                }
+                // Starting below this ground and not going down: rising out of a hole.
+                continue;
+            }
+            if z1 <= ground + EPS_MM {
+                let u = u0 + (u1 - u0) * ((z0 - ground) / (z0 - z1));
+                return Some((u.clamp(u0, u1), ground));
+            }
+        }
+        None
+    }
+
+    /// Fractions of segment `a → b` (xy) inside leg `i`'s cell, if it enters it.
+    fn cell_interval(&self, i: usize, a: Vec2, b: Vec2) -> Option<(f64, f64)> {
+        let c = self.cell_centre[i];
+        let h = self.half_cell;
+        let mut lo: f64 = 0.0;
+        let mut hi: f64 = 1.0;
+        for axis in 0..2 {
+            let (p0, p1) = (a[axis] - c[axis], b[axis] - c[axis]);
+            let d = p1 - p0;
+            if d.abs() < 1e-15 {
+                if p0.abs() > h {
+                    return None;
+                }
+            } else {
+                let mut t0 = (-h - p0) / d;
+                let mut t1 = (h - p0) / d;
+                if t0 > t1 {
+                    core::mem::swap(&mut t0, &mut t1);
+                }
+                lo = lo.max(t0);
+                hi = hi.min(t1);
+            }
+        }
+        (lo <= hi).then_some((lo, hi))
+    }
+}
