@@ -45,7 +45,8 @@ pub enum StopReason {
     StrokeLimit,
     /// Another step would take the foot below the kinematic limit of eq (21).
     KinematicLimit,
-    /// Another step would make the LSM zero or negative.
+    /// Another hollow-control step, a lift-off or further body motion would make the LSM zero
+    /// or negative.
     Stability,
     /// The foot reached its kinematic limit without finding ground: the hole is too deep.
     Deadlock,
@@ -59,7 +60,9 @@ impl StopReason {
             StopReason::KinematicLimit => {
                 "another hollow-control step would pass the kinematic limit h_e,max (eq 21)"
             }
-            StopReason::Stability => "another hollow-control step would make the LSM zero or negative",
+            StopReason::Stability => {
+                "the longitudinal stability margin would reach zero (a hollow-control step, a lift-off or the body's motion would leave the centre of gravity outside the support polygon)"
+            }
             StopReason::Deadlock => {
                 "deadlock: the foot reached its kinematic limit (eq 21) without finding ground"
             }
@@ -316,6 +319,8 @@ pub struct Core {
     mu_until_g: f64,
     legs: [Leg; MAX_LEGS],
     mode: Mode,
+    /// Time after which nothing moves (halted), else infinity.
+    freeze_t: f64,
     ignored_contacts: u32,
 }
 
@@ -323,6 +328,7 @@ pub struct Core {
 enum Next {
     Contact(usize),
     TransferEnd(usize),
+    StabilityLimit,
     VelocityEnd,
     StepEnd,
     KinematicLimit,
@@ -370,6 +376,7 @@ impl Core {
             mu_until_g: 0.0,
             legs,
             mode: Mode::Walking,
+            freeze_t: f64::INFINITY,
             ignored_contacts: 0,
         }
     }
@@ -419,14 +426,15 @@ impl Core {
                 plan.position(u * plan.duration_s)
             }
             Leg::Extra { t_nc, end, .. } => {
+                let t = t.min(self.freeze_t);
                 let z = (end.z - self.g.p.vz_mm_s * (t - t_nc)).max(self.g.p.min_foot_z_mm);
                 Vec3::new(end.x, end.y, z)
             }
         }
     }
 
-    /// LSM at time `t`, with support feet moved a further `extra_mm` back.
-    fn lsm_shifted(&self, t: f64, extra_mm: f64) -> f64 {
+    /// Front and rear margins at time `t`, with support feet moved a further `extra_mm` back.
+    fn margins_shifted(&self, t: f64, extra_mm: f64) -> (f64, f64) {
         let mut feet = [Vec2::zeros(); MAX_LEGS];
         let mut k = 0;
         for i in 0..self.g.legs {
@@ -435,7 +443,13 @@ impl Core {
                 k += 1;
             }
         }
-        stability::lsm(&feet[..k], self.g.dir)
+        stability::margins(&feet[..k], self.g.dir)
+    }
+
+    /// LSM at time `t`, with support feet moved a further `extra_mm` back.
+    fn lsm_shifted(&self, t: f64, extra_mm: f64) -> f64 {
+        let (front, rear) = self.margins_shifted(t, extra_mm);
+        front.min(rear)
     }
 
     /// LSM at time `t`.
@@ -560,6 +574,14 @@ impl Core {
         if self.mu != 1.0 {
             consider(self.t_of_g(self.mu_until_g), Next::VelocityEnd);
         }
+        if self.v > 0.0 {
+            // Support feet all move at one speed, so the support polygon translates rigidly
+            // and the front margin falls linearly: it reaches zero at a known instant.
+            let (front, _) = self.margins_shifted(self.t, 0.0);
+            if front > 0.0 {
+                consider(self.t + front / self.v, Next::StabilityLimit);
+            }
+        }
         if let Mode::Hollow(h) = self.mode {
             if h.stopped.is_none() {
                 consider(h.step_end_t, Next::StepEnd);
@@ -603,6 +625,7 @@ impl Core {
                 Next::LiftOff(i) => self.on_liftoff(i, t_e, events),
                 Next::VelocityEnd => self.set_mu(1.0, t_e, events),
                 Next::StepEnd => self.on_step_end(t_e, events),
+                Next::StabilityLimit => self.halt(StopReason::Stability, t_e, events),
                 Next::KinematicLimit => self.on_deadlock(t_e, events),
             }
         }
@@ -630,6 +653,15 @@ impl Core {
         };
         let p = self.g.p;
         let before = self.lsm_at(t);
+        let saved = self.legs[i];
+        self.legs[i] = Leg::Extra { t_nc: t, g_nc: 0.0, end: Vec3::zeros() };
+        let after_lift = self.lsm_at(t);
+        self.legs[i] = saved;
+        if after_lift <= 0.0 {
+            // Lifting this leg would leave the centre of gravity outside the support polygon.
+            self.halt(StopReason::Stability, t, events);
+            return;
+        }
         let start = self.foot(i, t);
         let end = self.g.flp_r0_mm[i];
         let top = start.z.max(-p.base_height_mm) + p.clearance_mm;
@@ -890,14 +922,22 @@ impl Core {
             l,
             l,
         ));
-        events.push(self.event(t, h.leg + 1, EventKind::Stop { reason: StopReason::Deadlock }, l, l));
-        // Freeze the foot where it is.
-        let foot = self.foot(h.leg, t);
-        self.legs[h.leg] = Leg::Extra { t_nc: t, g_nc: 0.0, end: foot };
+        self.halt(StopReason::Deadlock, t, events);
+    }
+
+    /// Stops everything where it is: the body, the gait clock and every foot.
+    fn halt(&mut self, reason: StopReason, t: f64, events: &mut EventBuf) {
+        let leg = match self.mode {
+            Mode::Hollow(h) => h.leg + 1,
+            _ => 0,
+        };
         self.rebase(t);
         self.rate = 0.0;
         self.v = 0.0;
-        self.mode = Mode::Halted(StopReason::Deadlock);
+        self.freeze_t = t;
+        self.mode = Mode::Halted(reason);
+        let l = self.lsm_at(t);
+        events.push(self.event(t, leg, EventKind::Stop { reason }, l, l));
     }
 }
 
@@ -936,9 +976,9 @@ pub struct TickOutput {
     pub leg_state: [LegState; MAX_LEGS],
     /// Local phase of each leg.
     pub local_phase: [f64; MAX_LEGS],
-    /// The gait's stroke, mm.
+    /// The gait's stroke, mm (as committed: lags `t_s` by the latency window).
     pub stroke_mm: f64,
-    /// Current period, s.
+    /// Current period, s (as committed).
     pub period_s: f64,
     /// Current body speed, mm/s.
     pub speed_mm_s: f64,
@@ -946,7 +986,7 @@ pub struct TickOutput {
     pub lsm_mm: f64,
     /// Body travel since the start along the direction of motion, mm.
     pub travel_mm: f64,
-    /// What the gait is doing.
+    /// What the gait is doing (as committed).
     pub mode: GaitMode,
     /// Events that became final this tick (they lag by the latency window).
     pub events: EventBuf,
@@ -1091,6 +1131,12 @@ impl Engine {
         self.scratch.clear();
         now.advance(t_now, f64::INFINITY, &self.pending[..self.pending_len], &mut used, &mut self.scratch);
         self.fill(&now, t_now);
+        // The gait's mode, stroke and period are decisions: publish the committed ones, so a
+        // touch-down awaiting its report never shows as a one-tick hollow control.
+        let c = &self.committed;
+        self.out.mode = c.mode();
+        self.out.stroke_mm = c.stroke_mm();
+        self.out.period_s = c.period_and_speed().0;
         self.out.tick = self.tick;
         &self.out
     }

@@ -78,6 +78,55 @@ impl Gait {
             && p.z <= self.p.min_foot_z_mm + self.p.working_height_mm + tol
     }
 
+    /// Smallest LSM of the periodic gait on flat ground, with the event at which it occurs
+    /// (`(leg, true)` just after leg's lift-off, `(leg, false)` just before its touch-down).
+    /// The LSM varies linearly between these events, so this is the gait's margin.
+    pub fn flat_min_lsm(&self) -> (f64, usize, bool) {
+        let beta = self.p.duty_factor;
+        let mut best = (f64::INFINITY, 0, true);
+        // Events in the order of the cycle for the quadruped's lift-off sequence.
+        let mut order = [0usize; MAX_LEGS];
+        for (k, o) in order.iter_mut().enumerate().take(self.legs) {
+            *o = k;
+        }
+        order[..self.legs].sort_by(|a, b| {
+            let ga = (self.phase[*a] + beta).rem_euclid(1.0);
+            let gb = (self.phase[*b] + beta).rem_euclid(1.0);
+            ga.total_cmp(&gb)
+        });
+        for &j in &order[..self.legs] {
+            for lifting in [true, false] {
+                // Gait time of leg j's lift-off (phi + beta) or touch-down (phi + 1).
+                let g = self.phase[j] + if lifting { beta } else { 1.0 };
+                let mut feet = [Vec2::zeros(); MAX_LEGS];
+                let mut k = 0;
+                for i in 0..self.legs {
+                    if i == j {
+                        continue;
+                    }
+                    let phi_l = (g - self.phase[i]).rem_euclid(1.0);
+                    let phi_l = if phi_l > 1.0 - 1e-12 { 0.0 } else { phi_l };
+                    if phi_l <= beta + 1e-12 {
+                        feet[k] = geometry::support_position(
+                            self.centre_mm[i],
+                            self.p.crab_angle_rad,
+                            self.p.stroke_mm,
+                            beta,
+                            phi_l.min(beta),
+                        );
+                        k += 1;
+                    }
+                }
+                let m = crate::stability::lsm(&feet[..k], self.dir);
+                // Ties (the minimum recurs at several events) go to the first event found.
+                if m < best.0 - 1e-9 {
+                    best = (m, j + 1, lifting);
+                }
+            }
+        }
+        best
+    }
+
     /// Position of `p` along the direction of motion relative to the leg's centre, mm.
     pub fn along(&self, leg: usize, p: Vec2) -> f64 {
         (p - self.centre_mm[leg]).dot(&self.dir)

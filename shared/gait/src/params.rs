@@ -220,9 +220,17 @@ impl GaitParams {
         let t_r_min = timing::min_return_time(clearance, r0, vz_max, vxy_max);
         let t_min = timing::min_period(t_r_min, beta);
         if v.errors.is_empty() && period < t_min {
+            // Point at the key the user wrote among those that set the period.
+            let (span, key) = if raw.speed_mm_s.is_some() || (raw.duty_factor.is_none() && raw.stroke_mm.is_none()) {
+                (&raw.speed_mm_s, "speed-mm-s")
+            } else if raw.duty_factor.is_some() {
+                (&raw.duty_factor, "duty-factor")
+            } else {
+                (&raw.stroke_mm, "stroke-mm")
+            };
             v.fail(
-                &raw.speed_mm_s,
-                "speed-mm-s",
+                span,
+                key,
                 format!(
                     "gives a period T0 = R0/(beta v0) = {period:.3} s, below the eq 8 bound of {t_min:.3} s (at most {:.3} mm/s)",
                     r0 / (beta * t_min)
@@ -238,7 +246,7 @@ impl GaitParams {
         if !v.errors.is_empty() {
             return Err(ConfigErrors(v.errors));
         }
-        Ok(Self {
+        let params = Self {
             legs,
             duty_factor: beta,
             crab_angle_rad: geometry::normalise_angle(alpha),
@@ -257,7 +265,22 @@ impl GaitParams {
             vxy_max_mm_s: vxy_max,
             stroke_step_mm: d_r,
             touchdown_tolerance_mm: tol,
-        })
+        };
+        let (m, leg, lifting) = crate::Gait::new(params).flat_min_lsm();
+        if m <= 0.0 {
+            let key = if raw.crab_angle_deg.is_some() { "crab-angle-deg" } else { "duty-factor" };
+            let span = if raw.crab_angle_deg.is_some() { &raw.crab_angle_deg } else { &raw.duty_factor };
+            let at = if lifting { format!("fs{leg}") } else { format!("ft{leg}") };
+            v.fail(
+                span,
+                key,
+                format!(
+                    "the wave gait is not statically stable: on flat ground its longitudinal stability margin falls to {m:.3} mm (at {at}); raise duty-factor or reduce the crab angle"
+                ),
+            );
+            return Err(ConfigErrors(v.errors));
+        }
+        Ok(params)
     }
 }
 
@@ -423,6 +446,21 @@ mod tests {
         assert!(e.to_string().starts_with("u.toml:2:1: key `duty`"), "{e}");
         let e = GaitParams::from_toml_str("[gait]\nlegs = \"four\"\n", "t.toml").unwrap_err();
         assert!(e.to_string().starts_with("t.toml:2:8:"), "{e}");
+    }
+
+    #[test]
+    fn an_unstable_crab_angle_is_refused() {
+        let e = GaitParams::from_toml_str("[gait]\nstroke-mm = 450.0\ncrab-angle-deg = -24.0\n", "c.toml").unwrap_err();
+        assert!(e.to_string().contains("c.toml:3:18: key `gait.crab-angle-deg`: the wave gait is not statically stable"), "{e}");
+        let p = GaitParams::from_toml_str("[gait]\nduty-factor = 0.9\nspeed-mm-s = 7.0\npitch-mm = [700.0, 700.0]\ncrab-angle-deg = -10.0\n", "c.toml").unwrap();
+        assert!(crate::Gait::new(p).flat_min_lsm().0 > 0.0);
+    }
+
+    #[test]
+    fn section7_flat_margin_by_hand() {
+        let (m, leg, lifting) = crate::Gait::new(GaitParams::section7()).flat_min_lsm();
+        assert!((m - 500.0 * 0.02 / 0.77).abs() < 1e-9);
+        assert_eq!((leg, lifting), (4, true));
     }
 
     #[test]

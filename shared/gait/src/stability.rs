@@ -14,6 +14,15 @@ use crate::geometry::Vec2;
 /// nothing is allocated. When the line misses the polygon, the result is minus the distance
 /// from the origin to the polygon.
 pub fn lsm(feet_mm: &[Vec2], dir: Vec2) -> f64 {
+    let (front, rear) = margins(feet_mm, dir);
+    front.min(rear)
+}
+
+/// Front and rear stability margins along `dir`: the distances from the origin to where the
+/// line along `dir` leaves the support polygon ahead and behind. When the line misses the
+/// polygon both are minus the distance from the origin to it; when the origin lies ahead of
+/// (behind) the polygon the front (rear) margin is negative.
+pub fn margins(feet_mm: &[Vec2], dir: Vec2) -> (f64, f64) {
     let normal = Vec2::new(-dir.y, dir.x);
     let mut front = f64::NEG_INFINITY;
     let mut rear = f64::INFINITY;
@@ -36,7 +45,7 @@ pub fn lsm(feet_mm: &[Vec2], dir: Vec2) -> f64 {
     }
     if front >= rear {
         // The line crosses the polygon over [rear, front].
-        return front.min(-rear);
+        return (front, -rear);
     }
     // The line misses the polygon: minus the distance to the nearest point of it.
     let mut d = f64::INFINITY;
@@ -46,7 +55,7 @@ pub fn lsm(feet_mm: &[Vec2], dir: Vec2) -> f64 {
             d = d.min(point_segment_distance(feet_mm[i], feet_mm[j]));
         }
     }
-    -d
+    (-d, -d)
 }
 
 fn point_segment_distance(a: Vec2, b: Vec2) -> f64 {

@@ -1,0 +1,77 @@
+//! The hot path allocates nothing: a counting global allocator watches a full Section 7 walk
+//! (engine tick and plant step) after start-up.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+
+use wavecrab_gait::{Engine, GaitParams};
+use wavecrab_sim::{Plant, PlantLimits, Terrain};
+
+struct Counting;
+
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: every call is forwarded unchanged to the system allocator; the counter is a
+// relaxed atomic and allocates nothing.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        // SAFETY: same contract as our caller's.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: same contract as our caller's.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::Relaxed) {
+            ALLOCS.fetch_add(1, Ordering::Relaxed);
+        }
+        // SAFETY: same contract as our caller's.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
+    let params = GaitParams::section7();
+    let mut engine = Engine::new(params, 1000.0, 1);
+    let gait = *engine.gait();
+    let mut terrain = Terrain::flat(120.0);
+    terrain.set(1, None, 20.0); // protrusions under leg 2
+    terrain.set(2, None, 20.0); // and leg 3
+    terrain.set(3, None, -30.0); // a hole under leg 4
+    let limits = PlantLimits { vxy_max_mm_s: 100.0, vz_max_mm_s: 50.0 };
+    let start = engine.output().setpoints_mm;
+    let mut plant = Plant::new(&gait, terrain, limits, &start[..4]);
+    let dt = engine.dt_s();
+    let mut contacts = plant.step(0.0, 0.0, &start[..4]);
+    let mut controls = 0u32;
+
+    COUNTING.store(true, Ordering::SeqCst);
+    loop {
+        let out = engine.step(contacts.as_slice());
+        for e in out.events.as_slice() {
+            if matches!(e.kind, wavecrab_gait::EventKind::HollowControl { .. } | wavecrab_gait::EventKind::ProtrusionControl { .. }) {
+                controls += 1;
+            }
+        }
+        if out.gait_time > 3.0 {
+            break;
+        }
+        let (t, sp) = (out.t_s, out.setpoints_mm);
+        contacts = plant.step(t - dt, dt, &sp[..4]);
+    }
+    COUNTING.store(false, Ordering::SeqCst);
+
+    assert!(controls >= 12, "the walk must exercise both controls, saw {controls}");
+    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "heap allocations inside the control loop");
+}
