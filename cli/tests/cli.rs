@@ -1,0 +1,120 @@
+//! The `wavecrab` binary as a user runs it.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn wavecrab() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_wavecrab"))
+}
+
+fn scenario(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("scenarios").join(format!("{name}.toml"))
+}
+
+fn temp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("wavecrab-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+#[test]
+fn sim_json_to_stdout_is_the_documented_document() {
+    let out = wavecrab().args(["sim", "--scenario"]).arg(scenario("o-type")).args(["--json", "-"]).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stdout is only the JSON");
+    assert_eq!(v["scenario"], "o-type");
+    assert_eq!(v["tick_hz"], 1000.0);
+    assert_eq!(v["params"]["duty_factor"], 0.77);
+    assert_eq!(v["cycles"].as_array().unwrap().len(), 3);
+    let c = &v["cycles"][0];
+    assert!(c["min_lsm_mm"].is_f64() && c["min_lsm_event"].is_string() && c["index"] == 1);
+    let controls = v["controls"].as_array().unwrap();
+    let hollow = controls.iter().find(|c| c["kind"] == "hollow").unwrap();
+    for key in ["leg", "t_s", "cycle", "stroke_mm", "h_e_mm", "steps"] {
+        assert!(!hollow[key].is_null(), "hollow control lacks {key}");
+    }
+    assert!(hollow["t_m_s"].is_null());
+    let prot = controls.iter().find(|c| c["kind"] == "protrusion").unwrap();
+    assert!(prot["t_m_s"].is_f64() && prot["h_e_mm"].is_null() && prot["steps"].is_null());
+    let kinds: Vec<&str> = v["events"].as_array().unwrap().iter().map(|e| e["kind"].as_str().unwrap()).collect();
+    for k in ["lift_off", "touch_down", "no_contact", "contact", "extra_transfer_end"] {
+        assert!(kinds.contains(&k), "no {k} event");
+    }
+    let e = &v["events"][0];
+    for key in ["t_s", "cycle", "leg", "lsm_before_mm", "lsm_after_mm"] {
+        assert!(!e[key].is_null(), "event lacks {key}");
+    }
+    assert!(v["lsm"][0].as_array().unwrap().len() == 2);
+    // The human summary goes to stderr when stdout carries the JSON.
+    let summary = String::from_utf8_lossy(&out.stderr);
+    assert!(summary.contains("hollow control, leg 4"), "{summary}");
+}
+
+#[test]
+fn sim_writes_json_and_plot_files() {
+    let json = temp("flat.json");
+    let svg = temp("flat.svg");
+    let out = wavecrab()
+        .args(["sim", "--cycles", "1", "--tick-hz", "500", "--scenario"])
+        .arg(scenario("flat"))
+        .arg("--json")
+        .arg(&json)
+        .arg("--plot")
+        .arg(&svg)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("cycle 1: min LSM 12.987 mm at fs4"), "{stdout}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["tick_hz"], 500.0);
+    assert_eq!(v["cycles"].as_array().unwrap().len(), 1);
+    let doc = std::fs::read_to_string(&svg).unwrap();
+    assert!(doc.starts_with("<svg") && doc.trim_end().ends_with("</svg>"), "not an SVG document");
+    assert!(doc.contains("longitudinal stability margin") && doc.contains("gait diagram"));
+    assert!(doc.contains(">\nfs4\n</text>"), "event points are labelled");
+    assert!(doc.contains("<polyline"), "the LSM curve is drawn");
+}
+
+#[test]
+fn a_bad_scenario_exits_2_naming_file_line_and_key_and_runs_nothing() {
+    let bad = temp("bad.toml");
+    std::fs::write(&bad, "name = \"bad\"\n[gait]\nduty-factor = 0.7\nstroke-mm = -5\n").unwrap();
+    let json = temp("bad.json");
+    let out = wavecrab().args(["sim", "--scenario"]).arg(&bad).arg("--json").arg(&json).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    let file = bad.display().to_string();
+    assert!(err.contains(&format!("{file}:3:15: key `gait.duty-factor`")), "{err}");
+    assert!(err.contains(&format!("{file}:4:13: key `gait.stroke-mm`")), "{err}");
+    assert!(out.stdout.is_empty());
+    assert!(!json.exists(), "nothing may run on an invalid file");
+}
+
+#[test]
+fn malformed_truncated_and_wrong_type_files_exit_2() {
+    for (name, text, needle) in [
+        ("syntax.toml", "[gait\nlegs = 4\n", ":1:"),
+        ("type.toml", "[gait]\nlegs = \"four\"\n", ":2:8:"),
+        ("unknown.toml", "[gait]\nduty = 0.8\n", "key `duty`"),
+        ("truncated.toml", "[[terrain.cell]]\nleg = 2\n", "height-mm"),
+    ] {
+        let f = temp(name);
+        std::fs::write(&f, text).unwrap();
+        let out = wavecrab().args(["sim", "--scenario"]).arg(&f).output().unwrap();
+        assert_eq!(out.status.code(), Some(2), "{name}");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(&f.display().to_string()) && err.contains(needle), "{name}: {err}");
+    }
+    let out = wavecrab().args(["sim", "--scenario", "no/such/file.toml"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no/such/file.toml: cannot read"));
+}
+
+#[test]
+fn the_deep_hole_stop_is_reported() {
+    let out = wavecrab().args(["sim", "--scenario"]).arg(scenario("deep-hole")).output().unwrap();
+    assert!(out.status.success());
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("STOPPED: deadlock"), "{stdout}");
+}
