@@ -9,7 +9,11 @@ use clap::{Parser, Subcommand};
 use wavecrab_sim::{run, Report, RunOptions, Scenario};
 
 #[derive(Parser)]
-#[command(name = "wavecrab", version, about = "Terrain-adaptive wave-crab gait for walking robots")]
+#[command(
+    name = "wavecrab",
+    version,
+    about = "Terrain-adaptive wave-crab gait for walking robots"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -40,7 +44,13 @@ enum Command {
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
-        Command::Sim { scenario, tick_hz, cycles, json, plot } => match sim(&scenario, tick_hz, cycles, json, plot) {
+        Command::Sim {
+            scenario,
+            tick_hz,
+            cycles,
+            json,
+            plot,
+        } => match sim(&scenario, tick_hz, cycles, json, plot) {
             Ok(()) => ExitCode::SUCCESS,
             Err(SimError::Input(msg)) => {
                 eprintln!("{msg}");
@@ -82,7 +92,9 @@ fn sim(
     let scenario = load_scenario(path)?;
     let tick_hz = tick_hz.unwrap_or(scenario.tick_hz);
     if !(tick_hz.is_finite() && (10.0..=100_000.0).contains(&tick_hz)) {
-        return Err(SimError::Input(format!("--tick-hz must be from 10 to 100000, got {tick_hz}")));
+        return Err(SimError::Input(format!(
+            "--tick-hz must be from 10 to 100000, got {tick_hz}"
+        )));
     }
     let cycles = cycles.unwrap_or(scenario.cycles);
     if cycles == 0 || cycles > 250 {
@@ -122,7 +134,11 @@ fn human_summary(r: &Report) -> String {
         r.scenario, p.legs, p.duty_factor, p.speed_mm_s, p.stroke_mm, p.period_s, r.tick_hz
     );
     for c in &r.cycles {
-        let _ = writeln!(s, "  cycle {}: min LSM {:.3} mm at {}", c.index, c.min_lsm_mm, c.min_lsm_event);
+        let _ = writeln!(
+            s,
+            "  cycle {}: min LSM {:.3} mm at {}",
+            c.index, c.min_lsm_mm, c.min_lsm_event
+        );
     }
     for c in &r.controls {
         match c.kind {

@@ -8,7 +8,10 @@ fn wavecrab() -> Command {
 }
 
 fn scenario(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("scenarios").join(format!("{name}.toml"))
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("scenarios")
+        .join(format!("{name}.toml"))
 }
 
 fn temp(name: &str) -> PathBuf {
@@ -19,7 +22,12 @@ fn temp(name: &str) -> PathBuf {
 
 #[test]
 fn sim_json_to_stdout_is_the_documented_document() {
-    let out = wavecrab().args(["sim", "--scenario"]).arg(scenario("o-type")).args(["--json", "-"]).output().unwrap();
+    let out = wavecrab()
+        .args(["sim", "--scenario"])
+        .arg(scenario("o-type"))
+        .args(["--json", "-"])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stdout is only the JSON");
     assert_eq!(v["scenario"], "o-type");
@@ -36,7 +44,12 @@ fn sim_json_to_stdout_is_the_documented_document() {
     assert!(hollow["t_m_s"].is_null());
     let prot = controls.iter().find(|c| c["kind"] == "protrusion").unwrap();
     assert!(prot["t_m_s"].is_f64() && prot["h_e_mm"].is_null() && prot["steps"].is_null());
-    let kinds: Vec<&str> = v["events"].as_array().unwrap().iter().map(|e| e["kind"].as_str().unwrap()).collect();
+    let kinds: Vec<&str> = v["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|e| e["kind"].as_str().unwrap())
+        .collect();
     for k in ["lift_off", "touch_down", "no_contact", "contact", "extra_transfer_end"] {
         assert!(kinds.contains(&k), "no {k} event");
     }
@@ -70,7 +83,10 @@ fn sim_writes_json_and_plot_files() {
     assert_eq!(v["tick_hz"], 500.0);
     assert_eq!(v["cycles"].as_array().unwrap().len(), 1);
     let doc = std::fs::read_to_string(&svg).unwrap();
-    assert!(doc.starts_with("<svg") && doc.trim_end().ends_with("</svg>"), "not an SVG document");
+    assert!(
+        doc.starts_with("<svg") && doc.trim_end().ends_with("</svg>"),
+        "not an SVG document"
+    );
     assert!(doc.contains("longitudinal stability margin") && doc.contains("gait diagram"));
     assert!(doc.contains(">\nfs4\n</text>"), "event points are labelled");
     assert!(doc.contains("<polyline"), "the LSM curve is drawn");
@@ -81,7 +97,13 @@ fn a_bad_scenario_exits_2_naming_file_line_and_key_and_runs_nothing() {
     let bad = temp("bad.toml");
     std::fs::write(&bad, "name = \"bad\"\n[gait]\nduty-factor = 0.7\nstroke-mm = -5\n").unwrap();
     let json = temp("bad.json");
-    let out = wavecrab().args(["sim", "--scenario"]).arg(&bad).arg("--json").arg(&json).output().unwrap();
+    let out = wavecrab()
+        .args(["sim", "--scenario"])
+        .arg(&bad)
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     let file = bad.display().to_string();
@@ -104,16 +126,26 @@ fn malformed_truncated_and_wrong_type_files_exit_2() {
         let out = wavecrab().args(["sim", "--scenario"]).arg(&f).output().unwrap();
         assert_eq!(out.status.code(), Some(2), "{name}");
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(err.contains(&f.display().to_string()) && err.contains(needle), "{name}: {err}");
+        assert!(
+            err.contains(&f.display().to_string()) && err.contains(needle),
+            "{name}: {err}"
+        );
     }
-    let out = wavecrab().args(["sim", "--scenario", "no/such/file.toml"]).output().unwrap();
+    let out = wavecrab()
+        .args(["sim", "--scenario", "no/such/file.toml"])
+        .output()
+        .unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no/such/file.toml: cannot read"));
 }
 
 #[test]
 fn the_deep_hole_stop_is_reported() {
-    let out = wavecrab().args(["sim", "--scenario"]).arg(scenario("deep-hole")).output().unwrap();
+    let out = wavecrab()
+        .args(["sim", "--scenario"])
+        .arg(scenario("deep-hole"))
+        .output()
+        .unwrap();
     assert!(out.status.success());
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("STOPPED: deadlock"), "{stdout}");

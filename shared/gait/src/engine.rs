@@ -20,7 +20,7 @@ use crate::timing::{Subphase, TransferPlan};
 use crate::{control, hollow, protrusion, stability, MAX_LEGS};
 
 /// Events one tick can hold.
-pub const MAX_EVENTS_PER_TICK: usize = 32;
+pub const MAX_EVENTS_PER_TICK: usize = 16;
 /// Contact reports waiting for the committed state to reach them.
 pub const MAX_PENDING_CONTACTS: usize = 64;
 /// Largest reporting latency the engine absorbs exactly, in ticks.
@@ -321,6 +321,9 @@ pub struct Core {
     mode: Mode,
     /// Time after which nothing moves (halted), else infinity.
     freeze_t: f64,
+    /// When the front stability margin reaches zero at the present motion (recomputed after
+    /// every event: between events the support polygon translates rigidly).
+    stability_t: f64,
     ignored_contacts: u32,
 }
 
@@ -340,7 +343,11 @@ impl Core {
     /// (interpretation 12).
     pub fn new(g: Gait) -> Self {
         let p = &g.p;
-        let mut legs = [Leg::Extra { t_nc: 0.0, g_nc: 0.0, end: Vec3::zeros() }; MAX_LEGS];
+        let mut legs = [Leg::Extra {
+            t_nc: 0.0,
+            g_nc: 0.0,
+            end: Vec3::zeros(),
+        }; MAX_LEGS];
         for (i, leg) in legs.iter_mut().enumerate().take(g.legs) {
             let phi_l = (-g.phase[i]).rem_euclid(1.0);
             let g_td = -phi_l;
@@ -361,10 +368,14 @@ impl Core {
                 let top = -p.base_height_mm + p.clearance_mm;
                 let plan = TransferPlan::new(start, end, top, dur, p.vz_mm_s, f64::INFINITY)
                     .unwrap_or_else(|_| unreachable_plan(start, end, top, dur, p.vz_mm_s));
-                *leg = Leg::Transfer { plan, g_lift: g_td + p.duty_factor, g_end: g_td + 1.0 };
+                *leg = Leg::Transfer {
+                    plan,
+                    g_lift: g_td + p.duty_factor,
+                    g_end: g_td + 1.0,
+                };
             }
         }
-        Self {
+        let mut core = Self {
             g,
             t: 0.0,
             t_ref: 0.0,
@@ -377,7 +388,22 @@ impl Core {
             legs,
             mode: Mode::Walking,
             freeze_t: f64::INFINITY,
+            stability_t: f64::INFINITY,
             ignored_contacts: 0,
+        };
+        core.refresh_stability_deadline();
+        core
+    }
+
+    fn refresh_stability_deadline(&mut self) {
+        self.stability_t = f64::INFINITY;
+        if self.v > 0.0 && !matches!(self.mode, Mode::Halted(_)) {
+            // Support feet all move at one speed, so the support polygon translates rigidly
+            // and the front margin falls linearly: it reaches zero at a known instant.
+            let (front, _) = self.margins_shifted(self.t, 0.0);
+            if front > 0.0 {
+                self.stability_t = self.t + front / self.v;
+            }
         }
     }
 
@@ -472,7 +498,9 @@ impl Core {
         let g = self.gait_time_at(t);
         match self.legs[i] {
             Leg::Support { next_end_g, .. } => (g - (next_end_g - 1.0)).clamp(0.0, beta),
-            Leg::Transfer { g_lift, g_end, .. } => beta + (1.0 - beta) * ((g - g_lift) / (g_end - g_lift)).clamp(0.0, 1.0),
+            Leg::Transfer { g_lift, g_end, .. } => {
+                beta + (1.0 - beta) * ((g - g_lift) / (g_end - g_lift)).clamp(0.0, 1.0)
+            }
             Leg::Extra { .. } => 1.0,
         }
     }
@@ -574,14 +602,7 @@ impl Core {
         if self.mu != 1.0 {
             consider(self.t_of_g(self.mu_until_g), Next::VelocityEnd);
         }
-        if self.v > 0.0 {
-            // Support feet all move at one speed, so the support polygon translates rigidly
-            // and the front margin falls linearly: it reaches zero at a known instant.
-            let (front, _) = self.margins_shifted(self.t, 0.0);
-            if front > 0.0 {
-                consider(self.t + front / self.v, Next::StabilityLimit);
-            }
-        }
+        consider(self.stability_t, Next::StabilityLimit);
         if let Mode::Hollow(h) = self.mode {
             if h.stopped.is_none() {
                 consider(h.step_end_t, Next::StepEnd);
@@ -628,6 +649,7 @@ impl Core {
                 Next::StabilityLimit => self.halt(StopReason::Stability, t_e, events),
                 Next::KinematicLimit => self.on_deadlock(t_e, events),
             }
+            self.refresh_stability_deadline();
         }
         self.t = self.t.max(t_to);
     }
@@ -639,22 +661,45 @@ impl Core {
         if !matches!(self.mode, Mode::Hollow(_)) {
             self.rate = 1.0 / period;
         }
-        let stopped = matches!(self.mode, Mode::Hollow(Hollow { stopped: Some(_), .. }) | Mode::Halted(_));
+        let stopped = matches!(
+            self.mode,
+            Mode::Hollow(Hollow { stopped: Some(_), .. }) | Mode::Halted(_)
+        );
         if !stopped {
             self.v = speed;
         }
         let l = self.lsm_at(t);
-        events.push(self.event(t, 0, EventKind::VelocityControl { mu, period_s: period, speed_mm_s: speed }, l, l));
+        events.push(self.event(
+            t,
+            0,
+            EventKind::VelocityControl {
+                mu,
+                period_s: period,
+                speed_mm_s: speed,
+            },
+            l,
+            l,
+        ));
     }
 
     fn on_liftoff(&mut self, i: usize, t: f64, events: &mut EventBuf) {
-        let Leg::Support { next_end_g, hollow_shift, protrusion_ext, .. } = self.legs[i] else {
+        let Leg::Support {
+            next_end_g,
+            hollow_shift,
+            protrusion_ext,
+            ..
+        } = self.legs[i]
+        else {
             return;
         };
         let p = self.g.p;
         let before = self.lsm_at(t);
         let saved = self.legs[i];
-        self.legs[i] = Leg::Extra { t_nc: t, g_nc: 0.0, end: Vec3::zeros() };
+        self.legs[i] = Leg::Extra {
+            t_nc: t,
+            g_nc: 0.0,
+            end: Vec3::zeros(),
+        };
         let after_lift = self.lsm_at(t);
         self.legs[i] = saved;
         if after_lift <= 0.0 {
@@ -679,7 +724,11 @@ impl Core {
         if self.mu != 1.0 {
             self.mu_until_g = self.mu_until_g.max(next_end_g);
         }
-        self.legs[i] = Leg::Transfer { plan, g_lift: g_now, g_end: next_end_g };
+        self.legs[i] = Leg::Transfer {
+            plan,
+            g_lift: g_now,
+            g_end: next_end_g,
+        };
         let after = self.lsm_at(t);
         let stroke = p.stroke_mm + 2.0 * (hollow_shift + protrusion_ext);
         events.push(self.event(t, i + 1, EventKind::LiftOff { stroke_mm: stroke }, before, after));
@@ -723,9 +772,10 @@ impl Core {
                         protrusion::early_time_forward(plan.end_mm, c.pos_mm, p.vz_mm_s, plan.vxy_mm_s),
                         EarlyBranch::TransferForward,
                     ),
-                    Subphase::Placement => {
-                        (protrusion::early_time_placement(plan.end_mm, c.pos_mm, p.vz_mm_s), EarlyBranch::Placement)
-                    }
+                    Subphase::Placement => (
+                        protrusion::early_time_placement(plan.end_mm, c.pos_mm, p.vz_mm_s),
+                        EarlyBranch::Placement,
+                    ),
                 };
                 let pos = c.pos_mm;
                 let ext = t_m * p.speed_mm_s;
@@ -745,7 +795,11 @@ impl Core {
                 events.push(self.event(
                     t,
                     i + 1,
-                    EventKind::ProtrusionControl { stroke_mm: stroke, t_m_s: t_m, branch },
+                    EventKind::ProtrusionControl {
+                        stroke_mm: stroke,
+                        t_m_s: t_m,
+                        branch,
+                    },
                     after,
                     after,
                 ));
@@ -771,7 +825,11 @@ impl Core {
                         events.push(self.event(
                             t,
                             i + 1,
-                            EventKind::ProtrusionControl { stroke_mm: stroke, t_m_s: t_m, branch: EarlyBranch::HollowStep },
+                            EventKind::ProtrusionControl {
+                                stroke_mm: stroke,
+                                t_m_s: t_m,
+                                branch: EarlyBranch::HollowStep,
+                            },
                             after,
                             after,
                         ));
@@ -791,7 +849,11 @@ impl Core {
         // No touch-down by the end of the transfer: hollow control over leg i (Section 5).
         let lsm = self.lsm_at(t);
         let r_prev = self.g.p.stroke_mm + 2.0 * self.max_hollow_shift();
-        self.legs[i] = Leg::Extra { t_nc: t, g_nc: g_end, end: plan.end_mm };
+        self.legs[i] = Leg::Extra {
+            t_nc: t,
+            g_nc: g_end,
+            end: plan.end_mm,
+        };
         self.rebase(t);
         self.rate = 0.0;
         events.push(self.event(t, i + 1, EventKind::NoContact, lsm, lsm));
@@ -820,7 +882,8 @@ impl Core {
         let r_next = h.r_n + d_r;
         let step_s = d_r / 2.0 / self.v; // eq (18) for one step
         let descent = p.vz_mm_s * (t + step_s - h.t_nc);
-        let reason = if !control::stroke_allowed(r_next, self.g.stroke_bounds_mm) || self.support_leg_beyond_rmax(t, d_r / 2.0)
+        let reason = if !control::stroke_allowed(r_next, self.g.stroke_bounds_mm)
+            || self.support_leg_beyond_rmax(t, d_r / 2.0)
         {
             Some(StopReason::StrokeLimit)
         } else if descent > self.g.h_e_max_mm + 1e-9 {
@@ -837,7 +900,16 @@ impl Core {
                 h.r_n = r_next;
                 h.step_end_t = t + step_s;
                 self.mode = Mode::Hollow(h);
-                events.push(self.event(t, h.leg + 1, EventKind::HollowStep { step: h.steps, stroke_mm: r_next }, lsm, lsm));
+                events.push(self.event(
+                    t,
+                    h.leg + 1,
+                    EventKind::HollowStep {
+                        step: h.steps,
+                        stroke_mm: r_next,
+                    },
+                    lsm,
+                    lsm,
+                ));
             }
             Some(reason) => {
                 h.stopped = Some(reason);
@@ -855,9 +927,8 @@ impl Core {
         let g_now = self.gait_time_at(t);
         (0..self.g.legs).any(|i| match self.legs[i] {
             Leg::Support { liftoff_g, .. } => {
-                let at_lift = self.g.along(i, self.foot(i, t).xy())
-                    - (liftoff_g - g_now) * self.g.travel_per_cycle_mm
-                    - extra_mm;
+                let at_lift =
+                    self.g.along(i, self.foot(i, t).xy()) - (liftoff_g - g_now) * self.g.travel_per_cycle_mm - extra_mm;
                 at_lift < -self.g.r_max_mm / 2.0 - 1e-9
             }
             _ => false,
@@ -898,7 +969,13 @@ impl Core {
         events.push(self.event(
             t,
             h.leg + 1,
-            EventKind::HollowControl { stroke_mm: h.r_n, prev_stroke_mm: h.r_prev, h_e_mm: h_e, steps: h.steps, start_t_s: h.t_nc },
+            EventKind::HollowControl {
+                stroke_mm: h.r_n,
+                prev_stroke_mm: h.r_prev,
+                h_e_mm: h_e,
+                steps: h.steps,
+                start_t_s: h.t_nc,
+            },
             l,
             l,
         ));
@@ -918,7 +995,13 @@ impl Core {
         events.push(self.event(
             t,
             h.leg + 1,
-            EventKind::HollowControl { stroke_mm: h.r_n, prev_stroke_mm: h.r_prev, h_e_mm: h_e, steps: h.steps, start_t_s: h.t_nc },
+            EventKind::HollowControl {
+                stroke_mm: h.r_n,
+                prev_stroke_mm: h.r_prev,
+                h_e_mm: h_e,
+                steps: h.steps,
+                start_t_s: h.t_nc,
+            },
             l,
             l,
         ));
@@ -1032,7 +1115,11 @@ impl Engine {
             latency_ticks: latency_ticks.min(MAX_LATENCY_TICKS),
             tick: 0,
             committed: core,
-            pending: [ContactReport { leg: 1, t_s: 0.0, pos_mm: Vec3::zeros() }; MAX_PENDING_CONTACTS],
+            pending: [ContactReport {
+                leg: 1,
+                t_s: 0.0,
+                pos_mm: Vec3::zeros(),
+            }; MAX_PENDING_CONTACTS],
             pending_len: 0,
             out: TickOutput {
                 tick: 0,
@@ -1083,7 +1170,11 @@ impl Engine {
     /// Advances one tick with the contact reports that arrived since the last step.
     pub fn step(&mut self, contacts: &[ContactReport]) -> &TickOutput {
         for c in contacts {
-            if c.leg == 0 || c.leg as usize > self.gait.legs || !c.t_s.is_finite() || !c.pos_mm.iter().all(|v| v.is_finite()) {
+            if c.leg == 0
+                || c.leg as usize > self.gait.legs
+                || !c.t_s.is_finite()
+                || !c.pos_mm.iter().all(|v| v.is_finite())
+            {
                 self.stats.contacts_dropped += 1;
                 continue;
             }
@@ -1111,7 +1202,8 @@ impl Engine {
         self.out.events.clear();
         let mut consumed = 0u64;
         let pending = &self.pending[..self.pending_len];
-        self.committed.advance(horizon, horizon, pending, &mut consumed, &mut self.out.events);
+        self.committed
+            .advance(horizon, horizon, pending, &mut consumed, &mut self.out.events);
         self.stats.events_dropped += self.out.events.dropped;
         self.out.events.dropped = 0;
         if consumed != 0 {
@@ -1129,7 +1221,13 @@ impl Engine {
         let mut now = self.committed;
         let mut used = 0u64;
         self.scratch.clear();
-        now.advance(t_now, f64::INFINITY, &self.pending[..self.pending_len], &mut used, &mut self.scratch);
+        now.advance(
+            t_now,
+            f64::INFINITY,
+            &self.pending[..self.pending_len],
+            &mut used,
+            &mut self.scratch,
+        );
         self.fill(&now, t_now);
         // The gait's mode, stroke and period are decisions: publish the committed ones, so a
         // touch-down awaiting its report never shows as a one-tick hollow control.

@@ -90,15 +90,8 @@ pub fn stroke_of_area(alpha_rad: f64, area_mm: Vec2) -> f64 {
 
 /// Support-phase foot position of a leg in the body frame, eq (1) rotated back with eq (2):
 /// `p = C + R_z(α) [R/2 − φ_L R/β, 0]ᵀ` for local phase `phi_l` in `[0, β]`.
-pub fn support_position(
-    centre_mm: Vec2,
-    alpha_rad: f64,
-    stroke_mm: f64,
-    duty_factor: f64,
-    phi_l: f64,
-) -> Vec2 {
-    centre_mm
-        + direction(alpha_rad) * (stroke_mm / 2.0 - phi_l * stroke_mm / duty_factor)
+pub fn support_position(centre_mm: Vec2, alpha_rad: f64, stroke_mm: f64, duty_factor: f64, phi_l: f64) -> Vec2 {
+    centre_mm + direction(alpha_rad) * (stroke_mm / 2.0 - phi_l * stroke_mm / duty_factor)
 }
 
 /// Front limit position for stroke `stroke_mm` (φ_L = 0 in eq 1; eq 23 for `R_0`).

@@ -31,7 +31,9 @@ pub mod timing;
 /// Most legs a gait may have (2n ≤ 8).
 pub const MAX_LEGS: usize = 8;
 
-pub use engine::{ContactReport, Core, Engine, EngineStats, Event, EventKind, GaitMode, LegState, StopReason, TickOutput};
+pub use engine::{
+    ContactReport, Core, Engine, EngineStats, Event, EventKind, GaitMode, LegState, StopReason, TickOutput,
+};
 pub use gait::Gait;
 pub use geometry::{Vec2, Vec3};
 pub use params::{ConfigError, ConfigErrors, GaitParams, RawGait};

@@ -131,10 +131,19 @@ impl GaitParams {
 
     /// Validates a raw table; `src` and `file` locate errors, `table` prefixes key names.
     pub fn from_raw(raw: &RawGait, src: &str, file: &str, table: &str) -> Result<Self, ConfigErrors> {
-        let mut v = Validator { src, file, table, errors: Vec::new() };
+        let mut v = Validator {
+            src,
+            file,
+            table,
+            errors: Vec::new(),
+        };
         let legs_raw = v.get(&raw.legs, "legs", 4);
         let legs = if legs_raw < 4 || legs_raw % 2 != 0 || legs_raw as usize > MAX_LEGS {
-            v.fail(&raw.legs, "legs", format!("must be an even number from 4 to {MAX_LEGS}, got {legs_raw}"));
+            v.fail(
+                &raw.legs,
+                "legs",
+                format!("must be an even number from 4 to {MAX_LEGS}, got {legs_raw}"),
+            );
             4
         } else {
             legs_raw as usize
@@ -191,7 +200,11 @@ impl GaitParams {
         let vz = v.positive(&raw.vz_mm_s, "vz-mm-s", 35.0);
         let vz_max = v.positive(&raw.vz_max_mm_s, "vz-max-mm-s", 50.0);
         if vz > vz_max {
-            v.fail(&raw.vz_mm_s, "vz-mm-s", format!("exceeds vz-max-mm-s ({vz_max}), got {vz}"));
+            v.fail(
+                &raw.vz_mm_s,
+                "vz-mm-s",
+                format!("exceeds vz-max-mm-s ({vz_max}), got {vz}"),
+            );
         }
         let vxy_max = v.positive(&raw.vxy_max_mm_s, "vxy-max-mm-s", 100.0);
         let d_r = v.positive(&raw.stroke_step_mm, "stroke-step-mm", 4.0);
@@ -207,13 +220,17 @@ impl GaitParams {
             v.fail(
                 &raw.stroke_mm,
                 "stroke-mm",
-                format!("exceeds R_max = {r_max:.3} mm of the largest working area at this crab angle (eq 4), got {r0}"),
+                format!(
+                    "exceeds R_max = {r_max:.3} mm of the largest working area at this crab angle (eq 4), got {r0}"
+                ),
             );
         } else if r0.is_finite() && r0 > area_stroke + 1e-9 {
             v.fail(
                 &raw.stroke_mm,
                 "stroke-mm",
-                format!("leaves the working area: its stroke at this crab angle is {area_stroke:.3} mm (eq 4), got {r0}"),
+                format!(
+                    "leaves the working area: its stroke at this crab angle is {area_stroke:.3} mm (eq 4), got {r0}"
+                ),
             );
         }
         let period = r0 / (beta * v0);
@@ -240,7 +257,11 @@ impl GaitParams {
         if v.errors.is_empty() {
             let bounds = control::stroke_bounds(r0, period, beta, t_r_min, r_max);
             if !control::stroke_allowed(r0, bounds) {
-                v.fail(&raw.stroke_mm, "stroke-mm", format!("breaks eq 12: must lie in [{:.3}, {:.3}] mm", bounds.0, bounds.1));
+                v.fail(
+                    &raw.stroke_mm,
+                    "stroke-mm",
+                    format!("breaks eq 12: must lie in [{:.3}, {:.3}] mm", bounds.0, bounds.1),
+                );
             }
         }
         if !v.errors.is_empty() {
@@ -268,9 +289,21 @@ impl GaitParams {
         };
         let (m, leg, lifting) = crate::Gait::new(params).flat_min_lsm();
         if m <= 0.0 {
-            let key = if raw.crab_angle_deg.is_some() { "crab-angle-deg" } else { "duty-factor" };
-            let span = if raw.crab_angle_deg.is_some() { &raw.crab_angle_deg } else { &raw.duty_factor };
-            let at = if lifting { format!("fs{leg}") } else { format!("ft{leg}") };
+            let key = if raw.crab_angle_deg.is_some() {
+                "crab-angle-deg"
+            } else {
+                "duty-factor"
+            };
+            let span = if raw.crab_angle_deg.is_some() {
+                &raw.crab_angle_deg
+            } else {
+                &raw.duty_factor
+            };
+            let at = if lifting {
+                format!("fs{leg}")
+            } else {
+                format!("ft{leg}")
+            };
             v.fail(
                 span,
                 key,
@@ -301,7 +334,11 @@ pub struct ConfigError {
 
 impl fmt::Display for ConfigError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(f, "{}:{}:{}: key `{}`: {}", self.file, self.line, self.column, self.key, self.message)
+        write!(
+            f,
+            "{}:{}:{}: key `{}`: {}",
+            self.file, self.line, self.column, self.key, self.message
+        )
     }
 }
 
@@ -345,7 +382,13 @@ impl ConfigErrors {
     /// A single error at a span of `src`.
     pub fn at(src: &str, file: &str, span: Option<Range<usize>>, key: &str, message: String) -> ConfigError {
         let (line, column) = span.map(|s| line_col(src, s.start)).unwrap_or((0, 0));
-        ConfigError { file: file.to_owned(), line, column, key: key.to_owned(), message }
+        ConfigError {
+            file: file.to_owned(),
+            line,
+            column,
+            key: key.to_owned(),
+            message,
+        }
     }
 }
 
@@ -380,9 +423,18 @@ impl Validator<'_> {
 
     fn fail<T>(&mut self, v: &Option<Spanned<T>>, key: &str, message: String) {
         let span = v.as_ref().map(|s| s.span());
-        let full = if self.table.is_empty() { key.to_owned() } else { format!("{}.{key}", self.table) };
-        let message = if span.is_none() { format!("{message} (from the default; set it explicitly)") } else { message };
-        self.errors.push(ConfigErrors::at(self.src, self.file, span, &full, message));
+        let full = if self.table.is_empty() {
+            key.to_owned()
+        } else {
+            format!("{}.{key}", self.table)
+        };
+        let message = if span.is_none() {
+            format!("{message} (from the default; set it explicitly)")
+        } else {
+            message
+        };
+        self.errors
+            .push(ConfigErrors::at(self.src, self.file, span, &full, message));
     }
 
     fn finite(&mut self, v: &Option<Spanned<f64>>, key: &str, x: f64) {
@@ -428,7 +480,10 @@ mod tests {
         let e = GaitParams::from_toml_str(src, "bad.toml").unwrap_err();
         let text = e.to_string();
         assert!(text.contains("bad.toml:2:15: key `gait.duty-factor`"), "{text}");
-        assert!(text.contains("bad.toml:3:13: key `gait.stroke-mm`: exceeds R_max"), "{text}");
+        assert!(
+            text.contains("bad.toml:3:13: key `gait.stroke-mm`: exceeds R_max"),
+            "{text}"
+        );
         assert!(text.contains("bad.toml:4:16: key `gait.clearance-mm`"), "{text}");
         assert_eq!(e.0.len(), 3);
     }
@@ -437,7 +492,11 @@ mod tests {
     fn too_fast_for_eq8() {
         let src = "[gait]\nspeed-mm-s = 40.0\n";
         let e = GaitParams::from_toml_str(src, "f.toml").unwrap_err();
-        assert!(e.to_string().contains("f.toml:2:14: key `gait.speed-mm-s`: gives a period"), "{e}");
+        assert!(
+            e.to_string()
+                .contains("f.toml:2:14: key `gait.speed-mm-s`: gives a period"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -451,8 +510,16 @@ mod tests {
     #[test]
     fn an_unstable_crab_angle_is_refused() {
         let e = GaitParams::from_toml_str("[gait]\nstroke-mm = 450.0\ncrab-angle-deg = -24.0\n", "c.toml").unwrap_err();
-        assert!(e.to_string().contains("c.toml:3:18: key `gait.crab-angle-deg`: the wave gait is not statically stable"), "{e}");
-        let p = GaitParams::from_toml_str("[gait]\nduty-factor = 0.9\nspeed-mm-s = 7.0\npitch-mm = [700.0, 700.0]\ncrab-angle-deg = -10.0\n", "c.toml").unwrap();
+        assert!(
+            e.to_string()
+                .contains("c.toml:3:18: key `gait.crab-angle-deg`: the wave gait is not statically stable"),
+            "{e}"
+        );
+        let p = GaitParams::from_toml_str(
+            "[gait]\nduty-factor = 0.9\nspeed-mm-s = 7.0\npitch-mm = [700.0, 700.0]\ncrab-angle-deg = -10.0\n",
+            "c.toml",
+        )
+        .unwrap();
         assert!(crate::Gait::new(p).flat_min_lsm().0 > 0.0);
     }
 

@@ -18,12 +18,7 @@ pub fn return_time(clearance_mm: f64, stroke_mm: f64, vz_mm_s: f64, vxy_mm_s: f6
 }
 
 /// Minimum return time at the axis speed limits, eq (6).
-pub fn min_return_time(
-    clearance_mm: f64,
-    stroke_mm: f64,
-    vz_max_mm_s: f64,
-    vxy_max_mm_s: f64,
-) -> f64 {
+pub fn min_return_time(clearance_mm: f64, stroke_mm: f64, vz_max_mm_s: f64, vxy_max_mm_s: f64) -> f64 {
     return_time(clearance_mm, stroke_mm, vz_max_mm_s, vxy_max_mm_s)
 }
 

@@ -92,7 +92,11 @@ impl Plant {
     /// touch-downs in that interval.
     pub fn step(&mut self, t0_s: f64, dt_s: f64, setpoints: &[Vec3]) -> Contacts {
         let mut out = Contacts {
-            items: [ContactReport { leg: 0, t_s: 0.0, pos_mm: Vec3::zeros() }; MAX_LEGS],
+            items: [ContactReport {
+                leg: 0,
+                t_s: 0.0,
+                pos_mm: Vec3::zeros(),
+            }; MAX_LEGS],
             len: 0,
         };
         let dxy = self.limits.vxy_max_mm_s * dt_s;
@@ -119,7 +123,11 @@ impl Plant {
                     self.on_ground[i] = true;
                     self.stand_z[i] = z;
                     self.foot[i] = pos;
-                    out.items[out.len] = ContactReport { leg: (i + 1) as u8, t_s: t0_s + u * dt_s, pos_mm: pos };
+                    out.items[out.len] = ContactReport {
+                        leg: (i + 1) as u8,
+                        t_s: t0_s + u * dt_s,
+                        pos_mm: pos,
+                    };
                     out.len += 1;
                 }
                 None => self.foot[i] = new,

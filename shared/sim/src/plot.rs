@@ -24,21 +24,30 @@ pub fn svg(r: &Report) -> String {
     out
 }
 
-fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, r: &Report) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+fn draw<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    r: &Report,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     root.fill(&WHITE)?;
     let (top, bottom) = root.split_vertically(HEIGHT * 3 / 5);
     let t_end = r.summary.duration_s.max(1.0);
-    let (lo, hi) = r.lsm.iter().fold((0.0f64, 1.0f64), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
+    let (lo, hi) = r
+        .lsm
+        .iter()
+        .fold((0.0f64, 1.0f64), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
     let mut lsm = ChartBuilder::on(&top)
-        .caption(format!("{}: longitudinal stability margin", r.scenario), ("sans-serif", 20))
+        .caption(
+            format!("{}: longitudinal stability margin", r.scenario),
+            ("sans-serif", 20),
+        )
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(60)
         .build_cartesian_2d(0.0..t_end, (lo - 10.0)..(hi * 1.08))?;
     lsm.configure_mesh().x_desc("time (s)").y_desc("LSM (mm)").draw()?;
-    lsm.draw_series(LineSeries::new(r.lsm.iter().map(|p| (p[0], p[1])), &BLUE))?.label("LSM").legend(|(x, y)| {
-        PathElement::new(vec![(x, y), (x + 20, y)], BLUE)
-    });
+    lsm.draw_series(LineSeries::new(r.lsm.iter().map(|p| (p[0], p[1])), &BLUE))?
+        .label("LSM")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
     lsm.draw_series(LineSeries::new([(0.0, 0.0), (t_end, 0.0)], BLACK.mix(0.4)))?;
     // Label the event points near the bottom of the curve, as the paper's figures do.
     let label_below = lo + (hi - lo) * 0.2;
@@ -52,18 +61,31 @@ fn draw<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, r: &
         };
         lsm.draw_series([Circle::new((e.t_s, lsm_v), 3, RED.filled())])?;
         if lsm_v < label_below {
-            lsm.draw_series([Text::new(format!("{prefix}{}", e.leg), (e.t_s, lsm_v - (hi - lo) * 0.04), ("sans-serif", 11))])?;
+            lsm.draw_series([Text::new(
+                format!("{prefix}{}", e.leg),
+                (e.t_s, lsm_v - (hi - lo) * 0.04),
+                ("sans-serif", 11),
+            )])?;
         }
     }
     for c in &r.controls {
         let color = if c.kind == "hollow" { GREEN } else { MAGENTA };
-        lsm.draw_series(LineSeries::new([(c.t_s, lo - 10.0), (c.t_s, hi * 1.08)], color.mix(0.5)))?;
+        lsm.draw_series(LineSeries::new(
+            [(c.t_s, lo - 10.0), (c.t_s, hi * 1.08)],
+            color.mix(0.5),
+        ))?;
     }
-    lsm.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
+    lsm.configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()?;
 
     let legs = r.params.legs as u32;
     let mut diagram = ChartBuilder::on(&bottom)
-        .caption("gait diagram (bar: support; thin: transfer; red: extra-transfer)", ("sans-serif", 16))
+        .caption(
+            "gait diagram (bar: support; thin: transfer; red: extra-transfer)",
+            ("sans-serif", 16),
+        )
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(60)

@@ -170,7 +170,12 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
     let legs = gait.legs;
     let dt = engine.dt_s();
     let first = *engine.output();
-    let mut plant = Plant::new(&gait, scenario.terrain.clone(), scenario.limits, &first.setpoints_mm[..legs]);
+    let mut plant = Plant::new(
+        &gait,
+        scenario.terrain.clone(),
+        scenario.limits,
+        &first.setpoints_mm[..legs],
+    );
     let mut events: Vec<Event> = Vec::new();
     let mut phases: Vec<PhaseSpan> = Vec::new();
     let mut span_start = [0.0f64; MAX_LEGS];
@@ -179,21 +184,32 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
     let limit_s = (opts.cycles as f64 + 1.0) * params.period_s * 4.0 + 120.0;
     let mut contacts = plant.step(0.0, 0.0, &first.setpoints_mm[..legs]);
     let mut finish_tick: Option<u64> = None;
-    let mut last;
+    let mut end;
     loop {
-        let out = *engine.step(contacts.as_slice());
+        // Borrow the output: it is large (its event buffer), copying it per tick is waste.
+        let out = engine.step(contacts.as_slice());
         events.extend_from_slice(out.events.as_slice());
         for i in 0..legs {
             if !gait.in_working_volume(i, out.setpoints_mm[i]) {
                 outside += 1;
             }
             if out.leg_state[i] != span_state[i] {
-                phases.push(PhaseSpan { leg: i as u8 + 1, state: span_state[i], from_s: span_start[i], to_s: out.t_s });
+                phases.push(PhaseSpan {
+                    leg: i as u8 + 1,
+                    state: span_state[i],
+                    from_s: span_start[i],
+                    to_s: out.t_s,
+                });
                 span_state[i] = out.leg_state[i];
                 span_start[i] = out.t_s;
             }
         }
-        last = out;
+        end = End {
+            t_s: out.t_s,
+            gait_time: out.gait_time,
+            travel_mm: out.travel_mm,
+            tick: out.tick,
+        };
         let past_end = out.gait_time > opts.cycles as f64 + 1e-6 || out.mode == GaitMode::Halted;
         if past_end && finish_tick.is_none() {
             finish_tick = Some(out.tick + 2);
@@ -201,13 +217,28 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
         if finish_tick.is_some_and(|f| out.tick >= f) || out.t_s > limit_s {
             break;
         }
-        contacts = plant.step(out.t_s - dt, dt, &out.setpoints_mm[..legs]);
+        let t0 = out.t_s - dt;
+        contacts = plant.step(t0, dt, &out.setpoints_mm[..legs]);
     }
     for i in 0..legs {
-        phases.push(PhaseSpan { leg: i as u8 + 1, state: span_state[i], from_s: span_start[i], to_s: last.t_s });
+        phases.push(PhaseSpan {
+            leg: i as u8 + 1,
+            state: span_state[i],
+            from_s: span_start[i],
+            to_s: end.t_s,
+        });
     }
     let stats = engine.stats();
-    build_report(scenario, opts, events, phases, last, outside, stats)
+    build_report(scenario, opts, events, phases, end, outside, stats)
+}
+
+/// Where a run ended.
+#[derive(Debug, Clone, Copy)]
+struct End {
+    t_s: f64,
+    gait_time: f64,
+    travel_mm: f64,
+    tick: u64,
 }
 
 fn build_report(
@@ -215,7 +246,7 @@ fn build_report(
     opts: RunOptions,
     events: Vec<Event>,
     phases: Vec<PhaseSpan>,
-    last: wavecrab_gait::TickOutput,
+    last: End,
     outside: u64,
     stats: EngineStats,
 ) -> Report {
@@ -228,7 +259,13 @@ fn build_report(
     let mut stop = None;
     for e in events.iter().filter(|e| in_run(e)) {
         match e.kind {
-            EventKind::HollowControl { stroke_mm, h_e_mm, steps, start_t_s, .. } => controls.push(ControlReport {
+            EventKind::HollowControl {
+                stroke_mm,
+                h_e_mm,
+                steps,
+                start_t_s,
+                ..
+            } => controls.push(ControlReport {
                 kind: "hollow",
                 leg: e.leg,
                 t_s: start_t_s,
@@ -293,7 +330,13 @@ fn build_report(
         cycles: cycles
             .into_iter()
             .enumerate()
-            .filter_map(|(k, c)| c.map(|(m, ev)| CycleReport { index: k as u32 + 1, min_lsm_mm: m, min_lsm_event: ev }))
+            .filter_map(|(k, c)| {
+                c.map(|(m, ev)| CycleReport {
+                    index: k as u32 + 1,
+                    min_lsm_mm: m,
+                    min_lsm_event: ev,
+                })
+            })
             .collect(),
         controls,
         events: out_events,

@@ -113,10 +113,18 @@ impl Scenario {
     pub fn from_toml_str(src: &str, file: &str) -> Result<Self, ConfigErrors> {
         let raw: RawScenario = toml::from_str(src).map_err(|e| ConfigErrors::from_toml(&e, src, file))?;
         let params = GaitParams::from_raw(&raw.gait, src, file, "gait");
-        let mut e = Errs { src, file, list: Vec::new() };
+        let mut e = Errs {
+            src,
+            file,
+            list: Vec::new(),
+        };
         let cycles = match &raw.sim.cycles {
             Some(c) if !(1..=(MAX_FOOTHOLDS as i64 - 2)).contains(c.get_ref()) => {
-                e.push(c.span(), "sim.cycles", format!("must be from 1 to {}, got {}", MAX_FOOTHOLDS - 2, c.get_ref()));
+                e.push(
+                    c.span(),
+                    "sim.cycles",
+                    format!("must be from 1 to {}, got {}", MAX_FOOTHOLDS - 2, c.get_ref()),
+                );
                 3
             }
             Some(c) => *c.get_ref() as u32,
@@ -124,13 +132,20 @@ impl Scenario {
         };
         let tick_hz = match &raw.sim.tick_hz {
             Some(t) if !(t.get_ref().is_finite() && (10.0..=100_000.0).contains(t.get_ref())) => {
-                e.push(t.span(), "sim.tick-hz", format!("must be from 10 to 100000 Hz, got {}", t.get_ref()));
+                e.push(
+                    t.span(),
+                    "sim.tick-hz",
+                    format!("must be from 10 to 100000 Hz, got {}", t.get_ref()),
+                );
                 1000.0
             }
             Some(t) => *t.get_ref(),
             None => 1000.0,
         };
-        let defaults = params.as_ref().map(|p| (p.vxy_max_mm_s, p.vz_max_mm_s)).unwrap_or((100.0, 50.0));
+        let defaults = params
+            .as_ref()
+            .map(|p| (p.vxy_max_mm_s, p.vz_max_mm_s))
+            .unwrap_or((100.0, 50.0));
         let limits = PlantLimits {
             vxy_max_mm_s: e.positive(&raw.plant.vxy_max_mm_s, "plant.vxy-max-mm-s", defaults.0),
             vz_max_mm_s: e.positive(&raw.plant.vz_max_mm_s, "plant.vz-max-mm-s", defaults.1),
@@ -141,13 +156,21 @@ impl Scenario {
         if let Some(r) = &raw.terrain.random {
             let p = *r.probability.get_ref();
             if !(0.0..=1.0).contains(&p) {
-                e.push(r.probability.span(), "terrain.random.probability", format!("must be from 0 to 1, got {p}"));
+                e.push(
+                    r.probability.span(),
+                    "terrain.random.probability",
+                    format!("must be from 0 to 1, got {p}"),
+                );
             }
             let hole = e.non_negative(&r.hole_max_mm, "terrain.random.hole-max-mm");
             let prot = e.non_negative(&r.protrusion_max_mm, "terrain.random.protrusion-max-mm");
             let seed = *r.seed.get_ref();
             if seed < 0 {
-                e.push(r.seed.span(), "terrain.random.seed", format!("must be zero or positive, got {seed}"));
+                e.push(
+                    r.seed.span(),
+                    "terrain.random.seed",
+                    format!("must be zero or positive, got {seed}"),
+                );
             }
             if e.list.is_empty() {
                 terrain.add_random(legs, seed as u64, p, hole, prot);
@@ -156,18 +179,30 @@ impl Scenario {
         for cell in &raw.terrain.cell {
             let leg = *cell.leg.get_ref();
             if leg < 1 || leg as usize > legs {
-                e.push(cell.leg.span(), "terrain.cell.leg", format!("must be a leg from 1 to {legs}, got {leg}"));
+                e.push(
+                    cell.leg.span(),
+                    "terrain.cell.leg",
+                    format!("must be a leg from 1 to {legs}, got {leg}"),
+                );
                 continue;
             }
             let h = *cell.height_mm.get_ref();
             if !h.is_finite() {
-                e.push(cell.height_mm.span(), "terrain.cell.height-mm", format!("must be a finite number, got {h}"));
+                e.push(
+                    cell.height_mm.span(),
+                    "terrain.cell.height-mm",
+                    format!("must be a finite number, got {h}"),
+                );
                 continue;
             }
             let ks: Option<Vec<usize>> = match &cell.cycles {
                 Some(c) => {
-                    let bad: Vec<i64> =
-                        c.get_ref().iter().copied().filter(|k| *k < 1 || *k as usize >= MAX_FOOTHOLDS).collect();
+                    let bad: Vec<i64> = c
+                        .get_ref()
+                        .iter()
+                        .copied()
+                        .filter(|k| *k < 1 || *k as usize >= MAX_FOOTHOLDS)
+                        .collect();
                     if !bad.is_empty() {
                         e.push(
                             c.span(),
@@ -190,7 +225,10 @@ impl Scenario {
                 return Err(pe);
             }
         };
-        let stem = std::path::Path::new(file).file_stem().and_then(|s| s.to_str()).unwrap_or("scenario");
+        let stem = std::path::Path::new(file)
+            .file_stem()
+            .and_then(|s| s.to_str())
+            .unwrap_or("scenario");
         Ok(Self {
             name: raw.name.unwrap_or_else(|| stem.to_owned()),
             description: raw.description.unwrap_or_default(),
@@ -211,13 +249,18 @@ struct Errs<'a> {
 
 impl Errs<'_> {
     fn push(&mut self, span: core::ops::Range<usize>, key: &str, message: String) {
-        self.list.push(ConfigErrors::at(self.src, self.file, Some(span), key, message));
+        self.list
+            .push(ConfigErrors::at(self.src, self.file, Some(span), key, message));
     }
 
     fn positive(&mut self, v: &Option<Spanned<f64>>, key: &str, default: f64) -> f64 {
         match v {
             Some(x) if !(x.get_ref().is_finite() && *x.get_ref() > 0.0) => {
-                self.push(x.span(), key, format!("must be a positive finite number, got {}", x.get_ref()));
+                self.push(
+                    x.span(),
+                    key,
+                    format!("must be a positive finite number, got {}", x.get_ref()),
+                );
                 default
             }
             Some(x) => *x.get_ref(),
@@ -228,7 +271,11 @@ impl Errs<'_> {
     fn non_negative(&mut self, v: &Spanned<f64>, key: &str) -> f64 {
         let x = *v.get_ref();
         if !(x.is_finite() && x >= 0.0) {
-            self.push(v.span(), key, format!("must be zero or a positive finite number, got {x}"));
+            self.push(
+                v.span(),
+                key,
+                format!("must be zero or a positive finite number, got {x}"),
+            );
         }
         x
     }
@@ -240,7 +287,8 @@ mod tests {
 
     #[test]
     fn cells_and_defaults() {
-        let s = Scenario::from_toml_str("[[terrain.cell]]\nleg = 2\nheight-mm = -20\ncycles = [2]\n", "x.toml").unwrap();
+        let s =
+            Scenario::from_toml_str("[[terrain.cell]]\nleg = 2\nheight-mm = -20\ncycles = [2]\n", "x.toml").unwrap();
         assert_eq!(s.name, "x");
         assert_eq!(s.cycles, 3);
         assert_eq!(s.terrain.height(1, 2), -20.0);
@@ -254,7 +302,10 @@ mod tests {
         let e = Scenario::from_toml_str(src, "s.toml").unwrap_err();
         let t = e.to_string();
         assert!(t.contains("s.toml:2:15: key `gait.duty-factor`"), "{t}");
-        assert!(t.contains("s.toml:4:7: key `terrain.cell.leg`: must be a leg from 1 to 4, got 9"), "{t}");
+        assert!(
+            t.contains("s.toml:4:7: key `terrain.cell.leg`: must be a leg from 1 to 4, got 9"),
+            "{t}"
+        );
     }
 
     #[test]

@@ -49,7 +49,10 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
     terrain.set(1, None, 20.0); // protrusions under leg 2
     terrain.set(2, None, 20.0); // and leg 3
     terrain.set(3, None, -30.0); // a hole under leg 4
-    let limits = PlantLimits { vxy_max_mm_s: 100.0, vz_max_mm_s: 50.0 };
+    let limits = PlantLimits {
+        vxy_max_mm_s: 100.0,
+        vz_max_mm_s: 50.0,
+    };
     let start = engine.output().setpoints_mm;
     let mut plant = Plant::new(&gait, terrain, limits, &start[..4]);
     let dt = engine.dt_s();
@@ -60,7 +63,10 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
     loop {
         let out = engine.step(contacts.as_slice());
         for e in out.events.as_slice() {
-            if matches!(e.kind, wavecrab_gait::EventKind::HollowControl { .. } | wavecrab_gait::EventKind::ProtrusionControl { .. }) {
+            if matches!(
+                e.kind,
+                wavecrab_gait::EventKind::HollowControl { .. } | wavecrab_gait::EventKind::ProtrusionControl { .. }
+            ) {
                 controls += 1;
             }
         }
@@ -73,5 +79,9 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
     COUNTING.store(false, Ordering::SeqCst);
 
     assert!(controls >= 12, "the walk must exercise both controls, saw {controls}");
-    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "heap allocations inside the control loop");
+    assert_eq!(
+        ALLOCS.load(Ordering::SeqCst),
+        0,
+        "heap allocations inside the control loop"
+    );
 }

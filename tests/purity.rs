@@ -1,0 +1,25 @@
+//! The gait engine stays a pure core: no clock, no file system, no OS access, no unsafe code,
+//! and only the dependencies it was given (geometry, serde, TOML parsing).
+
+use std::path::Path;
+
+#[test]
+fn the_gait_crate_reads_no_clock_and_touches_no_os() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/gait");
+    let manifest = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
+    let deps = manifest.split("[dependencies]").nth(1).unwrap().split("\n[").next().unwrap();
+    let names: Vec<&str> = deps.lines().filter_map(|l| l.split(['.', ' ', '=']).next()).filter(|n| !n.is_empty()).collect();
+    assert_eq!(names, vec!["nalgebra", "serde", "toml"], "new dependency of the pure core");
+    let mut checked = 0;
+    for entry in std::fs::read_dir(root.join("src")).unwrap() {
+        let path = entry.unwrap().path();
+        let text = std::fs::read_to_string(&path).unwrap();
+        for banned in ["std::time", "Instant", "SystemTime", "std::fs", "std::net", "std::process", "std::thread", "std::io", "unsafe "] {
+            assert!(!text.contains(banned), "{} uses {banned}", path.display());
+        }
+        checked += 1;
+    }
+    assert!(checked >= 9);
+    let lib = std::fs::read_to_string(root.join("src/lib.rs")).unwrap();
+    assert!(lib.contains("#![forbid(unsafe_code)]"));
+}
