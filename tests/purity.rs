@@ -7,14 +7,38 @@ use std::path::Path;
 fn the_gait_crate_reads_no_clock_and_touches_no_os() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/gait");
     let manifest = std::fs::read_to_string(root.join("Cargo.toml")).unwrap();
-    let deps = manifest.split("[dependencies]").nth(1).unwrap().split("\n[").next().unwrap();
-    let names: Vec<&str> = deps.lines().filter_map(|l| l.split(['.', ' ', '=']).next()).filter(|n| !n.is_empty()).collect();
-    assert_eq!(names, vec!["nalgebra", "serde", "toml"], "new dependency of the pure core");
+    let deps = manifest
+        .split("[dependencies]")
+        .nth(1)
+        .unwrap()
+        .split("\n[")
+        .next()
+        .unwrap();
+    let names: Vec<&str> = deps
+        .lines()
+        .filter_map(|l| l.split(['.', ' ', '=']).next())
+        .filter(|n| !n.is_empty())
+        .collect();
+    assert_eq!(
+        names,
+        vec!["nalgebra", "serde", "toml"],
+        "new dependency of the pure core"
+    );
     let mut checked = 0;
     for entry in std::fs::read_dir(root.join("src")).unwrap() {
         let path = entry.unwrap().path();
         let text = std::fs::read_to_string(&path).unwrap();
-        for banned in ["std::time", "Instant", "SystemTime", "std::fs", "std::net", "std::process", "std::thread", "std::io", "unsafe "] {
+        for banned in [
+            "std::time",
+            "Instant",
+            "SystemTime",
+            "std::fs",
+            "std::net",
+            "std::process",
+            "std::thread",
+            "std::io",
+            "unsafe ",
+        ] {
             assert!(!text.contains(banned), "{} uses {banned}", path.display());
         }
         checked += 1;
