@@ -964,21 +964,7 @@ impl Core {
             }
         }
         let p = self.g.p;
-        let h_e = hollow::descent_for_stroke(h.r_n, h.r_prev, p.vz_mm_s, p.speed_mm_s);
-        let l = self.lsm_at(t);
-        events.push(self.event(
-            t,
-            h.leg + 1,
-            EventKind::HollowControl {
-                stroke_mm: h.r_n,
-                prev_stroke_mm: h.r_prev,
-                h_e_mm: h_e,
-                steps: h.steps,
-                start_t_s: h.t_nc,
-            },
-            l,
-            l,
-        ));
+        self.record_hollow_control(&h, t, events);
         self.rebase(t);
         self.rate = 1.0 / self.period();
         self.v = p.speed_mm_s / self.mu;
@@ -989,23 +975,24 @@ impl Core {
         let Mode::Hollow(h) = self.mode else {
             return;
         };
-        let p = self.g.p;
-        let l = self.lsm_at(t);
-        let h_e = hollow::descent_for_stroke(h.r_n, h.r_prev, p.vz_mm_s, p.speed_mm_s);
-        events.push(self.event(
-            t,
-            h.leg + 1,
-            EventKind::HollowControl {
-                stroke_mm: h.r_n,
-                prev_stroke_mm: h.r_prev,
-                h_e_mm: h_e,
-                steps: h.steps,
-                start_t_s: h.t_nc,
-            },
-            l,
-            l,
-        ));
+        self.record_hollow_control(&h, t, events);
         self.halt(StopReason::Deadlock, t, events);
+    }
+
+    /// The record of a finished (or deadlocked) hollow control: R_n, R_(n−1), the descent
+    /// eq (19) allows for the increase, and the steps.
+    fn record_hollow_control(&self, h: &Hollow, t: f64, events: &mut EventBuf) {
+        let p = self.g.p;
+        let h_e = hollow::descent_for_stroke(h.r_n, h.r_prev, p.vz_mm_s, p.speed_mm_s);
+        let l = self.lsm_at(t);
+        let kind = EventKind::HollowControl {
+            stroke_mm: h.r_n,
+            prev_stroke_mm: h.r_prev,
+            h_e_mm: h_e,
+            steps: h.steps,
+            start_t_s: h.t_nc,
+        };
+        events.push(self.event(t, h.leg + 1, kind, l, l));
     }
 
     /// Stops everything where it is: the body, the gait clock and every foot.
