@@ -1083,6 +1083,9 @@ pub struct Engine {
     latency_ticks: u32,
     tick: u64,
     committed: Core,
+    /// The present, derived from `committed` and the pending contacts. While no contact is
+    /// pending or new it stays valid: the committed state will take the same decisions.
+    present: Core,
     pending: [ContactReport; MAX_PENDING_CONTACTS],
     pending_len: usize,
     out: TickOutput,
@@ -1102,6 +1105,7 @@ impl Engine {
             latency_ticks: latency_ticks.min(MAX_LATENCY_TICKS),
             tick: 0,
             committed: core,
+            present: core,
             pending: [ContactReport {
                 leg: 1,
                 t_s: 0.0,
@@ -1156,6 +1160,7 @@ impl Engine {
 
     /// Advances one tick with the contact reports that arrived since the last step.
     pub fn step(&mut self, contacts: &[ContactReport]) -> &TickOutput {
+        let arrived = !contacts.is_empty();
         for c in contacts {
             if c.leg == 0
                 || c.leg as usize > self.gait.legs
@@ -1204,17 +1209,17 @@ impl Engine {
             self.pending_len = w;
         }
 
-        // The present, from the committed state and what is known since.
-        let mut now = self.committed;
+        // The present: re-derived from the committed state while contacts are new or
+        // pending (they may change a provisional decision), else the last present moved on.
+        if arrived || self.pending_len > 0 {
+            self.present = self.committed;
+        }
         let mut used = 0u64;
         self.scratch.clear();
-        now.advance(
-            t_now,
-            f64::INFINITY,
-            &self.pending[..self.pending_len],
-            &mut used,
-            &mut self.scratch,
-        );
+        let pending = &self.pending[..self.pending_len];
+        self.present
+            .advance(t_now, f64::INFINITY, pending, &mut used, &mut self.scratch);
+        let now = self.present;
         self.fill(&now, t_now);
         // The gait's mode, stroke and period are decisions: publish the committed ones, so a
         // touch-down awaiting its report never shows as a one-tick hollow control.
