@@ -122,10 +122,11 @@ fn benches(c: &mut Criterion) {
     println!("  engine tick           {tick_ns:8.1} ns  = {:.2}x the state-copy baseline ({copy_ns:.1} ns); target <= 1000 ns: {}",
         tick_ns / copy_ns, if tick_ns <= 1000.0 { "met" } else { "MISSED" });
     println!(
-        "  o-type, 3 cycles      {:8.1} ms  = {:.0}x real time ({sim_s:.1} s simulated); target <= 50 ms: {}",
+        "  o-type, 3 cycles      {:8.1} ms  = {:.0}x real time ({sim_s:.1} s simulated); target <= 50 ms: {}; >= 5000x real time: {}",
         run_s * 1e3,
         sim_s / run_s,
-        if run_s <= 0.05 { "met" } else { "MISSED" }
+        if run_s <= 0.05 { "met" } else { "MISSED" },
+        if sim_s / run_s >= 5000.0 { "met" } else { "MISSED" }
     );
 }
 
