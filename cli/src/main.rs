@@ -8,6 +8,8 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use wavecrab_sim::{run, Report, RunOptions, Scenario};
 
+mod run;
+
 #[derive(Parser)]
 #[command(
     name = "wavecrab",
@@ -39,11 +41,21 @@ enum Command {
         #[arg(long, value_name = "PATH.svg")]
         plot: Option<PathBuf>,
     },
+    /// Run the multi-process stack: coordinator, servo bridge (fake backend), contact monitor
+    /// and logger. With no arguments it walks the built-in O-type terrain for three cycles.
+    Run(run::RunArgs),
 }
 
 fn main() -> ExitCode {
     let cli = Cli::parse();
     match cli.command {
+        Command::Run(args) => match run::run(args) {
+            Ok(code) => code,
+            Err(e) => {
+                eprintln!("wavecrab run: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
         Command::Sim {
             scenario,
             tick_hz,
@@ -124,7 +136,7 @@ fn sim(
     Ok(())
 }
 
-fn human_summary(r: &Report) -> String {
+pub(crate) fn human_summary(r: &Report) -> String {
     use std::fmt::Write as _;
     let mut s = String::new();
     let p = &r.params;

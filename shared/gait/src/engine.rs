@@ -50,6 +50,8 @@ pub enum StopReason {
     Stability,
     /// The foot reached its kinematic limit without finding ground: the hole is too deep.
     Deadlock,
+    /// An operator asked for a stop: the gait halted at a four-leg stance.
+    Operator,
 }
 
 impl StopReason {
@@ -66,6 +68,7 @@ impl StopReason {
             StopReason::Deadlock => {
                 "deadlock: the foot reached its kinematic limit (eq 21) without finding ground"
             }
+            StopReason::Operator => "stopped by the operator at a four-leg stance",
         }
     }
 }
@@ -80,6 +83,27 @@ pub enum EarlyBranch {
     TransferForward,
     /// Touch-down inside a hollow-control step: the rest of the step (interpretation 3).
     HollowStep,
+}
+
+impl EarlyBranch {
+    /// Wire code.
+    pub fn code(self) -> u8 {
+        match self {
+            EarlyBranch::Placement => 1,
+            EarlyBranch::TransferForward => 2,
+            EarlyBranch::HollowStep => 3,
+        }
+    }
+
+    /// From a wire code.
+    pub fn from_code(c: u8) -> Option<Self> {
+        Some(match c {
+            1 => EarlyBranch::Placement,
+            2 => EarlyBranch::TransferForward,
+            3 => EarlyBranch::HollowStep,
+            _ => return None,
+        })
+    }
 }
 
 /// What happened.
@@ -324,6 +348,10 @@ pub struct Core {
     /// When the front stability margin reaches zero at the present motion (recomputed after
     /// every event: between events the support polygon translates rigidly).
     stability_t: f64,
+    /// An operator stop requested at this time: halt at the first four-leg stance after it.
+    stop_request_t: Option<f64>,
+    /// A new body speed requested at this time, applied at the next cycle boundary.
+    speed_request: Option<(f64, f64)>,
     ignored_contacts: u32,
 }
 
@@ -332,6 +360,8 @@ enum Next {
     Contact(usize),
     TransferEnd(usize),
     StabilityLimit,
+    OperatorStop,
+    SpeedChange,
     VelocityEnd,
     StepEnd,
     KinematicLimit,
@@ -389,6 +419,8 @@ impl Core {
             mode: Mode::Walking,
             freeze_t: f64::INFINITY,
             stability_t: f64::INFINITY,
+            stop_request_t: None,
+            speed_request: None,
             ignored_contacts: 0,
         };
         core.refresh_stability_deadline();
@@ -603,6 +635,21 @@ impl Core {
             consider(self.t_of_g(self.mu_until_g), Next::VelocityEnd);
         }
         consider(self.stability_t, Next::StabilityLimit);
+        if let Some(t_req) = self.stop_request_t {
+            let all_support = self.legs[..self.g.legs]
+                .iter()
+                .all(|l| matches!(l, Leg::Support { .. }));
+            if all_support && matches!(self.mode, Mode::Walking) {
+                consider(t_req.max(self.t), Next::OperatorStop);
+            }
+        }
+        if let Some((t_req, _)) = self.speed_request {
+            if matches!(self.mode, Mode::Walking) {
+                // The next cycle boundary after the request.
+                let g_req = self.gait_time_at(t_req.max(self.t));
+                consider(self.t_of_g((g_req - 1e-9).ceil()).max(t_req), Next::SpeedChange);
+            }
+        }
         if let Mode::Hollow(h) = self.mode {
             if h.stopped.is_none() {
                 consider(h.step_end_t, Next::StepEnd);
@@ -647,6 +694,11 @@ impl Core {
                 Next::VelocityEnd => self.set_mu(1.0, t_e, events),
                 Next::StepEnd => self.on_step_end(t_e, events),
                 Next::StabilityLimit => self.halt(StopReason::Stability, t_e, events),
+                Next::OperatorStop => {
+                    self.stop_request_t = None;
+                    self.halt(StopReason::Operator, t_e, events);
+                }
+                Next::SpeedChange => self.change_speed(t_e, events),
                 Next::KinematicLimit => self.on_deadlock(t_e, events),
             }
             self.refresh_stability_deadline();
@@ -995,6 +1047,43 @@ impl Core {
         events.push(self.event(t, h.leg + 1, kind, l, l));
     }
 
+    fn change_speed(&mut self, t: f64, events: &mut EventBuf) {
+        let Some((_, speed)) = self.speed_request.take() else {
+            return;
+        };
+        self.rebase(t);
+        let mut p = self.g.p;
+        p.speed_mm_s = speed;
+        p.period_s = p.stroke_mm / (p.duty_factor * speed);
+        self.g = Gait::new(p);
+        self.rate = 1.0 / self.period();
+        self.v = speed / self.mu;
+        let l = self.lsm_at(t);
+        let kind = EventKind::VelocityControl {
+            mu: self.mu,
+            period_s: self.period(),
+            speed_mm_s: self.v,
+        };
+        events.push(self.event(t, 0, kind, l, l));
+    }
+
+    /// Resumes after an operator stop, at time `t`.
+    fn resume(&mut self, t: f64, events: &mut EventBuf) -> bool {
+        if !matches!(self.mode, Mode::Halted(StopReason::Operator)) {
+            return false;
+        }
+        self.t = self.t.max(t);
+        self.rebase(self.t);
+        self.freeze_t = f64::INFINITY;
+        self.mode = Mode::Walking;
+        self.rate = 1.0 / self.period();
+        self.v = self.g.p.speed_mm_s / self.mu;
+        let l = self.lsm_at(self.t);
+        events.push(self.event(self.t, 0, EventKind::Resume, l, l));
+        self.refresh_stability_deadline();
+        true
+    }
+
     /// Stops everything where it is: the body, the gait clock and every foot.
     fn halt(&mut self, reason: StopReason, t: f64, events: &mut EventBuf) {
         let leg = match self.mode {
@@ -1086,6 +1175,8 @@ pub struct Engine {
     /// The present, derived from `committed` and the pending contacts. While no contact is
     /// pending or new it stays valid: the committed state will take the same decisions.
     present: Core,
+    rebuild_present: bool,
+    late_events: EventBuf,
     pending: [ContactReport; MAX_PENDING_CONTACTS],
     pending_len: usize,
     out: TickOutput,
@@ -1106,6 +1197,8 @@ impl Engine {
             tick: 0,
             committed: core,
             present: core,
+            rebuild_present: false,
+            late_events: EventBuf::default(),
             pending: [ContactReport {
                 leg: 1,
                 t_s: 0.0,
@@ -1158,6 +1251,55 @@ impl Engine {
         s
     }
 
+    /// Asks the gait to stop at the first four-leg stance from now on and hold there.
+    pub fn request_stop(&mut self) {
+        let t = self.tick as f64 * self.dt_s;
+        self.committed.stop_request_t = Some(t);
+        self.rebuild_present = true;
+    }
+
+    /// Resumes after an operator stop; false (and nothing changes) when the gait is not
+    /// stopped by the operator.
+    pub fn request_start(&mut self) -> bool {
+        let t = self.tick as f64 * self.dt_s;
+        let mut sink = EventBuf::default();
+        if !matches!(self.committed.mode, Mode::Halted(StopReason::Operator)) {
+            // A stop that was asked for but not reached yet is simply cancelled.
+            let had = self.committed.stop_request_t.take().is_some();
+            self.rebuild_present = true;
+            return had;
+        }
+        let ok = self.committed.resume(t.max(self.committed.time()), &mut sink);
+        for e in sink.as_slice() {
+            self.late_events.push(*e);
+        }
+        self.rebuild_present = true;
+        ok
+    }
+
+    /// Asks for body speed `speed_mm_s` from the next cycle boundary on. Checked against the
+    /// paper's constraints first (eq 8 for the new period); the error says why it was refused.
+    pub fn request_speed(&mut self, speed_mm_s: f64) -> Result<(), String> {
+        let p = self.committed.g.p;
+        if !(speed_mm_s.is_finite() && speed_mm_s > 0.0) {
+            return Err(format!(
+                "speed must be a positive finite number of mm/s, got {speed_mm_s}"
+            ));
+        }
+        let period = p.stroke_mm / (p.duty_factor * speed_mm_s);
+        let t_min = crate::timing::min_period(p.min_return_time_s(), p.duty_factor);
+        if period < t_min {
+            return Err(format!(
+                "{speed_mm_s} mm/s gives a period of {period:.3} s, below the eq 8 bound of {t_min:.3} s: at most {:.3} mm/s",
+                p.stroke_mm / (p.duty_factor * t_min)
+            ));
+        }
+        let t = self.tick as f64 * self.dt_s;
+        self.committed.speed_request = Some((t, speed_mm_s));
+        self.rebuild_present = true;
+        Ok(())
+    }
+
     /// Advances one tick with the contact reports that arrived since the last step.
     pub fn step(&mut self, contacts: &[ContactReport]) -> &TickOutput {
         let arrived = !contacts.is_empty();
@@ -1192,6 +1334,10 @@ impl Engine {
 
         // Commit up to the horizon: these events are final.
         self.out.events.clear();
+        for e in self.late_events.as_slice() {
+            self.out.events.push(*e);
+        }
+        self.late_events.clear();
         let mut consumed = 0u64;
         let pending = &self.pending[..self.pending_len];
         self.committed
@@ -1211,8 +1357,9 @@ impl Engine {
 
         // The present: re-derived from the committed state while contacts are new or
         // pending (they may change a provisional decision), else the last present moved on.
-        if arrived || self.pending_len > 0 {
+        if arrived || self.pending_len > 0 || self.rebuild_present {
             self.present = self.committed;
+            self.rebuild_present = false;
         }
         let mut used = 0u64;
         self.scratch.clear();

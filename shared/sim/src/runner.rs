@@ -233,15 +233,21 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
 }
 
 /// Where a run ended.
-#[derive(Debug, Clone, Copy)]
-struct End {
-    t_s: f64,
-    gait_time: f64,
-    travel_mm: f64,
-    tick: u64,
+#[derive(Debug, Clone, Copy, Default)]
+pub struct End {
+    /// Time of the last tick, s.
+    pub t_s: f64,
+    /// Gait time of the last tick.
+    pub gait_time: f64,
+    /// Body travel, mm.
+    pub travel_mm: f64,
+    /// Last tick.
+    pub tick: u64,
 }
 
-fn build_report(
+/// Builds the report of a run from its committed events, wherever they came from (the
+/// offline runner, or the multi-process stack's gait-event topic).
+pub fn build_report(
     scenario: &Scenario,
     opts: RunOptions,
     events: Vec<Event>,
@@ -250,6 +256,9 @@ fn build_report(
     outside: u64,
     stats: EngineStats,
 ) -> Report {
+    let mut events = events;
+    // Events from several sources may interleave; the report is in time order.
+    events.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
     let n = opts.cycles;
     let in_run = |e: &Event| e.cycle() <= n;
     let mut controls = Vec::new();

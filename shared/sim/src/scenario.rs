@@ -109,6 +109,14 @@ pub struct Scenario {
 pub const DEFAULT_CELL_MM: f64 = 120.0;
 
 impl Scenario {
+    /// Reads, parses and validates a scenario file; the error text names the file (and line
+    /// and key) and is meant for the user as is.
+    pub fn load(path: &std::path::Path) -> Result<Self, String> {
+        let src =
+            std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read the scenario: {e}", path.display()))?;
+        Self::from_toml_str(&src, &path.display().to_string()).map_err(|e| e.to_string())
+    }
+
     /// Parses and validates a scenario; `file` names it in errors and gives the default name.
     pub fn from_toml_str(src: &str, file: &str) -> Result<Self, ConfigErrors> {
         let raw: RawScenario = toml::from_str(src).map_err(|e| ConfigErrors::from_toml(&e, src, file))?;

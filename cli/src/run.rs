@@ -1,0 +1,409 @@
+//! `wavecrab run`: starts the stack's four processes (the real binaries), supervises them,
+//! shows progress, stops them cleanly, and summarises the run.
+
+use std::io::IsTerminal;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitCode, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use serde::Serialize;
+use wavecrab_gait::Event;
+use wavecrab_messages::ipc::Stack;
+use wavecrab_messages::{process, GaitEvent, Health, Setpoints, Topic, VERSION};
+use wavecrab_sim::runner::{build_report, End, Report};
+use wavecrab_sim::{RunOptions, Scenario};
+
+/// The built-in scenario: the paper's O-type terrain (Fig 18).
+const BUILT_IN: &str = include_str!("../../scenarios/o-type.toml");
+
+/// Options of `wavecrab run`.
+#[derive(Debug, Clone, clap::Args)]
+pub struct RunArgs {
+    /// Scenario file (default: the built-in O-type terrain of the paper's Fig 18).
+    #[arg(long)]
+    pub scenario: Option<PathBuf>,
+    /// Stop after this much gait time, s.
+    #[arg(long, conflicts_with = "cycles")]
+    pub duration: Option<f64>,
+    /// Stop after this many locomotion cycles (default: the scenario's).
+    #[arg(long)]
+    pub cycles: Option<u32>,
+    /// Simulated time advances one tick per exchanged message: deterministic, faster than
+    /// real time.
+    #[arg(long)]
+    pub lockstep: bool,
+    /// In real time: run gait and plant this many times faster than the wall clock.
+    #[arg(long, default_value_t = 4.0)]
+    pub time_scale: f64,
+    /// Coordinator loop rate, Hz.
+    #[arg(long, default_value_t = 500.0)]
+    pub tick_hz: f64,
+    /// Write the summary as JSON to PATH, or to standard output with `-`.
+    #[arg(long, value_name = "PATH|-")]
+    pub json: Option<String>,
+    /// Stack instance name (default: one of its own, so runs never collide).
+    #[arg(long)]
+    pub instance: Option<String>,
+    /// Recording file (default: recordings/<time>-<scenario>.jsonl).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
+    /// Do not ask for SCHED_FIFO and locked memory.
+    #[arg(long)]
+    pub no_rt: bool,
+}
+
+#[derive(Serialize)]
+struct ProcessSummary {
+    process: &'static str,
+    ticks: u64,
+    deadline_misses: u64,
+    lateness_p50_us: f64,
+    lateness_p99_us: f64,
+    lateness_p999_us: f64,
+    lateness_max_us: f64,
+    dropped: u64,
+    rt_granted: bool,
+}
+
+#[derive(Serialize)]
+struct RunSummary<'a> {
+    mode: &'static str,
+    instance: &'a str,
+    recording: String,
+    #[serde(flatten)]
+    report: &'a Report,
+    processes: Vec<ProcessSummary>,
+}
+
+struct Children {
+    list: Vec<(&'static str, Child)>,
+}
+
+impl Children {
+    fn stop_all(&mut self) {
+        // The coordinator first (nothing new is commanded), the logger last (it records all).
+        for (_, c) in self.list.iter_mut().rev() {
+            // SAFETY: kill() with a pid we spawned and a valid signal number.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+            let deadline = Instant::now() + Duration::from_secs(5);
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = c.try_wait() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if let Ok(None) = c.try_wait() {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+    }
+
+    fn dead(&mut self) -> Option<(&'static str, std::process::ExitStatus)> {
+        for (name, c) in &mut self.list {
+            if let Ok(Some(st)) = c.try_wait() {
+                return Some((name, st));
+            }
+        }
+        None
+    }
+}
+
+impl Drop for Children {
+    fn drop(&mut self) {
+        self.stop_all();
+    }
+}
+
+fn binary(name: &str) -> anyhow::Result<PathBuf> {
+    let me = std::env::current_exe().context("locating the wavecrab binary")?;
+    let dir = me.parent().context("the wavecrab binary has no folder")?;
+    // Integration tests run from target/*/deps: the binaries are one level up.
+    for d in [dir, dir.parent().unwrap_or(dir)] {
+        let p = d.join(name);
+        if p.exists() {
+            return Ok(p);
+        }
+    }
+    anyhow::bail!(
+        "{name} not found beside {}: build the workspace first (cargo build --release --workspace)",
+        me.display()
+    )
+}
+
+/// Runs the stack; exit 2 on bad input (nothing started).
+pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
+    let instance = args
+        .instance
+        .clone()
+        .unwrap_or_else(|| format!("run-{}", std::process::id()));
+    if let Err(e) = wavecrab_messages::check_instance(&instance) {
+        eprintln!("--instance: {e}");
+        return Ok(ExitCode::from(2));
+    }
+    let (scenario_path, scenario) = match &args.scenario {
+        Some(p) => match Scenario::load(p) {
+            Ok(s) => (p.clone(), s),
+            Err(e) => {
+                eprintln!("{e}");
+                return Ok(ExitCode::from(2));
+            }
+        },
+        None => {
+            let p = std::env::temp_dir().join(format!("wavecrab-{instance}-o-type.toml"));
+            std::fs::write(&p, BUILT_IN).with_context(|| format!("writing {}", p.display()))?;
+            let s = Scenario::from_toml_str(BUILT_IN, "o-type.toml")
+                .map_err(|e| anyhow::anyhow!("built-in scenario: {e}"))?;
+            (p, s)
+        }
+    };
+    if !(args.tick_hz.is_finite() && (10.0..=20_000.0).contains(&args.tick_hz)) {
+        eprintln!("--tick-hz must be from 10 to 20000, got {}", args.tick_hz);
+        return Ok(ExitCode::from(2));
+    }
+    if !(args.time_scale.is_finite() && args.time_scale > 0.0 && args.time_scale <= 1000.0) {
+        eprintln!("--time-scale must be above 0 and at most 1000, got {}", args.time_scale);
+        return Ok(ExitCode::from(2));
+    }
+    let cycles = args.cycles.unwrap_or(scenario.cycles);
+    if cycles == 0 || cycles > 250 {
+        eprintln!("--cycles must be from 1 to 250, got {cycles}");
+        return Ok(ExitCode::from(2));
+    }
+    if let Some(d) = args.duration {
+        if !(d.is_finite() && d > 0.0) {
+            eprintln!("--duration must be a positive number of seconds, got {d}");
+            return Ok(ExitCode::from(2));
+        }
+    }
+    let bins = [
+        binary("wavecrab-logger")?,
+        binary("wavecrab-servo-bridge")?,
+        binary("wavecrab-contact-monitor")?,
+        binary("wavecrab-coordinator")?,
+    ];
+    let record = args.record.clone().unwrap_or_else(|| {
+        let stamp = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_secs())
+            .unwrap_or(0);
+        PathBuf::from("recordings").join(format!("{stamp}-{}.jsonl", scenario.name))
+    });
+
+    let stop = wavecrab_rt::termination_flag()?;
+    let stack = Stack::open(&instance, "front-door")?;
+    let health_sub = stack.polled_subscriber::<Health>(Topic::Health)?;
+    let events_sub = stack.polled_subscriber::<GaitEvent>(Topic::GaitEvents)?;
+    let setpoints_sub = stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?;
+
+    let scen = scenario_path.display().to_string();
+    let inst = instance.as_str();
+    let mut children = Children { list: Vec::new() };
+    let spawn = |bin: &Path, extra: &[&str]| -> anyhow::Result<Child> {
+        Command::new(bin)
+            .args(["--instance", inst])
+            .args(extra)
+            .stdin(Stdio::null())
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))
+    };
+    let record_s = record.display().to_string();
+    children.list.push((
+        "logger",
+        spawn(&bins[0], &["--record", &record_s, "--scenario-name", &scenario.name])?,
+    ));
+    children
+        .list
+        .push(("servo-bridge", spawn(&bins[1], &["--scenario", &scen])?));
+    children.list.push(("contact-monitor", spawn(&bins[2], &[])?));
+    // The coordinator starts once the others report healthy.
+    let mut seen = [false; 5];
+    let t0 = Instant::now();
+    while !(seen[process::LOGGER as usize]
+        && seen[process::SERVO_BRIDGE as usize]
+        && seen[process::CONTACT_MONITOR as usize])
+    {
+        if let Some((name, st)) = children.dead() {
+            anyhow::bail!("{name} exited during start-up ({st})");
+        }
+        if t0.elapsed() > Duration::from_secs(30) || wavecrab_rt::terminated(&stop) {
+            anyhow::bail!("the stack did not come up within 30 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+        while let Some(h) = health_sub.try_recv()? {
+            if (h.process as usize) < seen.len() {
+                seen[h.process as usize] = true;
+            }
+        }
+    }
+    let tick_hz = args.tick_hz.to_string();
+    let scale = args.time_scale.to_string();
+    let mut coord: Vec<&str> = vec!["--scenario", &scen, "--tick-hz", &tick_hz];
+    if args.lockstep {
+        coord.extend(["--lockstep", "--priority", "0", "--no-mlock"]);
+    } else {
+        coord.extend(["--time-scale", &scale]);
+        if args.no_rt {
+            coord.extend(["--priority", "0", "--no-mlock"]);
+        }
+    }
+    children.list.push(("coordinator", spawn(&bins[3], &coord)?));
+
+    let mut events: Vec<Event> = Vec::new();
+    let mut last = Setpoints::default();
+    let mut health: [Option<Health>; 5] = [None; 5];
+    let mut done_at: Option<Instant> = None;
+    let mut last_progress = Instant::now();
+    let tty = std::io::stderr().is_terminal();
+    let mut failure = None;
+    loop {
+        std::thread::sleep(Duration::from_millis(20));
+        while let Some(e) = events_sub.try_recv()? {
+            if let Some(ev) = e.to_event().filter(|_| e.version == VERSION) {
+                events.push(ev);
+            }
+        }
+        while let Some(s) = setpoints_sub.try_recv()? {
+            last = s;
+        }
+        while let Some(h) = health_sub.try_recv()? {
+            if (h.process as usize) < health.len() {
+                health[h.process as usize] = Some(h);
+            }
+        }
+        if wavecrab_rt::terminated(&stop) {
+            eprintln!("\nwavecrab run: interrupted, stopping the stack");
+            break;
+        }
+        if let Some((name, st)) = children.dead() {
+            failure = Some(format!("{name} exited unexpectedly ({st})"));
+            break;
+        }
+        let finished = match args.duration {
+            Some(d) => last.t_s >= d,
+            None => last.gait_time > cycles as f64,
+        } || last.mode == 3;
+        if finished && done_at.is_none() {
+            done_at = Some(Instant::now());
+        }
+        // Let the last committed events and samples arrive.
+        if done_at.is_some_and(|d| d.elapsed() > Duration::from_millis(300)) {
+            break;
+        }
+        if last_progress.elapsed() >= Duration::from_secs(if tty { 1 } else { 5 }) {
+            last_progress = Instant::now();
+            let adaptations = events
+                .iter()
+                .filter(|e| {
+                    matches!(
+                        e.kind,
+                        wavecrab_gait::EventKind::HollowControl { .. }
+                            | wavecrab_gait::EventKind::ProtrusionControl { .. }
+                    )
+                })
+                .count();
+            let line = format!(
+                "t {:7.1} s  cycle {:.2}  walked {:7.1} mm  LSM {:6.1} mm  stroke {:6.1} mm  adaptations {adaptations}",
+                last.t_s, last.gait_time, last.travel_mm, last.lsm_mm, last.stroke_mm
+            );
+            if tty {
+                eprint!("\r{line}");
+            } else {
+                eprintln!("{line}");
+            }
+        }
+    }
+    if tty {
+        eprintln!();
+    }
+    children.stop_all();
+    // Final health samples sent on the way out.
+    std::thread::sleep(Duration::from_millis(50));
+    while let Some(h) = health_sub.try_recv()? {
+        if (h.process as usize) < health.len() {
+            health[h.process as usize] = Some(h);
+        }
+    }
+    while let Some(e) = events_sub.try_recv()? {
+        if let Some(ev) = e.to_event() {
+            events.push(ev);
+        }
+    }
+    let end = End {
+        t_s: last.t_s,
+        gait_time: last.gait_time,
+        travel_mm: last.travel_mm,
+        tick: last.tick,
+    };
+    let report = build_report(
+        &scenario,
+        RunOptions {
+            tick_hz: args.tick_hz,
+            cycles,
+        },
+        events,
+        Vec::new(),
+        end,
+        0,
+        Default::default(),
+    );
+    let processes: Vec<ProcessSummary> = [
+        process::COORDINATOR,
+        process::SERVO_BRIDGE,
+        process::CONTACT_MONITOR,
+        process::LOGGER,
+    ]
+    .iter()
+    .filter_map(|p| health[*p as usize].map(|h| (p, h)))
+    .map(|(p, h)| ProcessSummary {
+        process: process::name(*p),
+        ticks: h.tick,
+        deadline_misses: h.deadline_misses,
+        lateness_p50_us: h.lateness_p50_ns as f64 / 1e3,
+        lateness_p99_us: h.lateness_p99_ns as f64 / 1e3,
+        lateness_p999_us: h.lateness_p999_ns as f64 / 1e3,
+        lateness_max_us: h.lateness_max_ns as f64 / 1e3,
+        dropped: h.dropped,
+        rt_granted: h.rt_granted != 0,
+    })
+    .collect();
+    let summary = RunSummary {
+        mode: if args.lockstep { "lockstep" } else { "real_time" },
+        instance: &instance,
+        recording: record_s.clone(),
+        report: &report,
+        processes,
+    };
+    let text = crate::human_summary(&report);
+    let mut human = text;
+    for p in &summary.processes {
+        human.push_str(&format!(
+            "  {:<16} {:>8} ticks, {} deadline misses, lateness p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, {} dropped\n",
+            p.process, p.ticks, p.deadline_misses, p.lateness_p50_us, p.lateness_p99_us, p.lateness_p999_us, p.lateness_max_us, p.dropped
+        ));
+    }
+    human.push_str(&format!("  recording: {record_s}\n"));
+    let to_stdout = args.json.as_deref() == Some("-");
+    if to_stdout {
+        eprint!("{human}");
+    } else {
+        print!("{human}");
+    }
+    if let Some(dest) = &args.json {
+        let json = serde_json::to_string_pretty(&summary)?;
+        if dest == "-" {
+            println!("{json}");
+        } else {
+            std::fs::write(dest, json + "\n").with_context(|| format!("writing {dest}"))?;
+        }
+    }
+    if args.scenario.is_none() {
+        let _ = std::fs::remove_file(&scenario_path);
+    }
+    if let Some(f) = failure {
+        eprintln!("wavecrab run: {f}");
+        return Ok(ExitCode::FAILURE);
+    }
+    Ok(ExitCode::SUCCESS)
+}

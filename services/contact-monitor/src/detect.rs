@@ -1,0 +1,226 @@
+//! Touch-down detection from feedback: a contact-force threshold with debounce, and the
+//! tracking error of a foot that stopped above its descending setpoint (for legs without a
+//! force sensor). Pure and allocation-free, so it is tested on its own.
+
+use wavecrab_messages::{contact_kind, ContactBatch, ContactEvent, Feedback, PointMm, Setpoints, MAX_LEGS, VERSION};
+
+/// Detection settings.
+#[derive(Debug, Clone, Copy)]
+pub struct Settings {
+    /// A foot is loaded above this force, N.
+    pub force_threshold_n: f64,
+    /// Consecutive samples that confirm a change (touch-down or lift).
+    pub debounce: u32,
+    /// A foot that stays this far above its descending setpoint has landed, mm (0: off).
+    pub tracking_mm: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct LegTrack {
+    loaded: bool,
+    run: u32,
+    edge_t: f64,
+    edge_pos: PointMm,
+    no_contact_sent: bool,
+}
+
+/// Per-leg detector state.
+#[derive(Debug, Clone)]
+pub struct Detector {
+    s: Settings,
+    legs: [LegTrack; MAX_LEGS],
+    /// Feedback samples whose tick did not follow the previous one.
+    pub gaps: u64,
+    last_tick: u64,
+}
+
+impl Detector {
+    /// A detector; feet start loaded (the robot stands).
+    pub fn new(s: Settings) -> Self {
+        let mut legs = [LegTrack::default(); MAX_LEGS];
+        for l in &mut legs {
+            l.loaded = true;
+        }
+        Self {
+            s,
+            legs,
+            gaps: 0,
+            last_tick: 0,
+        }
+    }
+
+    /// Updates with one feedback sample and the setpoints of the same tick (if known), and
+    /// returns what it concluded.
+    pub fn update(&mut self, fb: &Feedback, sp: Option<&Setpoints>, dt_s: f64) -> ContactBatch {
+        let mut out = ContactBatch {
+            version: VERSION,
+            tick: fb.tick,
+            ..ContactBatch::default()
+        };
+        if self.last_tick != 0 && fb.tick != self.last_tick + 1 {
+            self.gaps += 1;
+        }
+        self.last_tick = fb.tick;
+        let legs = (fb.legs as usize).min(MAX_LEGS);
+        for i in 0..legs {
+            let leg_state = sp.map(|s| s.leg_state[i]);
+            let force = fb.contact_force_n[i];
+            let by_force = force > self.s.force_threshold_n;
+            let by_tracking = self.s.tracking_mm > 0.0
+                && matches!(leg_state, Some(1) | Some(2))
+                && sp.is_some_and(|s| fb.foot_mm[i].z - s.foot_mm[i].z > self.s.tracking_mm);
+            let contact_now = by_force || by_tracking;
+            let t = &mut self.legs[i];
+            if contact_now != t.loaded {
+                if t.run == 0 {
+                    // First sample of a possible change: remember when and where.
+                    let edge = fb.contact_edge_t_s[i];
+                    t.edge_t = if edge.is_finite() { edge } else { fb.t_s - dt_s };
+                    t.edge_pos = fb.foot_mm[i];
+                }
+                t.run += 1;
+                if t.run >= self.s.debounce.max(1) {
+                    t.loaded = contact_now;
+                    t.run = 0;
+                    if contact_now {
+                        let kind = if leg_state == Some(1) {
+                            contact_kind::EARLY_CONTACT
+                        } else {
+                            contact_kind::TOUCH_DOWN
+                        };
+                        push(
+                            &mut out,
+                            ContactEvent {
+                                leg: i as u8 + 1,
+                                kind,
+                                t_s: t.edge_t,
+                                pos_mm: t.edge_pos,
+                            },
+                        );
+                    } else {
+                        t.no_contact_sent = false;
+                    }
+                }
+            } else {
+                t.run = 0;
+            }
+            // A transfer that ended with the foot in the air.
+            if leg_state == Some(2) && !t.loaded && !t.no_contact_sent {
+                t.no_contact_sent = true;
+                push(
+                    &mut out,
+                    ContactEvent {
+                        leg: i as u8 + 1,
+                        kind: contact_kind::NO_CONTACT,
+                        t_s: fb.t_s,
+                        pos_mm: fb.foot_mm[i],
+                    },
+                );
+            }
+        }
+        out
+    }
+}
+
+fn push(b: &mut ContactBatch, e: ContactEvent) {
+    if (b.count as usize) < MAX_LEGS {
+        b.events[b.count as usize] = e;
+        b.count += 1;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fb(tick: u64, force: f64, z: f64, edge: f64) -> Feedback {
+        let mut f = Feedback {
+            version: VERSION,
+            legs: 1,
+            tick,
+            t_s: tick as f64 * 0.002,
+            ..Feedback::default()
+        };
+        f.contact_force_n[0] = force;
+        f.foot_mm[0] = PointMm { x: 0.0, y: 0.0, z };
+        f.contact_edge_t_s[0] = edge;
+        f
+    }
+
+    fn sp(state: u8, z: f64) -> Setpoints {
+        let mut s = Setpoints {
+            version: VERSION,
+            legs: 1,
+            ..Setpoints::default()
+        };
+        s.leg_state[0] = state;
+        s.foot_mm[0].z = z;
+        s
+    }
+
+    const S: Settings = Settings {
+        force_threshold_n: 20.0,
+        debounce: 2,
+        tracking_mm: 2.0,
+    };
+
+    #[test]
+    fn a_debounced_touch_down_carries_the_sensor_edge_time() {
+        let mut d = Detector::new(S);
+        // The foot lifts (confirmed after two samples) and moves in transfer.
+        assert_eq!(
+            d.update(&fb(1, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002)
+                .count,
+            0
+        );
+        assert_eq!(
+            d.update(&fb(2, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002)
+                .count,
+            0
+        );
+        let b = d.update(&fb(3, 100.0, -380.0, 0.00521), Some(&sp(1, -380.5)), 0.002);
+        assert_eq!(b.count, 0, "one sample is not enough");
+        let b = d.update(&fb(4, 100.0, -380.0, f64::NAN), Some(&sp(1, -381.0)), 0.002);
+        assert_eq!(b.count, 1);
+        assert_eq!(b.events[0].kind, contact_kind::EARLY_CONTACT);
+        assert_eq!(b.events[0].t_s, 0.00521);
+        assert_eq!(b.events[0].pos_mm.z, -380.0);
+    }
+
+    #[test]
+    fn a_bounce_shorter_than_the_debounce_is_ignored() {
+        let mut d = Detector::new(S);
+        let mut events = 0;
+        for (k, f) in [100.0, 0.0, 100.0, 100.0, 100.0].iter().enumerate() {
+            events += d
+                .update(&fb(k as u64 + 1, *f, -400.0, f64::NAN), Some(&sp(0, -400.0)), 0.002)
+                .count;
+        }
+        assert_eq!(events, 0, "still standing");
+    }
+
+    #[test]
+    fn a_transfer_ending_in_the_air_is_reported_once() {
+        let mut d = Detector::new(S);
+        d.update(&fb(1, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002);
+        d.update(&fb(2, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002);
+        let b = d.update(&fb(3, 0.0, -400.0, f64::NAN), Some(&sp(2, -400.0)), 0.002);
+        assert_eq!((b.count, b.events[0].kind), (1, contact_kind::NO_CONTACT));
+        assert_eq!(
+            d.update(&fb(4, 0.0, -401.0, f64::NAN), Some(&sp(2, -401.0)), 0.002)
+                .count,
+            0
+        );
+    }
+
+    #[test]
+    fn a_foot_without_a_sensor_is_found_by_its_tracking_error() {
+        let mut d = Detector::new(S);
+        d.update(&fb(1, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002);
+        d.update(&fb(2, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002);
+        d.update(&fb(3, 0.0, -380.0, f64::NAN), Some(&sp(1, -383.0)), 0.002);
+        let b = d.update(&fb(4, 0.0, -380.0, f64::NAN), Some(&sp(1, -385.0)), 0.002);
+        assert_eq!((b.count, b.events[0].kind), (1, contact_kind::EARLY_CONTACT));
+        assert!((b.events[0].t_s - 0.004).abs() < 1e-12, "the first sample's start");
+    }
+}

@@ -1,0 +1,114 @@
+//! wavecrab-contact-monitor: turns servo feedback into touch-down, early-contact and
+//! no-contact events for the coordinator (its only source of contact information).
+
+mod detect;
+
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use clap::Parser;
+use wavecrab_messages::ipc::Stack;
+use wavecrab_messages::{process, state, ContactBatch, Feedback, Health, Setpoints, Topic, VERSION};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "wavecrab-contact-monitor",
+    version,
+    about = "Detects foot contacts from servo feedback"
+)]
+struct Args {
+    /// Stack instance.
+    #[arg(long, default_value = "default")]
+    instance: String,
+    /// A foot is loaded above this contact force, N.
+    #[arg(long, default_value_t = 20.0)]
+    force_threshold_n: f64,
+    /// Consecutive samples that confirm a touch-down or a lift.
+    #[arg(long, default_value_t = 2)]
+    debounce: u32,
+    /// Tracking error that means a foot landed, mm (0: off).
+    #[arg(long, default_value_t = 2.0)]
+    tracking_mm: f64,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    match run(args) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("wavecrab-contact-monitor: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<ExitCode> {
+    if let Err(e) = wavecrab_messages::check_instance(&args.instance) {
+        eprintln!("--instance: {e}");
+        return Ok(ExitCode::from(2));
+    }
+    if !(args.force_threshold_n.is_finite() && args.force_threshold_n > 0.0) || args.debounce == 0 || args.debounce > 50
+    {
+        eprintln!("--force-threshold-n must be positive and --debounce from 1 to 50");
+        return Ok(ExitCode::from(2));
+    }
+    let stop = wavecrab_rt::termination_flag()?;
+    let stack = Stack::open(&args.instance, "contact-monitor")?;
+    let feedback_sub = stack.subscriber::<Feedback>(Topic::Feedback)?;
+    let setpoints_sub = stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?;
+    let contacts_pub = stack.publisher::<ContactBatch>(Topic::Contacts)?;
+    let health_pub = stack.publisher::<Health>(Topic::Health)?;
+    let mut det = detect::Detector::new(detect::Settings {
+        force_threshold_n: args.force_threshold_n,
+        debounce: args.debounce,
+        tracking_mm: args.tracking_mm,
+    });
+    // Recent setpoints by tick, to read each feedback against the targets of its tick.
+    const RING: usize = 64;
+    let mut ring = [Setpoints::default(); RING];
+    let mut health = Health {
+        version: VERSION,
+        process: process::CONTACT_MONITOR,
+        state: state::RUNNING,
+        ..Health::default()
+    };
+    let mut last_health = Instant::now() - Duration::from_secs(1);
+    let mut last_t = 0.0;
+    let mut invalid = 0u64;
+    while !wavecrab_rt::terminated(&stop) {
+        if last_health.elapsed() >= Duration::from_millis(100) {
+            health.dropped = invalid + det.gaps;
+            health_pub.send(&health)?;
+            last_health = Instant::now();
+        }
+        feedback_sub.wait(Duration::from_millis(20))?;
+        while let Some(sp) = setpoints_sub.try_recv()? {
+            if sp.version == VERSION {
+                ring[(sp.tick as usize) % RING] = sp;
+            }
+        }
+        while let Some(fb) = feedback_sub.try_recv()? {
+            if fb.version != VERSION {
+                invalid += 1;
+                continue;
+            }
+            // The setpoints of this tick normally arrived before its feedback.
+            while let Some(sp) = setpoints_sub.try_recv()? {
+                if sp.version == VERSION {
+                    ring[(sp.tick as usize) % RING] = sp;
+                }
+            }
+            let sp = &ring[(fb.tick as usize) % RING];
+            let sp = (sp.tick == fb.tick).then_some(sp);
+            let dt = (fb.t_s - last_t).max(0.0);
+            last_t = fb.t_s;
+            let batch = det.update(&fb, sp, dt);
+            contacts_pub.send(&batch)?;
+            health.tick = fb.tick;
+            health.iterations += 1;
+        }
+    }
+    health.state = state::STOPPING;
+    let _ = health_pub.send(&health);
+    Ok(ExitCode::SUCCESS)
+}

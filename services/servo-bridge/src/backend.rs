@@ -1,0 +1,109 @@
+//! The interface every servo backend implements (fake now; serial and CAN later), and the
+//! fake backend: the simulated plant on the scenario's terrain with a contact-force sensor.
+
+use wavecrab_gait::{Gait, Vec3};
+use wavecrab_messages::{Feedback, PointMm, MAX_LEGS};
+use wavecrab_sim::{Plant, Scenario};
+
+/// Why a backend could not carry out a tick.
+#[derive(Debug)]
+pub struct BackendError(pub String);
+
+impl std::fmt::Display for BackendError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+/// Drives the legs. The bridge has already checked every target (finite, inside the leg's
+/// working volume); a backend maps body-frame foot targets to its actuators.
+pub trait Backend {
+    /// A short name for logs.
+    fn name(&self) -> &'static str;
+    /// Moves towards `targets` over the tick `(t0_s, t0_s + dt_s]`, then fills `out` with
+    /// the measured state at its end. Must not allocate.
+    fn cycle(&mut self, t0_s: f64, dt_s: f64, targets: &[Vec3], out: &mut Feedback) -> Result<(), BackendError>;
+}
+
+/// Contact-sensor model of the fake backend.
+#[derive(Debug, Clone, Copy)]
+pub struct SensorModel {
+    /// Force on a loaded foot, N.
+    pub force_n: f64,
+    /// Uniform noise amplitude added to every reading, N.
+    pub noise_n: f64,
+    /// After a touch-down the reading drops to zero this many samples later, for one sample
+    /// (a bounce); 0: no bounce.
+    pub bounce_after: u32,
+    /// Seed of the noise.
+    pub seed: u64,
+}
+
+/// The simulated robot.
+pub struct Fake {
+    plant: Plant,
+    legs: usize,
+    sensor: SensorModel,
+    rng: u64,
+    since_touch: [u32; MAX_LEGS],
+}
+
+impl Fake {
+    /// A fake robot on `scenario`'s terrain, feet where the gait starts.
+    pub fn new(scenario: &Scenario, sensor: SensorModel) -> Self {
+        let gait = Gait::new(scenario.params);
+        let engine = wavecrab_gait::Engine::new(scenario.params, 1000.0, 1);
+        let start = engine.output().setpoints_mm;
+        let plant = Plant::new(&gait, scenario.terrain.clone(), scenario.limits, &start[..gait.legs]);
+        Self {
+            plant,
+            legs: gait.legs,
+            sensor,
+            rng: sensor.seed | 1,
+            since_touch: [u32::MAX; MAX_LEGS],
+        }
+    }
+
+    fn noise(&mut self) -> f64 {
+        // xorshift64*: deterministic, allocation-free.
+        self.rng ^= self.rng >> 12;
+        self.rng ^= self.rng << 25;
+        self.rng ^= self.rng >> 27;
+        let u = (self.rng.wrapping_mul(0x2545_f491_4f6c_dd1d) >> 11) as f64 / (1u64 << 53) as f64;
+        (u * 2.0 - 1.0) * self.sensor.noise_n
+    }
+}
+
+impl Backend for Fake {
+    fn name(&self) -> &'static str {
+        "fake"
+    }
+
+    fn cycle(&mut self, t0_s: f64, dt_s: f64, targets: &[Vec3], out: &mut Feedback) -> Result<(), BackendError> {
+        let contacts = self.plant.step(t0_s, dt_s, targets);
+        out.legs = self.legs as u32;
+        out.t_s = t0_s + dt_s;
+        for i in 0..self.legs {
+            out.contact_edge_t_s[i] = f64::NAN;
+        }
+        for c in contacts.as_slice() {
+            let i = c.leg as usize - 1;
+            out.contact_edge_t_s[i] = c.t_s;
+            self.since_touch[i] = 0;
+        }
+        for i in 0..self.legs {
+            out.foot_mm[i] = PointMm::from(self.plant.feet()[i]);
+            let on = self.plant.on_ground()[i];
+            let mut f = if on { self.sensor.force_n } else { 0.0 };
+            if on {
+                self.since_touch[i] = self.since_touch[i].saturating_add(1);
+                if self.sensor.bounce_after > 0 && self.since_touch[i] == self.sensor.bounce_after + 1 {
+                    f = 0.0;
+                }
+            }
+            out.contact_force_n[i] = (f + self.noise()).max(0.0);
+            out.axis_fault[i] = 0;
+        }
+        Ok(())
+    }
+}

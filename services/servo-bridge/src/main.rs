@@ -1,0 +1,173 @@
+//! wavecrab-servo-bridge: maps leg setpoints to the motion controllers and publishes their
+//! feedback. Backends: `fake` (a simulated robot on the scenario's terrain).
+
+mod backend;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use clap::{Parser, ValueEnum};
+use wavecrab_gait::{Gait, Vec3};
+use wavecrab_messages::ipc::Stack;
+use wavecrab_messages::{process, state, Feedback, Health, Setpoints, Topic, MAX_LEGS, VERSION};
+use wavecrab_sim::Scenario;
+
+use backend::{Backend, Fake, SensorModel};
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum BackendKind {
+    /// A simulated robot on the scenario's terrain.
+    Fake,
+}
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "wavecrab-servo-bridge",
+    version,
+    about = "Drives the legs and publishes their feedback"
+)]
+struct Args {
+    /// Scenario file: gait geometry (working volumes) and, for the fake backend, the terrain.
+    #[arg(long)]
+    scenario: PathBuf,
+    /// Stack instance.
+    #[arg(long, default_value = "default")]
+    instance: String,
+    /// Backend.
+    #[arg(long, value_enum, default_value = "fake")]
+    backend: BackendKind,
+    /// Fake contact sensor: force of a loaded foot, N.
+    #[arg(long, default_value_t = 100.0)]
+    contact_force_n: f64,
+    /// Fake contact sensor: noise amplitude, N.
+    #[arg(long, default_value_t = 0.0)]
+    contact_noise_n: f64,
+    /// Fake contact sensor: one-sample bounce this many samples after each touch-down (0: none).
+    #[arg(long, default_value_t = 0)]
+    contact_bounce_after: u32,
+    /// Fake contact sensor: noise seed.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    match run(args) {
+        Ok(c) => c,
+        Err(e) => {
+            eprintln!("wavecrab-servo-bridge: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: Args) -> anyhow::Result<ExitCode> {
+    let scenario = match Scenario::load(&args.scenario) {
+        Ok(s) => s,
+        Err(e) => {
+            eprintln!("{e}");
+            return Ok(ExitCode::from(2));
+        }
+    };
+    if let Err(e) = wavecrab_messages::check_instance(&args.instance) {
+        eprintln!("--instance: {e}");
+        return Ok(ExitCode::from(2));
+    }
+    let gait = Gait::new(scenario.params);
+    let sensor = SensorModel {
+        force_n: args.contact_force_n,
+        noise_n: args.contact_noise_n,
+        bounce_after: args.contact_bounce_after,
+        seed: args.seed,
+    };
+    let mut backend: Box<dyn Backend> = match args.backend {
+        BackendKind::Fake => Box::new(Fake::new(&scenario, sensor)),
+    };
+    let stop = wavecrab_rt::termination_flag()?;
+    let stack = Stack::open(&args.instance, "servo-bridge")?;
+    let setpoints_sub = stack.subscriber::<Setpoints>(Topic::Setpoints)?;
+    let feedback_pub = stack.publisher::<Feedback>(Topic::Feedback)?;
+    let health_pub = stack.publisher::<Health>(Topic::Health)?;
+    eprintln!(
+        "wavecrab-servo-bridge: backend {} on instance `{}`",
+        backend.name(),
+        args.instance
+    );
+
+    let legs = gait.legs;
+    let mut health = Health {
+        version: VERSION,
+        process: process::SERVO_BRIDGE,
+        state: state::RUNNING,
+        ..Health::default()
+    };
+    let mut last_tick = 0u64;
+    let mut last_t = 0.0f64;
+    let mut held = Engineless::initial(&scenario);
+    let mut rejected = 0u64;
+    let mut fb = Feedback {
+        version: VERSION,
+        ..Feedback::default()
+    };
+    let mut last_health = Instant::now() - Duration::from_secs(1);
+    while !wavecrab_rt::terminated(&stop) {
+        if last_health.elapsed() >= Duration::from_millis(100) {
+            health.tick = last_tick;
+            health.dropped = rejected;
+            health_pub.send(&health)?;
+            last_health = Instant::now();
+        }
+        setpoints_sub.wait(Duration::from_millis(20))?;
+        while let Some(sp) = setpoints_sub.try_recv()? {
+            if sp.version != VERSION || sp.legs as usize != legs {
+                rejected += 1;
+                continue;
+            }
+            if sp.tick <= last_tick {
+                continue; // a re-sent tick
+            }
+            // Targets outside the working volume, or NaN, never reach an actuator: hold the
+            // last valid target of that leg.
+            let mut targets = held.targets;
+            for i in 0..legs {
+                let p: Vec3 = sp.foot_mm[i].into();
+                if gait.in_working_volume(i, p) {
+                    targets[i] = p;
+                } else {
+                    rejected += 1;
+                    health.state = state::FAULT;
+                }
+            }
+            held.targets = targets;
+            let dt = sp.t_s - last_t;
+            fb.tick = sp.tick;
+            if let Err(e) = backend.cycle(last_t, dt.max(0.0), &targets[..legs], &mut fb) {
+                health.state = state::FAULT;
+                eprintln!("wavecrab-servo-bridge: backend fault at tick {}: {e}", sp.tick);
+            }
+            feedback_pub.send(&fb)?;
+            last_tick = sp.tick;
+            last_t = sp.t_s;
+            health.iterations += 1;
+        }
+    }
+    health.state = state::STOPPING;
+    let _ = health_pub.send(&health);
+    eprintln!("wavecrab-servo-bridge: stopped at tick {last_tick}, {rejected} setpoints rejected");
+    Ok(ExitCode::SUCCESS)
+}
+
+/// The last valid target of each leg.
+struct Engineless {
+    targets: [Vec3; MAX_LEGS],
+}
+
+impl Engineless {
+    fn initial(s: &Scenario) -> Self {
+        let e = wavecrab_gait::Engine::new(s.params, 1000.0, 1);
+        Self {
+            targets: e.output().setpoints_mm,
+        }
+    }
+}

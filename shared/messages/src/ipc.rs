@@ -1,0 +1,272 @@
+//! Opening the stack's services: one node per process, dead-node clean-up at start, every
+//! publish-subscribe topic with a wake-up event beside it, and the quality of service the
+//! stack relies on (a slow subscriber never blocks a publisher).
+
+use core::fmt::Debug;
+use core::time::Duration;
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+
+use crate::Topic;
+
+/// An error opening or using a service, naming it.
+#[derive(Debug)]
+pub struct IpcError {
+    /// The iceoryx2 service (or node) involved.
+    pub service: String,
+    /// What failed.
+    pub what: String,
+}
+
+impl core::fmt::Display for IpcError {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "iceoryx2 service `{}`: {}", self.service, self.what)
+    }
+}
+
+impl std::error::Error for IpcError {}
+
+fn err(service: &str, what: impl core::fmt::Display) -> IpcError {
+    IpcError {
+        service: service.to_owned(),
+        what: what.to_string(),
+    }
+}
+
+/// The process's node in stack `instance`.
+pub struct Stack {
+    node: Node<ipc::Service>,
+    instance: String,
+}
+
+/// Subscriber buffer of every topic: the samples a slow reader may fall behind before the
+/// oldest are overwritten (and counted as lost by the reader).
+pub const BUFFER: usize = 4096;
+
+impl Stack {
+    /// Creates the node `process` of stack `instance`, first removing what dead processes
+    /// left behind.
+    pub fn open(instance: &str, process: &str) -> Result<Self, IpcError> {
+        crate::check_instance(instance).map_err(|e| err(instance, e))?;
+        // iceoryx2 reports through its own logger; the stack reports errors itself.
+        set_log_level(LogLevel::Error);
+        let _ = Node::<ipc::Service>::try_cleanup_dead_nodes(Config::global_config());
+        let name = format!("wavecrab-{instance}-{process}");
+        let node_name = NodeName::new(&name).map_err(|e| err(&name, format!("bad node name: {e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&node_name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| err(&name, format!("cannot create node: {e:?}")))?;
+        Ok(Self {
+            node,
+            instance: instance.to_owned(),
+        })
+    }
+
+    /// The instance name.
+    pub fn instance(&self) -> &str {
+        &self.instance
+    }
+
+    fn event(&self, topic: Topic) -> Result<PortFactoryEvent, IpcError> {
+        let name = topic.wakeup(&self.instance);
+        let sn: ServiceName = name
+            .as_str()
+            .try_into()
+            .map_err(|e| err(&name, format!("bad name: {e:?}")))?;
+        self.node
+            .service_builder(&sn)
+            .event()
+            .max_notifiers(8)
+            .max_listeners(8)
+            .open_or_create()
+            .map_err(|e| err(&name, format!("cannot open: {e:?}")))
+    }
+
+    fn pubsub<T: Debug + Copy + Default + ZeroCopySend + 'static>(
+        &self,
+        topic: Topic,
+    ) -> Result<PortFactoryPubSub<T>, IpcError> {
+        let name = topic.service(&self.instance);
+        let sn: ServiceName = name
+            .as_str()
+            .try_into()
+            .map_err(|e| err(&name, format!("bad name: {e:?}")))?;
+        let mut attempt = 0;
+        loop {
+            let r = self
+                .node
+                .service_builder(&sn)
+                .publish_subscribe::<T>()
+                .enable_safe_overflow(true)
+                .subscriber_max_buffer_size(BUFFER)
+                .history_size(0)
+                .max_publishers(4)
+                .max_subscribers(8)
+                .max_nodes(16)
+                .open_or_create();
+            match r {
+                Ok(s) => return Ok(s),
+                Err(e) if attempt < 20 => {
+                    // A process that just died may still hold its place: clean up and retry.
+                    let _ = e;
+                    attempt += 1;
+                    let _ = Node::<ipc::Service>::try_cleanup_dead_nodes(Config::global_config());
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+                Err(e) => {
+                    return Err(err(
+                        &name,
+                        format!("cannot open or create (payload {}): {e:?}", core::any::type_name::<T>()),
+                    ))
+                }
+            }
+        }
+    }
+
+    /// A publisher on `topic`, with the notifier that wakes its readers.
+    pub fn publisher<T: Debug + Copy + Default + ZeroCopySend + 'static>(
+        &self,
+        topic: Topic,
+    ) -> Result<Pub<T>, IpcError> {
+        let name = topic.service(&self.instance);
+        let publisher = self
+            .pubsub::<T>(topic)?
+            .publisher_builder()
+            .create()
+            .map_err(|e| err(&name, format!("cannot create publisher: {e:?}")))?;
+        let notifier = self
+            .event(topic)?
+            .notifier_builder()
+            .create()
+            .map_err(|e| err(&name, format!("cannot create notifier: {e:?}")))?;
+        Ok(Pub {
+            publisher,
+            notifier,
+            name,
+        })
+    }
+
+    /// A subscriber on `topic`, with the listener its publishers wake: for the one topic a
+    /// process blocks on. Its wake-ups must be consumed with [`Sub::wait`].
+    pub fn subscriber<T: Debug + Copy + Default + ZeroCopySend + 'static>(
+        &self,
+        topic: Topic,
+    ) -> Result<Sub<T>, IpcError> {
+        let mut sub = self.polled_subscriber::<T>(topic)?;
+        let listener = self
+            .event(topic)?
+            .listener_builder()
+            .create()
+            .map_err(|e| err(&sub.name, format!("cannot create listener: {e:?}")))?;
+        sub.listener = Some(listener);
+        Ok(sub)
+    }
+
+    /// A subscriber on `topic` that is only polled (no wake-ups).
+    pub fn polled_subscriber<T: Debug + Copy + Default + ZeroCopySend + 'static>(
+        &self,
+        topic: Topic,
+    ) -> Result<Sub<T>, IpcError> {
+        let name = topic.service(&self.instance);
+        let subscriber = self
+            .pubsub::<T>(topic)?
+            .subscriber_builder()
+            .create()
+            .map_err(|e| err(&name, format!("cannot create subscriber: {e:?}")))?;
+        Ok(Sub {
+            subscriber,
+            listener: None,
+            name,
+        })
+    }
+
+    /// The underlying node (for request-response services).
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+}
+
+type PortFactoryEvent = iceoryx2::service::port_factory::event::PortFactory<ipc::Service>;
+type PortFactoryPubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
+
+/// A publisher and its wake-up notifier.
+pub struct Pub<T: Debug + Copy + Default + ZeroCopySend + 'static> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+    name: String,
+}
+
+impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Pub<T> {
+    /// Sends a copy of `value` into shared memory and wakes the readers. Allocation-free.
+    pub fn send(&self, value: &T) -> Result<(), IpcError> {
+        let sample = self
+            .publisher
+            .loan_uninit()
+            .map_err(|e| err(&self.name, format!("loan failed: {e:?}")))?;
+        let sample = sample.write_payload(*value);
+        sample
+            .send()
+            .map_err(|e| err(&self.name, format!("send failed: {e:?}")))?;
+        self.notifier
+            .notify()
+            .map_err(|e| err(&self.name, format!("notify failed: {e:?}")))?;
+        Ok(())
+    }
+
+    /// Service name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+}
+
+/// A subscriber and its wake-up listener.
+pub struct Sub<T: Debug + Copy + Default + ZeroCopySend + 'static> {
+    subscriber: Subscriber<ipc::Service, T, ()>,
+    listener: Option<Listener<ipc::Service>>,
+    name: String,
+}
+
+impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Sub<T> {
+    /// The next sample, copied out of shared memory, if one is there.
+    pub fn try_recv(&self) -> Result<Option<T>, IpcError> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => Ok(Some(*s.payload())),
+            Ok(None) => Ok(None),
+            Err(e) => Err(err(&self.name, format!("receive failed: {e:?}"))),
+        }
+    }
+
+    /// Blocks until a publisher wakes this reader or `timeout` passes (wake-ups are
+    /// coalesced: drain with [`Sub::try_recv`] afterwards). A polled subscriber sleeps for
+    /// `timeout`. A wait cut short (a signal) returns early; the caller checks its stop flag.
+    pub fn wait(&self, timeout: Duration) -> Result<(), IpcError> {
+        match &self.listener {
+            Some(l) => {
+                // One blocking wait, then the rest without blocking (timed_wait_all allocates
+                // in iceoryx2 0.9.3; these two do not).
+                match l.timed_wait_one(timeout) {
+                    Ok(Some(_)) => while let Ok(Some(_)) = l.try_wait_one() {},
+                    Ok(None) => {}
+                    // Interrupted or failed: do not spin.
+                    Err(_) => std::thread::sleep(Duration::from_millis(1)),
+                }
+                Ok(())
+            }
+            None => {
+                std::thread::sleep(timeout);
+                Ok(())
+            }
+        }
+    }
+
+    /// Service name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+}

@@ -1,0 +1,635 @@
+//! # wavecrab-messages
+//!
+//! Every payload the wavecrab processes exchange over iceoryx2, and every service name. A
+//! payload is `#[repr(C)]`, fixed-size and `ZeroCopySend`; each starts with the protocol
+//! [`VERSION`], checked by the receiver. Service names are built here only, from the stack's
+//! instance name, so several stacks can run side by side.
+
+#![warn(missing_docs)]
+
+pub mod ipc;
+
+use iceoryx2::prelude::*;
+use wavecrab_gait::engine::EarlyBranch;
+use wavecrab_gait::{ContactReport, Event, EventKind, GaitMode, LegState, StopReason, Vec3};
+
+pub use wavecrab_gait::MAX_LEGS;
+
+/// Protocol version carried by every payload; a process refuses samples of another version.
+pub const VERSION: u32 = 1;
+
+/// A point in the body frame, mm.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize)]
+#[repr(C)]
+pub struct PointMm {
+    /// x, forward.
+    pub x: f64,
+    /// y, left.
+    pub y: f64,
+    /// z, up.
+    pub z: f64,
+}
+
+impl From<Vec3> for PointMm {
+    fn from(v: Vec3) -> Self {
+        Self { x: v.x, y: v.y, z: v.z }
+    }
+}
+
+impl From<PointMm> for Vec3 {
+    fn from(p: PointMm) -> Self {
+        Vec3::new(p.x, p.y, p.z)
+    }
+}
+
+impl PointMm {
+    /// Whether every coordinate is finite.
+    pub fn is_finite(&self) -> bool {
+        self.x.is_finite() && self.y.is_finite() && self.z.is_finite()
+    }
+}
+
+/// Leg setpoints of one coordinator tick (topic [`Topic::Setpoints`]).
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, serde::Serialize)]
+#[repr(C)]
+pub struct Setpoints {
+    /// [`VERSION`].
+    pub version: u32,
+    /// Legs in use.
+    pub legs: u32,
+    /// Coordinator tick.
+    pub tick: u64,
+    /// Gait time of the setpoints, s.
+    pub t_s: f64,
+    /// Foot targets, body frame.
+    pub foot_mm: [PointMm; MAX_LEGS],
+    /// Per leg: 0 support, 1 transfer, 2 extra-transfer.
+    pub leg_state: [u8; MAX_LEGS],
+    /// Local phase of each leg.
+    pub local_phase: [f64; MAX_LEGS],
+    /// Gait stroke, mm.
+    pub stroke_mm: f64,
+    /// Period, s.
+    pub period_s: f64,
+    /// Body speed, mm/s.
+    pub speed_mm_s: f64,
+    /// LSM, mm.
+    pub lsm_mm: f64,
+    /// Body travel since start, mm.
+    pub travel_mm: f64,
+    /// Gait time (cycles).
+    pub gait_time: f64,
+    /// 0 walking, 1 hollow control, 2 stopped, 3 halted.
+    pub mode: u8,
+}
+
+/// Servo feedback of one tick (topic [`Topic::Feedback`]).
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, serde::Serialize)]
+#[repr(C)]
+pub struct Feedback {
+    /// [`VERSION`].
+    pub version: u32,
+    /// Legs in use.
+    pub legs: u32,
+    /// Tick of the setpoints this answers.
+    pub tick: u64,
+    /// Time at the end of the tick, s.
+    pub t_s: f64,
+    /// Measured foot positions, body frame.
+    pub foot_mm: [PointMm; MAX_LEGS],
+    /// Foot contact force, N (a switch reports 0 or its nominal force).
+    pub contact_force_n: [f64; MAX_LEGS],
+    /// Time of the last rising edge of the contact sensor, s (NaN: none this tick). Sensors
+    /// with hardware timestamps fill it; others leave NaN and the tick time is used.
+    pub contact_edge_t_s: [f64; MAX_LEGS],
+    /// Per-axis status bits per leg (0: healthy).
+    pub axis_fault: [u32; MAX_LEGS],
+}
+
+/// Kinds of [`ContactEvent`].
+pub mod contact_kind {
+    /// A foot touched down (on time or early: the engine tells which).
+    pub const TOUCH_DOWN: u8 = 1;
+    /// A foot touched down before its transfer should have ended.
+    pub const EARLY_CONTACT: u8 = 2;
+    /// A transfer ended with the foot in the air.
+    pub const NO_CONTACT: u8 = 3;
+}
+
+/// One contact event.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize)]
+#[repr(C)]
+pub struct ContactEvent {
+    /// Leg, 1-based.
+    pub leg: u8,
+    /// [`contact_kind`].
+    pub kind: u8,
+    /// When it happened, s.
+    pub t_s: f64,
+    /// Where, body frame.
+    pub pos_mm: PointMm,
+}
+
+/// Everything the contact monitor concluded from one feedback sample (topic
+/// [`Topic::Contacts`]). Sent for every feedback tick, with or without events, so that a
+/// lockstep coordinator knows when a tick is complete.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, serde::Serialize)]
+#[repr(C)]
+pub struct ContactBatch {
+    /// [`VERSION`].
+    pub version: u32,
+    /// Events in `events`.
+    pub count: u32,
+    /// Tick of the feedback.
+    pub tick: u64,
+    /// The events.
+    pub events: [ContactEvent; MAX_LEGS],
+}
+
+impl ContactBatch {
+    /// The touch-downs as engine inputs (no-contact events are informative: the engine
+    /// decides hollow control itself at the end of each transfer).
+    pub fn touchdowns(&self, out: &mut [ContactReport; MAX_LEGS]) -> usize {
+        let mut n = 0;
+        for e in &self.events[..(self.count as usize).min(MAX_LEGS)] {
+            if e.kind == contact_kind::TOUCH_DOWN || e.kind == contact_kind::EARLY_CONTACT {
+                out[n] = ContactReport {
+                    leg: e.leg,
+                    t_s: e.t_s,
+                    pos_mm: e.pos_mm.into(),
+                };
+                n += 1;
+            }
+        }
+        n
+    }
+}
+
+/// A committed gait event (topic [`Topic::GaitEvents`]): [`wavecrab_gait::Event`] in a fixed
+/// layout.
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize)]
+#[repr(C)]
+pub struct GaitEvent {
+    /// [`VERSION`].
+    pub version: u32,
+    /// [`EventCode`] as u8.
+    pub kind: u8,
+    /// Leg, 1-based, 0 for the gait.
+    pub leg: u8,
+    /// Kind-specific code (stop reason, early-contact branch, touch-down early flag).
+    pub code: u8,
+    /// Coordinator tick at which the event became final.
+    pub tick: u64,
+    /// Time, s.
+    pub t_s: f64,
+    /// Gait time.
+    pub gait_time: f64,
+    /// LSM before, mm.
+    pub lsm_before_mm: f64,
+    /// LSM after, mm.
+    pub lsm_after_mm: f64,
+    /// Kind-specific values (see [`GaitEvent::from_event`]).
+    pub values: [f64; 4],
+}
+
+/// Event kinds on the wire.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EventCode {
+    /// [`EventKind::LiftOff`].
+    LiftOff = 1,
+    /// [`EventKind::TouchDown`].
+    TouchDown,
+    /// [`EventKind::NoContact`].
+    NoContact,
+    /// [`EventKind::Contact`].
+    Contact,
+    /// [`EventKind::ExtraTransferEnd`].
+    ExtraTransferEnd,
+    /// [`EventKind::HollowStep`].
+    HollowStep,
+    /// [`EventKind::HollowControl`].
+    HollowControl,
+    /// [`EventKind::ProtrusionControl`].
+    ProtrusionControl,
+    /// [`EventKind::VelocityControl`].
+    VelocityControl,
+    /// [`EventKind::Stop`].
+    Stop,
+    /// [`EventKind::Resume`].
+    Resume,
+}
+
+fn stop_code(r: StopReason) -> u8 {
+    match r {
+        StopReason::StrokeLimit => 1,
+        StopReason::KinematicLimit => 2,
+        StopReason::Stability => 3,
+        StopReason::Deadlock => 4,
+        StopReason::Operator => 5,
+    }
+}
+
+fn stop_reason(c: u8) -> Option<StopReason> {
+    Some(match c {
+        1 => StopReason::StrokeLimit,
+        2 => StopReason::KinematicLimit,
+        3 => StopReason::Stability,
+        4 => StopReason::Deadlock,
+        5 => StopReason::Operator,
+        _ => return None,
+    })
+}
+
+impl GaitEvent {
+    /// Encodes an engine event.
+    pub fn from_event(tick: u64, e: &Event) -> Self {
+        let mut m = GaitEvent {
+            version: VERSION,
+            kind: 0,
+            leg: e.leg,
+            code: 0,
+            tick,
+            t_s: e.t_s,
+            gait_time: e.gait_time,
+            lsm_before_mm: e.lsm_before_mm,
+            lsm_after_mm: e.lsm_after_mm,
+            values: [0.0; 4],
+        };
+        let (kind, code, values) = match e.kind {
+            EventKind::LiftOff { stroke_mm } => (EventCode::LiftOff, 0, [stroke_mm, 0.0, 0.0, 0.0]),
+            EventKind::TouchDown { early } => (EventCode::TouchDown, early as u8, [0.0; 4]),
+            EventKind::NoContact => (EventCode::NoContact, 0, [0.0; 4]),
+            EventKind::Contact => (EventCode::Contact, 0, [0.0; 4]),
+            EventKind::ExtraTransferEnd => (EventCode::ExtraTransferEnd, 0, [0.0; 4]),
+            EventKind::HollowStep { step, stroke_mm } => (EventCode::HollowStep, 0, [step as f64, stroke_mm, 0.0, 0.0]),
+            EventKind::HollowControl {
+                stroke_mm,
+                prev_stroke_mm,
+                h_e_mm,
+                steps,
+                start_t_s,
+            } => (
+                EventCode::HollowControl,
+                steps.min(255) as u8,
+                [stroke_mm, prev_stroke_mm, h_e_mm, start_t_s],
+            ),
+            EventKind::ProtrusionControl {
+                stroke_mm,
+                t_m_s,
+                branch,
+            } => (
+                EventCode::ProtrusionControl,
+                branch.code(),
+                [stroke_mm, t_m_s, 0.0, 0.0],
+            ),
+            EventKind::VelocityControl {
+                mu,
+                period_s,
+                speed_mm_s,
+            } => (EventCode::VelocityControl, 0, [mu, period_s, speed_mm_s, 0.0]),
+            EventKind::Stop { reason } => (EventCode::Stop, stop_code(reason), [0.0; 4]),
+            EventKind::Resume => (EventCode::Resume, 0, [0.0; 4]),
+        };
+        m.kind = kind as u8;
+        m.code = code;
+        m.values = values;
+        m
+    }
+
+    /// Decodes into an engine event; `None` for an unknown kind (a newer peer).
+    pub fn to_event(&self) -> Option<Event> {
+        let v = self.values;
+        let kind = match self.kind {
+            1 => EventKind::LiftOff { stroke_mm: v[0] },
+            2 => EventKind::TouchDown { early: self.code != 0 },
+            3 => EventKind::NoContact,
+            4 => EventKind::Contact,
+            5 => EventKind::ExtraTransferEnd,
+            6 => EventKind::HollowStep {
+                step: v[0] as u32,
+                stroke_mm: v[1],
+            },
+            7 => EventKind::HollowControl {
+                stroke_mm: v[0],
+                prev_stroke_mm: v[1],
+                h_e_mm: v[2],
+                steps: self.code as u32,
+                start_t_s: v[3],
+            },
+            8 => EventKind::ProtrusionControl {
+                stroke_mm: v[0],
+                t_m_s: v[1],
+                branch: EarlyBranch::from_code(self.code)?,
+            },
+            9 => EventKind::VelocityControl {
+                mu: v[0],
+                period_s: v[1],
+                speed_mm_s: v[2],
+            },
+            10 => EventKind::Stop {
+                reason: stop_reason(self.code)?,
+            },
+            11 => EventKind::Resume,
+            _ => return None,
+        };
+        Some(Event {
+            t_s: self.t_s,
+            gait_time: self.gait_time,
+            leg: self.leg,
+            kind,
+            lsm_before_mm: self.lsm_before_mm,
+            lsm_after_mm: self.lsm_after_mm,
+        })
+    }
+}
+
+/// Which process a [`Health`] sample comes from.
+pub mod process {
+    /// The coordinator.
+    pub const COORDINATOR: u8 = 1;
+    /// The servo bridge.
+    pub const SERVO_BRIDGE: u8 = 2;
+    /// The contact monitor.
+    pub const CONTACT_MONITOR: u8 = 3;
+    /// The logger.
+    pub const LOGGER: u8 = 4;
+    /// Name of a process code.
+    pub fn name(code: u8) -> &'static str {
+        match code {
+            COORDINATOR => "coordinator",
+            SERVO_BRIDGE => "servo-bridge",
+            CONTACT_MONITOR => "contact-monitor",
+            LOGGER => "logger",
+            _ => "unknown",
+        }
+    }
+}
+
+/// States in [`Health`].
+pub mod state {
+    /// Starting up.
+    pub const STARTING: u8 = 0;
+    /// Running its loop.
+    pub const RUNNING: u8 = 1;
+    /// Holding (stopped gait, safe hold).
+    pub const HOLDING: u8 = 2;
+    /// Faulted.
+    pub const FAULT: u8 = 3;
+    /// Shutting down.
+    pub const STOPPING: u8 = 4;
+}
+
+/// Health of one process (topic [`Topic::Health`]), published about ten times a second.
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend, serde::Serialize)]
+#[repr(C)]
+pub struct Health {
+    /// [`VERSION`].
+    pub version: u32,
+    /// [`process`] code.
+    pub process: u8,
+    /// [`state`] code.
+    pub state: u8,
+    /// Whether SCHED_FIFO, affinity and mlockall were all granted.
+    pub rt_granted: u8,
+    /// Last tick handled.
+    pub tick: u64,
+    /// Loop iterations so far.
+    pub iterations: u64,
+    /// Wake-ups later than one period.
+    pub deadline_misses: u64,
+    /// Wake-up lateness percentiles over the run, ns.
+    pub lateness_p50_ns: u64,
+    /// 99th percentile, ns.
+    pub lateness_p99_ns: u64,
+    /// 99.9th percentile, ns.
+    pub lateness_p999_ns: u64,
+    /// Largest, ns.
+    pub lateness_max_ns: u64,
+    /// Samples lost by this process (logger: dropped per run; others: invalid inputs).
+    pub dropped: u64,
+}
+
+/// Operator requests (service [`Topic::Commands`], request-response).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+pub struct Command {
+    /// [`VERSION`].
+    pub version: u32,
+    /// [`command_kind`].
+    pub kind: u8,
+    /// Value for set commands (mm/s, degrees).
+    pub value: f64,
+}
+
+/// Kinds of [`Command`].
+pub mod command_kind {
+    /// Start (or resume after a stop).
+    pub const START: u8 = 1;
+    /// Stop at the next four-leg stance and hold.
+    pub const STOP: u8 = 2;
+    /// Set the body speed, mm/s, at the next cycle boundary.
+    pub const SET_SPEED: u8 = 3;
+    /// Set the crab angle, degrees (while stopped).
+    pub const SET_CRAB_ANGLE: u8 = 4;
+}
+
+/// Reply to a [`Command`].
+#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[repr(C)]
+pub struct CommandReply {
+    /// [`VERSION`].
+    pub version: u32,
+    /// 1 accepted, 0 rejected.
+    pub accepted: u8,
+    /// Bytes used in `reason`.
+    pub reason_len: u32,
+    /// Why it was rejected (UTF-8).
+    pub reason: [u8; 192],
+}
+
+impl Default for CommandReply {
+    fn default() -> Self {
+        Self {
+            version: VERSION,
+            accepted: 0,
+            reason_len: 0,
+            reason: [0; 192],
+        }
+    }
+}
+
+impl CommandReply {
+    /// A reply with a reason (cut to fit).
+    pub fn new(accepted: bool, reason: &str) -> Self {
+        let mut r = Self {
+            accepted: accepted as u8,
+            ..Self::default()
+        };
+        let mut n = reason.len().min(r.reason.len());
+        while !reason.is_char_boundary(n) {
+            n -= 1;
+        }
+        r.reason[..n].copy_from_slice(&reason.as_bytes()[..n]);
+        r.reason_len = n as u32;
+        r
+    }
+
+    /// The reason text.
+    pub fn reason(&self) -> &str {
+        let n = (self.reason_len as usize).min(self.reason.len());
+        core::str::from_utf8(&self.reason[..n]).unwrap_or("")
+    }
+}
+
+/// The stack's services.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Topic {
+    /// [`Setpoints`], coordinator → servo bridge, logger.
+    Setpoints,
+    /// [`Feedback`], servo bridge → contact monitor, coordinator, logger.
+    Feedback,
+    /// [`ContactBatch`], contact monitor → coordinator, logger.
+    Contacts,
+    /// [`GaitEvent`], coordinator → logger, front door.
+    GaitEvents,
+    /// [`Health`], every process → logger, front door.
+    Health,
+    /// [`Command`] / [`CommandReply`], operator → coordinator.
+    Commands,
+}
+
+impl Topic {
+    /// Every publish-subscribe topic (what the logger records).
+    pub const RECORDED: [Topic; 5] = [
+        Topic::Setpoints,
+        Topic::Feedback,
+        Topic::Contacts,
+        Topic::GaitEvents,
+        Topic::Health,
+    ];
+
+    /// Short name, as in recordings.
+    pub fn name(self) -> &'static str {
+        match self {
+            Topic::Setpoints => "setpoints",
+            Topic::Feedback => "feedback",
+            Topic::Contacts => "contacts",
+            Topic::GaitEvents => "gait_events",
+            Topic::Health => "health",
+            Topic::Commands => "commands",
+        }
+    }
+
+    /// The iceoryx2 service name of this topic for stack `instance`.
+    pub fn service(self, instance: &str) -> String {
+        format!("wavecrab/{instance}/{}", self.name())
+    }
+
+    /// The event service that wakes the receivers of this topic.
+    pub fn wakeup(self, instance: &str) -> String {
+        format!("wavecrab/{instance}/{}/wakeup", self.name())
+    }
+}
+
+/// A valid instance name: 1-32 characters of `[a-z0-9_-]`.
+pub fn check_instance(name: &str) -> Result<(), String> {
+    if name.is_empty()
+        || name.len() > 32
+        || !name
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
+    {
+        return Err(format!(
+            "instance name must be 1-32 characters of a-z, 0-9, '-' or '_', got {name:?}"
+        ));
+    }
+    Ok(())
+}
+
+/// Leg state code.
+pub fn leg_state_code(s: LegState) -> u8 {
+    match s {
+        LegState::Support => 0,
+        LegState::Transfer => 1,
+        LegState::ExtraTransfer => 2,
+    }
+}
+
+/// Gait mode code.
+pub fn mode_code(m: GaitMode) -> u8 {
+    match m {
+        GaitMode::Walking => 0,
+        GaitMode::HollowControl => 1,
+        GaitMode::Stopped => 2,
+        GaitMode::Halted => 3,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn gait_events_round_trip() {
+        let kinds = [
+            EventKind::LiftOff { stroke_mm: 512.0 },
+            EventKind::TouchDown { early: true },
+            EventKind::NoContact,
+            EventKind::Contact,
+            EventKind::ExtraTransferEnd,
+            EventKind::HollowStep {
+                step: 3,
+                stroke_mm: 512.0,
+            },
+            EventKind::HollowControl {
+                stroke_mm: 528.0,
+                prev_stroke_mm: 512.0,
+                h_e_mm: 31.1,
+                steps: 4,
+                start_t_s: 72.1,
+            },
+            EventKind::ProtrusionControl {
+                stroke_mm: 510.3,
+                t_m_s: 0.57,
+                branch: EarlyBranch::TransferForward,
+            },
+            EventKind::VelocityControl {
+                mu: 1.2,
+                period_s: 90.0,
+                speed_mm_s: 7.5,
+            },
+            EventKind::Stop {
+                reason: StopReason::Deadlock,
+            },
+            EventKind::Resume,
+        ];
+        for kind in kinds {
+            let e = Event {
+                t_s: 1.5,
+                gait_time: 0.25,
+                leg: 3,
+                kind,
+                lsm_before_mm: 10.0,
+                lsm_after_mm: 5.0,
+            };
+            assert_eq!(GaitEvent::from_event(7, &e).to_event(), Some(e));
+        }
+    }
+
+    #[test]
+    fn replies_cut_reasons_on_char_boundaries() {
+        let long = "é".repeat(200);
+        let r = CommandReply::new(false, &long);
+        assert!(r.reason().len() <= 192 && r.reason().chars().all(|c| c == 'é'));
+        assert_eq!(CommandReply::new(true, "ok").reason(), "ok");
+    }
+
+    #[test]
+    fn service_names_carry_the_instance() {
+        assert_eq!(Topic::Setpoints.service("sim-1"), "wavecrab/sim-1/setpoints");
+        assert!(check_instance("robot_a").is_ok());
+        assert!(check_instance("Robot A").is_err());
+        assert!(check_instance("").is_err());
+    }
+}

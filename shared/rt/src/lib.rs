@@ -1,0 +1,338 @@
+//! # wavecrab-rt
+//!
+//! The operating-system side of a real-time loop: SCHED_FIFO, CPU pinning, locked memory,
+//! a prefaulted stack, a fixed-rate loop paced by `clock_nanosleep(CLOCK_MONOTONIC,
+//! TIMER_ABSTIME)`, wake-up lateness and overrun accounting, and a preflight that says which
+//! of these the kernel granted. All `unsafe` of the stack lives here.
+
+#![warn(missing_docs)]
+
+use std::fmt;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+
+use hdrhistogram::Histogram;
+
+/// What a process asks of the kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RtRequest {
+    /// SCHED_FIFO priority (1-99); `None`: leave the scheduler alone.
+    pub fifo_priority: Option<i32>,
+    /// CPU to pin the calling thread to.
+    pub cpu: Option<usize>,
+    /// Lock all current and future memory.
+    pub lock_memory: bool,
+    /// Bytes of stack to touch so the loop never faults on it.
+    pub prefault_stack_bytes: usize,
+}
+
+impl Default for RtRequest {
+    fn default() -> Self {
+        Self {
+            fifo_priority: Some(80),
+            cpu: None,
+            lock_memory: true,
+            prefault_stack_bytes: 256 * 1024,
+        }
+    }
+}
+
+/// What the kernel granted; `None` where nothing was asked.
+#[derive(Debug, Clone, PartialEq, Eq, Default)]
+pub struct RtReport {
+    /// SCHED_FIFO: Ok(priority) or the error.
+    pub fifo: Option<Result<i32, String>>,
+    /// Pinning: Ok(cpu) or the error.
+    pub affinity: Option<Result<usize, String>>,
+    /// mlockall: Ok or the error.
+    pub mlock: Option<Result<(), String>>,
+    /// Bytes of stack prefaulted.
+    pub prefaulted_bytes: usize,
+}
+
+impl RtReport {
+    /// Whether everything asked for was granted.
+    pub fn all_granted(&self) -> bool {
+        self.refused().is_empty()
+    }
+
+    /// One line per refusal.
+    pub fn refused(&self) -> Vec<String> {
+        let mut v = Vec::new();
+        if let Some(Err(e)) = &self.fifo {
+            v.push(format!("SCHED_FIFO refused: {e}"));
+        }
+        if let Some(Err(e)) = &self.affinity {
+            v.push(format!("CPU pinning refused: {e}"));
+        }
+        if let Some(Err(e)) = &self.mlock {
+            v.push(format!("mlockall refused: {e}"));
+        }
+        v
+    }
+}
+
+impl fmt::Display for RtReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        let show = |o: &Option<Result<String, String>>| match o {
+            None => "not asked".to_owned(),
+            Some(Ok(s)) => format!("granted ({s})"),
+            Some(Err(e)) => format!("REFUSED ({e})"),
+        };
+        let fifo = self
+            .fifo
+            .as_ref()
+            .map(|r| r.as_ref().map(|p| format!("priority {p}")).map_err(Clone::clone));
+        let aff = self
+            .affinity
+            .as_ref()
+            .map(|r| r.as_ref().map(|c| format!("cpu {c}")).map_err(Clone::clone));
+        let ml = self
+            .mlock
+            .as_ref()
+            .map(|r| r.as_ref().map(|_| "all memory".to_owned()).map_err(Clone::clone));
+        write!(
+            f,
+            "SCHED_FIFO {}, pinning {}, mlockall {}, stack prefault {} KiB",
+            show(&fifo),
+            show(&aff),
+            show(&ml),
+            self.prefaulted_bytes / 1024
+        )
+    }
+}
+
+/// Applies `req` to the calling thread and process and reports what was granted.
+pub fn preflight(req: &RtRequest) -> RtReport {
+    let mut r = RtReport::default();
+    if let Some(prio) = req.fifo_priority {
+        r.fifo = Some(set_fifo(prio).map(|_| prio));
+    }
+    if let Some(cpu) = req.cpu {
+        let ids = core_affinity::get_core_ids().unwrap_or_default();
+        r.affinity = Some(match ids.iter().find(|c| c.id == cpu) {
+            Some(id) if core_affinity::set_for_current(*id) => Ok(cpu),
+            Some(_) => Err(format!("sched_setaffinity to cpu {cpu} failed")),
+            None => Err(format!("no cpu {cpu} (this machine has {})", ids.len())),
+        });
+    }
+    if req.lock_memory {
+        // SAFETY: mlockall takes flags only and has no memory-safety preconditions.
+        let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        r.mlock = Some(if rc == 0 {
+            Ok(())
+        } else {
+            Err(std::io::Error::last_os_error().to_string())
+        });
+    }
+    if req.prefault_stack_bytes > 0 {
+        prefault_stack(req.prefault_stack_bytes);
+        r.prefaulted_bytes = req.prefault_stack_bytes;
+    }
+    r
+}
+
+fn set_fifo(priority: i32) -> Result<(), String> {
+    let param = libc::sched_param {
+        sched_priority: priority,
+    };
+    // SAFETY: `param` is a valid, initialised sched_param that outlives the call;
+    // pthread_self() is always a valid thread handle for the calling thread.
+    let rc = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::from_raw_os_error(rc).to_string())
+    }
+}
+
+#[inline(never)]
+fn prefault_stack(bytes: usize) {
+    const CHUNK: usize = 16 * 1024;
+    fn touch(left: usize) {
+        let mut buf = [0u8; CHUNK];
+        std::hint::black_box(&mut buf);
+        if left > CHUNK {
+            touch(left - CHUNK);
+        }
+    }
+    touch(bytes);
+}
+
+/// Monotonic time, ns.
+pub fn now_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid timespec to write to; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Sleeps until monotonic time `deadline_ns` (absolute), resuming after signals.
+pub fn sleep_until_ns(deadline_ns: u64) {
+    let ts = libc::timespec {
+        tv_sec: (deadline_ns / 1_000_000_000) as libc::time_t,
+        tv_nsec: (deadline_ns % 1_000_000_000) as libc::c_long,
+    };
+    loop {
+        // SAFETY: `ts` is a valid timespec; the remaining-time pointer may be null with
+        // TIMER_ABSTIME.
+        let rc =
+            unsafe { libc::clock_nanosleep(libc::CLOCK_MONOTONIC, libc::TIMER_ABSTIME, &ts, std::ptr::null_mut()) };
+        if rc != libc::EINTR {
+            return;
+        }
+    }
+}
+
+/// Wake-up lateness and overrun accounting. Recording allocates nothing.
+#[derive(Debug, Clone)]
+pub struct Lateness {
+    hist: Histogram<u64>,
+    /// Wake-ups later than one period.
+    pub deadline_misses: u64,
+    /// Periods skipped after overruns.
+    pub skipped_periods: u64,
+}
+
+/// Lateness percentiles, ns.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Percentiles {
+    /// Samples.
+    pub count: u64,
+    /// Median.
+    pub p50_ns: u64,
+    /// 99th.
+    pub p99_ns: u64,
+    /// 99.9th.
+    pub p999_ns: u64,
+    /// Largest.
+    pub max_ns: u64,
+}
+
+impl Default for Lateness {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Lateness {
+    /// Up to 10 s of lateness at 3 significant digits, all buckets allocated now.
+    pub fn new() -> Self {
+        Self {
+            hist: Histogram::new_with_bounds(1, 10_000_000_000, 3).expect("valid histogram bounds"),
+            deadline_misses: 0,
+            skipped_periods: 0,
+        }
+    }
+
+    /// Records one wake-up `late_ns` after its deadline.
+    pub fn record(&mut self, late_ns: u64) {
+        self.hist.saturating_record(late_ns.max(1));
+    }
+
+    /// Percentiles so far.
+    pub fn percentiles(&self) -> Percentiles {
+        if self.hist.is_empty() {
+            return Percentiles::default();
+        }
+        Percentiles {
+            count: self.hist.len(),
+            p50_ns: self.hist.value_at_quantile(0.5),
+            p99_ns: self.hist.value_at_quantile(0.99),
+            p999_ns: self.hist.value_at_quantile(0.999),
+            max_ns: self.hist.max(),
+        }
+    }
+}
+
+/// A fixed-rate loop: each [`FixedRate::wait`] sleeps to the next absolute deadline and
+/// accounts how late the wake-up was. After an overrun it skips to the next deadline in the
+/// future instead of bursting to catch up.
+#[derive(Debug, Clone)]
+pub struct FixedRate {
+    period_ns: u64,
+    next_ns: u64,
+    /// Lateness so far.
+    pub lateness: Lateness,
+}
+
+impl FixedRate {
+    /// A loop at `hz`, first deadline one period from now.
+    pub fn new(hz: f64) -> Self {
+        let period_ns = (1e9 / hz).round() as u64;
+        Self {
+            period_ns,
+            next_ns: now_ns() + period_ns,
+            lateness: Lateness::new(),
+        }
+    }
+
+    /// Period, ns.
+    pub fn period_ns(&self) -> u64 {
+        self.period_ns
+    }
+
+    /// Sleeps until the next deadline; returns the lateness of this wake-up, ns.
+    pub fn wait(&mut self) -> u64 {
+        sleep_until_ns(self.next_ns);
+        let now = now_ns();
+        let late = now.saturating_sub(self.next_ns);
+        self.lateness.record(late);
+        if late > self.period_ns {
+            self.lateness.deadline_misses += 1;
+            let skip = late / self.period_ns;
+            self.lateness.skipped_periods += skip;
+            self.next_ns += skip * self.period_ns;
+        }
+        self.next_ns += self.period_ns;
+        late
+    }
+}
+
+/// A flag set by SIGTERM or SIGINT (checking it allocates nothing).
+pub fn termination_flag() -> std::io::Result<Arc<AtomicBool>> {
+    let flag = Arc::new(AtomicBool::new(false));
+    signal_hook::flag::register(signal_hook::consts::SIGTERM, Arc::clone(&flag))?;
+    signal_hook::flag::register(signal_hook::consts::SIGINT, Arc::clone(&flag))?;
+    Ok(flag)
+}
+
+/// Whether the flag from [`termination_flag`] is set.
+pub fn terminated(flag: &AtomicBool) -> bool {
+    flag.load(Ordering::Relaxed)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn preflight_reports_each_request() {
+        let r = preflight(&RtRequest {
+            fifo_priority: None,
+            cpu: Some(9999),
+            lock_memory: false,
+            prefault_stack_bytes: 64 * 1024,
+        });
+        assert!(r.fifo.is_none() && r.mlock.is_none());
+        assert!(matches!(r.affinity, Some(Err(ref e)) if e.contains("no cpu 9999")));
+        assert_eq!(r.refused().len(), 1);
+        assert!(!r.all_granted());
+        assert!(r.to_string().contains("pinning REFUSED"));
+    }
+
+    #[test]
+    fn the_loop_keeps_its_rate_and_counts_lateness() {
+        let mut l = FixedRate::new(1000.0);
+        let start = now_ns();
+        for _ in 0..50 {
+            l.wait();
+        }
+        let elapsed = now_ns() - start;
+        // 50 periods of 1 ms: never shorter (absolute deadlines), skips only on overruns.
+        assert!(elapsed >= 49_000_000, "{elapsed}");
+        let p = l.lateness.percentiles();
+        assert_eq!(p.count, 50);
+        assert!(p.p50_ns <= p.p99_ns && p.p99_ns <= p.max_ns);
+    }
+}
