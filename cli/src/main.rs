@@ -44,6 +44,32 @@ enum Command {
     /// Run the multi-process stack: coordinator, servo bridge (fake backend), contact monitor
     /// and logger. With no arguments it walks the built-in O-type terrain for three cycles.
     Run(run::RunArgs),
+    /// Send an operator command to a running stack's coordinator.
+    Ctl {
+        /// Stack instance.
+        #[arg(long, default_value = "default")]
+        instance: String,
+        #[command(subcommand)]
+        what: Ctl,
+    },
+}
+
+#[derive(Subcommand)]
+enum Ctl {
+    /// Start, or resume after a stop.
+    Start,
+    /// Stop at the next four-leg stance and hold.
+    Stop,
+    /// Set the body speed (mm/s) from the next cycle boundary.
+    Speed {
+        /// mm/s.
+        mm_s: f64,
+    },
+    /// Set the crab angle (degrees).
+    CrabAngle {
+        /// Degrees.
+        deg: f64,
+    },
 }
 
 fn main() -> ExitCode {
@@ -56,6 +82,37 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
+        Command::Ctl { instance, what } => {
+            use wavecrab_messages::{command_kind, Command as Cmd, VERSION};
+            let (kind, value) = match what {
+                Ctl::Start => (command_kind::START, 0.0),
+                Ctl::Stop => (command_kind::STOP, 0.0),
+                Ctl::Speed { mm_s } => (command_kind::SET_SPEED, mm_s),
+                Ctl::CrabAngle { deg } => (command_kind::SET_CRAB_ANGLE, deg),
+            };
+            match wavecrab_messages::ipc::command(
+                &instance,
+                Cmd {
+                    version: VERSION,
+                    kind,
+                    value,
+                },
+                std::time::Duration::from_secs(3),
+            ) {
+                Ok(r) if r.accepted != 0 => {
+                    println!("accepted: {}", r.reason());
+                    ExitCode::SUCCESS
+                }
+                Ok(r) => {
+                    eprintln!("rejected: {}", r.reason());
+                    ExitCode::FAILURE
+                }
+                Err(e) => {
+                    eprintln!("wavecrab ctl: {e}");
+                    ExitCode::from(2)
+                }
+            }
+        }
         Command::Sim {
             scenario,
             tick_hz,

@@ -63,6 +63,7 @@ struct ProcessSummary {
     lateness_p999_us: f64,
     lateness_max_us: f64,
     dropped: u64,
+    loop_allocations: u64,
     rt_granted: bool,
 }
 
@@ -365,6 +366,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         lateness_p999_us: h.lateness_p999_ns as f64 / 1e3,
         lateness_max_us: h.lateness_max_ns as f64 / 1e3,
         dropped: h.dropped,
+        loop_allocations: h.loop_allocations,
         rt_granted: h.rt_granted != 0,
     })
     .collect();

@@ -33,10 +33,11 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    wavecrab_rt::init_diagnostics();
     match run(args) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("wavecrab-contact-monitor: {e:#}");
+            tracing::error!("{e:#}");
             ExitCode::FAILURE
         }
     }

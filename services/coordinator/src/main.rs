@@ -64,10 +64,11 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    wavecrab_rt::init_diagnostics();
     match run(args) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("wavecrab-coordinator: {e:#}");
+            tracing::error!("{e:#}");
             ExitCode::FAILURE
         }
     }
@@ -122,7 +123,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let stop_cmd = stop.clone();
     std::thread::Builder::new().name("commands".into()).spawn(move || {
         if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd) {
-            eprintln!("wavecrab-coordinator: command service stopped: {e}");
+            tracing::error!("command service stopped: {e}");
         }
     })?;
 
@@ -155,9 +156,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         lock_memory: !args.no_mlock,
         prefault_stack_bytes: 256 * 1024,
     });
-    eprintln!("wavecrab-coordinator: real time: {rt}");
+    tracing::info!("real time: {rt}");
     if args.require_rt && !rt.all_granted() {
-        eprintln!("wavecrab-coordinator: --require-rt: {}", rt.refused().join("; "));
+        tracing::error!("--require-rt: {}", rt.refused().join("; "));
         return Ok(ExitCode::from(2));
     }
 
@@ -246,7 +247,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             health.lateness_p99_ns = p.p99_ns;
             health.lateness_p999_ns = p.p999_ns;
             health.lateness_max_ns = p.max_ns;
-            health.dropped = dropped + alloc_count::allocations();
+            health.dropped = dropped;
+            health.loop_allocations = alloc_count::allocations();
             health.state = if engine.output().mode == wavecrab_gait::GaitMode::Halted {
                 state::HOLDING
             } else {
@@ -266,9 +268,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     health.lateness_p99_ns = p.p99_ns;
     health.lateness_p999_ns = p.p999_ns;
     health.lateness_max_ns = p.max_ns;
+    health.loop_allocations = allocs;
     let _ = health_pub.send(&health);
-    eprintln!(
-        "wavecrab-coordinator: stopped at tick {tick}: {} deadline misses, lateness p50 {} us p99 {} us max {} us, {allocs} heap allocations in the loop after warm-up, {dropped} invalid samples",
+    tracing::info!(
+        "stopped at tick {tick}: {} deadline misses, lateness p50 {} us p99 {} us max {} us, {allocs} heap allocations in the loop after warm-up, {dropped} invalid samples",
         rate.lateness.deadline_misses,
         p.p50_ns / 1000,
         p.p99_ns / 1000,

@@ -45,10 +45,11 @@ struct Line<'a, T: Serialize> {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    wavecrab_rt::init_diagnostics();
     match run(args) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("wavecrab-logger: {e:#}");
+            tracing::error!("{e:#}");
             ExitCode::FAILURE
         }
     }
@@ -179,10 +180,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     rec.out.flush()?;
     let total: u64 = rec.counts.values().sum();
     let lost: u64 = rec.dropped.values().sum();
-    eprintln!(
-        "wavecrab-logger: wrote {total} samples to {}, {lost} dropped",
-        args.record.display()
-    );
+    tracing::info!("wrote {total} samples to {}, {lost} dropped", args.record.display());
     health.state = state::STOPPING;
     health.dropped = lost;
     let _ = health_pub.send(&health);

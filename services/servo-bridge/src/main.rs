@@ -53,10 +53,11 @@ struct Args {
 
 fn main() -> ExitCode {
     let args = Args::parse();
+    wavecrab_rt::init_diagnostics();
     match run(args) {
         Ok(c) => c,
         Err(e) => {
-            eprintln!("wavecrab-servo-bridge: {e:#}");
+            tracing::error!("{e:#}");
             ExitCode::FAILURE
         }
     }
@@ -89,11 +90,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let setpoints_sub = stack.subscriber::<Setpoints>(Topic::Setpoints)?;
     let feedback_pub = stack.publisher::<Feedback>(Topic::Feedback)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
-    eprintln!(
-        "wavecrab-servo-bridge: backend {} on instance `{}`",
-        backend.name(),
-        args.instance
-    );
+    tracing::info!("backend {} on instance `{}`", backend.name(), args.instance);
 
     let legs = gait.legs;
     let mut health = Health {
@@ -144,7 +141,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             fb.tick = sp.tick;
             if let Err(e) = backend.cycle(last_t, dt.max(0.0), &targets[..legs], &mut fb) {
                 health.state = state::FAULT;
-                eprintln!("wavecrab-servo-bridge: backend fault at tick {}: {e}", sp.tick);
+                tracing::error!("backend fault at tick {}: {e}", sp.tick);
             }
             feedback_pub.send(&fb)?;
             last_tick = sp.tick;
@@ -154,7 +151,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     health.state = state::STOPPING;
     let _ = health_pub.send(&health);
-    eprintln!("wavecrab-servo-bridge: stopped at tick {last_tick}, {rejected} setpoints rejected");
+    tracing::info!("stopped at tick {last_tick}, {rejected} setpoints rejected");
     Ok(ExitCode::SUCCESS)
 }
 

@@ -5,6 +5,7 @@
 use core::fmt::Debug;
 use core::time::Duration;
 
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -269,4 +270,66 @@ impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Sub<T> {
     pub fn name(&self) -> &str {
         &self.name
     }
+}
+
+/// The nodes of stack `instance` registered with iceoryx2: `(name, alive)`. Dead ones are
+/// what a killed process left behind (removed by the next [`Stack::open`]).
+pub fn nodes_of(instance: &str) -> Vec<(String, bool)> {
+    let prefix = format!("wavecrab-{instance}-");
+    let mut out = Vec::new();
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        let (alive, details) = match &state {
+            NodeState::Alive(v) => (true, v.details().clone()),
+            NodeState::Dead(v) => (false, v.details().clone()),
+            _ => (false, None),
+        };
+        if let Some(d) = details {
+            let name = d.name().as_str().to_owned();
+            if name.starts_with(&prefix) {
+                out.push((name, alive));
+            }
+        }
+        CallbackProgression::Continue
+    });
+    out
+}
+
+/// Sends an operator command to the coordinator of `instance` and waits up to `timeout`
+/// for its reply.
+pub fn command(instance: &str, cmd: crate::Command, timeout: Duration) -> Result<crate::CommandReply, IpcError> {
+    let stack = Stack::open(instance, &format!("ctl-{}", std::process::id()))?;
+    let name = Topic::Commands.service(instance);
+    let sn: ServiceName = name
+        .as_str()
+        .try_into()
+        .map_err(|e| err(&name, format!("bad name: {e:?}")))?;
+    let service = stack
+        .node
+        .service_builder(&sn)
+        .request_response::<crate::Command, crate::CommandReply>()
+        .open()
+        .map_err(|e| {
+            err(
+                &name,
+                format!("no coordinator serves it (is the stack running?): {e:?}"),
+            )
+        })?;
+    let client = service
+        .client_builder()
+        .create()
+        .map_err(|e| err(&name, format!("cannot create client: {e:?}")))?;
+    let pending = client
+        .send_copy(cmd)
+        .map_err(|e| err(&name, format!("send failed: {e:?}")))?;
+    let start = std::time::Instant::now();
+    while start.elapsed() < timeout {
+        if let Some(r) = pending
+            .receive()
+            .map_err(|e| err(&name, format!("receive failed: {e:?}")))?
+        {
+            return Ok(*r.payload());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    Err(err(&name, format!("no reply within {timeout:?}")))
 }

@@ -408,6 +408,8 @@ pub struct Health {
     pub lateness_max_ns: u64,
     /// Samples lost by this process (logger: dropped per run; others: invalid inputs).
     pub dropped: u64,
+    /// Heap allocations inside the control loop after warm-up (must stay 0).
+    pub loop_allocations: u64,
 }
 
 /// Operator requests (service [`Topic::Commands`], request-response).

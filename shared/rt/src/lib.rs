@@ -289,6 +289,19 @@ impl FixedRate {
     }
 }
 
+/// Diagnostics of a service to standard error through `tracing`, filtered by the
+/// `WAVECRAB_LOG` environment variable (default `info`). Never call `tracing` macros inside a
+/// control tick: they format and may allocate.
+pub fn init_diagnostics() {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("WAVECRAB_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_target(false)
+        .try_init();
+}
+
 /// A flag set by SIGTERM or SIGINT (checking it allocates nothing).
 pub fn termination_flag() -> std::io::Result<Arc<AtomicBool>> {
     let flag = Arc::new(AtomicBool::new(false));

@@ -1,0 +1,369 @@
+//! The multi-process stack, started through `wavecrab run` with the real binaries over real
+//! iceoryx2 shared memory. Each test uses its own instance, so they run in parallel.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+fn wavecrab() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_wavecrab"))
+}
+
+fn scenario(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("scenarios")
+        .join(format!("{name}.toml"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("wavecrab-stack-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn run(args: &[&str], instance: &str) -> (Output, Value, PathBuf) {
+    let json = tmp(&format!("{instance}.json"));
+    let rec = tmp(&format!("{instance}.jsonl"));
+    let out = wavecrab()
+        .args(["run", "--instance", instance, "--json"])
+        .arg(&json)
+        .arg("--record")
+        .arg(&rec)
+        .args(args)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{instance}: {}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    (out, v, rec)
+}
+
+fn sim(name: &str) -> Value {
+    let out = wavecrab()
+        .args(["sim", "--tick-hz", "500", "--json", "-", "--scenario"])
+        .arg(scenario(name))
+        .output()
+        .unwrap();
+    assert!(out.status.success());
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+fn same_results(a: &Value, b: &Value, tol_mm: f64) {
+    let (ca, cb) = (a["cycles"].as_array().unwrap(), b["cycles"].as_array().unwrap());
+    assert_eq!(ca.len(), cb.len());
+    for (x, y) in ca.iter().zip(cb) {
+        assert_eq!(x["min_lsm_event"], y["min_lsm_event"]);
+        assert!(
+            (x["min_lsm_mm"].as_f64().unwrap() - y["min_lsm_mm"].as_f64().unwrap()).abs() < tol_mm,
+            "{x} vs {y}"
+        );
+    }
+    let (ka, kb) = (a["controls"].as_array().unwrap(), b["controls"].as_array().unwrap());
+    assert_eq!(ka.len(), kb.len(), "{ka:?}\nvs\n{kb:?}");
+    for (x, y) in ka.iter().zip(kb) {
+        assert_eq!(
+            (&x["kind"], &x["leg"], &x["cycle"], &x["steps"]),
+            (&y["kind"], &y["leg"], &y["cycle"], &y["steps"])
+        );
+        assert!(
+            (x["stroke_mm"].as_f64().unwrap() - y["stroke_mm"].as_f64().unwrap()).abs() < tol_mm,
+            "{x} vs {y}"
+        );
+    }
+}
+
+/// Lines of one topic in a recording, without the receive time.
+fn samples(rec: &Path, topic: &str) -> Vec<Value> {
+    std::fs::read_to_string(rec)
+        .unwrap()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
+        .filter(|v| v["topic"] == topic)
+        .map(|v| v["sample"].clone())
+        .collect()
+}
+
+#[test]
+fn lockstep_hollows_matches_the_offline_simulator() {
+    let (_, v, rec) = run(
+        &["--lockstep", "--scenario", scenario("hollows").to_str().unwrap()],
+        "t-hollows",
+    );
+    same_results(&v, &sim("hollows"), 0.05);
+    assert_eq!(v["mode"], "lockstep");
+    // A hole: the monitor reports no-contact for leg 2, then the coordinator's hollow control.
+    let contacts = samples(&rec, "contacts");
+    let nc = contacts
+        .iter()
+        .flat_map(|b| b["events"].as_array().unwrap()[..b["count"].as_u64().unwrap() as usize].to_vec())
+        .find(|e| e["kind"] == 3 && e["leg"] == 2);
+    let nc = nc.expect("no-contact of leg 2 in the recording");
+    let hollow = samples(&rec, "gait_events")
+        .into_iter()
+        .find(|e| e["kind"] == 7 && e["leg"] == 2)
+        .expect("hollow control of leg 2");
+    assert!(nc["t_s"].as_f64().unwrap() <= hollow["t_s"].as_f64().unwrap());
+    assert!((hollow["values"][0].as_f64().unwrap() - 512.0).abs() < 0.05);
+    // The logger lost nothing.
+    let end: Value = serde_json::from_str(std::fs::read_to_string(&rec).unwrap().lines().last().unwrap()).unwrap();
+    assert_eq!(end["end"], true);
+    assert!(end["dropped"].as_object().unwrap().values().all(|n| n == 0), "{end}");
+}
+
+#[test]
+fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
+    let (_, a, rec_a) = run(
+        &["--lockstep", "--scenario", scenario("o-type").to_str().unwrap()],
+        "t-otype-a",
+    );
+    same_results(&a, &sim("o-type"), 0.05);
+    // A protrusion: early contact of leg 2 reported by the monitor, then protrusion control.
+    let contacts = samples(&rec_a, "contacts");
+    let early = contacts
+        .iter()
+        .flat_map(|b| b["events"].as_array().unwrap()[..b["count"].as_u64().unwrap() as usize].to_vec())
+        .find(|e| e["kind"] == 2 && e["leg"] == 2);
+    assert!(early.is_some(), "early contact of leg 2");
+    assert!(samples(&rec_a, "gait_events")
+        .iter()
+        .any(|e| e["kind"] == 8 && e["leg"] == 2));
+    let (_, b, rec_b) = run(
+        &["--lockstep", "--scenario", scenario("o-type").to_str().unwrap()],
+        "t-otype-b",
+    );
+    same_results(&a, &b, 1e-9);
+    let (sa, sb) = (samples(&rec_a, "setpoints"), samples(&rec_b, "setpoints"));
+    let n = sa.len().min(sb.len());
+    assert!(
+        n > 100_000,
+        "both recordings hold the whole walk ({} and {})",
+        sa.len(),
+        sb.len()
+    );
+    assert_eq!(sa[..n], sb[..n], "two lockstep runs give identical setpoint streams");
+}
+
+#[test]
+fn lockstep_flat_walk() {
+    let (_, v, _) = run(
+        &[
+            "--lockstep",
+            "--cycles",
+            "1",
+            "--scenario",
+            scenario("flat").to_str().unwrap(),
+        ],
+        "t-flat",
+    );
+    assert!(v["controls"].as_array().unwrap().is_empty());
+    assert!((v["cycles"][0]["min_lsm_mm"].as_f64().unwrap() - 12.987).abs() < 0.01);
+    assert!((v["summary"]["mean_speed_mm_s"].as_f64().unwrap() - 9.0).abs() < 0.01);
+    assert_eq!(v["processes"].as_array().unwrap().len(), 4);
+    assert!(
+        wavecrab_messages::ipc::nodes_of("t-flat").is_empty(),
+        "every process left cleanly"
+    );
+}
+
+#[test]
+fn real_time_o_type_walks_with_the_lockstep_controls() {
+    let (_, rt, _) = run(
+        &["--time-scale", "1", "--scenario", scenario("o-type").to_str().unwrap()],
+        "t-otype-rt",
+    );
+    assert_eq!(rt["mode"], "real_time");
+    same_results(&rt, &sim("o-type"), 0.5);
+    let coord = rt["processes"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|p| p["process"] == "coordinator")
+        .unwrap()
+        .clone();
+    assert!(coord["ticks"].as_u64().unwrap() > 100_000);
+    for k in [
+        "lateness_p50_us",
+        "lateness_p99_us",
+        "lateness_p999_us",
+        "lateness_max_us",
+    ] {
+        assert!(coord[k].as_f64().unwrap() > 0.0, "{k} measured: {coord}");
+    }
+}
+
+#[test]
+fn an_operator_stop_ends_in_a_four_leg_stance() {
+    let instance = "t-stop";
+    let json = tmp("t-stop.json");
+    let rec = tmp("t-stop.jsonl");
+    let mut child = wavecrab()
+        .args(["run", "--no-rt", "--time-scale", "20", "--instance", instance, "--json"])
+        .arg(&json)
+        .arg("--record")
+        .arg(&rec)
+        .arg("--scenario")
+        .arg(scenario("flat"))
+        .spawn()
+        .unwrap();
+    // Wait for the coordinator's command service, then ask for the stop.
+    let start = Instant::now();
+    loop {
+        let out = wavecrab()
+            .args(["ctl", "--instance", instance, "stop"])
+            .output()
+            .unwrap();
+        if out.status.success() {
+            assert!(String::from_utf8_lossy(&out.stdout).contains("four-leg stance"));
+            break;
+        }
+        assert!(
+            start.elapsed() < Duration::from_secs(30),
+            "no coordinator: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    let rejected = wavecrab()
+        .args(["ctl", "--instance", instance, "speed", "500"])
+        .output()
+        .unwrap();
+    assert_eq!(rejected.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&rejected.stderr).contains("eq 8"));
+    assert!(child.wait().unwrap().success());
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["summary"]["stop"], "operator");
+    let last = samples(&rec, "setpoints").pop().unwrap();
+    assert_eq!(last["mode"], 3, "halted");
+    assert_eq!(
+        last["leg_state"].as_array().unwrap()[..4],
+        [0, 0, 0, 0],
+        "all four legs on the ground"
+    );
+}
+
+#[test]
+fn a_malformed_scenario_exits_2_and_starts_nothing() {
+    let bad = tmp("bad-run.toml");
+    std::fs::write(&bad, "[gait]\nlegs = 5\n").unwrap();
+    let rec = tmp("bad-run.jsonl");
+    let out = wavecrab()
+        .args(["run", "--instance", "t-bad", "--record"])
+        .arg(&rec)
+        .arg("--scenario")
+        .arg(&bad)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains(&format!("{}:2:8: key `gait.legs`", bad.display())),
+        "{err}"
+    );
+    assert!(!rec.exists(), "the logger was not started");
+    assert!(
+        wavecrab_messages::ipc::nodes_of("t-bad").is_empty(),
+        "no process was started"
+    );
+}
+
+fn pids_of(instance: &str) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmd.split(|b| *b == 0).collect();
+        let is_service = args
+            .first()
+            .is_some_and(|a| String::from_utf8_lossy(a).contains("wavecrab-"));
+        if is_service
+            && args
+                .windows(2)
+                .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes())
+        {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+#[test]
+fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
+    let instance = "t-kill";
+    let mut child = wavecrab()
+        .args(["run", "--no-rt", "--instance", instance, "--record"])
+        .arg(tmp("t-kill-1.jsonl"))
+        .arg("--scenario")
+        .arg(scenario("flat"))
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while pids_of(instance).len() < 4 {
+        assert!(start.elapsed() < Duration::from_secs(30), "stack did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    // kill -9 the front door and every process of the stack.
+    // SAFETY: kill() with our child's pid and a valid signal.
+    unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
+    for pid in pids_of(instance) {
+        // SAFETY: kill() with a pid read from /proc and a valid signal.
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+    }
+    let _ = child.wait();
+    std::thread::sleep(Duration::from_millis(200));
+    assert!(
+        !wavecrab_messages::ipc::nodes_of(instance).is_empty(),
+        "kill -9 leaves dead nodes behind"
+    );
+    // A second run on the same instance cleans them up and walks.
+    let (_, v, _) = run(
+        &[
+            "--lockstep",
+            "--cycles",
+            "1",
+            "--scenario",
+            scenario("flat").to_str().unwrap(),
+        ],
+        instance,
+    );
+    assert!(v["summary"]["completed"].as_bool().unwrap());
+    // SIGTERM to a running stack: everything exits and nothing is left.
+    let child = wavecrab()
+        .args(["run", "--no-rt", "--instance", instance, "--record"])
+        .arg(tmp("t-kill-3.jsonl"))
+        .arg("--scenario")
+        .arg(scenario("flat"))
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    while pids_of(instance).len() < 4 {
+        assert!(start.elapsed() < Duration::from_secs(30), "stack did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    // SAFETY: kill() with our child's pid and a valid signal.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let out = child.wait_with_output().unwrap();
+    assert!(out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stdout).contains("coordinator"),
+        "a summary was printed"
+    );
+    assert!(pids_of(instance).is_empty(), "every process exited");
+    assert!(
+        wavecrab_messages::ipc::nodes_of(instance).is_empty(),
+        "no stale iceoryx2 nodes"
+    );
+}
