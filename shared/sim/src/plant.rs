@@ -13,6 +13,8 @@ pub struct PlantLimits {
     pub vxy_max_mm_s: f64,
     /// Vertical axis, mm/s.
     pub vz_max_mm_s: f64,
+    /// Per-axis acceleration limit, mm/s² (`None`: none, the axis reaches its speed at once).
+    pub accel_max_mm_s2: Option<f64>,
 }
 
 /// Contacts found in one plant step.
@@ -39,6 +41,7 @@ pub struct Plant {
     terrain: Terrain,
     limits: PlantLimits,
     foot: [Vec3; MAX_LEGS],
+    vel: [Vec3; MAX_LEGS],
     on_ground: [bool; MAX_LEGS],
     stand_z: [f64; MAX_LEGS],
     foothold: [usize; MAX_LEGS],
@@ -59,6 +62,7 @@ impl Plant {
             terrain,
             limits,
             foot: [Vec3::zeros(); MAX_LEGS],
+            vel: [Vec3::zeros(); MAX_LEGS],
             on_ground: [false; MAX_LEGS],
             stand_z: [base_z; MAX_LEGS],
             foothold: [0; MAX_LEGS],
@@ -105,7 +109,25 @@ impl Plant {
             let sp = setpoints[i];
             let old = self.foot[i];
             let d = sp - old;
-            let new = old + Vec3::new(d.x.clamp(-dxy, dxy), d.y.clamp(-dxy, dxy), d.z.clamp(-dz, dz));
+            let mut step = Vec3::new(d.x.clamp(-dxy, dxy), d.y.clamp(-dxy, dxy), d.z.clamp(-dz, dz));
+            if let (Some(a), true) = (self.limits.accel_max_mm_s2, dt_s > 0.0) {
+                // The axis velocity may change by at most a dt per tick; near the target it
+                // brakes so as to stop there: the largest speed v from which braking by a dt
+                // per tick covers at most the distance d left (v²/2a + v dt/2 = d).
+                for k in 0..3 {
+                    let v_prev = self.vel[i][k];
+                    let dist = d[k].abs();
+                    let brake = a * (-dt_s / 2.0 + (dt_s * dt_s / 4.0 + 2.0 * dist / a).sqrt());
+                    let v_want = (step[k] / dt_s).clamp(-brake, brake);
+                    let v = v_want.clamp(v_prev - a * dt_s, v_prev + a * dt_s);
+                    // Never past the target.
+                    step[k] = if (v * dt_s).abs() > dist && v * d[k] > 0.0 { d[k] } else { v * dt_s };
+                }
+            }
+            if dt_s > 0.0 {
+                self.vel[i] = step / dt_s;
+            }
+            let new = old + step;
             if self.on_ground[i] {
                 if new.z > self.stand_z[i] + 1e-6 {
                     self.on_ground[i] = false;
@@ -193,5 +215,74 @@ impl Plant {
             }
         }
         (lo <= hi).then_some((lo, hi))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use wavecrab_gait::{Engine, GaitParams};
+
+    fn plant(accel: Option<f64>) -> (Plant, [Vec3; MAX_LEGS]) {
+        let e = Engine::new(GaitParams::section7(), 1000.0, 1);
+        let g = *e.gait();
+        let start = e.output().setpoints_mm;
+        let limits = PlantLimits {
+            vxy_max_mm_s: 100.0,
+            vz_max_mm_s: 50.0,
+            accel_max_mm_s2: accel,
+        };
+        (Plant::new(&g, Terrain::flat(120.0), limits, &start[..4]), start)
+    }
+
+    #[test]
+    fn speed_limit_and_acceleration_limit() {
+        // Lift leg 1 by 20 mm in one setpoint step.
+        let (mut p, start) = plant(Some(500.0));
+        let mut sp = start;
+        sp[0].z += 20.0;
+        let dt = 0.001;
+        let mut prev_v = 0.0;
+        let mut z_prev = start[0].z;
+        for k in 0..2000 {
+            p.step(k as f64 * dt, dt, &sp[..4]);
+            let z = p.feet()[0].z;
+            let v = (z - z_prev) / dt;
+            assert!(v <= 50.0 + 1e-9, "speed limit");
+            assert!(
+                (v - prev_v).abs() <= 500.0 * dt + 1e-9,
+                "acceleration limit at tick {k}: {prev_v} -> {v}"
+            );
+            assert!(z <= sp[0].z + 1e-9, "no overshoot");
+            prev_v = v;
+            z_prev = z;
+        }
+        assert!(
+            (p.feet()[0].z - sp[0].z).abs() < 0.05,
+            "reaches the target: {}",
+            p.feet()[0].z
+        );
+        assert!(!p.on_ground()[0]);
+        // Without an acceleration limit the same move is done at the speed limit.
+        let (mut p, _) = plant(None);
+        p.step(0.0, dt, &sp[..4]);
+        assert!((p.feet()[0].z - (start[0].z + 50.0 * dt)).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_descending_foot_reports_the_interpolated_touch_down() {
+        let (mut p, start) = plant(None);
+        let mut sp = start;
+        sp[0].z += 0.03; // lift off
+        p.step(0.0, 0.001, &sp[..4]);
+        sp[0].z = start[0].z - 0.02; // and go below the ground within one tick
+        let c = p.step(0.001, 0.001, &sp[..4]);
+        let c = c.as_slice();
+        assert_eq!(c.len(), 1);
+        assert_eq!(c[0].leg, 1);
+        // 0.03 mm of the 0.05 mm move lie above the ground: 60% into the tick.
+        assert!((c[0].t_s - 0.0016).abs() < 1e-12, "{}", c[0].t_s);
+        assert!((c[0].pos_mm.z - start[0].z).abs() < 1e-9);
+        assert!(p.on_ground()[0]);
     }
 }

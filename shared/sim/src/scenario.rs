@@ -10,6 +10,7 @@
 //! [plant]
 //! vxy-max-mm-s = 100   # per horizontal axis; default: the gait's vxy-max-mm-s
 //! vz-max-mm-s = 50     # default: the gait's vz-max-mm-s
+//! accel-max-mm-s2 = 500  # per-axis acceleration limit; default: none
 //! [terrain]
 //! cell-mm = 120        # side of a foothold cell
 //! [[terrain.cell]]
@@ -57,6 +58,7 @@ struct RawSim {
 struct RawPlant {
     vxy_max_mm_s: Option<Spanned<f64>>,
     vz_max_mm_s: Option<Spanned<f64>>,
+    accel_max_mm_s2: Option<Spanned<f64>>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -157,6 +159,11 @@ impl Scenario {
         let limits = PlantLimits {
             vxy_max_mm_s: e.positive(&raw.plant.vxy_max_mm_s, "plant.vxy-max-mm-s", defaults.0),
             vz_max_mm_s: e.positive(&raw.plant.vz_max_mm_s, "plant.vz-max-mm-s", defaults.1),
+            accel_max_mm_s2: raw
+                .plant
+                .accel_max_mm_s2
+                .as_ref()
+                .map(|_| e.positive(&raw.plant.accel_max_mm_s2, "plant.accel-max-mm-s2", 1.0)),
         };
         let cell_mm = e.positive(&raw.terrain.cell_mm, "terrain.cell-mm", DEFAULT_CELL_MM);
         let legs = params.as_ref().map(|p| p.legs).unwrap_or(4);

@@ -52,6 +52,7 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
     let limits = PlantLimits {
         vxy_max_mm_s: 100.0,
         vz_max_mm_s: 50.0,
+        accel_max_mm_s2: Some(2000.0),
     };
     let start = engine.output().setpoints_mm;
     let mut plant = Plant::new(&gait, terrain, limits, &start[..4]);

@@ -21,6 +21,7 @@ fn scenario(p: GaitParams, terrain: Terrain, cycles: u32) -> Scenario {
         limits: PlantLimits {
             vxy_max_mm_s: p.vxy_max_mm_s,
             vz_max_mm_s: p.vz_max_mm_s,
+            accel_max_mm_s2: None,
         },
         terrain,
     }
