@@ -158,6 +158,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if last_health.elapsed() >= Duration::from_millis(100) {
             health.dropped = rec.dropped.values().sum();
             health.iterations = rec.counts.values().sum();
+            health.tick = rec.last_tick.get("setpoints").copied().unwrap_or(0);
             health_pub.send(&health)?;
             last_health = Instant::now();
         }

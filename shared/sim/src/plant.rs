@@ -121,7 +121,11 @@ impl Plant {
                     let v_want = (step[k] / dt_s).clamp(-brake, brake);
                     let v = v_want.clamp(v_prev - a * dt_s, v_prev + a * dt_s);
                     // Never past the target.
-                    step[k] = if (v * dt_s).abs() > dist && v * d[k] > 0.0 { d[k] } else { v * dt_s };
+                    step[k] = if (v * dt_s).abs() > dist && v * d[k] > 0.0 {
+                        d[k]
+                    } else {
+                        v * dt_s
+                    };
                 }
             }
             if dt_s > 0.0 {
