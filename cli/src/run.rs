@@ -202,10 +202,14 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let inst = instance.as_str();
     let mut children = Children { list: Vec::new() };
     let spawn = |bin: &Path, extra: &[&str]| -> anyhow::Result<Child> {
+        use std::os::unix::process::CommandExt;
         Command::new(bin)
             .args(["--instance", inst])
             .args(extra)
             .stdin(Stdio::null())
+            // Their own process group: a terminal's Ctrl-C reaches the front door only, which
+            // then stops them in order (coordinator first, logger last).
+            .process_group(0)
             .spawn()
             .with_context(|| format!("starting {}", bin.display()))
     };

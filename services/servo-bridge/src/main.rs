@@ -101,7 +101,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let mut last_tick = 0u64;
     let mut last_t = 0.0f64;
-    let mut held = Engineless::initial(&scenario);
+    let mut held = HeldTargets::initial(&scenario);
     let mut rejected = 0u64;
     let mut fb = Feedback {
         version: VERSION,
@@ -156,11 +156,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
 }
 
 /// The last valid target of each leg.
-struct Engineless {
+struct HeldTargets {
     targets: [Vec3; MAX_LEGS],
 }
 
-impl Engineless {
+impl HeldTargets {
     fn initial(s: &Scenario) -> Self {
         let e = wavecrab_gait::Engine::new(s.params, 1000.0, 1);
         Self {
