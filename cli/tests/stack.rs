@@ -7,6 +7,11 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+/// An instance name of this test process: runs never share iceoryx2 services.
+fn inst(name: &str) -> String {
+    format!("{name}-{}", std::process::id())
+}
+
 fn wavecrab() -> Command {
     Command::new(env!("CARGO_BIN_EXE_wavecrab"))
 }
@@ -90,19 +95,35 @@ fn samples(rec: &Path, topic: &str) -> Vec<Value> {
         .collect()
 }
 
+/// Every contact event in a recording's contact batches.
+fn contact_events(rec: &Path) -> Vec<Value> {
+    samples(rec, "contacts")
+        .iter()
+        .flat_map(|b| b["events"].as_array().unwrap()[..b["count"].as_u64().unwrap() as usize].to_vec())
+        .collect()
+}
+
+/// Waits until the four processes of `instance` run.
+fn wait_for_stack(instance: &str) {
+    let start = Instant::now();
+    while pids_of(instance).len() < 4 {
+        assert!(start.elapsed() < Duration::from_secs(30), "stack did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+}
+
 #[test]
 fn lockstep_hollows_matches_the_offline_simulator() {
     let (_, v, rec) = run(
         &["--lockstep", "--scenario", scenario("hollows").to_str().unwrap()],
-        "t-hollows",
+        &inst("t-hollows"),
     );
     same_results(&v, &sim("hollows"), 0.05);
     assert_eq!(v["mode"], "lockstep");
     // A hole: the monitor reports no-contact for leg 2, then the coordinator's hollow control.
-    let contacts = samples(&rec, "contacts");
-    let nc = contacts
-        .iter()
-        .flat_map(|b| b["events"].as_array().unwrap()[..b["count"].as_u64().unwrap() as usize].to_vec())
+    let nc = contact_events(&rec)
+        .into_iter()
         .find(|e| e["kind"] == 3 && e["leg"] == 2);
     let nc = nc.expect("no-contact of leg 2 in the recording");
     let hollow = samples(&rec, "gait_events")
@@ -121,14 +142,12 @@ fn lockstep_hollows_matches_the_offline_simulator() {
 fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
     let (_, a, rec_a) = run(
         &["--lockstep", "--scenario", scenario("o-type").to_str().unwrap()],
-        "t-otype-a",
+        &inst("t-otype-a"),
     );
     same_results(&a, &sim("o-type"), 0.05);
     // A protrusion: early contact of leg 2 reported by the monitor, then protrusion control.
-    let contacts = samples(&rec_a, "contacts");
-    let early = contacts
-        .iter()
-        .flat_map(|b| b["events"].as_array().unwrap()[..b["count"].as_u64().unwrap() as usize].to_vec())
+    let early = contact_events(&rec_a)
+        .into_iter()
         .find(|e| e["kind"] == 2 && e["leg"] == 2);
     assert!(early.is_some(), "early contact of leg 2");
     assert!(samples(&rec_a, "gait_events")
@@ -136,7 +155,7 @@ fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
         .any(|e| e["kind"] == 8 && e["leg"] == 2));
     let (_, b, rec_b) = run(
         &["--lockstep", "--scenario", scenario("o-type").to_str().unwrap()],
-        "t-otype-b",
+        &inst("t-otype-b"),
     );
     same_results(&a, &b, 1e-9);
     let (sa, sb) = (samples(&rec_a, "setpoints"), samples(&rec_b, "setpoints"));
@@ -160,14 +179,14 @@ fn lockstep_flat_walk() {
             "--scenario",
             scenario("flat").to_str().unwrap(),
         ],
-        "t-flat",
+        &inst("t-flat"),
     );
     assert!(v["controls"].as_array().unwrap().is_empty());
     assert!((v["cycles"][0]["min_lsm_mm"].as_f64().unwrap() - 12.987).abs() < 0.01);
     assert!((v["summary"]["mean_speed_mm_s"].as_f64().unwrap() - 9.0).abs() < 0.01);
     assert_eq!(v["processes"].as_array().unwrap().len(), 4);
     assert!(
-        wavecrab_messages::ipc::nodes_of("t-flat").is_empty(),
+        wavecrab_messages::ipc::nodes_of(&inst("t-flat")).is_empty(),
         "every process left cleanly"
     );
 }
@@ -176,7 +195,7 @@ fn lockstep_flat_walk() {
 fn real_time_o_type_walks_with_the_lockstep_controls() {
     let (_, rt, _) = run(
         &["--time-scale", "1", "--scenario", scenario("o-type").to_str().unwrap()],
-        "t-otype-rt",
+        &inst("t-otype-rt"),
     );
     assert_eq!(rt["mode"], "real_time");
     same_results(&rt, &sim("o-type"), 0.5);
@@ -200,7 +219,7 @@ fn real_time_o_type_walks_with_the_lockstep_controls() {
 
 #[test]
 fn an_operator_stop_ends_in_a_four_leg_stance() {
-    let instance = "t-stop";
+    let instance = &inst("t-stop");
     let json = tmp("t-stop.json");
     let rec = tmp("t-stop.jsonl");
     let mut child = wavecrab()
@@ -212,15 +231,15 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
         .arg(scenario("flat"))
         .spawn()
         .unwrap();
-    // Wait for the coordinator's command service, then ask for the stop.
+    // Wait for the coordinator's command service (a harmless command), let the robot walk
+    // into a three-leg phase, then ask for the stop.
     let start = Instant::now();
     loop {
         let out = wavecrab()
-            .args(["ctl", "--instance", instance, "stop"])
+            .args(["ctl", "--instance", instance, "speed", "9"])
             .output()
             .unwrap();
         if out.status.success() {
-            assert!(String::from_utf8_lossy(&out.stdout).contains("four-leg stance"));
             break;
         }
         assert!(
@@ -230,6 +249,13 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
         );
         std::thread::sleep(Duration::from_millis(200));
     }
+    std::thread::sleep(Duration::from_millis(1500));
+    let out = wavecrab()
+        .args(["ctl", "--instance", instance, "stop"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("four-leg stance"));
     let rejected = wavecrab()
         .args(["ctl", "--instance", instance, "speed", "500"])
         .output()
@@ -239,6 +265,20 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     assert!(child.wait().unwrap().success());
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["summary"]["stop"], "operator");
+    // It walked first, and halted at the touch-down that put the fourth leg down.
+    let events = v["events"].as_array().unwrap();
+    let stop = events.iter().find(|e| e["kind"] == "stop").unwrap();
+    let t_stop = stop["t_s"].as_f64().unwrap();
+    assert!(t_stop > 10.0, "walked before stopping: {stop}");
+    let td = events
+        .iter()
+        .filter(|e| e["kind"] == "touch_down" && e["t_s"].as_f64().unwrap() <= t_stop)
+        .last()
+        .unwrap();
+    assert!(
+        (td["t_s"].as_f64().unwrap() - t_stop).abs() < 1e-9,
+        "halted at the touch-down {td}, not later: {stop}"
+    );
     let last = samples(&rec, "setpoints").pop().unwrap();
     assert_eq!(last["mode"], 3, "halted");
     assert_eq!(
@@ -254,7 +294,7 @@ fn a_malformed_scenario_exits_2_and_starts_nothing() {
     std::fs::write(&bad, "[gait]\nlegs = 5\n").unwrap();
     let rec = tmp("bad-run.jsonl");
     let out = wavecrab()
-        .args(["run", "--instance", "t-bad", "--record"])
+        .args(["run", "--instance", &inst("t-bad"), "--record"])
         .arg(&rec)
         .arg("--scenario")
         .arg(&bad)
@@ -268,7 +308,7 @@ fn a_malformed_scenario_exits_2_and_starts_nothing() {
     );
     assert!(!rec.exists(), "the logger was not started");
     assert!(
-        wavecrab_messages::ipc::nodes_of("t-bad").is_empty(),
+        wavecrab_messages::ipc::nodes_of(&inst("t-bad")).is_empty(),
         "no process was started"
     );
 }
@@ -299,7 +339,7 @@ fn pids_of(instance: &str) -> Vec<i32> {
 
 #[test]
 fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
-    let instance = "t-kill";
+    let instance = &inst("t-kill");
     let mut child = wavecrab()
         .args(["run", "--no-rt", "--instance", instance, "--record"])
         .arg(tmp("t-kill-1.jsonl"))
@@ -307,12 +347,7 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
         .arg(scenario("flat"))
         .spawn()
         .unwrap();
-    let start = Instant::now();
-    while pids_of(instance).len() < 4 {
-        assert!(start.elapsed() < Duration::from_secs(30), "stack did not start");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    std::thread::sleep(Duration::from_millis(500));
+    wait_for_stack(instance);
     // kill -9 the front door and every process of the stack.
     // SAFETY: kill() with our child's pid and a valid signal.
     unsafe { libc::kill(child.id() as i32, libc::SIGKILL) };
@@ -347,12 +382,7 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    let start = Instant::now();
-    while pids_of(instance).len() < 4 {
-        assert!(start.elapsed() < Duration::from_secs(30), "stack did not start");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    std::thread::sleep(Duration::from_millis(500));
+    wait_for_stack(instance);
     // SAFETY: kill() with our child's pid and a valid signal.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let out = child.wait_with_output().unwrap();

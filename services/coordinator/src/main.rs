@@ -121,7 +121,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let (cmd_tx, cmd_rx) = crossbeam_channel::bounded::<Apply>(16);
     let instance = args.instance.clone();
     let stop_cmd = stop.clone();
-    std::thread::Builder::new().name("commands".into()).spawn(move || {
+    let commands = std::thread::Builder::new().name("commands".into()).spawn(move || {
         if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd) {
             tracing::error!("command service stopped: {e}");
         }
@@ -277,6 +277,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         p.p99_ns / 1000,
         p.max_ns / 1000
     );
+    // Let the command thread drop its node and service before the process ends.
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let _ = commands.join();
     result.map(|_| ExitCode::SUCCESS)
 }
 
@@ -344,12 +347,25 @@ fn serve_commands(
     let stack = Stack::open(instance, "coordinator-commands")?;
     let name = Topic::Commands.service(instance);
     let sn: ServiceName = name.as_str().try_into().map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
-    let service = stack
-        .node()
-        .service_builder(&sn)
-        .request_response::<Command, CommandReply>()
-        .open_or_create()
-        .map_err(|e| anyhow::anyhow!("iceoryx2 service `{name}`: {e:?}"))?;
+    // Clients probing for the service while it is being created can make one attempt fail:
+    // retry for a few seconds before giving up.
+    let mut attempt = 0;
+    let service = loop {
+        match stack
+            .node()
+            .service_builder(&sn)
+            .request_response::<Command, CommandReply>()
+            .open_or_create()
+        {
+            Ok(s) => break s,
+            Err(e) if attempt < 50 && !wavecrab_rt::terminated(stop) => {
+                tracing::debug!("iceoryx2 service `{name}`: {e:?}, retrying");
+                attempt += 1;
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            Err(e) => anyhow::bail!("iceoryx2 service `{name}`: {e:?}"),
+        }
+    };
     let server = service
         .server_builder()
         .create()

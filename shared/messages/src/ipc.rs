@@ -52,10 +52,18 @@ impl Stack {
     /// Creates the node `process` of stack `instance`, first removing what dead processes
     /// left behind.
     pub fn open(instance: &str, process: &str) -> Result<Self, IpcError> {
+        Self::open_with(instance, process, true)
+    }
+
+    /// Like [`Stack::open`]; `cleanup` false leaves dead nodes alone (for short-lived
+    /// clients, which should not race a starting stack's own clean-up).
+    pub fn open_with(instance: &str, process: &str, cleanup: bool) -> Result<Self, IpcError> {
         crate::check_instance(instance).map_err(|e| err(instance, e))?;
         // iceoryx2 reports through its own logger; the stack reports errors itself.
         set_log_level(LogLevel::Error);
-        let _ = Node::<ipc::Service>::try_cleanup_dead_nodes(Config::global_config());
+        if cleanup {
+            let _ = Node::<ipc::Service>::try_cleanup_dead_nodes(Config::global_config());
+        }
         let name = format!("wavecrab-{instance}-{process}");
         let node_name = NodeName::new(&name).map_err(|e| err(&name, format!("bad node name: {e:?}")))?;
         let node = NodeBuilder::new()
@@ -297,7 +305,7 @@ pub fn nodes_of(instance: &str) -> Vec<(String, bool)> {
 /// Sends an operator command to the coordinator of `instance` and waits up to `timeout`
 /// for its reply.
 pub fn command(instance: &str, cmd: crate::Command, timeout: Duration) -> Result<crate::CommandReply, IpcError> {
-    let stack = Stack::open(instance, &format!("ctl-{}", std::process::id()))?;
+    let stack = Stack::open_with(instance, &format!("ctl-{}", std::process::id()), false)?;
     let name = Topic::Commands.service(instance);
     let sn: ServiceName = name
         .as_str()
