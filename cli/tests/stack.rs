@@ -272,8 +272,8 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     assert!(t_stop > 10.0, "walked before stopping: {stop}");
     let td = events
         .iter()
-        .filter(|e| e["kind"] == "touch_down" && e["t_s"].as_f64().unwrap() <= t_stop)
-        .last()
+        .rev()
+        .find(|e| e["kind"] == "touch_down" && e["t_s"].as_f64().unwrap() <= t_stop)
         .unwrap();
     assert!(
         (td["t_s"].as_f64().unwrap() - t_stop).abs() < 1e-9,
