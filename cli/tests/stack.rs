@@ -265,20 +265,31 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     assert!(child.wait().unwrap().success());
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["summary"]["stop"], "operator");
-    // It walked first, and halted at the touch-down that put the fourth leg down.
+    // It walked first, and halted with no leg in transfer: every lift-off before the halt
+    // has its touch-down before it too.
     let events = v["events"].as_array().unwrap();
     let stop = events.iter().find(|e| e["kind"] == "stop").unwrap();
     let t_stop = stop["t_s"].as_f64().unwrap();
     assert!(t_stop > 10.0, "walked before stopping: {stop}");
-    let td = events
-        .iter()
-        .rev()
-        .find(|e| e["kind"] == "touch_down" && e["t_s"].as_f64().unwrap() <= t_stop)
-        .unwrap();
+    // Flat ground at 20x the wall clock: contact reports arrive many ticks late, and the
+    // engine's latency window still places every foot on time (no spurious hollow control).
     assert!(
-        (td["t_s"].as_f64().unwrap() - t_stop).abs() < 1e-9,
-        "halted at the touch-down {td}, not later: {stop}"
+        !events.iter().any(|e| e["kind"] == "no_contact"),
+        "spurious no-contact on flat ground"
     );
+    for leg in 1..=4u64 {
+        let before = |kind: &str| {
+            events
+                .iter()
+                .filter(|e| e["kind"] == kind && e["leg"] == leg && e["t_s"].as_f64().unwrap() <= t_stop)
+                .count()
+        };
+        assert_eq!(
+            before("lift_off"),
+            before("touch_down"),
+            "leg {leg} in the air at the halt"
+        );
+    }
     let last = samples(&rec, "setpoints").pop().unwrap();
     assert_eq!(last["mode"], 3, "halted");
     assert_eq!(

@@ -42,9 +42,11 @@ struct Args {
     /// Run gait and plant this many times faster than the wall clock (same tick rate).
     #[arg(long, default_value_t = 1.0)]
     time_scale: f64,
-    /// Ticks by which contact reports may arrive late and still be applied exactly.
-    #[arg(long, default_value_t = 4)]
-    contact_latency_ticks: u32,
+    /// Ticks by which contact reports may arrive late and still be applied exactly (default:
+    /// 4 ticks of debounce and handling plus 2 ms of wall-clock delivery at this rate and
+    /// time scale).
+    #[arg(long)]
+    contact_latency_ticks: Option<u32>,
     /// Stop after this many ticks (0: run until terminated).
     #[arg(long, default_value_t = 0)]
     max_ticks: u64,
@@ -162,7 +164,17 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::from(2));
     }
 
-    let mut engine = Engine::new(params, args.tick_hz, args.contact_latency_ticks);
+    let latency = args
+        .contact_latency_ticks
+        .unwrap_or_else(|| 4 + (0.002 * args.tick_hz * args.time_scale).ceil() as u32);
+    if latency > wavecrab_gait::engine::MAX_LATENCY_TICKS {
+        return usage(format!(
+            "--contact-latency-ticks: {latency} exceeds the engine's window of {} ticks",
+            wavecrab_gait::engine::MAX_LATENCY_TICKS
+        ));
+    }
+    tracing::info!("contact reports are applied exactly up to {latency} ticks late");
+    let mut engine = Engine::new(params, args.tick_hz, latency);
     let mut rate = FixedRate::new(args.tick_hz * args.time_scale);
     let mut health = Health {
         version: VERSION,

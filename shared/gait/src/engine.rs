@@ -24,7 +24,7 @@ pub const MAX_EVENTS_PER_TICK: usize = 16;
 /// Contact reports waiting for the committed state to reach them.
 pub const MAX_PENDING_CONTACTS: usize = 64;
 /// Largest reporting latency the engine absorbs exactly, in ticks.
-pub const MAX_LATENCY_TICKS: u32 = 16;
+pub const MAX_LATENCY_TICKS: u32 = 256;
 
 /// A foot touched the ground: reported by the plant or the contact monitor.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
