@@ -52,8 +52,7 @@ impl Fake {
     /// A fake robot on `scenario`'s terrain, feet where the gait starts.
     pub fn new(scenario: &Scenario, sensor: SensorModel) -> Self {
         let gait = Gait::new(scenario.params);
-        let engine = wavecrab_gait::Engine::new(scenario.params, 1000.0, 1);
-        let start = engine.output().setpoints_mm;
+        let start = wavecrab_gait::engine::initial_pose(scenario.params);
         let plant = Plant::new(&gait, scenario.terrain.clone(), scenario.limits, &start[..gait.legs]);
         Self {
             plant,

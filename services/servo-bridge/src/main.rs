@@ -162,9 +162,8 @@ struct HeldTargets {
 
 impl HeldTargets {
     fn initial(s: &Scenario) -> Self {
-        let e = wavecrab_gait::Engine::new(s.params, 1000.0, 1);
         Self {
-            targets: e.output().setpoints_mm,
+            targets: wavecrab_gait::engine::initial_pose(s.params),
         }
     }
 }

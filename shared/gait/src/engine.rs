@@ -1118,6 +1118,17 @@ fn unreachable_plan(start: Vec3, end: Vec3, top: f64, dur: f64, vz: f64) -> Tran
     }
 }
 
+/// Where every foot stands when a gait starts (t = 0, leg 1 just placed): the pose a robot
+/// must be in before the engine drives it.
+pub fn initial_pose(params: GaitParams) -> [Vec3; MAX_LEGS] {
+    let core = Core::new(Gait::new(params));
+    let mut pose = [Vec3::zeros(); MAX_LEGS];
+    for (i, p) in pose.iter_mut().enumerate().take(params.legs) {
+        *p = core.foot(i, 0.0);
+    }
+    pose
+}
+
 /// Per-tick output of the engine.
 #[derive(Debug, Clone, Copy)]
 pub struct TickOutput {
@@ -1226,6 +1237,7 @@ impl Engine {
         };
         let c = e.committed;
         e.fill(&c, 0.0);
+        debug_assert_eq!(e.out.setpoints_mm, initial_pose(params));
         e
     }
 
