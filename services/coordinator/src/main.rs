@@ -392,28 +392,10 @@ fn serve_commands(
                 match c.kind {
                     command_kind::START => send(&tx, Apply::Start, "start: resuming at the current tick"),
                     command_kind::STOP => send(&tx, Apply::Stop, "stop: holding at the next four-leg stance"),
-                    command_kind::SET_SPEED => {
-                        let mut p = params;
-                        p.speed_mm_s = c.value;
-                        p.period_s = p.stroke_mm / (p.duty_factor * c.value);
-                        let t_min = wavecrab_gait::timing::min_period(p.min_return_time_s(), p.duty_factor);
-                        if !(c.value.is_finite() && c.value > 0.0) {
-                            CommandReply::new(false, &format!("speed must be positive, got {}", c.value))
-                        } else if p.period_s < t_min {
-                            CommandReply::new(
-                                false,
-                                &format!(
-                                    "{} mm/s gives T0 = {:.3} s, below the eq 8 bound of {:.3} s: at most {:.3} mm/s",
-                                    c.value,
-                                    p.period_s,
-                                    t_min,
-                                    p.stroke_mm / (p.duty_factor * t_min)
-                                ),
-                            )
-                        } else {
-                            send(&tx, Apply::Speed(c.value), &format!("speed {} mm/s from the next cycle boundary", c.value))
-                        }
-                    }
+                    command_kind::SET_SPEED => match params.check_speed(c.value) {
+                        Err(e) => CommandReply::new(false, &e.to_string()),
+                        Ok(()) => send(&tx, Apply::Speed(c.value), &format!("speed {} mm/s from the next cycle boundary", c.value)),
+                    },
                     command_kind::SET_CRAB_ANGLE => CommandReply::new(
                         false,
                         "changing the crab angle while running is not supported yet: restart the coordinator with the new crab-angle-deg",

@@ -1291,21 +1291,8 @@ impl Engine {
 
     /// Asks for body speed `speed_mm_s` from the next cycle boundary on. Checked against the
     /// paper's constraints first (eq 8 for the new period); the error says why it was refused.
-    pub fn request_speed(&mut self, speed_mm_s: f64) -> Result<(), String> {
-        let p = self.committed.g.p;
-        if !(speed_mm_s.is_finite() && speed_mm_s > 0.0) {
-            return Err(format!(
-                "speed must be a positive finite number of mm/s, got {speed_mm_s}"
-            ));
-        }
-        let period = p.stroke_mm / (p.duty_factor * speed_mm_s);
-        let t_min = crate::timing::min_period(p.min_return_time_s(), p.duty_factor);
-        if period < t_min {
-            return Err(format!(
-                "{speed_mm_s} mm/s gives a period of {period:.3} s, below the eq 8 bound of {t_min:.3} s: at most {:.3} mm/s",
-                p.stroke_mm / (p.duty_factor * t_min)
-            ));
-        }
+    pub fn request_speed(&mut self, speed_mm_s: f64) -> Result<(), crate::SpeedError> {
+        self.committed.g.p.check_speed(speed_mm_s)?;
         let t = self.tick as f64 * self.dt_s;
         self.committed.speed_request = Some((t, speed_mm_s));
         self.rebuild_present = true;

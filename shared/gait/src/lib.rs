@@ -36,4 +36,4 @@ pub use engine::{
 };
 pub use gait::Gait;
 pub use geometry::{Vec2, Vec3};
-pub use params::{ConfigError, ConfigErrors, GaitParams, RawGait};
+pub use params::{ConfigError, ConfigErrors, GaitParams, RawGait, SpeedError};

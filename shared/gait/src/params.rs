@@ -112,6 +112,25 @@ impl GaitParams {
         timing::min_return_time(self.clearance_mm, self.stroke_mm, self.vz_max_mm_s, self.vxy_max_mm_s)
     }
 
+    /// Checks a new body speed against the paper's constraints: positive, and a period
+    /// T = R0 / (β v) that satisfies eq (8). Allocation-free; the error formats itself.
+    pub fn check_speed(&self, speed_mm_s: f64) -> Result<(), SpeedError> {
+        if !(speed_mm_s.is_finite() && speed_mm_s > 0.0) {
+            return Err(SpeedError::NotPositive { speed_mm_s });
+        }
+        let period_s = self.stroke_mm / (self.duty_factor * speed_mm_s);
+        let min_period_s = timing::min_period(self.min_return_time_s(), self.duty_factor);
+        if period_s < min_period_s {
+            return Err(SpeedError::BreaksEq8 {
+                speed_mm_s,
+                period_s,
+                min_period_s,
+                max_speed_mm_s: self.stroke_mm / (self.duty_factor * min_period_s),
+            });
+        }
+        Ok(())
+    }
+
     /// Half the number of legs, n.
     pub fn half_legs(&self) -> usize {
         self.legs / 2
@@ -314,6 +333,41 @@ impl GaitParams {
             return Err(ConfigErrors(v.errors));
         }
         Ok(params)
+    }
+}
+
+/// Why a body speed was refused.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SpeedError {
+    /// Not a positive finite number.
+    NotPositive {
+        /// The speed asked for, mm/s.
+        speed_mm_s: f64,
+    },
+    /// The period it gives is below the bound of eq (8).
+    BreaksEq8 {
+        /// The speed asked for, mm/s.
+        speed_mm_s: f64,
+        /// The period it would give, s.
+        period_s: f64,
+        /// The eq (8) bound, s.
+        min_period_s: f64,
+        /// The fastest allowed speed, mm/s.
+        max_speed_mm_s: f64,
+    },
+}
+
+impl fmt::Display for SpeedError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match *self {
+            SpeedError::NotPositive { speed_mm_s } => {
+                write!(f, "speed must be a positive finite number of mm/s, got {speed_mm_s}")
+            }
+            SpeedError::BreaksEq8 { speed_mm_s, period_s, min_period_s, max_speed_mm_s } => write!(
+                f,
+                "{speed_mm_s} mm/s gives T0 = {period_s:.3} s, below the eq 8 bound of {min_period_s:.3} s: at most {max_speed_mm_s:.3} mm/s"
+            ),
+        }
     }
 }
 
@@ -528,6 +582,20 @@ mod tests {
         let (m, leg, lifting) = crate::Gait::new(GaitParams::section7()).flat_min_lsm();
         assert!((m - 500.0 * 0.02 / 0.77).abs() < 1e-9);
         assert_eq!((leg, lifting), (4, true));
+    }
+
+    #[test]
+    fn speed_changes_are_checked_against_eq8() {
+        let p = GaitParams::section7();
+        assert!(p.check_speed(9.0).is_ok());
+        let e = p.check_speed(50.0).unwrap_err();
+        // t_r,min = 2*50/50 + 500/100 = 7 s; bound 7 / 0.23 = 30.435 s; at most 500/(0.77*30.435).
+        assert!(
+            e.to_string()
+                .contains("below the eq 8 bound of 30.435 s: at most 21.336 mm/s"),
+            "{e}"
+        );
+        assert!(matches!(p.check_speed(f64::NAN), Err(SpeedError::NotPositive { .. })));
     }
 
     #[test]

@@ -24,6 +24,20 @@ pub struct Contacts {
     len: usize,
 }
 
+impl Default for Contacts {
+    /// No contacts.
+    fn default() -> Self {
+        Self {
+            items: [ContactReport {
+                leg: 0,
+                t_s: 0.0,
+                pos_mm: Vec3::zeros(),
+            }; MAX_LEGS],
+            len: 0,
+        }
+    }
+}
+
 impl Contacts {
     /// The contacts, in leg order.
     pub fn as_slice(&self) -> &[ContactReport] {
@@ -95,14 +109,7 @@ impl Plant {
     /// Moves every foot toward its setpoint over `(t0_s, t0_s + dt_s]` and returns the
     /// touch-downs in that interval.
     pub fn step(&mut self, t0_s: f64, dt_s: f64, setpoints: &[Vec3]) -> Contacts {
-        let mut out = Contacts {
-            items: [ContactReport {
-                leg: 0,
-                t_s: 0.0,
-                pos_mm: Vec3::zeros(),
-            }; MAX_LEGS],
-            len: 0,
-        };
+        let mut out = Contacts::default();
         let dxy = self.limits.vxy_max_mm_s * dt_s;
         let dz = self.limits.vz_max_mm_s * dt_s;
         for i in 0..self.legs {

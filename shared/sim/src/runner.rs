@@ -182,7 +182,7 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
     let mut span_state = first.leg_state;
     let mut outside = 0u64;
     let limit_s = (opts.cycles as f64 + 1.0) * params.period_s * 4.0 + 120.0;
-    let mut contacts = plant.step(0.0, 0.0, &first.setpoints_mm[..legs]);
+    let mut contacts = crate::plant::Contacts::default();
     let mut finish_tick: Option<u64> = None;
     let mut end;
     loop {

@@ -57,7 +57,7 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
     let start = engine.output().setpoints_mm;
     let mut plant = Plant::new(&gait, terrain, limits, &start[..4]);
     let dt = engine.dt_s();
-    let mut contacts = plant.step(0.0, 0.0, &start[..4]);
+    let mut contacts = wavecrab_sim::plant::Contacts::default();
     let mut controls = 0u32;
 
     COUNTING.store(true, Ordering::SeqCst);

@@ -35,7 +35,7 @@ fn walk(s: &Scenario, tick_hz: f64, mut check: impl FnMut(&wavecrab_gait::TickOu
     let start = *engine.output();
     let mut plant = Plant::new(&gait, s.terrain.clone(), s.limits, &start.setpoints_mm[..legs]);
     let dt = engine.dt_s();
-    let mut contacts = plant.step(0.0, 0.0, &start.setpoints_mm[..legs]);
+    let mut contacts = wavecrab_sim::plant::Contacts::default();
     let mut prev = start;
     loop {
         let out = *engine.step(contacts.as_slice());
