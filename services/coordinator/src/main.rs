@@ -11,8 +11,8 @@ use clap::Parser;
 use wavecrab_gait::{ContactReport, Engine, GaitParams};
 use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{
-    command_kind, leg_state_code, mode_code, process, state, Command, CommandReply, ContactBatch, Feedback, GaitEvent,
-    Health, PointMm, Setpoints, Topic, MAX_LEGS, VERSION,
+    command_kind, process, state, Command, CommandReply, ContactBatch, CoordinatorConfig, Feedback, GaitEvent, Health,
+    Setpoints, Topic, MAX_LEGS, VERSION,
 };
 use wavecrab_rt::{FixedRate, RtRequest};
 use wavecrab_sim::Scenario;
@@ -112,6 +112,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let setpoints_pub = stack.publisher::<Setpoints>(Topic::Setpoints)?;
     let events_pub = stack.publisher::<GaitEvent>(Topic::GaitEvents)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
+    let config_pub = stack.publisher::<CoordinatorConfig>(Topic::Config)?;
     // Polled, not woken: iceoryx2 0.9.3's listener waits allocate, and the loop must not.
     let contacts_sub = stack.polled_subscriber::<ContactBatch>(Topic::Contacts)?;
     let feedback_sub = stack.polled_subscriber::<Feedback>(Topic::Feedback)?;
@@ -175,6 +176,18 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     tracing::info!("contact reports are applied exactly up to {latency} ticks late");
     let mut engine = Engine::new(params, args.tick_hz, latency);
+    let config = CoordinatorConfig {
+        version: VERSION,
+        legs: params.legs as u32,
+        tick_hz: args.tick_hz,
+        time_scale: if args.lockstep { 0.0 } else { args.time_scale },
+        contact_latency_ticks: latency,
+        lockstep: args.lockstep as u8,
+        publish_ns: 0,
+    };
+    config_pub.send(&config)?;
+    let config_every = (args.tick_hz.round() as u64).max(1);
+    let mut event_seq: u64 = 0;
     let mut rate = FixedRate::new(args.tick_hz * args.time_scale);
     let mut health = Health {
         version: VERSION,
@@ -196,6 +209,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // connections map shared memory); from then on the loop must not allocate.
     let warmup_ticks = ((args.tick_hz * 0.1) as u64).max(10);
     let mut tick: u64 = 0;
+    let mut last_sent = Setpoints::from_output(engine.output());
     let result = loop {
         if wavecrab_rt::terminated(&stop) || (args.max_ticks > 0 && tick >= args.max_ticks) {
             break Ok(());
@@ -213,7 +227,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 waited += 1;
                 if waited.is_multiple_of(10_000) {
                     // Re-send the last setpoints: a reader that joined late may have missed them.
-                    setpoints_pub.send(&setpoints_of(engine.output()))?;
+                    setpoints_pub.send(&last_sent)?;
                 }
                 if waited > 1_500_000 {
                     break;
@@ -230,25 +244,48 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             drain(&contacts_sub, &mut inputs, &mut n, &mut last_batch, &mut dropped)?;
         }
         while let Ok(Some(_)) = feedback_sub.try_recv() {}
-        while let Ok(cmd) = cmd_rx.try_recv() {
-            match cmd {
+        // What the engine is given this tick is recorded with its setpoints (for replay).
+        let mut applied = ([0u8; 4], [0.0f64; 4]);
+        let mut n_applied = 0;
+        while n_applied < applied.0.len() {
+            let Ok(cmd) = cmd_rx.try_recv() else { break };
+            let (kind, value) = match cmd {
                 Apply::Start => {
                     engine.request_start();
+                    (command_kind::START, 0.0)
                 }
-                Apply::Stop => engine.request_stop(),
+                Apply::Stop => {
+                    engine.request_stop();
+                    (command_kind::STOP, 0.0)
+                }
                 Apply::Speed(v) => {
                     let _ = engine.request_speed(v);
+                    (command_kind::SET_SPEED, v)
                 }
-            }
+            };
+            applied.0[n_applied] = kind;
+            applied.1[n_applied] = value;
+            n_applied += 1;
         }
         if tick == warmup_ticks {
             alloc_count::start_counting_this_thread();
         }
         let out = engine.step(&inputs[..n]);
         tick = out.tick;
-        setpoints_pub.send(&setpoints_of(out))?;
+        let mut sp = Setpoints::from_output(out);
+        sp.contacts_through_tick = last_batch;
+        sp.commands_applied = applied.0;
+        sp.command_values = applied.1;
+        setpoints_pub.send(&sp)?;
+        last_sent = sp;
         for e in out.events.as_slice() {
-            events_pub.send(&GaitEvent::from_event(tick, e))?;
+            event_seq += 1;
+            let mut m = GaitEvent::from_event(tick, e);
+            m.seq = event_seq;
+            events_pub.send(&m)?;
+        }
+        if tick.is_multiple_of(config_every) {
+            config_pub.send(&config)?;
         }
         if tick.is_multiple_of(health_every) {
             let p = rate.lateness.percentiles();
@@ -324,29 +361,6 @@ fn drain(
         }
     }
     Ok(())
-}
-
-fn setpoints_of(out: &wavecrab_gait::TickOutput) -> Setpoints {
-    let mut s = Setpoints {
-        version: VERSION,
-        legs: out.legs as u32,
-        tick: out.tick,
-        t_s: out.t_s,
-        stroke_mm: out.stroke_mm,
-        period_s: out.period_s,
-        speed_mm_s: out.speed_mm_s,
-        lsm_mm: out.lsm_mm,
-        travel_mm: out.travel_mm,
-        gait_time: out.gait_time,
-        mode: mode_code(out.mode),
-        ..Setpoints::default()
-    };
-    for i in 0..out.legs {
-        s.foot_mm[i] = PointMm::from(out.setpoints_mm[i]);
-        s.leg_state[i] = leg_state_code(out.leg_state[i]);
-        s.local_phase[i] = out.local_phase[i];
-    }
-    s
 }
 
 fn serve_commands(

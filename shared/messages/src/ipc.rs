@@ -139,10 +139,7 @@ impl Stack {
     }
 
     /// A publisher on `topic`, with the notifier that wakes its readers.
-    pub fn publisher<T: Debug + Copy + Default + ZeroCopySend + 'static>(
-        &self,
-        topic: Topic,
-    ) -> Result<Pub<T>, IpcError> {
+    pub fn publisher<T: crate::Payload>(&self, topic: Topic) -> Result<Pub<T>, IpcError> {
         let name = topic.service(&self.instance);
         let publisher = self
             .pubsub::<T>(topic)?
@@ -205,20 +202,23 @@ type PortFactoryEvent = iceoryx2::service::port_factory::event::PortFactory<ipc:
 type PortFactoryPubSub<T> = iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>;
 
 /// A publisher and its wake-up notifier.
-pub struct Pub<T: Debug + Copy + Default + ZeroCopySend + 'static> {
+pub struct Pub<T: crate::Payload> {
     publisher: Publisher<ipc::Service, T, ()>,
     notifier: Notifier<ipc::Service>,
     name: String,
 }
 
-impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Pub<T> {
-    /// Sends a copy of `value` into shared memory and wakes the readers. Allocation-free.
+impl<T: crate::Payload> Pub<T> {
+    /// Sends a copy of `value`, stamped with its publication time, into shared memory and
+    /// wakes the readers. Allocation-free.
     pub fn send(&self, value: &T) -> Result<(), IpcError> {
         let sample = self
             .publisher
             .loan_uninit()
             .map_err(|e| err(&self.name, format!("loan failed: {e:?}")))?;
-        let sample = sample.write_payload(*value);
+        let mut v = *value;
+        v.set_publish_ns(crate::wall_ns());
+        let sample = sample.write_payload(v);
         sample
             .send()
             .map_err(|e| err(&self.name, format!("send failed: {e:?}")))?;

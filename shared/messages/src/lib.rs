@@ -16,18 +16,40 @@ use wavecrab_gait::{ContactReport, Event, EventKind, GaitMode, LegState, StopRea
 pub use wavecrab_gait::MAX_LEGS;
 
 /// Protocol version carried by every payload; a process refuses samples of another version.
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 
 /// A point in the body frame, mm.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[repr(C)]
 pub struct PointMm {
     /// x, forward.
+    #[serde(deserialize_with = "nan::f64")]
+    #[schemars(with = "Option<f64>")]
     pub x: f64,
     /// y, left.
+    #[serde(deserialize_with = "nan::f64")]
+    #[schemars(with = "Option<f64>")]
     pub y: f64,
     /// z, up.
+    #[serde(deserialize_with = "nan::f64")]
+    #[schemars(with = "Option<f64>")]
     pub z: f64,
+}
+
+/// JSON has no NaN: serde_json writes it as `null`; these read `null` back as NaN.
+mod nan {
+    use serde::{Deserialize, Deserializer};
+
+    pub fn f64<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+    }
+
+    pub fn array<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; super::MAX_LEGS], D::Error> {
+        let v = <[Option<f64>; super::MAX_LEGS]>::deserialize(d)?;
+        Ok(v.map(|x| x.unwrap_or(f64::NAN)))
+    }
 }
 
 impl From<Vec3> for PointMm {
@@ -50,7 +72,9 @@ impl PointMm {
 }
 
 /// Leg setpoints of one coordinator tick (topic [`Topic::Setpoints`]).
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[repr(C)]
 pub struct Setpoints {
     /// [`VERSION`].
@@ -81,10 +105,22 @@ pub struct Setpoints {
     pub gait_time: f64,
     /// 0 walking, 1 hollow control, 2 stopped, 3 halted.
     pub mode: u8,
+    /// Engine inputs of this tick, for replay: the contact batches of every feedback tick up
+    /// to this one were applied before the tick was computed.
+    pub contacts_through_tick: u64,
+    /// Engine inputs of this tick, for replay: operator commands applied before it was
+    /// computed ([`command_kind`], 0 for none), in order.
+    pub commands_applied: [u8; 4],
+    /// Values of `commands_applied` (mm/s for a speed).
+    pub command_values: [f64; 4],
+    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
+    pub publish_ns: u64,
 }
 
 /// Servo feedback of one tick (topic [`Topic::Feedback`]).
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[repr(C)]
 pub struct Feedback {
     /// [`VERSION`].
@@ -101,9 +137,14 @@ pub struct Feedback {
     pub contact_force_n: [f64; MAX_LEGS],
     /// Time of the last rising edge of the contact sensor, s (NaN: none this tick). Sensors
     /// with hardware timestamps fill it; others leave NaN and the tick time is used.
+    /// Recorded as `null` when NaN.
+    #[serde(deserialize_with = "nan::array")]
+    #[schemars(with = "[Option<f64>; MAX_LEGS]")]
     pub contact_edge_t_s: [f64; MAX_LEGS],
     /// Per-axis status bits per leg (0: healthy).
     pub axis_fault: [u32; MAX_LEGS],
+    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
+    pub publish_ns: u64,
 }
 
 /// Kinds of [`ContactEvent`].
@@ -117,7 +158,9 @@ pub mod contact_kind {
 }
 
 /// One contact event.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[repr(C)]
 pub struct ContactEvent {
     /// Leg, 1-based.
@@ -133,7 +176,9 @@ pub struct ContactEvent {
 /// Everything the contact monitor concluded from one feedback sample (topic
 /// [`Topic::Contacts`]). Sent for every feedback tick, with or without events, so that a
 /// lockstep coordinator knows when a tick is complete.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[repr(C)]
 pub struct ContactBatch {
     /// [`VERSION`].
@@ -144,6 +189,8 @@ pub struct ContactBatch {
     pub tick: u64,
     /// The events.
     pub events: [ContactEvent; MAX_LEGS],
+    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
+    pub publish_ns: u64,
 }
 
 impl ContactBatch {
@@ -167,7 +214,9 @@ impl ContactBatch {
 
 /// A committed gait event (topic [`Topic::GaitEvents`]): [`wavecrab_gait::Event`] in a fixed
 /// layout.
-#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[repr(C)]
 pub struct GaitEvent {
     /// [`VERSION`].
@@ -190,6 +239,10 @@ pub struct GaitEvent {
     pub lsm_after_mm: f64,
     /// Kind-specific values (see [`GaitEvent::from_event`]).
     pub values: [f64; 4],
+    /// Number of this event in the run, from 1 (a gap means a lost event).
+    pub seq: u64,
+    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
+    pub publish_ns: u64,
 }
 
 /// Event kinds on the wire.
@@ -255,6 +308,8 @@ impl GaitEvent {
             lsm_before_mm: e.lsm_before_mm,
             lsm_after_mm: e.lsm_after_mm,
             values: [0.0; 4],
+            seq: 0,
+            publish_ns: 0,
         };
         let (kind, code, values) = match e.kind {
             EventKind::LiftOff { stroke_mm } => (EventCode::LiftOff, 0, [stroke_mm, 0.0, 0.0, 0.0]),
@@ -381,7 +436,9 @@ pub mod state {
 }
 
 /// Health of one process (topic [`Topic::Health`]), published about ten times a second.
-#[derive(Debug, Clone, Copy, Default, ZeroCopySend, serde::Serialize)]
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
 #[repr(C)]
 pub struct Health {
     /// [`VERSION`].
@@ -410,6 +467,82 @@ pub struct Health {
     pub dropped: u64,
     /// Heap allocations inside the control loop after warm-up (must stay 0).
     pub loop_allocations: u64,
+    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
+    pub publish_ns: u64,
+}
+
+/// The coordinator's settings (topic [`Topic::Config`]): what a replay needs besides the
+/// scenario. Published at start and then every second, so a late or restarted logger has it.
+#[derive(
+    Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
+)]
+#[repr(C)]
+pub struct CoordinatorConfig {
+    /// [`VERSION`].
+    pub version: u32,
+    /// Legs in use.
+    pub legs: u32,
+    /// Loop rate in gait time, Hz.
+    pub tick_hz: f64,
+    /// Gait time per wall-clock time (1: real time).
+    pub time_scale: f64,
+    /// Ticks by which contact reports may arrive late and still be applied exactly.
+    pub contact_latency_ticks: u32,
+    /// 1 lockstep, 0 wall clock.
+    pub lockstep: u8,
+    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
+    pub publish_ns: u64,
+}
+
+/// A payload that can be published: the publisher stamps its wall-clock publication time.
+pub trait Payload: core::fmt::Debug + Copy + Default + ZeroCopySend + 'static {
+    /// Sets the publication time, ns since the Unix epoch.
+    fn set_publish_ns(&mut self, ns: u64);
+}
+
+macro_rules! stamped {
+    ($($t:ty),*) => {$(
+        impl Payload for $t {
+            fn set_publish_ns(&mut self, ns: u64) {
+                self.publish_ns = ns;
+            }
+        }
+    )*};
+}
+stamped!(Setpoints, Feedback, ContactBatch, GaitEvent, Health, CoordinatorConfig);
+
+/// Wall-clock time, ns since the Unix epoch (a vDSO clock read: no system call, no allocation).
+pub fn wall_ns() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_nanos() as u64)
+        .unwrap_or(0)
+}
+
+impl Setpoints {
+    /// The setpoints of an engine tick (engine-input fields left empty).
+    pub fn from_output(out: &wavecrab_gait::TickOutput) -> Self {
+        let mut s = Setpoints {
+            version: VERSION,
+            legs: out.legs as u32,
+            tick: out.tick,
+            t_s: out.t_s,
+            stroke_mm: out.stroke_mm,
+            period_s: out.period_s,
+            speed_mm_s: out.speed_mm_s,
+            lsm_mm: out.lsm_mm,
+            travel_mm: out.travel_mm,
+            gait_time: out.gait_time,
+            mode: mode_code(out.mode),
+            ..Setpoints::default()
+        };
+        for i in 0..out.legs {
+            s.foot_mm[i] = PointMm::from(out.setpoints_mm[i]);
+            s.leg_state[i] = leg_state_code(out.leg_state[i]);
+            s.local_phase[i] = out.local_phase[i];
+        }
+        s
+    }
 }
 
 /// Operator requests (service [`Topic::Commands`], request-response).
@@ -499,16 +632,19 @@ pub enum Topic {
     Health,
     /// [`Command`] / [`CommandReply`], operator → coordinator.
     Commands,
+    /// [`CoordinatorConfig`], coordinator → logger.
+    Config,
 }
 
 impl Topic {
     /// Every publish-subscribe topic (what the logger records).
-    pub const RECORDED: [Topic; 5] = [
+    pub const RECORDED: [Topic; 6] = [
         Topic::Setpoints,
         Topic::Feedback,
         Topic::Contacts,
         Topic::GaitEvents,
         Topic::Health,
+        Topic::Config,
     ];
 
     /// Short name, as in recordings.
@@ -520,6 +656,7 @@ impl Topic {
             Topic::GaitEvents => "gait_events",
             Topic::Health => "health",
             Topic::Commands => "commands",
+            Topic::Config => "config",
         }
     }
 
@@ -625,6 +762,37 @@ mod tests {
         let r = CommandReply::new(false, &long);
         assert!(r.reason().len() <= 192 && r.reason().chars().all(|c| c == 'é'));
         assert_eq!(CommandReply::new(true, "ok").reason(), "ok");
+    }
+
+    #[test]
+    fn nan_is_recorded_as_null_and_read_back_as_nan() {
+        let mut fb = Feedback {
+            contact_edge_t_s: [f64::NAN; MAX_LEGS],
+            ..Feedback::default()
+        };
+        fb.foot_mm[0].z = f64::NAN;
+        let text = serde_json::to_string(&fb).unwrap();
+        assert!(text.contains("\"contact_edge_t_s\":[null,"), "{text}");
+        let back: Feedback = serde_json::from_str(&text).unwrap();
+        assert!(back.contact_edge_t_s.iter().all(|t| t.is_nan()) && back.foot_mm[0].z.is_nan());
+        // The schema allows the null.
+        let schema = serde_json::to_value(schemars::schema_for!(Feedback)).unwrap();
+        let items = &schema["properties"]["contact_edge_t_s"]["items"];
+        assert!(items.to_string().contains("null"), "{items}");
+    }
+
+    #[test]
+    fn publishers_stamp_every_payload() {
+        fn stamp<T: Payload>(mut v: T) -> T {
+            v.set_publish_ns(42);
+            v
+        }
+        assert_eq!(stamp(Setpoints::default()).publish_ns, 42);
+        assert_eq!(stamp(Feedback::default()).publish_ns, 42);
+        assert_eq!(stamp(ContactBatch::default()).publish_ns, 42);
+        assert_eq!(stamp(GaitEvent::default()).publish_ns, 42);
+        assert_eq!(stamp(Health::default()).publish_ns, 42);
+        assert_eq!(stamp(CoordinatorConfig::default()).publish_ns, 42);
     }
 
     #[test]

@@ -7,6 +7,9 @@
 
 #![warn(missing_docs)]
 
+mod fingerprint;
+pub use fingerprint::{fingerprint, Fingerprint};
+
 use std::fmt;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
