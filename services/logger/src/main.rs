@@ -1,46 +1,59 @@
-//! wavecrab-logger: records every topic of a stack to a JSON-lines file.
-//!
-//! Format (one JSON object per line):
-//! - first line: `{"format": "wavecrab-jsonl", "version": 1, "instance": ..., "scenario": ...}`
-//! - then one line per sample: `{"topic": "setpoints"|"feedback"|"contacts"|"gait_events"|"health",
-//!   "rx_ns": <monotonic receive time>, "sample": {<the payload's fields>}}`
-//! - last line: `{"end": true, "counts": {topic: n}, "dropped": {topic: n}}`
+//! wavecrab-logger: records every topic of a stack to an MCAP file (format: the
+//! wavecrab-recording crate).
 //!
 //! The logger reads with iceoryx2's safe overflow: a slow logger loses the oldest samples, it
-//! never blocks a publisher. Samples lost that way are found from the tick sequence of the
-//! per-tick topics and reported in the last line and on the health topic.
+//! never blocks a publisher. Samples lost that way are found from the tick numbers of the
+//! per-tick topics and the event numbers of the gait events, and are recorded on the
+//! `logger_drops` topic, on the health topic and in the log.
 
 use std::collections::BTreeMap;
-use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use clap::Parser;
+use schemars::JsonSchema;
 use serde::Serialize;
 use wavecrab_messages::ipc::{Stack, Sub};
-use wavecrab_messages::{process, state, ContactBatch, Feedback, GaitEvent, Health, Setpoints, Topic, VERSION};
+use wavecrab_messages::{
+    process, state, wall_ns, ContactBatch, CoordinatorConfig, Feedback, GaitEvent, Health, Payload, Setpoints, Topic,
+    VERSION,
+};
+use wavecrab_recording::{Drops, Header, Rotation, Writer, DROPS_TOPIC};
 
 #[derive(Parser, Debug)]
-#[command(name = "wavecrab-logger", version, about = "Records every topic of a wavecrab stack")]
+#[command(
+    name = "wavecrab-logger",
+    version,
+    about = "Records every topic of a wavecrab stack to MCAP"
+)]
 struct Args {
     /// Stack instance.
     #[arg(long, default_value = "default")]
     instance: String,
-    /// Recording to write (JSON lines).
+    /// Recording to write (MCAP). Rotated parts are written beside it as <stem>.<n>.mcap.
     #[arg(long)]
     record: PathBuf,
-    /// Scenario name for the header.
-    #[arg(long, default_value = "")]
-    scenario_name: String,
-}
-
-#[derive(Serialize)]
-struct Line<'a, T: Serialize> {
-    topic: &'a str,
-    rx_ns: u64,
-    sample: &'a T,
+    /// Scenario file the stack runs: its text goes into the recording's header (replay
+    /// needs it).
+    #[arg(long)]
+    scenario: Option<PathBuf>,
+    /// Scenario name for the header (default: the scenario's own).
+    #[arg(long)]
+    scenario_name: Option<String>,
+    /// JSON file with each process's command-line settings, `{"process": ["--flag", ...]}`,
+    /// for the header.
+    #[arg(long)]
+    settings: Option<PathBuf>,
+    /// Data at risk on a crash: the recording is flushed this often, ms.
+    #[arg(long, default_value_t = 100)]
+    flush_ms: u64,
+    /// Start a new part at this size, MiB (0: never).
+    #[arg(long, default_value_t = 1024)]
+    rotate_mib: u64,
+    /// Start a new part after this many seconds (0: never).
+    #[arg(long, default_value_t = 0)]
+    rotate_s: u64,
 }
 
 fn main() -> ExitCode {
@@ -56,63 +69,129 @@ fn main() -> ExitCode {
 }
 
 struct Recorder {
-    out: BufWriter<File>,
+    out: Writer,
     counts: BTreeMap<&'static str, u64>,
-    dropped: BTreeMap<&'static str, u64>,
-    last_tick: BTreeMap<&'static str, u64>,
+    drops: Drops,
+    last_seq: BTreeMap<&'static str, u64>,
 }
 
 impl Recorder {
-    fn write<T: Serialize>(&mut self, topic: Topic, sample: &T, tick: Option<u64>) -> anyhow::Result<()> {
-        let name = topic.name();
-        if let Some(t) = tick {
-            let last = self.last_tick.entry(name).or_insert(0);
+    fn write<T: Serialize + JsonSchema>(
+        &mut self,
+        name: &'static str,
+        sample: &T,
+        publish_ns: u64,
+        seq: Option<u64>,
+    ) -> anyhow::Result<()> {
+        if let Some(t) = seq {
+            let last = self.last_seq.entry(name).or_insert(0);
             if t <= *last {
                 return Ok(()); // a re-sent tick
             }
             if *last != 0 && t > *last + 1 {
-                *self.dropped.entry(name).or_insert(0) += t - *last - 1;
+                *self.drops.per_topic.entry(name.to_owned()).or_insert(0) += t - *last - 1;
+                self.drops.total += t - *last - 1;
             }
             *last = t;
         }
-        serde_json::to_writer(
-            &mut self.out,
-            &Line {
-                topic: name,
-                rx_ns: wavecrab_rt::now_ns(),
-                sample,
-            },
-        )?;
-        self.out.write_all(b"\n")?;
+        self.out.write(name, seq, wall_ns(), publish_ns, sample)?;
         *self.counts.entry(name).or_insert(0) += 1;
         Ok(())
     }
 
-    fn drain<T: std::fmt::Debug + Copy + Default + Serialize + iceoryx2::prelude::ZeroCopySend + 'static>(
+    fn drain<T: Payload + Serialize + JsonSchema>(
         &mut self,
         topic: Topic,
         sub: &Sub<T>,
-        tick: impl Fn(&T) -> Option<u64>,
+        meta: impl Fn(&T) -> (u64, Option<u64>),
     ) -> anyhow::Result<usize> {
         let mut n = 0;
         while let Some(s) = sub.try_recv()? {
-            self.write(topic, &s, tick(&s))?;
+            let (publish_ns, seq) = meta(&s);
+            self.write(topic.name(), &s, publish_ns, seq)?;
             n += 1;
         }
         Ok(n)
     }
+
+    fn write_drops(&mut self) -> anyhow::Result<()> {
+        let d = self.drops.clone();
+        let now = wall_ns();
+        self.out.write(DROPS_TOPIC, None, now, now, &d)?;
+        Ok(())
+    }
+}
+
+fn usage(msg: String) -> anyhow::Result<ExitCode> {
+    eprintln!("{msg}");
+    Ok(ExitCode::from(2))
 }
 
 fn run(args: Args) -> anyhow::Result<ExitCode> {
     if let Err(e) = wavecrab_messages::check_instance(&args.instance) {
-        eprintln!("--instance: {e}");
-        return Ok(ExitCode::from(2));
+        return usage(format!("--instance: {e}"));
     }
-    if let Some(dir) = args.record.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", dir.display()))?;
+    if args.flush_ms == 0 || args.flush_ms > 10_000 {
+        return usage(format!("--flush-ms must be from 1 to 10000, got {}", args.flush_ms));
     }
-    let file =
-        File::create(&args.record).map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", args.record.display()))?;
+    let (scenario_toml, mut scenario_name) = match &args.scenario {
+        Some(p) => {
+            let text = match std::fs::read_to_string(p) {
+                Ok(t) => t,
+                Err(e) => return usage(format!("{}: cannot read the scenario: {e}", p.display())),
+            };
+            match wavecrab_sim::Scenario::from_toml_str(&text, &p.display().to_string()) {
+                Ok(s) => (text, s.name),
+                Err(e) => return usage(e.to_string()),
+            }
+        }
+        None => (String::new(), String::new()),
+    };
+    if let Some(n) = &args.scenario_name {
+        scenario_name = n.clone();
+    }
+    let processes: BTreeMap<String, Vec<String>> = match &args.settings {
+        Some(p) => {
+            let text = match std::fs::read_to_string(p) {
+                Ok(t) => t,
+                Err(e) => return usage(format!("{}: cannot read the settings: {e}", p.display())),
+            };
+            match serde_json::from_str(&text) {
+                Ok(v) => v,
+                Err(e) => {
+                    return usage(format!(
+                        "{}:{}:{}: settings must be a JSON object of string arrays: {e}",
+                        p.display(),
+                        e.line(),
+                        e.column()
+                    ))
+                }
+            }
+        }
+        None => BTreeMap::new(),
+    };
+    let header = Header {
+        format: wavecrab_recording::FORMAT.into(),
+        format_version: wavecrab_recording::FORMAT_VERSION,
+        software_version: env!("CARGO_PKG_VERSION").into(),
+        protocol_version: VERSION,
+        instance: args.instance.clone(),
+        scenario_name,
+        scenario_file: args
+            .scenario
+            .as_ref()
+            .map(|p| p.display().to_string())
+            .unwrap_or_default(),
+        scenario_toml,
+        processes,
+        fingerprint: wavecrab_rt::fingerprint(),
+        started_ns: wall_ns(),
+        part: 0,
+    };
+    let rotation = Rotation {
+        max_bytes: args.rotate_mib.saturating_mul(1 << 20),
+        max_duration: (args.rotate_s > 0).then(|| Duration::from_secs(args.rotate_s)),
+    };
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(&args.instance, "logger")?;
     let setpoints = stack.subscriber::<Setpoints>(Topic::Setpoints)?;
@@ -120,45 +199,48 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let contacts = stack.polled_subscriber::<ContactBatch>(Topic::Contacts)?;
     let events = stack.polled_subscriber::<GaitEvent>(Topic::GaitEvents)?;
     let healths = stack.polled_subscriber::<Health>(Topic::Health)?;
+    let configs = stack.polled_subscriber::<CoordinatorConfig>(Topic::Config)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
     let mut rec = Recorder {
-        out: BufWriter::with_capacity(1 << 20, file),
+        out: Writer::create(&args.record, header, rotation)?,
         counts: BTreeMap::new(),
-        dropped: BTreeMap::new(),
-        last_tick: BTreeMap::new(),
+        drops: Drops::default(),
+        last_seq: BTreeMap::new(),
     };
-    serde_json::to_writer(
-        &mut rec.out,
-        &serde_json::json!({"format": "wavecrab-jsonl", "version": VERSION, "instance": args.instance, "scenario": args.scenario_name}),
-    )?;
-    rec.out.write_all(b"\n")?;
     let mut health = Health {
         version: VERSION,
         process: process::LOGGER,
         state: state::RUNNING,
         ..Health::default()
     };
+    let flush_every = Duration::from_millis(args.flush_ms);
     let mut last_flush = Instant::now();
     let mut last_health = Instant::now() - Duration::from_secs(1);
+    let mut last_drops = Instant::now();
     let mut draining_since: Option<Instant> = None;
     loop {
         if wavecrab_rt::terminated(&stop) && draining_since.is_none() {
             draining_since = Some(Instant::now());
         }
         let mut n = 0;
-        n += rec.drain(Topic::Setpoints, &setpoints, |s| Some(s.tick))?;
-        n += rec.drain(Topic::Feedback, &feedback, |s| Some(s.tick))?;
-        n += rec.drain(Topic::Contacts, &contacts, |s| Some(s.tick))?;
-        n += rec.drain(Topic::GaitEvents, &events, |_| None)?;
-        n += rec.drain(Topic::Health, &healths, |_| None)?;
-        if last_flush.elapsed() >= Duration::from_millis(100) {
+        n += rec.drain(Topic::Setpoints, &setpoints, |s| (s.publish_ns, Some(s.tick)))?;
+        n += rec.drain(Topic::Feedback, &feedback, |s| (s.publish_ns, Some(s.tick)))?;
+        n += rec.drain(Topic::Contacts, &contacts, |s| (s.publish_ns, Some(s.tick)))?;
+        n += rec.drain(Topic::GaitEvents, &events, |s| (s.publish_ns, Some(s.seq)))?;
+        n += rec.drain(Topic::Health, &healths, |s| (s.publish_ns, None))?;
+        n += rec.drain(Topic::Config, &configs, |s| (s.publish_ns, None))?;
+        if last_drops.elapsed() >= Duration::from_secs(1) {
+            rec.write_drops()?;
+            last_drops = Instant::now();
+        }
+        if last_flush.elapsed() >= flush_every {
             rec.out.flush()?;
             last_flush = Instant::now();
         }
         if last_health.elapsed() >= Duration::from_millis(100) {
-            health.dropped = rec.dropped.values().sum();
+            health.dropped = rec.drops.total;
             health.iterations = rec.counts.values().sum();
-            health.tick = rec.last_tick.get("setpoints").copied().unwrap_or(0);
+            health.tick = rec.last_seq.get("setpoints").copied().unwrap_or(0);
             health_pub.send(&health)?;
             last_health = Instant::now();
         }
@@ -173,15 +255,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             setpoints.wait(Duration::from_millis(5))?;
         }
     }
-    serde_json::to_writer(
-        &mut rec.out,
-        &serde_json::json!({"end": true, "counts": rec.counts, "dropped": rec.dropped}),
-    )?;
-    rec.out.write_all(b"\n")?;
-    rec.out.flush()?;
+    rec.write_drops()?;
+    let files = rec.out.finish()?;
     let total: u64 = rec.counts.values().sum();
-    let lost: u64 = rec.dropped.values().sum();
-    tracing::info!("wrote {total} samples to {}, {lost} dropped", args.record.display());
+    let lost = rec.drops.total;
+    let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+    tracing::info!("wrote {total} samples to {}, {lost} dropped", names.join(", "));
     health.state = state::STOPPING;
     health.dropped = lost;
     let _ = health_pub.send(&health);

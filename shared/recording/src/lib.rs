@@ -1,0 +1,487 @@
+//! # wavecrab-recording
+//!
+//! The stack's recording format, written by the logger and read by `wavecrab log`, `replay`
+//! and `plot`:
+//!
+//! - an [MCAP](https://mcap.dev) file, LZ4-compressed chunks;
+//! - one channel per topic, message encoding `json`, schema encoding `jsonschema` (the schema
+//!   is derived from the payload type, with its documentation, so viewers such as Foxglove
+//!   show every field by name and unit);
+//! - message log time: the logger's wall clock on receipt; publish time: the publisher's
+//!   wall clock (both ns since the Unix epoch); sequence: the coordinator tick for per-tick
+//!   topics (modulo 2^32), the event number for gait events, a per-channel count otherwise;
+//! - channel [`HEADER_TOPIC`]: one [`Header`] message first (software version, machine
+//!   fingerprint, scenario text, the processes' settings);
+//! - channel [`DROPS_TOPIC`]: the logger's running count of lost samples per topic
+//!   ([`Drops`]), about once a second and at the end.
+//!
+//! A file is flushed at the end of every chunk; the logger ends a chunk on a timer, so after
+//! a crash everything older than that timer is in the file. [`read`] takes what is there and
+//! says whether (and where) the file was cut short.
+
+#![forbid(unsafe_code)]
+#![warn(missing_docs)]
+
+use std::collections::BTreeMap;
+use std::fs::File;
+use std::io::{BufWriter, Seek, Write};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+/// Topic of the recording's header.
+pub const HEADER_TOPIC: &str = "header";
+/// Topic of the logger's drop counts.
+pub const DROPS_TOPIC: &str = "logger_drops";
+/// Value of [`Header::format`].
+pub const FORMAT: &str = "wavecrab-mcap";
+/// Version of the layout described here.
+pub const FORMAT_VERSION: u32 = 1;
+
+/// First message of every recording (and of every part of a rotated one).
+#[derive(Debug, Clone, Serialize, Deserialize, JsonSchema, PartialEq)]
+pub struct Header {
+    /// [`FORMAT`].
+    pub format: String,
+    /// [`FORMAT_VERSION`].
+    pub format_version: u32,
+    /// Version of the wavecrab software that recorded it.
+    pub software_version: String,
+    /// Message protocol version (wavecrab-messages `VERSION`).
+    pub protocol_version: u32,
+    /// Stack instance.
+    pub instance: String,
+    /// Scenario name.
+    pub scenario_name: String,
+    /// Scenario file as given to the processes.
+    pub scenario_file: String,
+    /// The scenario file's text (gait parameters, plant, terrain).
+    pub scenario_toml: String,
+    /// Command-line settings of each process, by process name (without `--instance`).
+    pub processes: BTreeMap<String, Vec<String>>,
+    /// The machine it was recorded on.
+    #[schemars(with = "serde_json::Value")]
+    pub fingerprint: wavecrab_rt::Fingerprint,
+    /// Wall-clock start of the recording, ns since the Unix epoch.
+    pub started_ns: u64,
+    /// Part number of a rotated recording, from 0.
+    pub part: u32,
+}
+
+/// Samples the logger lost, per topic, since it started (topic [`DROPS_TOPIC`]).
+#[derive(Debug, Clone, Default, Serialize, Deserialize, JsonSchema, PartialEq)]
+pub struct Drops {
+    /// Lost samples by topic (found from gaps in tick or event numbers).
+    pub per_topic: BTreeMap<String, u64>,
+    /// Sum over topics.
+    pub total: u64,
+}
+
+/// An error reading or writing a recording, naming the file.
+#[derive(Debug)]
+pub struct Error {
+    /// The file.
+    pub path: PathBuf,
+    /// What went wrong.
+    pub what: String,
+}
+
+impl std::fmt::Display for Error {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}: {}", self.path.display(), self.what)
+    }
+}
+
+impl std::error::Error for Error {}
+
+fn error(path: &Path, what: impl std::fmt::Display) -> Error {
+    Error {
+        path: path.to_owned(),
+        what: what.to_string(),
+    }
+}
+
+/// When the writer starts a new part.
+#[derive(Debug, Clone, Copy)]
+pub struct Rotation {
+    /// Start a new part once a part holds this many bytes (0: never).
+    pub max_bytes: u64,
+    /// Start a new part after this long (`None`: never).
+    pub max_duration: Option<Duration>,
+}
+
+impl Default for Rotation {
+    fn default() -> Self {
+        Self {
+            max_bytes: 1 << 30,
+            max_duration: None,
+        }
+    }
+}
+
+/// The file of part `n` of recording `path`: `path` itself for part 0, else
+/// `<stem>.<n>.<extension>` beside it.
+pub fn part_path(path: &Path, n: u32) -> PathBuf {
+    if n == 0 {
+        return path.to_owned();
+    }
+    let stem = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let ext = path
+        .extension()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "mcap".into());
+    path.with_file_name(format!("{stem}.{n}.{ext}"))
+}
+
+struct Channel {
+    id: u16,
+    count: u32,
+}
+
+/// Writes a recording; see the crate documentation for the layout.
+pub struct Writer {
+    path: PathBuf,
+    header: Header,
+    rotation: Rotation,
+    part: u32,
+    mcap: Option<mcap::Writer<Counting<BufWriter<File>>>>,
+    part_started: Instant,
+    channels: BTreeMap<String, Channel>,
+    buf: Vec<u8>,
+    files: Vec<PathBuf>,
+    written: Arc<AtomicU64>,
+}
+
+/// Counts the bytes written through it (for rotation by size).
+struct Counting<W> {
+    inner: W,
+    written: Arc<AtomicU64>,
+}
+
+impl<W: Write> Write for Counting<W> {
+    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
+        let n = self.inner.write(b)?;
+        self.written.fetch_add(n as u64, Ordering::Relaxed);
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+impl<W: Seek> Seek for Counting<W> {
+    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
+        self.inner.seek(pos)
+    }
+}
+
+impl Writer {
+    /// Creates the recording at `path` (and its folder) and writes the header.
+    pub fn create(path: &Path, header: Header, rotation: Rotation) -> Result<Self, Error> {
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(|e| error(dir, format!("cannot create the folder: {e}")))?;
+        }
+        let mut w = Writer {
+            path: path.to_owned(),
+            header,
+            rotation,
+            part: 0,
+            mcap: None,
+            part_started: Instant::now(),
+            channels: BTreeMap::new(),
+            buf: Vec::with_capacity(4096),
+            files: Vec::new(),
+            written: Arc::new(AtomicU64::new(0)),
+        };
+        w.open_part()?;
+        Ok(w)
+    }
+
+    fn current(&self) -> PathBuf {
+        part_path(&self.path, self.part)
+    }
+
+    fn open_part(&mut self) -> Result<(), Error> {
+        let path = self.current();
+        let file = File::create(&path).map_err(|e| error(&path, format!("cannot create: {e}")))?;
+        self.written = Arc::new(AtomicU64::new(0));
+        let out = Counting {
+            inner: BufWriter::with_capacity(1 << 20, file),
+            written: self.written.clone(),
+        };
+        let mcap = mcap::WriteOptions::new()
+            .compression(Some(mcap::Compression::Lz4))
+            .chunk_size(Some(8 << 20))
+            .profile("")
+            .library(format!("wavecrab {}", env!("CARGO_PKG_VERSION")))
+            .create(out)
+            .map_err(|e| error(&path, e))?;
+        self.mcap = Some(mcap);
+        self.part_started = Instant::now();
+        self.channels.clear();
+        self.files.push(path);
+        let mut header = self.header.clone();
+        header.part = self.part;
+        let started = header.started_ns;
+        self.write(HEADER_TOPIC, None, started, started, &header)?;
+        self.flush()
+    }
+
+    /// Writes one message on `topic` (its channel and schema are added on first use).
+    /// `sequence`: the tick or event number, or `None` for a per-channel count.
+    pub fn write<T: Serialize + JsonSchema>(
+        &mut self,
+        topic: &str,
+        sequence: Option<u64>,
+        log_ns: u64,
+        publish_ns: u64,
+        msg: &T,
+    ) -> Result<(), Error> {
+        let path = self.current();
+        let mcap = self
+            .mcap
+            .as_mut()
+            .ok_or_else(|| error(&path, "the recording is closed"))?;
+        if !self.channels.contains_key(topic) {
+            let schema = schemars::schema_for!(T);
+            let schema_text = serde_json::to_vec(&schema).map_err(|e| error(&path, e))?;
+            let name = T::schema_name();
+            let schema_id = mcap
+                .add_schema(&name, "jsonschema", &schema_text)
+                .map_err(|e| error(&path, e))?;
+            let id = mcap
+                .add_channel(schema_id, topic, "json", &BTreeMap::new())
+                .map_err(|e| error(&path, e))?;
+            self.channels.insert(topic.to_owned(), Channel { id, count: 0 });
+        }
+        let ch = self.channels.get_mut(topic).expect("inserted above");
+        ch.count = ch.count.wrapping_add(1);
+        self.buf.clear();
+        serde_json::to_writer(&mut self.buf, msg).map_err(|e| error(&path, format!("{topic}: {e}")))?;
+        let header = mcap::records::MessageHeader {
+            channel_id: ch.id,
+            sequence: sequence.map(|s| s as u32).unwrap_or(ch.count),
+            log_time: log_ns,
+            publish_time: publish_ns,
+        };
+        mcap.write_to_known_channel(&header, &self.buf)
+            .map_err(|e| error(&path, e))?;
+        Ok(())
+    }
+
+    /// Ends the current chunk and hands everything to the operating system: after this, a
+    /// crash loses nothing written so far. Starts a new part when the rotation limits say so.
+    pub fn flush(&mut self) -> Result<(), Error> {
+        let path = self.current();
+        let Some(mcap) = self.mcap.as_mut() else {
+            return Ok(());
+        };
+        mcap.flush().map_err(|e| error(&path, e))?;
+        let full = self.rotation.max_bytes > 0 && self.bytes() >= self.rotation.max_bytes;
+        let old = self
+            .rotation
+            .max_duration
+            .is_some_and(|d| self.part_started.elapsed() >= d);
+        if full || old {
+            self.close_part()?;
+            self.part += 1;
+            self.open_part()?;
+        }
+        Ok(())
+    }
+
+    /// Bytes handed to the current part's file so far (complete chunks).
+    pub fn bytes(&self) -> u64 {
+        self.written.load(Ordering::Relaxed)
+    }
+
+    fn close_part(&mut self) -> Result<(), Error> {
+        let path = self.current();
+        if let Some(mut m) = self.mcap.take() {
+            m.finish().map_err(|e| error(&path, e))?;
+            let mut out = m.into_inner();
+            out.flush().map_err(|e| error(&path, e))?;
+        }
+        Ok(())
+    }
+
+    /// Writes the summary and closes the file; returns every part written.
+    pub fn finish(mut self) -> Result<Vec<PathBuf>, Error> {
+        self.close_part()?;
+        Ok(std::mem::take(&mut self.files))
+    }
+}
+
+/// One message read back.
+#[derive(Debug, Clone)]
+pub struct Message {
+    /// Its topic.
+    pub topic: String,
+    /// MCAP sequence (tick, event number or count).
+    pub sequence: u32,
+    /// Logger's receive time, ns since the Unix epoch.
+    pub log_ns: u64,
+    /// Publisher's send time, ns since the Unix epoch.
+    pub publish_ns: u64,
+    /// The JSON text.
+    pub data: Vec<u8>,
+}
+
+impl Message {
+    /// Decodes the JSON payload.
+    pub fn decode<T: for<'de> Deserialize<'de>>(&self) -> Result<T, String> {
+        serde_json::from_slice(&self.data).map_err(|e| format!("{} message {}: {e}", self.topic, self.sequence))
+    }
+}
+
+/// A channel as recorded.
+#[derive(Debug, Clone)]
+pub struct ChannelInfo {
+    /// Topic.
+    pub topic: String,
+    /// Message encoding (`json`).
+    pub encoding: String,
+    /// Schema name.
+    pub schema_name: String,
+    /// Schema encoding (`jsonschema`).
+    pub schema_encoding: String,
+    /// Schema text.
+    pub schema: String,
+}
+
+/// Where and why a file was cut short.
+#[derive(Debug, Clone)]
+pub struct Truncation {
+    /// Bytes in the file.
+    pub file_bytes: u64,
+    /// What the reader found at the end.
+    pub reason: String,
+}
+
+/// A recording read back (one part).
+#[derive(Debug, Clone)]
+pub struct Recording {
+    /// The file.
+    pub path: PathBuf,
+    /// Its header, if the first message was one.
+    pub header: Option<Header>,
+    /// Channels by topic.
+    pub channels: BTreeMap<String, ChannelInfo>,
+    /// Every message, in file order.
+    pub messages: Vec<Message>,
+    /// `Some` when the file ends before its data-end record (the logger was killed, the disk
+    /// filled): the messages are those of every complete chunk.
+    pub truncated: Option<Truncation>,
+}
+
+impl Recording {
+    /// The messages of `topic`, decoded, in file order.
+    pub fn decode<T: for<'de> Deserialize<'de>>(&self, topic: &str) -> Result<Vec<T>, Error> {
+        self.messages
+            .iter()
+            .filter(|m| m.topic == topic)
+            .map(|m| m.decode().map_err(|e| error(&self.path, e)))
+            .collect()
+    }
+
+    /// The messages of `topic`.
+    pub fn of<'a>(&'a self, topic: &'a str) -> impl Iterator<Item = &'a Message> + 'a {
+        self.messages.iter().filter(move |m| m.topic == topic)
+    }
+
+    /// The last drop counts the logger wrote.
+    pub fn drops(&self) -> Option<Drops> {
+        self.of(DROPS_TOPIC).last().and_then(|m| m.decode().ok())
+    }
+}
+
+/// Reads a recording part, taking every complete record of a truncated file.
+pub fn read(path: &Path) -> Result<Recording, Error> {
+    let buf = std::fs::read(path).map_err(|e| error(path, format!("cannot read: {e}")))?;
+    if buf.len() < mcap::MAGIC.len() || buf[..mcap::MAGIC.len()] != *mcap::MAGIC {
+        return Err(error(path, "not an MCAP file (no MCAP magic at the start)"));
+    }
+    let reader = mcap::read::ChunkFlattener::new_with_options(
+        &buf,
+        mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs,
+    )
+    .map_err(|e| error(path, e))?;
+    let mut schemas: BTreeMap<u16, (String, String, String)> = BTreeMap::new();
+    let mut by_id: BTreeMap<u16, String> = BTreeMap::new();
+    let mut rec = Recording {
+        path: path.to_owned(),
+        header: None,
+        channels: BTreeMap::new(),
+        messages: Vec::new(),
+        truncated: None,
+    };
+    let mut data_end = false;
+    let mut failure = None;
+    for r in reader {
+        match r {
+            Err(e) => {
+                failure = Some(e.to_string());
+                break;
+            }
+            Ok(mcap::records::Record::Schema { header, data }) => {
+                schemas.insert(
+                    header.id,
+                    (
+                        header.name,
+                        header.encoding,
+                        String::from_utf8_lossy(&data).into_owned(),
+                    ),
+                );
+            }
+            Ok(mcap::records::Record::Channel(c)) => {
+                let (schema_name, schema_encoding, schema) = schemas.get(&c.schema_id).cloned().unwrap_or_default();
+                by_id.insert(c.id, c.topic.clone());
+                rec.channels.insert(
+                    c.topic.clone(),
+                    ChannelInfo {
+                        topic: c.topic,
+                        encoding: c.message_encoding,
+                        schema_name,
+                        schema_encoding,
+                        schema,
+                    },
+                );
+            }
+            Ok(mcap::records::Record::Message { header, data }) => {
+                let Some(topic) = by_id.get(&header.channel_id) else {
+                    failure = Some(format!("message on unknown channel {}", header.channel_id));
+                    break;
+                };
+                rec.messages.push(Message {
+                    topic: topic.clone(),
+                    sequence: header.sequence,
+                    log_ns: header.log_time,
+                    publish_ns: header.publish_time,
+                    data: data.into_owned(),
+                });
+            }
+            Ok(mcap::records::Record::DataEnd(_)) => {
+                data_end = true;
+                break;
+            }
+            Ok(_) => {}
+        }
+    }
+    if !data_end {
+        rec.truncated = Some(Truncation {
+            file_bytes: buf.len() as u64,
+            reason: failure.unwrap_or_else(|| "the file ends before its data-end record".into()),
+        });
+    }
+    if let Some(first) = rec.messages.first().filter(|m| m.topic == HEADER_TOPIC) {
+        rec.header = first.decode().ok();
+    }
+    Ok(rec)
+}

@@ -1,0 +1,141 @@
+//! Round trip, truncation and rotation of the recording format.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use wavecrab_messages::Setpoints;
+use wavecrab_recording::{part_path, read, Header, Rotation, Writer, HEADER_TOPIC};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("wavecrab-recording-{}", std::process::id()));
+    std::fs::create_dir_all(&d).unwrap();
+    d.join(name)
+}
+
+fn header() -> Header {
+    Header {
+        format: wavecrab_recording::FORMAT.into(),
+        format_version: wavecrab_recording::FORMAT_VERSION,
+        software_version: "test".into(),
+        protocol_version: wavecrab_messages::VERSION,
+        instance: "t".into(),
+        scenario_name: "flat".into(),
+        scenario_file: "flat.toml".into(),
+        scenario_toml: "[gait]\n".into(),
+        processes: Default::default(),
+        fingerprint: wavecrab_rt::fingerprint(),
+        started_ns: 1,
+        part: 0,
+    }
+}
+
+fn setpoints(tick: u64) -> Setpoints {
+    Setpoints {
+        tick,
+        t_s: tick as f64 * 0.002,
+        lsm_mm: 12.5 + tick as f64 * 1e-3,
+        ..Setpoints::default()
+    }
+}
+
+#[test]
+fn messages_round_trip_exactly_with_header_and_schema() {
+    let p = tmp("round.mcap");
+    let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
+    for t in 1..=100 {
+        w.write("setpoints", Some(t), 1000 + t, 900 + t, &setpoints(t)).unwrap();
+    }
+    w.finish().unwrap();
+    let r = read(&p).unwrap();
+    assert!(r.truncated.is_none());
+    assert_eq!(r.header.as_ref().unwrap().scenario_name, "flat");
+    assert_eq!(r.messages[0].topic, HEADER_TOPIC);
+    let sp: Vec<Setpoints> = r.decode("setpoints").unwrap();
+    assert_eq!(sp.len(), 100);
+    for (i, s) in sp.iter().enumerate() {
+        assert_eq!(*s, setpoints(i as u64 + 1), "f64 fields survive JSON exactly");
+    }
+    let m: Vec<_> = r.of("setpoints").collect();
+    assert_eq!((m[4].sequence, m[4].log_ns, m[4].publish_ns), (5, 1005, 905));
+    let ch = &r.channels["setpoints"];
+    assert_eq!(
+        (ch.encoding.as_str(), ch.schema_encoding.as_str()),
+        ("json", "jsonschema")
+    );
+    let schema: serde_json::Value = serde_json::from_str(&ch.schema).unwrap();
+    assert!(
+        schema["properties"]["lsm_mm"]["description"]
+            .as_str()
+            .unwrap()
+            .contains("LSM"),
+        "field documentation is in the schema: {schema}"
+    );
+}
+
+#[test]
+fn a_truncated_file_gives_back_every_flushed_chunk() {
+    let p = tmp("cut.mcap");
+    let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
+    for t in 1..=50 {
+        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
+    }
+    w.flush().unwrap();
+    let flushed = std::fs::metadata(&p).unwrap().len();
+    for t in 51..=80 {
+        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
+    }
+    w.flush().unwrap();
+    // A crash part-way through the second chunk: the file ends inside it.
+    std::mem::forget(w);
+    let full = std::fs::read(&p).unwrap();
+    let cut = tmp("cut2.mcap");
+    std::fs::write(&cut, &full[..(flushed as usize + 40)]).unwrap();
+    let r = read(&cut).unwrap();
+    let t = r.truncated.as_ref().expect("reported as truncated");
+    assert_eq!(t.file_bytes, flushed + 40);
+    let ticks: Vec<u32> = r.of("setpoints").map(|m| m.sequence).collect();
+    assert_eq!(ticks, (1..=50).collect::<Vec<_>>());
+    // Not ended at all, but every chunk complete: all there, still truncated.
+    let r = read(&p).unwrap();
+    assert!(r.truncated.is_some());
+    assert_eq!(r.of("setpoints").count(), 80);
+}
+
+#[test]
+fn rotation_starts_self_contained_parts() {
+    let p = tmp("rot.mcap");
+    let mut w = Writer::create(
+        &p,
+        header(),
+        Rotation {
+            max_bytes: 2000,
+            max_duration: Some(Duration::from_secs(3600)),
+        },
+    )
+    .unwrap();
+    for t in 1..=60 {
+        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
+        if t % 10 == 0 {
+            w.flush().unwrap();
+        }
+    }
+    let files = w.finish().unwrap();
+    assert!(files.len() > 1, "{files:?}");
+    assert_eq!(files[1], part_path(&p, 1));
+    let mut all = Vec::new();
+    for (i, f) in files.iter().enumerate() {
+        let r = read(f).unwrap();
+        assert!(r.truncated.is_none());
+        assert_eq!(r.header.as_ref().unwrap().part, i as u32);
+        all.extend(r.of("setpoints").map(|m| m.sequence));
+    }
+    assert_eq!(all, (1..=60).collect::<Vec<_>>());
+}
+
+#[test]
+fn not_an_mcap_file_is_named() {
+    let p = tmp("bad.mcap");
+    std::fs::write(&p, b"{\"format\": \"wavecrab-jsonl\"}\n").unwrap();
+    let e = read(&p).unwrap_err().to_string();
+    assert!(e.contains("bad.mcap") && e.contains("not an MCAP file"), "{e}");
+}
