@@ -8,6 +8,9 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use wavecrab_sim::{run, Report, RunOptions, Scenario};
 
+mod log;
+mod plot;
+mod replay;
 mod run;
 
 #[derive(Parser)]
@@ -44,6 +47,34 @@ enum Command {
     /// Run the multi-process stack: coordinator, servo bridge (fake backend), contact monitor
     /// and logger. With no arguments it walks the built-in O-type terrain for three cycles.
     Run(run::RunArgs),
+    /// Inspect a recording: `info` or `export`.
+    Log {
+        #[command(subcommand)]
+        what: Log,
+    },
+    /// Re-run a recording: the gait engine on its inputs (`--check`), or its setpoints into
+    /// the fake servo bridge and the contact monitor (`--against fake`). Exit 0 identical,
+    /// 1 different.
+    Replay {
+        /// Recording (MCAP).
+        file: PathBuf,
+        /// Run the gait engine on the recorded contact events and commands and compare every
+        /// setpoint and gait event.
+        #[arg(long)]
+        check: bool,
+        /// Play the recorded setpoints into these processes and compare their contact events.
+        #[arg(long, value_enum)]
+        against: Option<replay::Against>,
+    },
+    /// SVG plots of a recording: LSM, gait diagram, foot trajectories, stroke and speed,
+    /// terrain map.
+    Plot {
+        /// Recording (MCAP).
+        file: PathBuf,
+        /// Folder for the SVGs (default: <recording stem>-plots beside it).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Send an operator command to a running stack's coordinator.
     Ctl {
         /// Stack instance.
@@ -51,6 +82,33 @@ enum Command {
         instance: String,
         #[command(subcommand)]
         what: Ctl,
+    },
+}
+
+#[derive(Subcommand)]
+enum Log {
+    /// Topics, message counts, rates, duration, drops and gaps; says whether the file was
+    /// truncated.
+    Info {
+        /// Recording (MCAP).
+        file: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// The messages of one topic as CSV or JSON lines.
+    Export {
+        /// Recording (MCAP).
+        file: PathBuf,
+        /// Topic (`wavecrab log info` lists them).
+        #[arg(long)]
+        topic: String,
+        /// Output format.
+        #[arg(long, value_enum, default_value = "csv")]
+        format: log::Format,
+        /// Output file (default: standard output).
+        #[arg(long)]
+        out: Option<PathBuf>,
     },
 }
 
@@ -80,6 +138,53 @@ fn main() -> ExitCode {
             Err(e) => {
                 eprintln!("wavecrab run: {e:#}");
                 ExitCode::FAILURE
+            }
+        },
+        Command::Log { what } => {
+            let r = match what {
+                Log::Info { file, json } => log::info_command(&file, json).map(|_| true),
+                Log::Export {
+                    file,
+                    topic,
+                    format,
+                    out,
+                } => log::export_command(&file, &topic, format, out.as_deref()),
+            };
+            match r {
+                Ok(true) => ExitCode::SUCCESS,
+                Ok(false) => ExitCode::from(2),
+                // The reader stopped reading (`| head`): not an error.
+                Err(e) if broken_pipe(&e) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("wavecrab log: {e:#}");
+                    ExitCode::from(2)
+                }
+            }
+        }
+        Command::Replay { file, check, against } => {
+            if !check && against.is_none() {
+                eprintln!("wavecrab replay: say what to do: --check, --against fake, or both");
+                return ExitCode::from(2);
+            }
+            match replay::command(&file, check, against) {
+                Ok(true) => ExitCode::SUCCESS,
+                Ok(false) => ExitCode::FAILURE,
+                Err(e) => {
+                    eprintln!("wavecrab replay: {e:#}");
+                    ExitCode::from(2)
+                }
+            }
+        }
+        Command::Plot { file, out } => match plot::command(&file, out.as_deref()) {
+            Ok(files) => {
+                for f in files {
+                    println!("{}", f.display());
+                }
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("wavecrab plot: {e:#}");
+                ExitCode::from(2)
             }
         },
         Command::Ctl { instance, what } => {
@@ -131,6 +236,16 @@ fn main() -> ExitCode {
             }
         },
     }
+}
+
+fn broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+            || c.downcast_ref::<csv::Error>().is_some_and(
+                |x| matches!(x.kind(), csv::ErrorKind::Io(io) if io.kind() == std::io::ErrorKind::BrokenPipe),
+            )
+    })
 }
 
 enum SimError {

@@ -45,7 +45,8 @@ pub struct RunArgs {
     /// Stack instance name (default: one of its own, so runs never collide).
     #[arg(long)]
     pub instance: Option<String>,
-    /// Recording file (default: recordings/<time>-<scenario>.jsonl).
+    /// Recording file, MCAP (default: recordings/<UTC time>-<scenario>.mcap in the working
+    /// directory).
     #[arg(long)]
     pub record: Option<PathBuf>,
     /// Do not ask for SCHED_FIFO and locked memory.
@@ -117,7 +118,21 @@ impl Drop for Children {
     }
 }
 
-fn binary(name: &str) -> anyhow::Result<PathBuf> {
+/// `YYYYMMDDTHHMMSSZ` of now (UTC).
+fn utc_stamp() -> String {
+    let t = time::OffsetDateTime::now_utc();
+    format!(
+        "{:04}{:02}{:02}T{:02}{:02}{:02}Z",
+        t.year(),
+        t.month() as u8,
+        t.day(),
+        t.hour(),
+        t.minute(),
+        t.second()
+    )
+}
+
+pub(crate) fn binary(name: &str) -> anyhow::Result<PathBuf> {
     let me = std::env::current_exe().context("locating the wavecrab binary")?;
     let dir = me.parent().context("the wavecrab binary has no folder")?;
     // Integration tests run from target/*/deps: the binaries are one level up.
@@ -184,13 +199,10 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         binary("wavecrab-contact-monitor")?,
         binary("wavecrab-coordinator")?,
     ];
-    let record = args.record.clone().unwrap_or_else(|| {
-        let stamp = std::time::SystemTime::now()
-            .duration_since(std::time::UNIX_EPOCH)
-            .map(|d| d.as_secs())
-            .unwrap_or(0);
-        PathBuf::from("recordings").join(format!("{stamp}-{}.jsonl", scenario.name))
-    });
+    let record = args
+        .record
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("recordings").join(format!("{}-{}.mcap", utc_stamp(), scenario.name)));
 
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(&instance, "front-door")?;
@@ -214,14 +226,52 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             .with_context(|| format!("starting {}", bin.display()))
     };
     let record_s = record.display().to_string();
+    let tick_hz = args.tick_hz.to_string();
+    let scale = args.time_scale.to_string();
+    let mut coord: Vec<&str> = vec!["--scenario", &scen, "--tick-hz", &tick_hz];
+    if args.lockstep {
+        coord.extend(["--lockstep", "--priority", "0", "--no-mlock"]);
+    } else {
+        coord.extend(["--time-scale", &scale]);
+        if args.no_rt {
+            coord.extend(["--priority", "0", "--no-mlock"]);
+        }
+    }
+    let bridge: Vec<&str> = vec!["--scenario", &scen];
+    let monitor: Vec<&str> = vec![];
+    // Each process's settings go into the recording's header (replay starts the same).
+    let settings_path = std::env::temp_dir().join(format!("wavecrab-{instance}-settings.json"));
+    let settings = serde_json::json!({
+        "coordinator": coord,
+        "servo-bridge": bridge,
+        "contact-monitor": monitor,
+    });
+    std::fs::write(&settings_path, settings.to_string())
+        .with_context(|| format!("writing {}", settings_path.display()))?;
+    let settings_s = settings_path.display().to_string();
+    let name_arg = if args.scenario.is_none() {
+        "o-type"
+    } else {
+        scenario.name.as_str()
+    };
     children.list.push((
         "logger",
-        spawn(&bins[0], &["--record", &record_s, "--scenario-name", &scenario.name])?,
+        spawn(
+            &bins[0],
+            &[
+                "--record",
+                &record_s,
+                "--scenario",
+                &scen,
+                "--scenario-name",
+                name_arg,
+                "--settings",
+                &settings_s,
+            ],
+        )?,
     ));
-    children
-        .list
-        .push(("servo-bridge", spawn(&bins[1], &["--scenario", &scen])?));
-    children.list.push(("contact-monitor", spawn(&bins[2], &[])?));
+    children.list.push(("servo-bridge", spawn(&bins[1], &bridge)?));
+    children.list.push(("contact-monitor", spawn(&bins[2], &monitor)?));
     // The coordinator starts once the others report healthy.
     let mut seen = [false; 5];
     let t0 = Instant::now();
@@ -240,17 +290,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             if (h.process as usize) < seen.len() {
                 seen[h.process as usize] = true;
             }
-        }
-    }
-    let tick_hz = args.tick_hz.to_string();
-    let scale = args.time_scale.to_string();
-    let mut coord: Vec<&str> = vec!["--scenario", &scen, "--tick-hz", &tick_hz];
-    if args.lockstep {
-        coord.extend(["--lockstep", "--priority", "0", "--no-mlock"]);
-    } else {
-        coord.extend(["--time-scale", &scale]);
-        if args.no_rt {
-            coord.extend(["--priority", "0", "--no-mlock"]);
         }
     }
     children.list.push(("coordinator", spawn(&bins[3], &coord)?));
@@ -407,6 +446,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     if args.scenario.is_none() {
         let _ = std::fs::remove_file(&scenario_path);
     }
+    let _ = std::fs::remove_file(&settings_path);
     if let Some(f) = failure {
         eprintln!("wavecrab run: {f}");
         return Ok(ExitCode::FAILURE);

@@ -2,36 +2,17 @@
 //! iceoryx2 shared memory. Each test uses its own instance, so they run in parallel.
 
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Output;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
-/// An instance name of this test process: runs never share iceoryx2 services.
-fn inst(name: &str) -> String {
-    format!("{name}-{}", std::process::id())
-}
-
-fn wavecrab() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_wavecrab"))
-}
-
-fn scenario(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("..")
-        .join("scenarios")
-        .join(format!("{name}.toml"))
-}
-
-fn tmp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("wavecrab-stack-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
-}
+mod common;
+use common::{inst, pids_of, scenario, tmp, wait_for_stack, wavecrab};
 
 fn run(args: &[&str], instance: &str) -> (Output, Value, PathBuf) {
     let json = tmp(&format!("{instance}.json"));
-    let rec = tmp(&format!("{instance}.jsonl"));
+    let rec = tmp(&format!("{instance}.mcap"));
     let out = wavecrab()
         .args(["run", "--instance", instance, "--json"])
         .arg(&json)
@@ -84,15 +65,36 @@ fn same_results(a: &Value, b: &Value, tol_mm: f64) {
     }
 }
 
-/// Lines of one topic in a recording, without the receive time.
+/// The messages of one topic in a recording.
 fn samples(rec: &Path, topic: &str) -> Vec<Value> {
-    std::fs::read_to_string(rec)
-        .unwrap()
-        .lines()
-        .filter_map(|l| serde_json::from_str::<Value>(l).ok())
-        .filter(|v| v["topic"] == topic)
-        .map(|v| v["sample"].clone())
-        .collect()
+    let r = wavecrab_recording::read(rec).unwrap();
+    r.of(topic).map(|m| serde_json::from_slice(&m.data).unwrap()).collect()
+}
+
+/// `wavecrab replay FILE ARGS`: (exit code, stdout).
+fn replay(rec: &Path, args: &[&str]) -> (Option<i32>, String) {
+    let out = wavecrab().arg("replay").arg(rec).args(args).output().unwrap();
+    let text = String::from_utf8_lossy(&out.stdout).into_owned();
+    (out.status.code(), text + &String::from_utf8_lossy(&out.stderr))
+}
+
+/// A lockstep recording replays identically through the engine and through the fake
+/// servo bridge and contact monitor.
+fn replays_identically(rec: &Path) {
+    let (code, out) = replay(rec, &["--check"]);
+    assert_eq!(code, Some(0), "{out}");
+    assert!(out.contains("identical:"), "{out}");
+    let (code, out) = replay(rec, &["--against", "fake"]);
+    assert_eq!(code, Some(0), "{out}");
+    assert!(out.contains("contact events reproduced at the same ticks"), "{out}");
+    let events: usize = out
+        .split("identical: ")
+        .nth(1)
+        .and_then(|t| t.split_whitespace().next())
+        .and_then(|n| n.parse().ok())
+        .unwrap();
+    assert_eq!(events, contact_events(rec).len(), "every recorded contact event: {out}");
+    assert!(events > 0);
 }
 
 /// Every contact event in a recording's contact batches.
@@ -101,16 +103,6 @@ fn contact_events(rec: &Path) -> Vec<Value> {
         .iter()
         .flat_map(|b| b["events"].as_array().unwrap()[..b["count"].as_u64().unwrap() as usize].to_vec())
         .collect()
-}
-
-/// Waits until the four processes of `instance` run.
-fn wait_for_stack(instance: &str) {
-    let start = Instant::now();
-    while pids_of(instance).len() < 4 {
-        assert!(start.elapsed() < Duration::from_secs(30), "stack did not start");
-        std::thread::sleep(Duration::from_millis(100));
-    }
-    std::thread::sleep(Duration::from_millis(500));
 }
 
 #[test]
@@ -132,10 +124,11 @@ fn lockstep_hollows_matches_the_offline_simulator() {
         .expect("hollow control of leg 2");
     assert!(nc["t_s"].as_f64().unwrap() <= hollow["t_s"].as_f64().unwrap());
     assert!((hollow["values"][0].as_f64().unwrap() - 512.0).abs() < 0.05);
-    // The logger lost nothing.
-    let end: Value = serde_json::from_str(std::fs::read_to_string(&rec).unwrap().lines().last().unwrap()).unwrap();
-    assert_eq!(end["end"], true);
-    assert!(end["dropped"].as_object().unwrap().values().all(|n| n == 0), "{end}");
+    // The logger lost nothing and closed the file.
+    let r = wavecrab_recording::read(&rec).unwrap();
+    assert!(r.truncated.is_none());
+    assert_eq!(r.drops().unwrap().total, 0, "{:?}", r.drops());
+    replays_identically(&rec);
 }
 
 #[test]
@@ -166,19 +159,79 @@ fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
         sa.len(),
         sb.len()
     );
-    assert_eq!(sa[..n], sb[..n], "two lockstep runs give identical setpoint streams");
+    let strip = |v: &[Value]| -> Vec<Value> {
+        v.iter()
+            .map(|s| {
+                let mut s = s.clone();
+                s.as_object_mut().unwrap().remove("publish_ns");
+                s
+            })
+            .collect()
+    };
+    assert_eq!(
+        strip(&sa[..n]),
+        strip(&sb[..n]),
+        "two lockstep runs give identical setpoint streams"
+    );
+    replays_identically(&rec_a);
+    an_altered_contact_event_is_found_by_replay(&rec_a);
+}
+
+/// Removes the first early contact from a recording: `replay --check` must name the first
+/// tick whose setpoints were computed with it.
+fn an_altered_contact_event_is_found_by_replay(rec: &Path) {
+    use wavecrab_messages::{contact_kind, ContactBatch, Setpoints};
+    let r = wavecrab_recording::read(rec).unwrap();
+    let altered = tmp("altered.mcap");
+    let mut w = wavecrab_recording::Writer::create(&altered, r.header.clone().unwrap(), Default::default()).unwrap();
+    let mut altered_tick = None;
+    for m in r.messages.iter().skip(1) {
+        macro_rules! copy {
+            ($t:ty) => {{
+                let v: $t = m.decode().unwrap();
+                w.write(&m.topic, Some(m.sequence as u64), m.log_ns, m.publish_ns, &v)
+                    .unwrap();
+            }};
+        }
+        match m.topic.as_str() {
+            "contacts" => {
+                let mut b: ContactBatch = m.decode().unwrap();
+                let n = b.count as usize;
+                if altered_tick.is_none() {
+                    if let Some(i) = b.events[..n].iter().position(|e| e.kind == contact_kind::EARLY_CONTACT) {
+                        b.events.copy_within(i + 1..n, i);
+                        b.count -= 1;
+                        altered_tick = Some(b.tick);
+                    }
+                }
+                w.write("contacts", Some(b.tick), m.log_ns, m.publish_ns, &b).unwrap();
+            }
+            "setpoints" => copy!(Setpoints),
+            "config" => copy!(wavecrab_messages::CoordinatorConfig),
+            "gait_events" => copy!(wavecrab_messages::GaitEvent),
+            _ => {}
+        }
+    }
+    w.finish().unwrap();
+    let altered_tick = altered_tick.expect("the o-type walk has an early contact");
+    // The coordinator applied that batch first to the setpoints whose recorded inputs reach it.
+    let first_use = samples(rec, "setpoints")
+        .iter()
+        .find(|s| s["contacts_through_tick"].as_u64().unwrap() >= altered_tick)
+        .map(|s| s["tick"].as_u64().unwrap())
+        .unwrap();
+    let (code, out) = replay(&altered, &["--check"]);
+    assert_eq!(code, Some(1), "{out}");
+    assert!(
+        out.contains(&format!("first difference at tick {first_use}: field ")),
+        "the early contact of tick {altered_tick} was first used at tick {first_use}: {out}"
+    );
 }
 
 #[test]
 fn lockstep_flat_walk() {
-    let (_, v, _) = run(
-        &[
-            "--lockstep",
-            "--cycles",
-            "1",
-            "--scenario",
-            scenario("flat").to_str().unwrap(),
-        ],
+    let (_, v, rec) = run(
+        &["--lockstep", "--scenario", scenario("flat").to_str().unwrap()],
         &inst("t-flat"),
     );
     assert!(v["controls"].as_array().unwrap().is_empty());
@@ -189,6 +242,7 @@ fn lockstep_flat_walk() {
         wavecrab_messages::ipc::nodes_of(&inst("t-flat")).is_empty(),
         "every process left cleanly"
     );
+    replays_identically(&rec);
 }
 
 #[test]
@@ -221,7 +275,7 @@ fn real_time_o_type_walks_with_the_lockstep_controls() {
 fn an_operator_stop_ends_in_a_four_leg_stance() {
     let instance = &inst("t-stop");
     let json = tmp("t-stop.json");
-    let rec = tmp("t-stop.jsonl");
+    let rec = tmp("t-stop.mcap");
     let mut child = wavecrab()
         .args(["run", "--no-rt", "--time-scale", "20", "--instance", instance, "--json"])
         .arg(&json)
@@ -303,7 +357,7 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
 fn a_malformed_scenario_exits_2_and_starts_nothing() {
     let bad = tmp("bad-run.toml");
     std::fs::write(&bad, "[gait]\nlegs = 5\n").unwrap();
-    let rec = tmp("bad-run.jsonl");
+    let rec = tmp("bad-run.mcap");
     let out = wavecrab()
         .args(["run", "--instance", &inst("t-bad"), "--record"])
         .arg(&rec)
@@ -324,36 +378,12 @@ fn a_malformed_scenario_exits_2_and_starts_nothing() {
     );
 }
 
-fn pids_of(instance: &str) -> Vec<i32> {
-    let mut pids = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
-            continue;
-        };
-        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
-            continue;
-        };
-        let args: Vec<&[u8]> = cmd.split(|b| *b == 0).collect();
-        let is_service = args
-            .first()
-            .is_some_and(|a| String::from_utf8_lossy(a).contains("wavecrab-"));
-        if is_service
-            && args
-                .windows(2)
-                .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes())
-        {
-            pids.push(pid);
-        }
-    }
-    pids
-}
-
 #[test]
 fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     let instance = &inst("t-kill");
     let mut child = wavecrab()
         .args(["run", "--no-rt", "--instance", instance, "--record"])
-        .arg(tmp("t-kill-1.jsonl"))
+        .arg(tmp("t-kill-1.mcap"))
         .arg("--scenario")
         .arg(scenario("flat"))
         .spawn()
@@ -387,7 +417,7 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     // SIGTERM to a running stack: everything exits and nothing is left.
     let child = wavecrab()
         .args(["run", "--no-rt", "--instance", instance, "--record"])
-        .arg(tmp("t-kill-3.jsonl"))
+        .arg(tmp("t-kill-3.mcap"))
         .arg("--scenario")
         .arg(scenario("flat"))
         .stdout(std::process::Stdio::piped())

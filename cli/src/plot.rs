@@ -1,0 +1,405 @@
+//! `wavecrab plot FILE [--out DIR]`: SVG plots of a recording.
+//!
+//! - `lsm.svg`: the LSM against time, adaptations (hollow, protrusion and velocity control,
+//!   stops) marked;
+//! - `gait.svg`: the gait diagram, support / transfer / extra-transfer per leg;
+//! - `feet.svg`: foot trajectories in the body frame, commanded and measured (side and top);
+//! - `stroke_speed.svg`: stroke and body speed against time;
+//! - `terrain.svg`: the terrain as the feet found it (the paper's Section 3 a-posteriori
+//!   map): every foothold in the world frame with its height, and every hole (no contact).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use plotters::prelude::*;
+use wavecrab_messages::{contact_kind, ContactBatch, EventCode, Feedback, GaitEvent, Setpoints};
+use wavecrab_recording::{read, Recording};
+use wavecrab_sim::Scenario;
+
+const W: u32 = 1200;
+const H: u32 = 700;
+/// Points per drawn series at most (the recording keeps every tick).
+const MAX_POINTS: usize = 2000;
+
+const LEG_COLORS: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(255, 127, 14),
+    RGBColor(44, 160, 44),
+    RGBColor(214, 39, 40),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+];
+
+struct Data {
+    name: String,
+    legs: usize,
+    crab_angle_rad: f64,
+    setpoints: Vec<Setpoints>,
+    feedback: Vec<Feedback>,
+    contacts: Vec<ContactBatch>,
+    events: Vec<GaitEvent>,
+}
+
+fn thin<T>(v: &[T]) -> impl Iterator<Item = &T> {
+    let step = (v.len() / MAX_POINTS).max(1);
+    v.iter().step_by(step)
+}
+
+fn range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
+    let (lo, hi) = vals
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if !lo.is_finite() {
+        return (0.0, 1.0);
+    }
+    let pad = ((hi - lo) * 0.05).max(1.0);
+    (lo - pad, hi + pad)
+}
+
+type Res<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
+
+fn adaptation(e: &GaitEvent) -> Option<(&'static str, RGBColor)> {
+    match e.kind {
+        k if k == EventCode::HollowControl as u8 => Some(("hollow", GREEN)),
+        k if k == EventCode::ProtrusionControl as u8 => Some(("protrusion", MAGENTA)),
+        k if k == EventCode::VelocityControl as u8 => Some(("velocity", CYAN)),
+        k if k == EventCode::Stop as u8 => Some(("stop", RED)),
+        _ => None,
+    }
+}
+
+fn lsm<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
+    root.fill(&WHITE)?;
+    let t_end = d.setpoints.last().map(|s| s.t_s).unwrap_or(1.0).max(1e-3);
+    let (lo, hi) = range(d.setpoints.iter().map(|s| s.lsm_mm));
+    let mut c = ChartBuilder::on(root)
+        .caption(format!("{}: longitudinal stability margin", d.name), ("sans-serif", 20))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..t_end, lo.min(0.0)..hi)?;
+    c.configure_mesh().x_desc("time (s)").y_desc("LSM (mm)").draw()?;
+    c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.lsm_mm)), &BLUE))?
+        .label("LSM")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    c.draw_series(LineSeries::new([(0.0, 0.0), (t_end, 0.0)], BLACK.mix(0.4)))?;
+    let mut labelled = std::collections::BTreeSet::new();
+    for e in &d.events {
+        let Some((name, color)) = adaptation(e) else { continue };
+        let s = c.draw_series(LineSeries::new([(e.t_s, lo.min(0.0)), (e.t_s, hi)], color.mix(0.6)))?;
+        if labelled.insert(name) {
+            s.label(format!("{name} control"))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+        }
+        c.draw_series([Text::new(
+            format!("{name} leg {}", e.leg),
+            (e.t_s, hi - (hi - lo) * 0.05),
+            ("sans-serif", 11),
+        )])?;
+    }
+    c.configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()?;
+    Ok(())
+}
+
+fn gait<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
+    root.fill(&WHITE)?;
+    let t_end = d.setpoints.last().map(|s| s.t_s).unwrap_or(1.0).max(1e-3);
+    let legs = d.legs;
+    let mut c = ChartBuilder::on(root)
+        .caption(
+            format!(
+                "{}: gait diagram (thick: support; thin: transfer; red: extra-transfer)",
+                d.name
+            ),
+            ("sans-serif", 18),
+        )
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..t_end, 0.0..(legs as f64 + 1.0))?;
+    c.configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("leg")
+        .y_labels(legs + 2)
+        .y_label_formatter(&|y| {
+            let leg = legs as f64 + 1.0 - *y;
+            if (leg - leg.round()).abs() < 1e-9 && leg >= 1.0 && leg <= legs as f64 {
+                format!("leg {}", leg.round())
+            } else {
+                String::new()
+            }
+        })
+        .draw()?;
+    for leg in 0..legs {
+        let y = legs as f64 - leg as f64;
+        let mut start = 0usize;
+        for i in 1..=d.setpoints.len() {
+            let end_of_span =
+                i == d.setpoints.len() || d.setpoints[i].leg_state[leg] != d.setpoints[start].leg_state[leg];
+            if !end_of_span {
+                continue;
+            }
+            let (from, to) = (d.setpoints[start].t_s, d.setpoints[i - 1].t_s);
+            let (h, color) = match d.setpoints[start].leg_state[leg] {
+                0 => (0.3, BLACK.filled()),
+                1 => (0.05, BLUE.filled()),
+                _ => (0.15, RED.filled()),
+            };
+            c.draw_series([Rectangle::new([(from, y - h), (to, y + h)], color)])?;
+            start = i;
+        }
+    }
+    Ok(())
+}
+
+fn feet<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
+    root.fill(&WHITE)?;
+    let root = root.titled(
+        &format!(
+            "{}: foot trajectories, body frame (line: commanded; dots: measured)",
+            d.name
+        ),
+        ("sans-serif", 18),
+    )?;
+    let (side, top) = root.split_horizontally(W / 2);
+    let all = || d.setpoints.iter().flat_map(|s| s.foot_mm[..d.legs].iter().copied());
+    let (x0, x1) = range(all().map(|p| p.x));
+    let (y0, y1) = range(all().map(|p| p.y));
+    let (z0, z1) = range(
+        all()
+            .map(|p| p.z)
+            .chain(d.feedback.iter().flat_map(|f| f.foot_mm[..d.legs].iter().map(|p| p.z))),
+    );
+    for (area, title, vertical) in [(&side, "side view (x, z)", true), (&top, "top view (x, y)", false)] {
+        let (v0, v1) = if vertical { (z0, z1) } else { (y0, y1) };
+        let mut c = ChartBuilder::on(area)
+            .caption(title, ("sans-serif", 14))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(55)
+            .build_cartesian_2d(x0..x1, v0..v1)?;
+        c.configure_mesh()
+            .x_desc("x (mm)")
+            .y_desc(if vertical { "z (mm)" } else { "y (mm)" })
+            .draw()?;
+        for leg in 0..d.legs {
+            let color = LEG_COLORS[leg % LEG_COLORS.len()];
+            let pick = |p: wavecrab_messages::PointMm| (p.x, if vertical { p.z } else { p.y });
+            c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| pick(s.foot_mm[leg])), color))?
+                .label(format!("leg {}", leg + 1))
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            c.draw_series(
+                thin(&d.feedback)
+                    .step_by(4)
+                    .map(|f| pick(f.foot_mm[leg]))
+                    .filter(|p| p.0.is_finite() && p.1.is_finite())
+                    .map(|p| Circle::new(p, 1, color.mix(0.5).filled())),
+            )?;
+        }
+        c.configure_series_labels()
+            .border_style(BLACK)
+            .background_style(WHITE.mix(0.8))
+            .draw()?;
+    }
+    Ok(())
+}
+
+fn stroke_speed<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
+    root.fill(&WHITE)?;
+    let t_end = d.setpoints.last().map(|s| s.t_s).unwrap_or(1.0).max(1e-3);
+    let (upper, lower) = root.split_vertically(H / 2);
+    let (s0, s1) = range(d.setpoints.iter().map(|s| s.stroke_mm));
+    let mut c = ChartBuilder::on(&upper)
+        .caption(format!("{}: stroke", d.name), ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..t_end, s0..s1)?;
+    c.configure_mesh().x_desc("time (s)").y_desc("stroke (mm)").draw()?;
+    c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.stroke_mm)), &BLUE))?
+        .label("stroke")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    c.configure_series_labels().border_style(BLACK).draw()?;
+    let (v0, v1) = range(d.setpoints.iter().map(|s| s.speed_mm_s));
+    let mut c = ChartBuilder::on(&lower)
+        .caption("body speed", ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(30)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..t_end, v0.min(0.0)..v1)?;
+    c.configure_mesh().x_desc("time (s)").y_desc("speed (mm/s)").draw()?;
+    c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.speed_mm_s)), &RED))?
+        .label("speed")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
+    c.configure_series_labels().border_style(BLACK).draw()?;
+    Ok(())
+}
+
+/// A foothold (or a hole) in the world frame: the body-frame contact point plus the body's
+/// travel along the crab direction at that tick.
+struct Foothold {
+    leg: u8,
+    x_mm: f64,
+    y_mm: f64,
+    z_mm: f64,
+    hole: bool,
+}
+
+fn footholds(d: &Data) -> Vec<Foothold> {
+    let travel_at = |tick: u64| -> f64 {
+        let i = d.setpoints.partition_point(|s| s.tick < tick);
+        d.setpoints
+            .get(i.min(d.setpoints.len().saturating_sub(1)))
+            .map(|s| s.travel_mm)
+            .unwrap_or(0.0)
+    };
+    let (cos, sin) = (d.crab_angle_rad.cos(), d.crab_angle_rad.sin());
+    let mut out = Vec::new();
+    for b in &d.contacts {
+        for e in &b.events[..(b.count as usize).min(b.events.len())] {
+            let travel = travel_at(b.tick);
+            out.push(Foothold {
+                leg: e.leg,
+                x_mm: e.pos_mm.x + travel * cos,
+                y_mm: e.pos_mm.y + travel * sin,
+                z_mm: e.pos_mm.z,
+                hole: e.kind == contact_kind::NO_CONTACT,
+            });
+        }
+    }
+    out
+}
+
+fn terrain<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
+    root.fill(&WHITE)?;
+    let f = footholds(d);
+    let (x0, x1) = range(f.iter().map(|p| p.x_mm));
+    let (y0, y1) = range(f.iter().map(|p| p.y_mm));
+    let (z0, z1) = range(f.iter().filter(|p| !p.hole).map(|p| p.z_mm));
+    let mut c = ChartBuilder::on(root)
+        .caption(
+            format!(
+                "{}: terrain found by the feet (world frame; colour and label: height in mm; x: hole)",
+                d.name
+            ),
+            ("sans-serif", 18),
+        )
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x0..x1, y0..y1)?;
+    c.configure_mesh().x_desc("x (mm)").y_desc("y (mm)").draw()?;
+    let shade = |z: f64| {
+        let u = ((z - z0) / (z1 - z0).max(1e-9)).clamp(0.0, 1.0);
+        RGBColor((40.0 + 200.0 * u) as u8, 80, (240.0 - 200.0 * u) as u8)
+    };
+    c.draw_series(
+        f.iter()
+            .filter(|p| !p.hole)
+            .map(|p| Circle::new((p.x_mm, p.y_mm), 6, shade(p.z_mm).filled())),
+    )?
+    .label("foothold")
+    .legend(|(x, y)| Circle::new((x + 10, y), 5, BLUE.filled()));
+    c.draw_series(
+        f.iter()
+            .filter(|p| p.hole)
+            .map(|p| Cross::new((p.x_mm, p.y_mm), 7, ShapeStyle::from(&BLACK).stroke_width(2))),
+    )?
+    .label("hole (no contact)")
+    .legend(|(x, y)| Cross::new((x + 10, y), 5, BLACK));
+    for p in f.iter().filter(|p| !p.hole) {
+        c.draw_series([Text::new(
+            format!("{} {:.0}", p.leg, p.z_mm),
+            (p.x_mm, p.y_mm),
+            ("sans-serif", 10),
+        )])?;
+    }
+    c.configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()?;
+    Ok(())
+}
+
+const PLOTS: [&str; 5] = ["lsm.svg", "gait.svg", "feet.svg", "stroke_speed.svg", "terrain.svg"];
+
+fn render(which: &str, d: &Data) -> anyhow::Result<String> {
+    let mut out = String::new();
+    {
+        let root = SVGBackend::with_string(&mut out, (W, H)).into_drawing_area();
+        let r = match which {
+            "lsm.svg" => lsm(&root, d),
+            "gait.svg" => gait(&root, d),
+            "feet.svg" => feet(&root, d),
+            "stroke_speed.svg" => stroke_speed(&root, d),
+            _ => terrain(&root, d),
+        };
+        r.map_err(|e| anyhow::anyhow!("{e}"))?;
+        root.present().map_err(|e| anyhow::anyhow!("{e}"))?;
+    }
+    Ok(out)
+}
+
+fn data(rec: &Recording) -> anyhow::Result<Data> {
+    let h = rec
+        .header
+        .as_ref()
+        .with_context(|| format!("{}: no header: not a wavecrab recording", rec.path.display()))?;
+    let crab_angle_rad = if h.scenario_toml.is_empty() {
+        0.0
+    } else {
+        Scenario::from_toml_str(&h.scenario_toml, "header scenario")
+            .map(|s| s.params.crab_angle_rad)
+            .unwrap_or(0.0)
+    };
+    let setpoints: Vec<Setpoints> = rec.decode("setpoints")?;
+    anyhow::ensure!(!setpoints.is_empty(), "{}: no setpoints recorded", rec.path.display());
+    let legs = (setpoints[0].legs as usize).clamp(1, wavecrab_messages::MAX_LEGS);
+    Ok(Data {
+        name: h.scenario_name.clone(),
+        legs,
+        crab_angle_rad,
+        setpoints,
+        feedback: rec.decode("feedback")?,
+        contacts: rec.decode("contacts")?,
+        events: rec.decode("gait_events")?,
+    })
+}
+
+/// Writes the plots of `file` into `out` (default: beside the recording, in
+/// `<stem>-plots/`); returns the files written.
+pub fn command(file: &Path, out: Option<&Path>) -> anyhow::Result<Vec<PathBuf>> {
+    let rec = read(file)?;
+    if let Some(t) = &rec.truncated {
+        eprintln!(
+            "{}: the file is truncated ({}): plotting what it holds",
+            file.display(),
+            t.reason
+        );
+    }
+    let d = data(&rec)?;
+    let dir = match out {
+        Some(o) => o.to_owned(),
+        None => {
+            let stem = file
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            file.with_file_name(format!("{stem}-plots"))
+        }
+    };
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut written = Vec::new();
+    for name in PLOTS {
+        let svg = render(name, &d).with_context(|| format!("plotting {name}"))?;
+        let p = dir.join(name);
+        std::fs::write(&p, svg).with_context(|| format!("{}: cannot write", p.display()))?;
+        written.push(p);
+    }
+    Ok(written)
+}

@@ -1,0 +1,414 @@
+//! `wavecrab replay`: re-runs a recording.
+//!
+//! - `--check`: the coordinator's gait engine on the recorded engine inputs (the contact
+//!   batches each tick consumed, and the operator commands it applied, both recorded with the
+//!   setpoints), every produced setpoint and gait event compared with the recorded one.
+//! - `--against fake`: the recorded setpoints played into a fresh fake servo bridge and
+//!   contact monitor (the real processes, started with the recorded settings), their contact
+//!   events compared with the recorded ones, tick by tick.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context};
+use wavecrab_gait::{ContactReport, Engine};
+use wavecrab_messages::ipc::Stack;
+use wavecrab_messages::{
+    command_kind, process, ContactBatch, ContactEvent, CoordinatorConfig, GaitEvent, Health, Setpoints, Topic, MAX_LEGS,
+};
+use wavecrab_recording::{read, Recording};
+use wavecrab_sim::Scenario;
+
+/// What to replay against.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum Against {
+    /// The fake servo bridge and the contact monitor, as real processes.
+    Fake,
+}
+
+/// Outcome of a replay: `Ok(None)` identical, `Ok(Some(text))` the first difference.
+pub type Outcome = anyhow::Result<Option<String>>;
+
+fn scenario_of(rec: &Recording) -> anyhow::Result<Scenario> {
+    let h = rec
+        .header
+        .as_ref()
+        .with_context(|| format!("{}: no header: not a wavecrab recording", rec.path.display()))?;
+    if h.scenario_toml.is_empty() {
+        bail!(
+            "{}: the header holds no scenario (recorded without --scenario): nothing to replay against",
+            rec.path.display()
+        );
+    }
+    Scenario::from_toml_str(&h.scenario_toml, &format!("{} (header scenario)", rec.path.display()))
+        .map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+fn same(a: f64, b: f64) -> bool {
+    a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())
+}
+
+/// The first field in which two setpoints differ, with both values.
+fn diff(recorded: &Setpoints, replayed: &Setpoints) -> Option<String> {
+    let mut f: Vec<(String, f64, f64)> = vec![
+        ("tick".into(), recorded.tick as f64, replayed.tick as f64),
+        ("legs".into(), recorded.legs as f64, replayed.legs as f64),
+        ("t_s".into(), recorded.t_s, replayed.t_s),
+        ("mode".into(), recorded.mode as f64, replayed.mode as f64),
+    ];
+    for i in 0..(recorded.legs as usize).min(MAX_LEGS) {
+        let (a, b) = (recorded.foot_mm[i], replayed.foot_mm[i]);
+        f.push((
+            format!("leg_state[{i}]"),
+            recorded.leg_state[i] as f64,
+            replayed.leg_state[i] as f64,
+        ));
+        f.push((format!("foot_mm[{i}].x"), a.x, b.x));
+        f.push((format!("foot_mm[{i}].y"), a.y, b.y));
+        f.push((format!("foot_mm[{i}].z"), a.z, b.z));
+        f.push((
+            format!("local_phase[{i}]"),
+            recorded.local_phase[i],
+            replayed.local_phase[i],
+        ));
+    }
+    f.extend([
+        ("stroke_mm".into(), recorded.stroke_mm, replayed.stroke_mm),
+        ("period_s".into(), recorded.period_s, replayed.period_s),
+        ("speed_mm_s".into(), recorded.speed_mm_s, replayed.speed_mm_s),
+        ("lsm_mm".into(), recorded.lsm_mm, replayed.lsm_mm),
+        ("travel_mm".into(), recorded.travel_mm, replayed.travel_mm),
+        ("gait_time".into(), recorded.gait_time, replayed.gait_time),
+    ]);
+    f.into_iter()
+        .find(|(_, a, b)| !same(*a, *b))
+        .map(|(name, a, b)| format!("field {name}: recorded {a:?}, replayed {b:?}"))
+}
+
+fn event_key(e: &GaitEvent) -> (u64, u8, u8, u8, [u64; 4], u64, u64, u64) {
+    (
+        e.tick,
+        e.kind,
+        e.leg,
+        e.code,
+        e.values.map(f64::to_bits),
+        e.t_s.to_bits(),
+        e.lsm_before_mm.to_bits(),
+        e.lsm_after_mm.to_bits(),
+    )
+}
+
+/// `--check`: the engine on the recorded inputs.
+pub fn check(rec: &Recording) -> Outcome {
+    let scenario = scenario_of(rec)?;
+    let config: CoordinatorConfig = rec
+        .of("config")
+        .next()
+        .with_context(|| format!("{}: no coordinator config in the recording", rec.path.display()))?
+        .decode()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", rec.path.display()))?;
+    let setpoints: Vec<Setpoints> = rec.decode("setpoints")?;
+    let batches: Vec<ContactBatch> = rec.decode("contacts")?;
+    let events: Vec<GaitEvent> = rec.decode("gait_events")?;
+    let Some(first) = setpoints.first() else {
+        bail!("{}: no setpoints recorded", rec.path.display());
+    };
+    if first.tick != 1 {
+        bail!(
+            "{}: the setpoints start at tick {}: a replay needs them from tick 1 (was the logger started after the coordinator?)",
+            rec.path.display(),
+            first.tick
+        );
+    }
+    let mut engine = Engine::new(scenario.params, config.tick_hz, config.contact_latency_ticks);
+    let mut next_batch = 0usize;
+    let mut through = 0u64;
+    let mut produced: Vec<GaitEvent> = Vec::new();
+    let mut inputs: Vec<ContactReport> = Vec::new();
+    for (k, sp) in setpoints.iter().enumerate() {
+        if sp.tick != k as u64 + 1 {
+            return Ok(Some(format!(
+                "the recording has no setpoints for tick {}: the engine cannot be replayed past it",
+                k + 1
+            )));
+        }
+        inputs.clear();
+        while next_batch < batches.len() && batches[next_batch].tick <= sp.contacts_through_tick {
+            let b = &batches[next_batch];
+            if b.tick <= through {
+                next_batch += 1;
+                continue;
+            }
+            let mut buf = [ContactReport {
+                leg: 1,
+                t_s: 0.0,
+                pos_mm: Default::default(),
+            }; MAX_LEGS];
+            let n = b.touchdowns(&mut buf);
+            inputs.extend_from_slice(&buf[..n]);
+            next_batch += 1;
+        }
+        if sp.contacts_through_tick > through {
+            let recorded_through = batches[..next_batch].last().map(|b| b.tick).unwrap_or(0);
+            if recorded_through < sp.contacts_through_tick {
+                return Ok(Some(format!(
+                    "tick {}: the coordinator had contact batches through tick {}, the recording only through {}: a contact batch was lost",
+                    sp.tick, sp.contacts_through_tick, recorded_through
+                )));
+            }
+            through = sp.contacts_through_tick;
+        }
+        for (kind, value) in sp.commands_applied.iter().zip(sp.command_values) {
+            match *kind {
+                0 => {}
+                command_kind::START => {
+                    engine.request_start();
+                }
+                command_kind::STOP => engine.request_stop(),
+                command_kind::SET_SPEED => {
+                    let _ = engine.request_speed(value);
+                }
+                k => bail!("tick {}: unknown command kind {k} in the recording", sp.tick),
+            }
+        }
+        let out = engine.step(&inputs);
+        let mine = Setpoints::from_output(out);
+        if let Some(d) = diff(sp, &mine) {
+            return Ok(Some(format!("first difference at tick {}: {d}", sp.tick)));
+        }
+        for e in out.events.as_slice() {
+            produced.push(GaitEvent::from_event(out.tick, e));
+        }
+    }
+    let last_tick = setpoints.last().map(|s| s.tick).unwrap_or(0);
+    let recorded: Vec<&GaitEvent> = events.iter().filter(|e| e.tick <= last_tick).collect();
+    for (i, mine) in produced.iter().enumerate() {
+        match recorded.get(i) {
+            Some(r) if event_key(r) == event_key(mine) => {}
+            Some(r) => {
+                return Ok(Some(format!(
+                    "first difference at tick {}: gait event {} recorded {:?}, replayed {:?}",
+                    mine.tick.min(r.tick),
+                    i + 1,
+                    r.to_event(),
+                    mine.to_event()
+                )))
+            }
+            None => {
+                return Ok(Some(format!(
+                    "first difference at tick {}: gait event {} ({:?}) is not in the recording",
+                    mine.tick,
+                    i + 1,
+                    mine.to_event()
+                )))
+            }
+        }
+    }
+    if recorded.len() > produced.len() {
+        let r = recorded[produced.len()];
+        return Ok(Some(format!(
+            "first difference at tick {}: recorded gait event {} ({:?}) was not produced",
+            r.tick,
+            produced.len() + 1,
+            r.to_event()
+        )));
+    }
+    println!(
+        "identical: {} setpoints (ticks 1 to {last_tick}) and {} gait events",
+        setpoints.len(),
+        produced.len()
+    );
+    Ok(None)
+}
+
+struct Procs(Vec<Child>);
+
+impl Drop for Procs {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            // SAFETY: kill() with a pid we spawned and a valid signal number.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+        }
+        for c in &mut self.0 {
+            let deadline = Instant::now() + Duration::from_secs(5);
+            while Instant::now() < deadline {
+                if let Ok(Some(_)) = c.try_wait() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(10));
+            }
+            if let Ok(None) = c.try_wait() {
+                let _ = c.kill();
+                let _ = c.wait();
+            }
+        }
+    }
+}
+
+fn events_of(b: &ContactBatch) -> impl Iterator<Item = (u64, ContactEvent)> + '_ {
+    b.events[..(b.count as usize).min(MAX_LEGS)]
+        .iter()
+        .map(move |e| (b.tick, *e))
+}
+
+fn kind_name(k: u8) -> &'static str {
+    match k {
+        wavecrab_messages::contact_kind::TOUCH_DOWN => "touch-down",
+        wavecrab_messages::contact_kind::EARLY_CONTACT => "early contact",
+        wavecrab_messages::contact_kind::NO_CONTACT => "no contact",
+        _ => "unknown",
+    }
+}
+
+/// `--against fake`: recorded setpoints into the real bridge and monitor.
+pub fn against_fake(rec: &Recording) -> Outcome {
+    let scenario = scenario_of(rec)?;
+    let header = rec.header.as_ref().expect("scenario_of checked it");
+    let setpoints: Vec<Setpoints> = rec.decode("setpoints")?;
+    let batches: Vec<ContactBatch> = rec.decode("contacts")?;
+    if setpoints.is_empty() {
+        bail!("{}: no setpoints recorded", rec.path.display());
+    }
+    let instance = format!("replay-{}", std::process::id());
+    let scen_path: PathBuf = std::env::temp_dir().join(format!("wavecrab-{instance}-scenario.toml"));
+    std::fs::write(&scen_path, &header.scenario_toml).with_context(|| format!("writing {}", scen_path.display()))?;
+    let _ = scenario;
+    let scen_s = scen_path.display().to_string();
+    // The recorded settings, with the scenario replaced by the recorded text.
+    let settings = |name: &str| -> Vec<String> {
+        let mut a = header.processes.get(name).cloned().unwrap_or_default();
+        if let Some(i) = a.iter().position(|x| x == "--scenario") {
+            if i + 1 < a.len() {
+                a[i + 1] = scen_s.clone();
+            }
+        } else if name == "servo-bridge" {
+            a.extend(["--scenario".to_owned(), scen_s.clone()]);
+        }
+        a
+    };
+    let stack = Stack::open(&instance, "replay")?;
+    let setpoints_pub = stack.publisher::<Setpoints>(Topic::Setpoints)?;
+    let contacts_sub = stack.polled_subscriber::<ContactBatch>(Topic::Contacts)?;
+    let health_sub = stack.polled_subscriber::<Health>(Topic::Health)?;
+    let spawn = |bin: &Path, args: &[String]| -> anyhow::Result<Child> {
+        use std::os::unix::process::CommandExt;
+        Command::new(bin)
+            .args(["--instance", &instance])
+            .args(args)
+            .stdin(Stdio::null())
+            .process_group(0)
+            .spawn()
+            .with_context(|| format!("starting {}", bin.display()))
+    };
+    let mut procs = Procs(Vec::new());
+    procs.0.push(spawn(
+        &crate::run::binary("wavecrab-servo-bridge")?,
+        &settings("servo-bridge"),
+    )?);
+    procs.0.push(spawn(
+        &crate::run::binary("wavecrab-contact-monitor")?,
+        &settings("contact-monitor"),
+    )?);
+    let t0 = Instant::now();
+    let (mut bridge, mut monitor) = (false, false);
+    while !(bridge && monitor) {
+        for c in &mut procs.0 {
+            if let Ok(Some(st)) = c.try_wait() {
+                bail!("a replayed process exited during start-up ({st})");
+            }
+        }
+        if t0.elapsed() > Duration::from_secs(30) {
+            bail!("the servo bridge and contact monitor did not come up within 30 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+        while let Some(h) = health_sub.try_recv()? {
+            bridge |= h.process == process::SERVO_BRIDGE;
+            monitor |= h.process == process::CONTACT_MONITOR;
+        }
+    }
+    let mut replayed: Vec<(u64, ContactEvent)> = Vec::new();
+    for sp in &setpoints {
+        setpoints_pub.send(sp)?;
+        let sent = Instant::now();
+        let mut last_send = sent;
+        'wait: loop {
+            while let Some(b) = contacts_sub.try_recv()? {
+                replayed.extend(events_of(&b));
+                if b.tick >= sp.tick {
+                    break 'wait;
+                }
+            }
+            if sent.elapsed() > Duration::from_secs(30) {
+                bail!("no contact batch for tick {} within 30 s", sp.tick);
+            }
+            if last_send.elapsed() > Duration::from_secs(1) {
+                // A reader that joined late: send again (the bridge ignores re-sent ticks).
+                setpoints_pub.send(sp)?;
+                last_send = Instant::now();
+            }
+            wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 20_000);
+        }
+    }
+    drop(procs);
+    let _ = std::fs::remove_file(&scen_path);
+    let last_tick = setpoints.last().map(|s| s.tick).unwrap_or(0);
+    let recorded: Vec<(u64, ContactEvent)> = batches
+        .iter()
+        .filter(|b| b.tick <= last_tick)
+        .flat_map(events_of)
+        .collect();
+    let n = recorded.len().max(replayed.len());
+    for i in 0..n {
+        let (r, p) = (recorded.get(i), replayed.get(i));
+        let same_event = match (r, p) {
+            (Some((rt, re)), Some((pt, pe))) => rt == pt && re.leg == pe.leg && re.kind == pe.kind,
+            _ => false,
+        };
+        if !same_event {
+            let show = |e: Option<&(u64, ContactEvent)>| match e {
+                Some((t, e)) => format!("leg {} {} at tick {t}", e.leg, kind_name(e.kind)),
+                None => "nothing".to_owned(),
+            };
+            let tick = r.map(|x| x.0).into_iter().chain(p.map(|x| x.0)).min().unwrap_or(0);
+            return Ok(Some(format!(
+                "first difference at tick {tick}: contact event {} recorded {}, replayed {}",
+                i + 1,
+                show(r),
+                show(p)
+            )));
+        }
+    }
+    println!(
+        "identical: {} contact events reproduced at the same ticks over {} setpoints",
+        recorded.len(),
+        setpoints.len()
+    );
+    Ok(None)
+}
+
+/// `wavecrab replay FILE (--check | --against fake)`: exit 0 identical, 1 different.
+pub fn command(file: &Path, check_only: bool, against: Option<Against>) -> anyhow::Result<bool> {
+    let rec = read(file)?;
+    if let Some(t) = &rec.truncated {
+        eprintln!(
+            "{}: the file is truncated ({}): replaying what it holds",
+            file.display(),
+            t.reason
+        );
+    }
+    let mut ok = true;
+    if check_only {
+        if let Some(d) = check(&rec)? {
+            println!("different: {d}");
+            ok = false;
+        }
+    }
+    if let Some(Against::Fake) = against {
+        if let Some(d) = against_fake(&rec)? {
+            println!("different (against fake): {d}");
+            ok = false;
+        }
+    }
+    Ok(ok)
+}

@@ -1,0 +1,76 @@
+//! Helpers shared by the tests that start the real binaries.
+#![allow(dead_code)]
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+/// An instance name of this test process: runs never share iceoryx2 services.
+pub fn inst(name: &str) -> String {
+    format!("{name}-{}", std::process::id())
+}
+
+pub fn wavecrab() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_wavecrab"))
+}
+
+pub fn scenario(name: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("..")
+        .join("scenarios")
+        .join(format!("{name}.toml"))
+}
+
+pub fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("wavecrab-stack-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+/// Waits until the four processes of `instance` run.
+pub fn wait_for_stack(instance: &str) {
+    let start = Instant::now();
+    while pids_of(instance).len() < 4 {
+        assert!(start.elapsed() < Duration::from_secs(30), "stack did not start");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+}
+
+pub fn pids_of(instance: &str) -> Vec<i32> {
+    let mut pids = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<i32>() else {
+            continue;
+        };
+        let Ok(cmd) = std::fs::read(e.path().join("cmdline")) else {
+            continue;
+        };
+        let args: Vec<&[u8]> = cmd.split(|b| *b == 0).collect();
+        let is_service = args
+            .first()
+            .is_some_and(|a| String::from_utf8_lossy(a).contains("wavecrab-"));
+        if is_service
+            && args
+                .windows(2)
+                .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes())
+        {
+            pids.push(pid);
+        }
+    }
+    pids
+}
+
+/// The pid of the `binary` process (e.g. `wavecrab-logger`) of `instance`.
+pub fn pid_of(instance: &str, binary: &str) -> Option<i32> {
+    pids_of(instance).into_iter().find(|pid| {
+        std::fs::read(format!("/proc/{pid}/cmdline"))
+            .ok()
+            .and_then(|c| {
+                c.split(|b| *b == 0)
+                    .next()
+                    .map(|a| String::from_utf8_lossy(a).into_owned())
+            })
+            .is_some_and(|a| a.ends_with(binary))
+    })
+}

@@ -1,0 +1,228 @@
+//! Recordings of the real stack: read by another MCAP reader, inspected, exported, plotted,
+//! and read back after the logger was killed.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+
+mod common;
+use common::{inst, pid_of, scenario, tmp, wait_for_stack, wavecrab};
+
+/// A lockstep run of `name` for `duration_s` of gait time, recorded.
+fn record(name: &str, duration_s: &str, instance: &str) -> PathBuf {
+    let rec = tmp(&format!("{instance}.mcap"));
+    let out = wavecrab()
+        .args([
+            "run",
+            "--lockstep",
+            "--instance",
+            instance,
+            "--duration",
+            duration_s,
+            "--record",
+        ])
+        .arg(&rec)
+        .arg("--scenario")
+        .arg(scenario(name))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    rec
+}
+
+fn text(out: &std::process::Output) -> String {
+    String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr)
+}
+
+#[test]
+fn the_mcap_python_package_reads_and_validates_every_message() {
+    let rec = record("flat", "6", &inst("r-py"));
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python/check_mcap.py");
+    let out = Command::new("python3").arg(&script).arg(&rec).output().unwrap();
+    assert!(
+        out.status.success(),
+        "the mcap package (tests/python/requirements.txt) must read the file: {}",
+        text(&out)
+    );
+    let theirs: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let ours = wavecrab_recording::read(&rec).unwrap();
+    assert_eq!(theirs["messages"].as_u64().unwrap(), ours.messages.len() as u64);
+    for topic in [
+        "header",
+        "setpoints",
+        "feedback",
+        "contacts",
+        "gait_events",
+        "health",
+        "config",
+        "logger_drops",
+    ] {
+        let n = ours.of(topic).count() as u64;
+        assert!(n > 0, "{topic} recorded");
+        assert_eq!(theirs["topics"][topic].as_u64(), Some(n), "{topic}: {theirs}");
+    }
+}
+
+#[test]
+fn log_info_and_export_describe_the_recording() {
+    let rec = record("flat", "4", &inst("r-log"));
+    let out = wavecrab().args(["log", "info", "--json"]).arg(&rec).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let info: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(info["complete"], true);
+    let sp = &info["topics"]["setpoints"];
+    let ticks = sp["messages"].as_u64().unwrap();
+    assert!(ticks >= 2000, "4 s at 500 Hz: {sp}");
+    assert_eq!(sp["first_sequence"], 1);
+    assert_eq!(sp["last_sequence"].as_u64(), Some(ticks));
+    assert_eq!(sp["missing"], 0);
+    assert_eq!(info["topics"]["feedback"]["messages"].as_u64(), Some(ticks));
+    let human = wavecrab().args(["log", "info"]).arg(&rec).output().unwrap();
+    let h = text(&human);
+    assert!(
+        h.contains("complete") && h.contains("setpoints") && h.contains("logger drops: none"),
+        "{h}"
+    );
+
+    let csv = wavecrab()
+        .args(["log", "export", "--topic", "setpoints", "--format", "csv"])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(csv.status.success(), "{}", text(&csv));
+    let csv = String::from_utf8(csv.stdout).unwrap();
+    let mut lines = csv.lines();
+    let head: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(&head[..3], ["log_ns", "publish_ns", "sequence"]);
+    assert!(head.contains(&"foot_mm.0.x") && head.contains(&"lsm_mm"), "{head:?}");
+    let rows: Vec<&str> = lines.collect();
+    assert_eq!(rows.len() as u64, ticks);
+    let lsm = head.iter().position(|h| *h == "lsm_mm").unwrap();
+    let first_lsm: f64 = rows[0].split(',').nth(lsm).unwrap().parse().unwrap();
+    assert!(first_lsm > 0.0);
+
+    let jsonl = wavecrab()
+        .args(["log", "export", "--topic", "gait_events", "--format", "jsonl"])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert!(jsonl.status.success());
+    let events: Vec<Value> = String::from_utf8(jsonl.stdout)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert!(!events.is_empty());
+    assert!(events.iter().all(|e| e["message"]["seq"] == e["sequence"]));
+
+    let bad = wavecrab()
+        .args(["log", "export", "--topic", "nope"])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(2));
+    assert!(text(&bad).contains("no topic `nope`; it has: "), "{}", text(&bad));
+}
+
+/// The text of every `<text>` element of an SVG, after checking it parses as XML.
+fn svg_texts(path: &Path) -> (Vec<String>, usize) {
+    let src = std::fs::read_to_string(path).unwrap();
+    let doc = roxmltree::Document::parse(&src).unwrap_or_else(|e| panic!("{}: not well-formed: {e}", path.display()));
+    assert_eq!(doc.root_element().tag_name().name(), "svg");
+    let texts = doc
+        .descendants()
+        .filter(|n| n.tag_name().name() == "text")
+        .filter_map(|n| n.text().map(|t| t.trim().to_owned()))
+        .collect();
+    let lines = doc
+        .descendants()
+        .filter(|n| n.tag_name().name() == "polyline" || n.tag_name().name() == "path")
+        .count();
+    (texts, lines)
+}
+
+#[test]
+fn plots_of_a_recorded_hollow_walk() {
+    let rec = record("hollows", "60", &inst("r-plot"));
+    let dir = tmp("r-plot-svg");
+    let out = wavecrab()
+        .arg("plot")
+        .arg(&rec)
+        .arg("--out")
+        .arg(&dir)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    let expect: [(&str, &[&str]); 5] = [
+        ("lsm.svg", &["LSM", "hollow control", "LSM (mm)"]),
+        ("gait.svg", &["leg 1", "leg 2", "leg 3", "leg 4"]),
+        ("feet.svg", &["leg 1", "leg 2", "leg 3", "leg 4", "z (mm)", "y (mm)"]),
+        ("stroke_speed.svg", &["stroke", "speed", "stroke (mm)", "speed (mm/s)"]),
+        ("terrain.svg", &["foothold", "hole (no contact)"]),
+    ];
+    for (name, labels) in expect {
+        let (texts, lines) = svg_texts(&dir.join(name));
+        for l in labels {
+            assert!(texts.iter().any(|t| t == l), "{name} has the series {l:?}: {texts:?}");
+        }
+        assert!(lines > 0, "{name} draws lines");
+    }
+}
+
+#[test]
+fn a_killed_logger_leaves_a_readable_file_with_everything_but_the_last_flush() {
+    let instance = &inst("r-kill");
+    let rec = tmp("r-kill.mcap");
+    let mut child = wavecrab()
+        .args(["run", "--no-rt", "--instance", instance, "--record"])
+        .arg(&rec)
+        .arg("--scenario")
+        .arg(scenario("flat"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_stack(instance);
+    std::thread::sleep(Duration::from_secs(3));
+    let logger = pid_of(instance, "wavecrab-logger").expect("logger running");
+    let killed_ns = wavecrab_messages::wall_ns();
+    // SAFETY: kill() with a pid read from /proc and a valid signal.
+    unsafe { libc::kill(logger, libc::SIGKILL) };
+    let start = Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "the front door noticed");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let mut err = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+    assert!(!status.success(), "a dead logger fails the run");
+    assert!(err.contains("logger exited unexpectedly"), "{err}");
+
+    let info = wavecrab().args(["log", "info"]).arg(&rec).output().unwrap();
+    assert!(info.status.success(), "{}", text(&info));
+    assert!(text(&info).contains("TRUNCATED"), "{}", text(&info));
+    let r = wavecrab_recording::read(&rec).unwrap();
+    assert!(r.truncated.is_some());
+    let ticks: Vec<u32> = r.of("setpoints").map(|m| m.sequence).collect();
+    assert!(ticks.len() > 500, "seconds of walking recorded: {}", ticks.len());
+    assert!(
+        ticks.iter().enumerate().all(|(i, t)| *t == i as u32 + 1),
+        "no setpoint missing before the cut"
+    );
+    // Everything received more than one flush interval (100 ms) before the kill is there; the
+    // allowance above it is the timer's own scheduling on a loaded machine.
+    let last_ns = r.of("setpoints").map(|m| m.log_ns).max().unwrap();
+    let lost_ms = killed_ns.saturating_sub(last_ns) as f64 / 1e6;
+    assert!(
+        lost_ms < 250.0,
+        "only the last flush interval is lost, here {lost_ms:.0} ms"
+    );
+    // The file is still good for the rest of the tools.
+    let (_, out) = (0, wavecrab().arg("replay").arg(&rec).arg("--check").output().unwrap());
+    assert_eq!(out.status.code(), Some(0), "{}", text(&out));
+}
