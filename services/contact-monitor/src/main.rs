@@ -31,6 +31,13 @@ struct Args {
     tracking_mm: f64,
 }
 
+// Counts the loop's heap allocations after warm-up (reported on the health topic; must be 0).
+#[global_allocator]
+static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Counting;
+
+/// Loop iterations before allocations are counted (first samples map shared memory).
+const WARMUP_ITERATIONS: u64 = 100;
+
 fn main() -> ExitCode {
     let args = Args::parse();
     wavecrab_rt::init_diagnostics();
@@ -79,6 +86,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     while !wavecrab_rt::terminated(&stop) {
         if last_health.elapsed() >= Duration::from_millis(100) {
             health.dropped = invalid + det.gaps;
+            health.loop_allocations = wavecrab_rt::alloc_count::allocations();
             health_pub.send(&health)?;
             last_health = Instant::now();
         }
@@ -107,6 +115,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             contacts_pub.send(&batch)?;
             health.tick = fb.tick;
             health.iterations += 1;
+            if health.iterations == WARMUP_ITERATIONS {
+                wavecrab_rt::alloc_count::start_counting_this_thread();
+            }
         }
     }
     health.state = state::STOPPING;

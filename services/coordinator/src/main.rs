@@ -1,8 +1,6 @@
 //! wavecrab-coordinator: the gait engine in a fixed-rate real-time loop (or in lockstep),
 //! publishing leg setpoints over iceoryx2.
 
-mod alloc_count;
-
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
@@ -14,11 +12,11 @@ use wavecrab_messages::{
     command_kind, process, state, Command, CommandReply, ContactBatch, CoordinatorConfig, Feedback, GaitEvent, Health,
     Setpoints, Topic, MAX_LEGS, VERSION,
 };
-use wavecrab_rt::{FixedRate, RtRequest};
+use wavecrab_rt::{alloc_count, FixedRate, RtRequest};
 use wavecrab_sim::Scenario;
 
 #[global_allocator]
-static ALLOC: alloc_count::Counting = alloc_count::Counting;
+static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Counting;
 
 #[derive(Parser, Debug)]
 #[command(

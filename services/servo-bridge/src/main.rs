@@ -51,6 +51,13 @@ struct Args {
     seed: u64,
 }
 
+// Counts the loop's heap allocations after warm-up (reported on the health topic; must be 0).
+#[global_allocator]
+static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Counting;
+
+/// Loop iterations before allocations are counted (first samples map shared memory).
+const WARMUP_ITERATIONS: u64 = 100;
+
 fn main() -> ExitCode {
     let args = Args::parse();
     wavecrab_rt::init_diagnostics();
@@ -112,6 +119,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if last_health.elapsed() >= Duration::from_millis(100) {
             health.tick = last_tick;
             health.dropped = rejected;
+            health.loop_allocations = wavecrab_rt::alloc_count::allocations();
             health_pub.send(&health)?;
             last_health = Instant::now();
         }
@@ -147,6 +155,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             last_tick = sp.tick;
             last_t = sp.t_s;
             health.iterations += 1;
+            if health.iterations == WARMUP_ITERATIONS {
+                wavecrab_rt::alloc_count::start_counting_this_thread();
+            }
         }
     }
     health.state = state::STOPPING;

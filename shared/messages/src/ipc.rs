@@ -257,13 +257,28 @@ impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Sub<T> {
     pub fn wait(&self, timeout: Duration) -> Result<(), IpcError> {
         match &self.listener {
             Some(l) => {
-                // One blocking wait, then the rest without blocking (timed_wait_all allocates
-                // in iceoryx2 0.9.3; these two do not).
-                match l.timed_wait_one(timeout) {
-                    Ok(Some(_)) => while let Ok(Some(_)) = l.try_wait_one() {},
-                    Ok(None) => {}
-                    // Interrupted or failed: do not spin.
-                    Err(_) => std::thread::sleep(Duration::from_millis(1)),
+                // Block in ppoll() on the listener's descriptor, then take the wake-ups without
+                // blocking: iceoryx2 0.9.3's own timed waits allocate on every call, these
+                // two steps do not.
+                // SAFETY: the descriptor stays owned by the listener, which outlives this
+                // call; it is only polled, never closed.
+                let fd = unsafe { l.file_descriptor().native_handle() };
+                let mut pfd = libc::pollfd {
+                    fd,
+                    events: libc::POLLIN,
+                    revents: 0,
+                };
+                let ts = libc::timespec {
+                    tv_sec: timeout.as_secs() as libc::time_t,
+                    tv_nsec: timeout.subsec_nanos() as libc::c_long,
+                };
+                // SAFETY: one valid pollfd, a valid timespec, no signal mask.
+                let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, core::ptr::null()) };
+                if rc > 0 {
+                    while let Ok(Some(_)) = l.try_wait_one() {}
+                } else if rc < 0 {
+                    // Interrupted (a signal): the caller checks its stop flag; do not spin.
+                    std::thread::sleep(Duration::from_millis(1));
                 }
                 Ok(())
             }

@@ -10,7 +10,7 @@ pub struct Fingerprint {
     pub hostname: Option<String>,
     /// CPU model (first `model name` of /proc/cpuinfo).
     pub cpu_model: Option<String>,
-    /// Online CPUs.
+    /// Online CPUs of the machine.
     pub cores: usize,
     /// Kernel release (`uname -r`).
     pub kernel: Option<String>,
@@ -74,7 +74,9 @@ pub fn fingerprint() -> Fingerprint {
     Fingerprint {
         hostname,
         cpu_model,
-        cores: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+        // Online CPUs of the machine (not of this thread's affinity mask).
+        // SAFETY: sysconf has no preconditions.
+        cores: (unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) }).max(1) as usize,
         kernel,
         kernel_version,
         preemption,

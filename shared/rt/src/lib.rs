@@ -7,6 +7,7 @@
 
 #![warn(missing_docs)]
 
+pub mod alloc_count;
 mod fingerprint;
 pub use fingerprint::{fingerprint, Fingerprint};
 
