@@ -8,6 +8,7 @@ use anyhow::Context;
 use clap::{Parser, Subcommand};
 use wavecrab_sim::{run, Report, RunOptions, Scenario};
 
+mod bench;
 mod log;
 mod plot;
 mod replay;
@@ -75,6 +76,26 @@ enum Command {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Latency benchmarks of this machine, each with its baseline measured in the same run:
+    /// engine tick, loop lateness against a bare clock_nanosleep loop, setpoint delivery
+    /// against raw iceoryx2 and a Unix socket, reaction, allocations and memory per process.
+    Bench(bench::BenchArgs),
+    /// The receiving process of `wavecrab bench`'s delivery measurement.
+    #[command(hide = true)]
+    BenchPeer {
+        #[arg(long)]
+        transport: String,
+        #[arg(long)]
+        mode: String,
+        #[arg(long)]
+        instance: String,
+        #[arg(long)]
+        samples: usize,
+        #[arg(long)]
+        cpu: usize,
+        #[arg(long, default_value_t = 0)]
+        priority: i32,
+    },
     /// Send an operator command to a running stack's coordinator.
     Ctl {
         /// Stack instance.
@@ -137,6 +158,27 @@ fn main() -> ExitCode {
             Ok(code) => code,
             Err(e) => {
                 eprintln!("wavecrab run: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
+        Command::Bench(args) => match bench::command(&args) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("wavecrab bench: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
+        Command::BenchPeer {
+            transport,
+            mode,
+            instance,
+            samples,
+            cpu,
+            priority,
+        } => match bench::peer::run(&transport, &mode, &instance, samples, cpu, priority) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("wavecrab bench-peer: {e:#}");
                 ExitCode::FAILURE
             }
         },

@@ -15,7 +15,7 @@ use wavecrab_sim::runner::{build_report, End, Report};
 use wavecrab_sim::{RunOptions, Scenario};
 
 /// The built-in scenario: the paper's O-type terrain (Fig 18).
-const BUILT_IN: &str = include_str!("../../scenarios/o-type.toml");
+pub(crate) const BUILT_IN: &str = include_str!("../../scenarios/o-type.toml");
 
 /// Options of `wavecrab run`.
 #[derive(Debug, Clone, clap::Args)]

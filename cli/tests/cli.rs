@@ -150,3 +150,48 @@ fn the_deep_hole_stop_is_reported() {
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("STOPPED: deadlock"), "{stdout}");
 }
+
+#[test]
+fn bench_quick_reports_every_metric_with_samples_as_json() {
+    let out = Command::new(env!("CARGO_BIN_EXE_wavecrab"))
+        .args(["bench", "--quick", "--json", "-"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("only JSON on stdout");
+    for k in ["cores", "kernel", "preemption", "cpu_model"] {
+        assert!(v["machine"].get(k).is_some(), "machine.{k}: {}", v["machine"]);
+    }
+    assert!(v["rt"].is_string() && v["rt_granted"].is_boolean());
+    let mut names = vec![
+        "compute.engine_tick".to_owned(),
+        "loop.bare".to_owned(),
+        "loop.coordinator".to_owned(),
+        "reaction.feedback_to_contacts".to_owned(),
+        "reaction.feedback_to_setpoints".to_owned(),
+    ];
+    for t in ["wavecrab", "iceoryx2", "uds"] {
+        for m in ["event", "poll"] {
+            names.push(format!("delivery.{t}.{m}"));
+        }
+    }
+    let metrics = v["metrics"].as_object().unwrap();
+    for n in &names {
+        let m = &metrics
+            .get(n)
+            .unwrap_or_else(|| panic!("metric {n} missing: {metrics:?}"));
+        assert!(m["samples"].as_u64().unwrap() > 0, "{n} has samples: {m}");
+        for p in ["p50_us", "p99_us", "p999_us", "max_us"] {
+            assert!(m[p].is_number(), "{n}.{p}");
+        }
+    }
+    for p in ["coordinator", "servo-bridge", "contact-monitor"] {
+        let f = &v["processes"][p];
+        assert!(f["iterations"].as_u64().unwrap() > 0, "{p}: {f}");
+        assert!(f["rss_start_kib"].as_u64().unwrap() > 0, "{p}: {f}");
+        assert!(f["loop_allocations"].is_u64());
+    }
+    let targets = v["targets"].as_array().unwrap();
+    assert!(targets.len() >= 8);
+    assert!(targets.iter().all(|t| t["met"].is_boolean() && t["what"].is_string()));
+}
