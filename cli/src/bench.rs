@@ -47,6 +47,27 @@ pub struct BenchArgs {
     /// SCHED_FIFO priority of the loops (0: none).
     #[arg(long, default_value_t = 80)]
     pub priority: i32,
+    /// Soak test instead: run the stack in real time this many minutes and report deadline
+    /// misses, lateness and resident memory over time.
+    #[arg(long, value_name = "MINUTES")]
+    pub soak: Option<f64>,
+}
+
+/// One sample of a soak run.
+#[derive(Debug, Clone, Serialize)]
+pub struct SoakSample {
+    /// Since the start, s.
+    pub t_s: f64,
+    /// Coordinator tick.
+    pub tick: u64,
+    /// Coordinator deadline misses so far.
+    pub deadline_misses: u64,
+    /// Coordinator lateness p99 so far, µs.
+    pub lateness_p99_us: f64,
+    /// Coordinator lateness max so far, µs.
+    pub lateness_max_us: f64,
+    /// Resident memory per process, KiB.
+    pub rss_kib: BTreeMap<String, u64>,
 }
 
 /// Percentiles of one measurement, µs.
@@ -130,6 +151,8 @@ pub struct Results {
     pub processes: BTreeMap<String, ProcessFigures>,
     /// The targets of the project and how this run did.
     pub targets: Vec<Target>,
+    /// A soak run's samples over time (empty otherwise).
+    pub soak: Vec<SoakSample>,
 }
 
 /// Delivery transports measured.
@@ -204,6 +227,7 @@ impl Drop for Procs {
 }
 
 struct StackRun {
+    soak: Vec<SoakSample>,
     coordinator: Stats,
     reaction: Histogram<u64>,
     monitor_stage: Histogram<u64>,
@@ -212,7 +236,7 @@ struct StackRun {
 
 /// The real coordinator with the bridge and the monitor, in real time; the reaction path is
 /// read from the publication stamps of the samples.
-fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize) -> anyhow::Result<StackRun> {
+fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Duration>) -> anyhow::Result<StackRun> {
     let instance = format!("bench-{}", std::process::id());
     let scen = std::env::temp_dir().join(format!("wavecrab-{instance}.toml"));
     std::fs::write(&scen, crate::run::BUILT_IN).with_context(|| format!("writing {}", scen.display()))?;
@@ -271,6 +295,8 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize) -> anyhow::Result<Stack
     let mut reaction = histogram();
     let mut monitor_stage = histogram();
     let mut through = 0u64;
+    let mut soak = Vec::new();
+    let mut last_sample = Instant::now();
     let started = Instant::now();
     let limit = Duration::from_secs_f64(seconds + 60.0);
     loop {
@@ -302,6 +328,25 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize) -> anyhow::Result<Stack
         for (name, c) in &procs.0 {
             if !rss_start.contains_key(name) && started.elapsed() > Duration::from_secs(1) {
                 rss_start.insert(name, rss_kib(c.id()));
+            }
+        }
+        if let (Some(every), Some(h)) = (sample_every, last[process::COORDINATOR as usize]) {
+            if last_sample.elapsed() >= every {
+                last_sample = Instant::now();
+                let rss_kib = procs.0.iter().map(|(n, c)| (n.to_string(), rss_kib(c.id()))).collect();
+                let s = SoakSample {
+                    t_s: started.elapsed().as_secs_f64(),
+                    tick: h.tick,
+                    deadline_misses: h.deadline_misses,
+                    lateness_p99_us: h.lateness_p99_ns as f64 / 1e3,
+                    lateness_max_us: h.lateness_max_ns as f64 / 1e3,
+                    rss_kib,
+                };
+                eprintln!(
+                    "  {:7.0} s  tick {:>9}  misses {:>6}  p99 {:>8.1} us  max {:>8.1} us  RSS {:?} KiB",
+                    s.t_s, s.tick, s.deadline_misses, s.lateness_p99_us, s.lateness_max_us, s.rss_kib
+                );
+                soak.push(s);
             }
         }
         let coord_done = matches!(procs.0[2].1.try_wait(), Ok(Some(_)));
@@ -357,6 +402,7 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize) -> anyhow::Result<Stack
         );
     }
     Ok(StackRun {
+        soak,
         coordinator: Stats {
             samples: coord.iterations,
             p50_us: coord.lateness_p50_ns as f64 / 1e3,
@@ -702,7 +748,7 @@ fn ratio(a: f64, b: f64) -> f64 {
 
 /// Runs every measurement.
 pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
-    let cores = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let cores = wavecrab_rt::fingerprint().cores;
     let cpu = args.cpu.unwrap_or(cores - 1);
     if cpu >= cores {
         bail!("--cpu {cpu}: this machine has {cores} CPUs");
@@ -729,7 +775,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let (bare, rt) = bare_loop(args.tick_hz, loop_s, &req);
     metrics.insert("loop.bare".to_owned(), Stats::of(&bare));
     eprintln!("wavecrab bench: the coordinator's loop with the stack, {loop_s} s");
-    let stack = stack_run(args, loop_s, cpu)?;
+    let stack = stack_run(args, loop_s, cpu, None)?;
     metrics.insert("loop.coordinator".to_owned(), stack.coordinator);
     metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&stack.reaction));
     metrics.insert(
@@ -804,6 +850,62 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         metrics,
         processes: stack.processes,
         targets,
+        soak: Vec::new(),
+    })
+}
+
+/// `--soak MINUTES`: the stack in real time, sampled every minute (every 5 s for short runs).
+fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
+    let cores = wavecrab_rt::fingerprint().cores;
+    let cpu = args.cpu.unwrap_or(cores - 1);
+    let seconds = minutes * 60.0;
+    let every = Duration::from_secs_f64((seconds / 20.0).clamp(5.0, 60.0));
+    eprintln!(
+        "wavecrab bench: soak, the stack in real time for {minutes} min at {} Hz on CPU {cpu}",
+        args.tick_hz
+    );
+    let run = stack_run(args, seconds, cpu, Some(every))?;
+    let mut metrics = BTreeMap::new();
+    metrics.insert("loop.coordinator".to_owned(), run.coordinator);
+    metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&run.reaction));
+    let mut targets = Vec::new();
+    for (name, p) in &run.processes {
+        // Flat memory: the last sample within 1 MiB of the first one taken after start-up.
+        let series: Vec<u64> = run.soak.iter().filter_map(|s| s.rss_kib.get(name).copied()).collect();
+        let growth = match (series.first(), series.last()) {
+            (Some(a), Some(b)) => *b as f64 - *a as f64,
+            _ => 0.0,
+        };
+        targets.push(Target {
+            what: format!("RSS growth over the soak, {name}, KiB"),
+            measured: growth,
+            limit: 1024.0,
+            met: growth <= 1024.0,
+        });
+        targets.push(Target {
+            what: format!("allocations per loop iteration, {name}"),
+            measured: p.allocations_per_iteration,
+            limit: 0.0,
+            met: p.loop_allocations == 0,
+        });
+    }
+    let misses = run.soak.last().map(|s| s.deadline_misses).unwrap_or(0);
+    targets.push(Target {
+        what: "coordinator deadline misses".into(),
+        measured: misses as f64,
+        limit: 0.0,
+        met: misses == 0,
+    });
+    Ok(Results {
+        machine: wavecrab_rt::fingerprint(),
+        rt_granted: false,
+        rt: "see the coordinator's health".into(),
+        tick_hz: args.tick_hz,
+        quick: false,
+        metrics,
+        processes: run.processes,
+        targets,
+        soak: run.soak,
     })
 }
 
@@ -914,7 +1016,13 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
     if !(args.tick_hz.is_finite() && (10.0..=20_000.0).contains(&args.tick_hz)) {
         bail!("--tick-hz must be from 10 to 20000, got {}", args.tick_hz);
     }
-    let r = run(args)?;
+    let r = match args.soak {
+        Some(m) if !(m.is_finite() && m > 0.0 && m <= 7.0 * 24.0 * 60.0) => {
+            bail!("--soak must be a positive number of minutes, at most a week, got {m}")
+        }
+        Some(m) => soak(args, m)?,
+        None => run(args)?,
+    };
     let text = table(&r);
     let json_stdout = args.json.as_deref() == Some("-");
     if json_stdout {

@@ -13,6 +13,7 @@ mod log;
 mod plot;
 mod replay;
 mod run;
+mod top;
 
 #[derive(Parser)]
 #[command(
@@ -80,6 +81,9 @@ enum Command {
     /// engine tick, loop lateness against a bare clock_nanosleep loop, setpoint delivery
     /// against raw iceoryx2 and a Unix socket, reaction, allocations and memory per process.
     Bench(bench::BenchArgs),
+    /// A live view of a running stack: per process state, health and loop lateness, topic
+    /// rates and ages, leg phases, stroke, LSM, the last adaptation.
+    Top(top::TopArgs),
     /// The receiving process of `wavecrab bench`'s delivery measurement.
     #[command(hide = true)]
     BenchPeer {
@@ -179,6 +183,13 @@ fn main() -> ExitCode {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
                 eprintln!("wavecrab bench-peer: {e:#}");
+                ExitCode::FAILURE
+            }
+        },
+        Command::Top(args) => match top::run(&args) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("wavecrab top: {e:#}");
                 ExitCode::FAILURE
             }
         },

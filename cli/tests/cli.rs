@@ -195,3 +195,27 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
     assert!(targets.len() >= 8);
     assert!(targets.iter().all(|t| t["met"].is_boolean() && t["what"].is_string()));
 }
+
+#[test]
+fn a_short_soak_reports_memory_and_misses_over_time() {
+    let out = Command::new(env!("CARGO_BIN_EXE_wavecrab"))
+        .args(["bench", "--soak", "0.2", "--json", "-"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let samples = v["soak"].as_array().unwrap();
+    assert!(samples.len() >= 2, "samples over time: {samples:?}");
+    let ticks: Vec<u64> = samples.iter().map(|s| s["tick"].as_u64().unwrap()).collect();
+    assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
+    for s in samples {
+        for p in ["coordinator", "servo-bridge", "contact-monitor"] {
+            assert!(s["rss_kib"][p].as_u64().unwrap() > 0, "{s}");
+        }
+        assert!(s["deadline_misses"].is_u64() && s["lateness_p99_us"].is_number());
+    }
+    let targets = v["targets"].as_array().unwrap();
+    assert!(targets
+        .iter()
+        .any(|t| t["what"].as_str().unwrap().starts_with("RSS growth")));
+}

@@ -438,3 +438,67 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
         "no stale iceoryx2 nodes"
     );
 }
+
+/// The coordinator's tick on a `wavecrab top` screen.
+fn top_tick(screen: &str) -> Option<u64> {
+    screen
+        .lines()
+        .find(|l| l.starts_with("coordinator"))
+        .and_then(|l| l.split_whitespace().nth(2))
+        .and_then(|t| t.parse().ok())
+}
+
+#[test]
+fn top_shows_a_running_stack_in_a_terminal_and_updates() {
+    let instance = &inst("t-top");
+    let mut child = wavecrab()
+        .args(["run", "--no-rt", "--instance", instance, "--record"])
+        .arg(tmp("t-top.mcap"))
+        .arg("--scenario")
+        .arg(scenario("flat"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    wait_for_stack(instance);
+    let session = format!("wavecrab-top-{}", std::process::id());
+    let top = format!(
+        "{} top --instance {instance} --interval-ms 300",
+        env!("CARGO_BIN_EXE_wavecrab")
+    );
+    let tmux = |args: &[&str]| {
+        std::process::Command::new("tmux")
+            .args(args)
+            .output()
+            .expect("tmux (the test runs `wavecrab top` in a tmux terminal; install it)")
+    };
+    let started = tmux(&["new-session", "-d", "-s", &session, "-x", "200", "-y", "40", &top]);
+    assert!(started.status.success(), "{}", String::from_utf8_lossy(&started.stderr));
+    let capture = || String::from_utf8_lossy(&tmux(&["capture-pane", "-p", "-t", &session]).stdout).into_owned();
+    // Two screens some time apart: both show the stack, the second a later tick.
+    let mut first = String::new();
+    let start = Instant::now();
+    while top_tick(&first).is_none_or(|t| t == 0) && start.elapsed() < Duration::from_secs(20) {
+        std::thread::sleep(Duration::from_millis(300));
+        first = capture();
+    }
+    std::thread::sleep(Duration::from_millis(1500));
+    let second = capture();
+    tmux(&["kill-session", "-t", &session]);
+    // SAFETY: kill() with our child's pid and a valid signal.
+    unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
+    let _ = child.wait();
+    for name in [
+        "coordinator",
+        "servo-bridge",
+        "contact-monitor",
+        "logger",
+        "running",
+        "LSM",
+        "legs:",
+    ] {
+        assert!(first.contains(name), "top shows {name}:\n{first}");
+    }
+    let (a, b) = (top_tick(&first).unwrap(), top_tick(&second).unwrap_or(0));
+    assert!(b > a, "the view updates (tick {a} then {b}):\n{first}\n---\n{second}");
+}
