@@ -259,6 +259,13 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
             .with_context(|| format!("starting {}", path.display()))
     };
     let mut procs = Procs(Vec::new());
+    // As deployed: with the logger recording every topic.
+    let rec = std::env::temp_dir().join(format!("wavecrab-{instance}.mcap"));
+    let rec_s = rec.display().to_string();
+    procs.0.push((
+        "logger",
+        spawn("wavecrab-logger", &["--record", &rec_s, "--scenario", &scen_s])?,
+    ));
     procs.0.push((
         "servo-bridge",
         spawn("wavecrab-servo-bridge", &["--scenario", &scen_s])?,
@@ -349,7 +356,7 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
                 soak.push(s);
             }
         }
-        let coord_done = matches!(procs.0[2].1.try_wait(), Ok(Some(_)));
+        let coord_done = matches!(procs.0[3].1.try_wait(), Ok(Some(_)));
         if coord_done {
             break;
         }
@@ -378,12 +385,14 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
     // The coordinator has exited: its RSS is the last one read while it ran.
     drop(procs);
     let _ = std::fs::remove_file(&scen);
+    let _ = std::fs::remove_file(&rec);
     let coord = last[process::COORDINATOR as usize].context("no health from the coordinator")?;
     let mut processes = BTreeMap::new();
     for (code, name) in [
         (process::COORDINATOR, "coordinator"),
         (process::SERVO_BRIDGE, "servo-bridge"),
         (process::CONTACT_MONITOR, "contact-monitor"),
+        (process::LOGGER, "logger"),
     ] {
         let h = last[code as usize].unwrap_or_default();
         processes.insert(

@@ -185,7 +185,7 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
             assert!(m[p].is_number(), "{n}.{p}");
         }
     }
-    for p in ["coordinator", "servo-bridge", "contact-monitor"] {
+    for p in ["coordinator", "servo-bridge", "contact-monitor", "logger"] {
         let f = &v["processes"][p];
         assert!(f["iterations"].as_u64().unwrap() > 0, "{p}: {f}");
         assert!(f["rss_start_kib"].as_u64().unwrap() > 0, "{p}: {f}");
@@ -209,7 +209,7 @@ fn a_short_soak_reports_memory_and_misses_over_time() {
     let ticks: Vec<u64> = samples.iter().map(|s| s["tick"].as_u64().unwrap()).collect();
     assert!(ticks.windows(2).all(|w| w[1] > w[0]), "{ticks:?}");
     for s in samples {
-        for p in ["coordinator", "servo-bridge", "contact-monitor"] {
+        for p in ["coordinator", "servo-bridge", "contact-monitor", "logger"] {
             assert!(s["rss_kib"][p].as_u64().unwrap() > 0, "{s}");
         }
         assert!(s["deadline_misses"].is_u64() && s["lateness_p99_us"].is_number());

@@ -56,6 +56,11 @@ struct Args {
     rotate_s: u64,
 }
 
+// Counts the loop's heap allocations after warm-up, reported on the health topic. The logger
+// is not a control loop: encoding and compressing may allocate, and the figure says how much.
+#[global_allocator]
+static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Counting;
+
 fn main() -> ExitCode {
     let args = Args::parse();
     wavecrab_rt::init_diagnostics();
@@ -218,7 +223,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut last_health = Instant::now() - Duration::from_secs(1);
     let mut last_drops = Instant::now();
     let mut draining_since: Option<Instant> = None;
+    let mut iterations = 0u64;
     loop {
+        iterations += 1;
+        if iterations == 100 {
+            wavecrab_rt::alloc_count::start_counting_this_thread();
+        }
         if wavecrab_rt::terminated(&stop) && draining_since.is_none() {
             draining_since = Some(Instant::now());
         }
@@ -240,6 +250,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if last_health.elapsed() >= Duration::from_millis(100) {
             health.dropped = rec.drops.total;
             health.iterations = rec.counts.values().sum();
+            health.loop_allocations = wavecrab_rt::alloc_count::allocations();
             health.tick = rec.last_seq.get("setpoints").copied().unwrap_or(0);
             health_pub.send(&health)?;
             last_health = Instant::now();

@@ -49,6 +49,13 @@ struct Args {
     /// Fake contact sensor: noise seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Spin on the setpoints topic instead of sleeping until woken (lower latency; give the
+    /// bridge a core of its own with --cpu).
+    #[arg(long)]
+    busy_poll: bool,
+    /// CPU to pin the bridge to.
+    #[arg(long)]
+    cpu: Option<usize>,
 }
 
 // Counts the loop's heap allocations after warm-up (reported on the health topic; must be 0).
@@ -94,7 +101,20 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(&args.instance, "servo-bridge")?;
-    let setpoints_sub = stack.subscriber::<Setpoints>(Topic::Setpoints)?;
+    let setpoints_sub = if args.busy_poll {
+        stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?
+    } else {
+        stack.subscriber::<Setpoints>(Topic::Setpoints)?
+    };
+    if let Some(cpu) = args.cpu {
+        let rt = wavecrab_rt::preflight(&wavecrab_rt::RtRequest {
+            fifo_priority: None,
+            cpu: Some(cpu),
+            lock_memory: false,
+            prefault_stack_bytes: 0,
+        });
+        tracing::info!("real time: {rt}");
+    }
     let feedback_pub = stack.publisher::<Feedback>(Topic::Feedback)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
     tracing::info!("backend {} on instance `{}`", backend.name(), args.instance);
@@ -123,7 +143,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             health_pub.send(&health)?;
             last_health = Instant::now();
         }
-        setpoints_sub.wait(Duration::from_millis(20))?;
+        if args.busy_poll {
+            std::hint::spin_loop();
+        } else {
+            setpoints_sub.wait(Duration::from_millis(20))?;
+        }
         while let Some(sp) = setpoints_sub.try_recv()? {
             if sp.version != VERSION || sp.legs as usize != legs {
                 rejected += 1;

@@ -244,27 +244,29 @@ impl Writer {
         publish_ns: u64,
         msg: &T,
     ) -> Result<(), Error> {
-        let path = self.current();
+        // No allocation per message: the file name is only built for an error.
+        let (part, base) = (self.part, &self.path);
+        let path = || part_path(base, part);
         let mcap = self
             .mcap
             .as_mut()
-            .ok_or_else(|| error(&path, "the recording is closed"))?;
+            .ok_or_else(|| error(&path(), "the recording is closed"))?;
         if !self.channels.contains_key(topic) {
             let schema = schemars::schema_for!(T);
-            let schema_text = serde_json::to_vec(&schema).map_err(|e| error(&path, e))?;
+            let schema_text = serde_json::to_vec(&schema).map_err(|e| error(&path(), e))?;
             let name = T::schema_name();
             let schema_id = mcap
                 .add_schema(&name, "jsonschema", &schema_text)
-                .map_err(|e| error(&path, e))?;
+                .map_err(|e| error(&path(), e))?;
             let id = mcap
                 .add_channel(schema_id, topic, "json", &BTreeMap::new())
-                .map_err(|e| error(&path, e))?;
+                .map_err(|e| error(&path(), e))?;
             self.channels.insert(topic.to_owned(), Channel { id, count: 0 });
         }
         let ch = self.channels.get_mut(topic).expect("inserted above");
         ch.count = ch.count.wrapping_add(1);
         self.buf.clear();
-        serde_json::to_writer(&mut self.buf, msg).map_err(|e| error(&path, format!("{topic}: {e}")))?;
+        serde_json::to_writer(&mut self.buf, msg).map_err(|e| error(&path(), format!("{topic}: {e}")))?;
         let header = mcap::records::MessageHeader {
             channel_id: ch.id,
             sequence: sequence.map(|s| s as u32).unwrap_or(ch.count),
@@ -272,7 +274,7 @@ impl Writer {
             publish_time: publish_ns,
         };
         mcap.write_to_known_channel(&header, &self.buf)
-            .map_err(|e| error(&path, e))?;
+            .map_err(|e| error(&path(), e))?;
         Ok(())
     }
 
