@@ -204,28 +204,6 @@ fn rss_kib(pid: u32) -> u64 {
         .unwrap_or(0)
 }
 
-struct Procs(Vec<(&'static str, Child)>);
-
-impl Drop for Procs {
-    fn drop(&mut self) {
-        for (_, c) in self.0.iter_mut().rev() {
-            // SAFETY: kill() with a pid we spawned and a valid signal number.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-            let deadline = Instant::now() + Duration::from_secs(5);
-            while Instant::now() < deadline {
-                if let Ok(Some(_)) = c.try_wait() {
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            if let Ok(None) = c.try_wait() {
-                let _ = c.kill();
-                let _ = c.wait();
-            }
-        }
-    }
-}
-
 struct StackRun {
     soak: Vec<SoakSample>,
     coordinator: Stats,
@@ -258,26 +236,26 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
             .spawn()
             .with_context(|| format!("starting {}", path.display()))
     };
-    let mut procs = Procs(Vec::new());
+    let mut procs = crate::run::Children { list: Vec::new() };
     // As deployed: with the logger recording every topic.
     let rec = std::env::temp_dir().join(format!("wavecrab-{instance}.mcap"));
     let rec_s = rec.display().to_string();
-    procs.0.push((
+    procs.list.push((
         "logger",
         spawn("wavecrab-logger", &["--record", &rec_s, "--scenario", &scen_s])?,
     ));
-    procs.0.push((
+    procs.list.push((
         "servo-bridge",
         spawn("wavecrab-servo-bridge", &["--scenario", &scen_s])?,
     ));
     procs
-        .0
+        .list
         .push(("contact-monitor", spawn("wavecrab-contact-monitor", &[])?));
     let ticks = ((args.tick_hz * seconds) as u64).to_string();
     let hz = args.tick_hz.to_string();
     let prio = args.priority.to_string();
     let cpu_s = cpu.to_string();
-    procs.0.push((
+    procs.list.push((
         "coordinator",
         spawn(
             "wavecrab-coordinator",
@@ -332,7 +310,7 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
             }
             through = through.max(s.contacts_through_tick);
         }
-        for (name, c) in &procs.0 {
+        for (name, c) in &procs.list {
             if !rss_start.contains_key(name) && started.elapsed() > Duration::from_secs(1) {
                 rss_start.insert(name, rss_kib(c.id()));
             }
@@ -340,7 +318,11 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
         if let (Some(every), Some(h)) = (sample_every, last[process::COORDINATOR as usize]) {
             if last_sample.elapsed() >= every {
                 last_sample = Instant::now();
-                let rss_kib = procs.0.iter().map(|(n, c)| (n.to_string(), rss_kib(c.id()))).collect();
+                let rss_kib = procs
+                    .list
+                    .iter()
+                    .map(|(n, c)| (n.to_string(), rss_kib(c.id())))
+                    .collect();
                 let s = SoakSample {
                     t_s: started.elapsed().as_secs_f64(),
                     tick: h.tick,
@@ -356,11 +338,11 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
                 soak.push(s);
             }
         }
-        let coord_done = matches!(procs.0[3].1.try_wait(), Ok(Some(_)));
+        let coord_done = matches!(procs.list[3].1.try_wait(), Ok(Some(_)));
         if coord_done {
             break;
         }
-        for (name, c) in procs.0.iter_mut() {
+        for (name, c) in procs.list.iter_mut() {
             if let Ok(Some(st)) = c.try_wait() {
                 bail!("{name} exited during the benchmark ({st})");
             }
@@ -373,7 +355,7 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
         }
     }
     let mut rss_end: BTreeMap<&str, u64> = BTreeMap::new();
-    for (name, c) in &procs.0 {
+    for (name, c) in &procs.list {
         rss_end.insert(name, rss_kib(c.id()));
     }
     std::thread::sleep(Duration::from_millis(150));
@@ -1040,12 +1022,7 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
         print!("{text}");
     }
     if let Some(dest) = &args.json {
-        let j = serde_json::to_string_pretty(&r)?;
-        if dest == "-" {
-            println!("{j}");
-        } else {
-            std::fs::write(dest, j + "\n").with_context(|| format!("writing {dest}"))?;
-        }
+        crate::write_json(dest, &r)?;
     }
     if let Some(p) = &args.plot {
         std::fs::write(p, svg(&r)).with_context(|| format!("writing {}", p.display()))?;

@@ -291,6 +291,18 @@ fn main() -> ExitCode {
     }
 }
 
+/// Writes `value` as pretty JSON to the file `dest`, or to standard output for `-`.
+pub(crate) fn write_json(dest: &str, value: &impl serde::Serialize) -> anyhow::Result<()> {
+    let json = serde_json::to_string_pretty(value).context("encoding JSON")?;
+    if dest == "-" {
+        let mut out = std::io::stdout().lock();
+        writeln!(out, "{json}").context("writing JSON to standard output")?;
+    } else {
+        std::fs::write(dest, json + "\n").with_context(|| format!("writing {dest}"))?;
+    }
+    Ok(())
+}
+
 fn broken_pipe(e: &anyhow::Error) -> bool {
     e.chain().any(|c| {
         c.downcast_ref::<std::io::Error>()
@@ -346,13 +358,7 @@ fn sim(
         print!("{summary}");
     }
     if let Some(dest) = json {
-        let text = serde_json::to_string_pretty(&report).context("encoding the report")?;
-        if dest == "-" {
-            let mut out = std::io::stdout().lock();
-            writeln!(out, "{text}").context("writing the report")?;
-        } else {
-            std::fs::write(&dest, text + "\n").with_context(|| format!("writing {dest}"))?;
-        }
+        write_json(&dest, &report)?;
     }
     if let Some(svg) = plot {
         let text = wavecrab_sim::plot::svg(&report);

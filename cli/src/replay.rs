@@ -222,30 +222,6 @@ pub fn check(rec: &Recording) -> Outcome {
     Ok(None)
 }
 
-struct Procs(Vec<Child>);
-
-impl Drop for Procs {
-    fn drop(&mut self) {
-        for c in &mut self.0 {
-            // SAFETY: kill() with a pid we spawned and a valid signal number.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-        }
-        for c in &mut self.0 {
-            let deadline = Instant::now() + Duration::from_secs(5);
-            while Instant::now() < deadline {
-                if let Ok(Some(_)) = c.try_wait() {
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            if let Ok(None) = c.try_wait() {
-                let _ = c.kill();
-                let _ = c.wait();
-            }
-        }
-    }
-}
-
 fn events_of(b: &ContactBatch) -> impl Iterator<Item = (u64, ContactEvent)> + '_ {
     b.events[..(b.count as usize).min(MAX_LEGS)]
         .iter()
@@ -301,22 +277,23 @@ pub fn against_fake(rec: &Recording) -> Outcome {
             .spawn()
             .with_context(|| format!("starting {}", bin.display()))
     };
-    let mut procs = Procs(Vec::new());
-    procs.0.push(spawn(
-        &crate::run::binary("wavecrab-servo-bridge")?,
-        &settings("servo-bridge"),
-    )?);
-    procs.0.push(spawn(
-        &crate::run::binary("wavecrab-contact-monitor")?,
-        &settings("contact-monitor"),
-    )?);
+    let mut procs = crate::run::Children { list: Vec::new() };
+    procs.list.push((
+        "servo-bridge",
+        spawn(&crate::run::binary("wavecrab-servo-bridge")?, &settings("servo-bridge"))?,
+    ));
+    procs.list.push((
+        "contact-monitor",
+        spawn(
+            &crate::run::binary("wavecrab-contact-monitor")?,
+            &settings("contact-monitor"),
+        )?,
+    ));
     let t0 = Instant::now();
     let (mut bridge, mut monitor) = (false, false);
     while !(bridge && monitor) {
-        for c in &mut procs.0 {
-            if let Ok(Some(st)) = c.try_wait() {
-                bail!("a replayed process exited during start-up ({st})");
-            }
+        if let Some((name, st)) = procs.dead() {
+            bail!("{name} exited during start-up ({st})");
         }
         if t0.elapsed() > Duration::from_secs(30) {
             bail!("the servo bridge and contact monitor did not come up within 30 s");

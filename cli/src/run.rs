@@ -78,13 +78,16 @@ struct RunSummary<'a> {
     processes: Vec<ProcessSummary>,
 }
 
-struct Children {
-    list: Vec<(&'static str, Child)>,
+/// Processes started by the front door, stopped (SIGTERM, then SIGKILL after 5 s) in the
+/// reverse of their start order when dropped.
+pub(crate) struct Children {
+    pub(crate) list: Vec<(&'static str, Child)>,
 }
 
 impl Children {
-    fn stop_all(&mut self) {
-        // The coordinator first (nothing new is commanded), the logger last (it records all).
+    pub(crate) fn stop_all(&mut self) {
+        // The last started first: in a stack the coordinator (nothing new is commanded), the
+        // logger last (it records all).
         for (_, c) in self.list.iter_mut().rev() {
             // SAFETY: kill() with a pid we spawned and a valid signal number.
             unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
@@ -102,7 +105,7 @@ impl Children {
         }
     }
 
-    fn dead(&mut self) -> Option<(&'static str, std::process::ExitStatus)> {
+    pub(crate) fn dead(&mut self) -> Option<(&'static str, std::process::ExitStatus)> {
         for (name, c) in &mut self.list {
             if let Ok(Some(st)) = c.try_wait() {
                 return Some((name, st));
@@ -436,12 +439,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         print!("{human}");
     }
     if let Some(dest) = &args.json {
-        let json = serde_json::to_string_pretty(&summary)?;
-        if dest == "-" {
-            println!("{json}");
-        } else {
-            std::fs::write(dest, json + "\n").with_context(|| format!("writing {dest}"))?;
-        }
+        crate::write_json(dest, &summary)?;
     }
     if args.scenario.is_none() {
         let _ = std::fs::remove_file(&scenario_path);
