@@ -71,7 +71,7 @@ pub struct SoakSample {
 }
 
 /// Percentiles of one measurement, µs.
-#[derive(Debug, Clone, Copy, Serialize, Default)]
+#[derive(Debug, Clone, Serialize, serde::Deserialize, Default)]
 pub struct Stats {
     /// Samples.
     pub samples: u64,
@@ -83,7 +83,14 @@ pub struct Stats {
     pub p999_us: f64,
     /// Largest, µs.
     pub max_us: f64,
+    /// The distribution: `[quantile, µs]` pairs (empty where only percentiles were reported).
+    pub cdf: Vec<[f64; 2]>,
 }
+
+/// Quantiles of the `cdf` of [`Stats`].
+const CDF_QUANTILES: [f64; 15] = [
+    0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99, 0.995, 0.999, 0.9995, 0.9999, 1.0,
+];
 
 impl Stats {
     fn of(h: &Histogram<u64>) -> Self {
@@ -96,6 +103,10 @@ impl Stats {
             p99_us: h.value_at_quantile(0.99) as f64 / 1e3,
             p999_us: h.value_at_quantile(0.999) as f64 / 1e3,
             max_us: h.max() as f64 / 1e3,
+            cdf: CDF_QUANTILES
+                .iter()
+                .map(|q| [*q, h.value_at_quantile(*q) as f64 / 1e3])
+                .collect(),
         }
     }
 }
@@ -400,6 +411,7 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
             p99_us: coord.lateness_p99_ns as f64 / 1e3,
             p999_us: coord.lateness_p999_ns as f64 / 1e3,
             max_us: coord.lateness_max_ns as f64 / 1e3,
+            cdf: Vec::new(),
         },
         reaction,
         monitor_stage,
@@ -461,34 +473,7 @@ fn delivery(
             waited.elapsed()
         );
     }
-    let s: PeerResult = serde_json::from_str(line.trim()).context("bench peer result")?;
-    Ok(s.stats.into())
-}
-
-#[derive(Serialize, serde::Deserialize)]
-struct PeerResult {
-    stats: StatsWire,
-}
-
-#[derive(Serialize, serde::Deserialize)]
-struct StatsWire {
-    samples: u64,
-    p50_us: f64,
-    p99_us: f64,
-    p999_us: f64,
-    max_us: f64,
-}
-
-impl From<StatsWire> for Stats {
-    fn from(w: StatsWire) -> Self {
-        Stats {
-            samples: w.samples,
-            p50_us: w.p50_us,
-            p99_us: w.p99_us,
-            p999_us: w.p999_us,
-            max_us: w.max_us,
-        }
-    }
+    serde_json::from_str(line.trim()).context("bench peer result")
 }
 
 /// The receiving side of a delivery measurement, and the sending half it talks to.
@@ -714,17 +699,7 @@ pub mod peer {
                 let _ = std::fs::remove_file(&path);
             }
         }
-        let s = Stats::of(&h);
-        let r = PeerResult {
-            stats: StatsWire {
-                samples: s.samples,
-                p50_us: s.p50_us,
-                p99_us: s.p99_us,
-                p999_us: s.p999_us,
-                max_us: s.max_us,
-            },
-        };
-        println!("{}", serde_json::to_string(&r)?);
+        println!("{}", serde_json::to_string(&Stats::of(&h))?);
         Ok(())
     }
 }
@@ -780,7 +755,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
             metrics.insert(format!("delivery.{t}.{m}"), s);
         }
     }
-    let m = |k: &str| metrics.get(k).copied().unwrap_or_default();
+    let m = |k: &str| metrics.get(k).cloned().unwrap_or_default();
     let mut targets = Vec::new();
     for mode in MODES {
         let (w, raw, uds) = (
@@ -954,7 +929,8 @@ pub fn table(r: &Results) -> String {
     s
 }
 
-/// An SVG of the percentiles of every latency metric (log scale).
+/// An SVG of the latency distributions: for each metric, the fraction of samples at or below
+/// a latency (log scale); metrics with percentiles only are drawn through those.
 pub fn svg(r: &Results) -> String {
     use plotters::prelude::*;
     let mut out = String::new();
@@ -964,31 +940,28 @@ pub fn svg(r: &Results) -> String {
             root.fill(&WHITE)?;
             let hi = r.metrics.values().map(|s| s.max_us).fold(1.0f64, f64::max) * 2.0;
             let mut c = ChartBuilder::on(&root)
-                .caption(
-                    "wavecrab bench: latency percentiles (us, log scale)",
-                    ("sans-serif", 20),
-                )
+                .caption("wavecrab bench: latency distributions", ("sans-serif", 20))
                 .margin(10)
                 .x_label_area_size(35)
                 .y_label_area_size(60)
-                .build_cartesian_2d(0usize..4usize, (0.01f64..hi).log_scale())?;
-            let names = ["p50", "p99", "p99.9", "max"];
+                .build_cartesian_2d((0.05f64..hi).log_scale(), 0.0f64..1.0f64)?;
             c.configure_mesh()
-                .x_labels(4)
-                .x_label_formatter(&|x| names.get(*x).map(|s| s.to_string()).unwrap_or_default())
-                .y_desc("us")
+                .x_desc("latency (us, log scale)")
+                .y_desc("fraction of samples at or below")
                 .draw()?;
             for (i, (k, v)) in r.metrics.iter().enumerate() {
                 let color = Palette99::pick(i).to_rgba();
-                let pts = [v.p50_us, v.p99_us, v.p999_us, v.max_us];
-                c.draw_series(LineSeries::new(
-                    pts.iter().enumerate().map(|(x, y)| (x, y.max(0.01))),
-                    color,
-                ))?
-                .label(k.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+                let pts: Vec<(f64, f64)> = if v.cdf.is_empty() {
+                    vec![(v.p50_us, 0.5), (v.p99_us, 0.99), (v.p999_us, 0.999), (v.max_us, 1.0)]
+                } else {
+                    v.cdf.iter().map(|[q, us]| (*us, *q)).collect()
+                };
+                c.draw_series(LineSeries::new(pts.into_iter().map(|(x, y)| (x.max(0.05), y)), color))?
+                    .label(k.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
             }
             c.configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
                 .border_style(BLACK)
                 .background_style(WHITE.mix(0.8))
                 .draw()?;

@@ -153,8 +153,10 @@ fn the_deep_hole_stop_is_reported() {
 
 #[test]
 fn bench_quick_reports_every_metric_with_samples_as_json() {
+    let svg = std::env::temp_dir().join(format!("wavecrab-bench-{}.svg", std::process::id()));
     let out = Command::new(env!("CARGO_BIN_EXE_wavecrab"))
-        .args(["bench", "--quick", "--json", "-"])
+        .args(["bench", "--quick", "--json", "-", "--plot"])
+        .arg(&svg)
         .output()
         .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -184,6 +186,21 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
         for p in ["p50_us", "p99_us", "p999_us", "max_us"] {
             assert!(m[p].is_number(), "{n}.{p}");
         }
+        if n != "loop.coordinator" {
+            // Measured here: the whole distribution (the coordinator reports percentiles).
+            assert_eq!(m["cdf"].as_array().unwrap().len(), 15, "{n}: {m}");
+        }
+    }
+    // The plot: one distribution per metric.
+    let text = std::fs::read_to_string(&svg).unwrap();
+    let doc = roxmltree::Document::parse(&text).expect("well-formed SVG");
+    let labels: Vec<String> = doc
+        .descendants()
+        .filter(|n| n.tag_name().name() == "text")
+        .filter_map(|n| n.text().map(|t| t.trim().to_owned()))
+        .collect();
+    for n in &names {
+        assert!(labels.contains(n), "{n} in the plot's legend: {labels:?}");
     }
     for p in ["coordinator", "servo-bridge", "contact-monitor", "logger"] {
         let f = &v["processes"][p];
