@@ -128,6 +128,28 @@ pub struct Target {
     pub met: bool,
 }
 
+impl Target {
+    /// Met when `measured <= limit`.
+    fn at_most(what: impl Into<String>, measured: f64, limit: f64) -> Self {
+        Self {
+            what: what.into(),
+            measured,
+            limit,
+            met: measured <= limit,
+        }
+    }
+
+    /// Met when `measured >= limit`.
+    fn at_least(what: impl Into<String>, measured: f64, limit: f64) -> Self {
+        Self {
+            what: what.into(),
+            measured,
+            limit,
+            met: measured >= limit,
+        }
+    }
+}
+
 /// Per-process figures of the stack run.
 #[derive(Debug, Clone, Serialize)]
 pub struct ProcessFigures {
@@ -287,7 +309,6 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
     let mut last: [Option<Health>; 5] = [None; 5];
     let mut rss_start: BTreeMap<&str, u64> = BTreeMap::new();
     let mut feedback_ns: BTreeMap<u64, u64> = BTreeMap::new();
-    let mut batch_ns: BTreeMap<u64, u64> = BTreeMap::new();
     let mut reaction = histogram();
     let mut monitor_stage = histogram();
     let mut through = 0u64;
@@ -309,7 +330,6 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
             if let Some(f) = feedback_ns.get(&b.tick) {
                 monitor_stage.saturating_record(b.publish_ns.saturating_sub(*f).max(1));
             }
-            batch_ns.insert(b.tick, b.publish_ns);
         }
         while let Some(s) = sp_sub.try_recv()? {
             // Every feedback tick whose batch this tick consumed for the first time.
@@ -317,7 +337,6 @@ fn stack_run(args: &BenchArgs, seconds: f64, cpu: usize, sample_every: Option<Du
                 if let Some(f) = feedback_ns.remove(&k) {
                     reaction.saturating_record(s.publish_ns.saturating_sub(f).max(1));
                 }
-                batch_ns.remove(&k);
             }
             through = through.max(s.contacts_through_tick);
         }
@@ -765,48 +784,34 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         );
         let r50 = ratio(w.p50_us, raw.p50_us);
         let r99 = ratio(w.p99_us, raw.p99_us);
-        targets.push(Target {
-            what: format!("delivery ({mode}) p50, wavecrab / raw iceoryx2"),
-            measured: r50,
-            limit: 1.1,
-            met: r50 <= 1.1,
-        });
-        targets.push(Target {
-            what: format!("delivery ({mode}) p99, wavecrab / raw iceoryx2"),
-            measured: r99,
-            limit: 1.1,
-            met: r99 <= 1.1,
-        });
+        targets.push(Target::at_most(
+            format!("delivery ({mode}) p50, wavecrab / raw iceoryx2"),
+            r50,
+            1.1,
+        ));
+        targets.push(Target::at_most(
+            format!("delivery ({mode}) p99, wavecrab / raw iceoryx2"),
+            r99,
+            1.1,
+        ));
         let speedup = ratio(uds.p50_us, w.p50_us);
-        targets.push(Target {
-            what: format!("delivery ({mode}) p50, Unix socket / wavecrab (speed-up)"),
-            measured: speedup,
-            limit: 2.0,
-            met: speedup >= 2.0,
-        });
+        targets.push(Target::at_least(
+            format!("delivery ({mode}) p50, Unix socket / wavecrab (speed-up)"),
+            speedup,
+            2.0,
+        ));
     }
     let lat = ratio(m("loop.coordinator").p99_us, m("loop.bare").p99_us);
-    targets.push(Target {
-        what: "loop lateness p99, coordinator / bare loop".into(),
-        measured: lat,
-        limit: 1.1,
-        met: lat <= 1.1,
-    });
+    targets.push(Target::at_most("loop lateness p99, coordinator / bare loop", lat, 1.1));
     for (name, p) in &stack.processes {
-        targets.push(Target {
-            what: format!("allocations per loop iteration, {name}"),
-            measured: p.allocations_per_iteration,
-            limit: 0.0,
-            met: p.loop_allocations == 0,
-        });
+        targets.push(Target::at_most(
+            format!("allocations per loop iteration, {name}"),
+            p.allocations_per_iteration,
+            0.0,
+        ));
     }
     let tick = m("compute.engine_tick").p50_us;
-    targets.push(Target {
-        what: "engine tick p50, us".into(),
-        measured: tick,
-        limit: 1.0,
-        met: tick <= 1.0,
-    });
+    targets.push(Target::at_most("engine tick p50, us", tick, 1.0));
     Ok(Results {
         machine: wavecrab_rt::fingerprint(),
         rt_granted: rt.all_granted(),
@@ -842,26 +847,19 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
             (Some(a), Some(b)) => *b as f64 - *a as f64,
             _ => 0.0,
         };
-        targets.push(Target {
-            what: format!("RSS growth over the soak, {name}, KiB"),
-            measured: growth,
-            limit: 1024.0,
-            met: growth <= 1024.0,
-        });
-        targets.push(Target {
-            what: format!("allocations per loop iteration, {name}"),
-            measured: p.allocations_per_iteration,
-            limit: 0.0,
-            met: p.loop_allocations == 0,
-        });
+        targets.push(Target::at_most(
+            format!("RSS growth over the soak, {name}, KiB"),
+            growth,
+            1024.0,
+        ));
+        targets.push(Target::at_most(
+            format!("allocations per loop iteration, {name}"),
+            p.allocations_per_iteration,
+            0.0,
+        ));
     }
     let misses = run.soak.last().map(|s| s.deadline_misses).unwrap_or(0);
-    targets.push(Target {
-        what: "coordinator deadline misses".into(),
-        measured: misses as f64,
-        limit: 0.0,
-        met: misses == 0,
-    });
+    targets.push(Target::at_most("coordinator deadline misses", misses as f64, 0.0));
     Ok(Results {
         machine: wavecrab_rt::fingerprint(),
         rt_granted: false,

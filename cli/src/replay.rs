@@ -239,7 +239,8 @@ fn kind_name(k: u8) -> &'static str {
 
 /// `--against fake`: recorded setpoints into the real bridge and monitor.
 pub fn against_fake(rec: &Recording) -> Outcome {
-    let scenario = scenario_of(rec)?;
+    // The recorded scenario must parse: the bridge is started with it.
+    scenario_of(rec)?;
     let header = rec.header.as_ref().expect("scenario_of checked it");
     let setpoints: Vec<Setpoints> = rec.decode("setpoints")?;
     let batches: Vec<ContactBatch> = rec.decode("contacts")?;
@@ -249,7 +250,6 @@ pub fn against_fake(rec: &Recording) -> Outcome {
     let instance = format!("replay-{}", std::process::id());
     let scen_path: PathBuf = std::env::temp_dir().join(format!("wavecrab-{instance}-scenario.toml"));
     std::fs::write(&scen_path, &header.scenario_toml).with_context(|| format!("writing {}", scen_path.display()))?;
-    let _ = scenario;
     let scen_s = scen_path.display().to_string();
     // The recorded settings, with the scenario replaced by the recorded text.
     let settings = |name: &str| -> Vec<String> {
