@@ -357,7 +357,7 @@ fn data(rec: &Recording) -> anyhow::Result<Data> {
             .map(|s| s.params.crab_angle_rad)
             .unwrap_or(0.0)
     };
-    let setpoints: Vec<Setpoints> = rec.decode("setpoints")?;
+    let setpoints = crate::replay::recorded_setpoints(rec)?;
     anyhow::ensure!(!setpoints.is_empty(), "{}: no setpoints recorded", rec.path.display());
     let legs = (setpoints[0].legs as usize).clamp(1, wavecrab_messages::MAX_LEGS);
     Ok(Data {

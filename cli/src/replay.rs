@@ -99,6 +99,36 @@ fn event_key(e: &GaitEvent) -> (u64, u8, u8, u8, [u64; 4], u64, u64, u64) {
     )
 }
 
+/// The recorded setpoints, one per tick. The coordinator sends its first setpoints again
+/// while nothing has come back (a reader may have joined late), so the logger can hold the
+/// same tick twice; a repeat is dropped when it is the same sample, and is an error when it
+/// is not.
+pub(crate) fn recorded_setpoints(rec: &Recording) -> anyhow::Result<Vec<Setpoints>> {
+    let mut out: Vec<Setpoints> = Vec::new();
+    for (i, m) in rec.of("setpoints").enumerate() {
+        let sp: Setpoints = m.decode().map_err(|e| anyhow::anyhow!("{}: {e}", rec.path.display()))?;
+        if let Some(last) = out.last() {
+            if sp.tick == last.tick {
+                let same = Setpoints {
+                    publish_ns: last.publish_ns,
+                    ..sp
+                };
+                // NaN-free comparison of the recorded values: the JSON text is the sample.
+                if serde_json::to_value(same).ok() != serde_json::to_value(last).ok() {
+                    bail!(
+                        "{}: setpoints message {i}: tick {} recorded twice with different contents",
+                        rec.path.display(),
+                        sp.tick
+                    );
+                }
+                continue;
+            }
+        }
+        out.push(sp);
+    }
+    Ok(out)
+}
+
 /// `--check`: the engine on the recorded inputs.
 pub fn check(rec: &Recording) -> Outcome {
     let scenario = scenario_of(rec)?;
@@ -108,7 +138,7 @@ pub fn check(rec: &Recording) -> Outcome {
         .with_context(|| format!("{}: no coordinator config in the recording", rec.path.display()))?
         .decode()
         .map_err(|e| anyhow::anyhow!("{}: {e}", rec.path.display()))?;
-    let setpoints: Vec<Setpoints> = rec.decode("setpoints")?;
+    let setpoints = recorded_setpoints(rec)?;
     let batches: Vec<ContactBatch> = rec.decode("contacts")?;
     let events: Vec<GaitEvent> = rec.decode("gait_events")?;
     let Some(first) = setpoints.first() else {
@@ -242,7 +272,7 @@ pub fn against_fake(rec: &Recording) -> Outcome {
     // The recorded scenario must parse: the bridge is started with it.
     scenario_of(rec)?;
     let header = rec.header.as_ref().expect("scenario_of checked it");
-    let setpoints: Vec<Setpoints> = rec.decode("setpoints")?;
+    let setpoints = recorded_setpoints(rec)?;
     let batches: Vec<ContactBatch> = rec.decode("contacts")?;
     if setpoints.is_empty() {
         bail!("{}: no setpoints recorded", rec.path.display());

@@ -159,33 +159,48 @@ fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
         sa.len(),
         sb.len()
     );
+    // One sample per tick (the first setpoints may be sent again while the bridge joins),
+    // without the publication stamp.
     let strip = |v: &[Value]| -> Vec<Value> {
-        v.iter()
-            .map(|s| {
-                let mut s = s.clone();
-                s.as_object_mut().unwrap().remove("publish_ns");
-                s
-            })
-            .collect()
+        let mut out: Vec<Value> = Vec::new();
+        for s in v {
+            let mut s = s.clone();
+            s.as_object_mut().unwrap().remove("publish_ns");
+            if out.last().is_some_and(|l| l["tick"] == s["tick"]) {
+                assert_eq!(out.last().unwrap(), &s, "a re-sent tick is the same sample");
+                continue;
+            }
+            out.push(s);
+        }
+        out
     };
-    assert_eq!(
-        strip(&sa[..n]),
-        strip(&sb[..n]),
-        "two lockstep runs give identical setpoint streams"
-    );
+    let (sa, sb) = (strip(&sa), strip(&sb));
+    let n = sa.len().min(sb.len());
+    if let Some(k) = (0..n).find(|&k| sa[k] != sb[k]) {
+        panic!(
+            "two lockstep runs give different setpoints at tick {}:\n{}\n{}",
+            sa[k]["tick"], sa[k], sb[k]
+        );
+    }
     replays_identically(&rec_a);
     an_altered_contact_event_is_found_by_replay(&rec_a);
+    a_resent_tick_is_one_sample(&rec_a);
 }
 
-/// Removes the first early contact from a recording: `replay --check` must name the first
-/// tick whose setpoints were computed with it.
-fn an_altered_contact_event_is_found_by_replay(rec: &Path) {
-    use wavecrab_messages::{contact_kind, ContactBatch, Setpoints};
+/// Copies a recording (header, setpoints, contacts, config, gait events) to `name`; `edit`
+/// writes a message itself and returns true, or leaves it to be copied as it is.
+fn rewrite(
+    rec: &Path,
+    name: &str,
+    mut edit: impl FnMut(&wavecrab_recording::Message, &mut wavecrab_recording::Writer) -> bool,
+) -> PathBuf {
     let r = wavecrab_recording::read(rec).unwrap();
-    let altered = tmp("altered.mcap");
-    let mut w = wavecrab_recording::Writer::create(&altered, r.header.clone().unwrap(), Default::default()).unwrap();
-    let mut altered_tick = None;
+    let out = tmp(name);
+    let mut w = wavecrab_recording::Writer::create(&out, r.header.clone().unwrap(), Default::default()).unwrap();
     for m in r.messages.iter().skip(1) {
+        if edit(m, &mut w) {
+            continue;
+        }
         macro_rules! copy {
             ($t:ty) => {{
                 let v: $t = m.decode().unwrap();
@@ -194,25 +209,66 @@ fn an_altered_contact_event_is_found_by_replay(rec: &Path) {
             }};
         }
         match m.topic.as_str() {
-            "contacts" => {
-                let mut b: ContactBatch = m.decode().unwrap();
-                let n = b.count as usize;
-                if altered_tick.is_none() {
-                    if let Some(i) = b.events[..n].iter().position(|e| e.kind == contact_kind::EARLY_CONTACT) {
-                        b.events.copy_within(i + 1..n, i);
-                        b.count -= 1;
-                        altered_tick = Some(b.tick);
-                    }
-                }
-                w.write("contacts", Some(b.tick), m.log_ns, m.publish_ns, &b).unwrap();
-            }
-            "setpoints" => copy!(Setpoints),
+            "contacts" => copy!(wavecrab_messages::ContactBatch),
+            "setpoints" => copy!(wavecrab_messages::Setpoints),
             "config" => copy!(wavecrab_messages::CoordinatorConfig),
             "gait_events" => copy!(wavecrab_messages::GaitEvent),
             _ => {}
         }
     }
     w.finish().unwrap();
+    out
+}
+
+/// The coordinator sends its first setpoints again until the bridge answers, so a
+/// recording may hold a tick twice: replay takes an identical repeat as one sample, and
+/// refuses a repeat that differs.
+fn a_resent_tick_is_one_sample(rec: &Path) {
+    use wavecrab_messages::Setpoints;
+    let twice = |name: &str, change: fn(&mut Setpoints)| {
+        rewrite(rec, name, |m, w| {
+            if m.topic != "setpoints" || m.sequence > 2 {
+                return false;
+            }
+            let mut sp: Setpoints = m.decode().unwrap();
+            w.write("setpoints", Some(sp.tick), m.log_ns, m.publish_ns, &sp)
+                .unwrap();
+            change(&mut sp);
+            w.write("setpoints", Some(sp.tick), m.log_ns + 1000, m.publish_ns + 1000, &sp)
+                .unwrap();
+            true
+        })
+    };
+    let resent = twice("resent.mcap", |sp| sp.publish_ns += 1000);
+    let (code, out) = replay(&resent, &["--check"]);
+    assert_eq!(code, Some(0), "{out}");
+    assert!(out.contains("identical:"), "{out}");
+    let differs = twice("resent-differs.mcap", |sp| sp.stroke_mm += 1.0);
+    let (code, out) = replay(&differs, &["--check"]);
+    assert_eq!(code, Some(2), "{out}");
+    assert!(out.contains("tick 1 recorded twice with different contents"), "{out}");
+}
+
+/// Removes the first early contact from a recording: `replay --check` must name the first
+/// tick whose setpoints were computed with it.
+fn an_altered_contact_event_is_found_by_replay(rec: &Path) {
+    use wavecrab_messages::{contact_kind, ContactBatch};
+    let mut altered_tick = None;
+    let altered = rewrite(rec, "altered.mcap", |m, w| {
+        if m.topic != "contacts" || altered_tick.is_some() {
+            return false;
+        }
+        let mut b: ContactBatch = m.decode().unwrap();
+        let n = b.count as usize;
+        let Some(i) = b.events[..n].iter().position(|e| e.kind == contact_kind::EARLY_CONTACT) else {
+            return false;
+        };
+        b.events.copy_within(i + 1..n, i);
+        b.count -= 1;
+        altered_tick = Some(b.tick);
+        w.write("contacts", Some(b.tick), m.log_ns, m.publish_ns, &b).unwrap();
+        true
+    });
     let altered_tick = altered_tick.expect("the o-type walk has an early contact");
     // The coordinator applied that batch first to the setpoints whose recorded inputs reach it.
     let first_use = samples(rec, "setpoints")

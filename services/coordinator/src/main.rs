@@ -223,8 +223,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 }
                 wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 20_000);
                 waited += 1;
-                if waited.is_multiple_of(10_000) {
-                    // Re-send the last setpoints: a reader that joined late may have missed them.
+                if last_batch == 0 && waited.is_multiple_of(10_000) {
+                    // Nothing has come back yet: the servo bridge may have joined after the
+                    // first setpoints went out, so send them again (the bridge ignores a
+                    // re-sent tick). Once batches flow, every sample arrives (lockstep keeps
+                    // one in flight), and a slow monitor is just waited for.
                     setpoints_pub.send(&last_sent)?;
                 }
                 if waited > 1_500_000 {
