@@ -248,6 +248,11 @@ impl EventBuf {
     pub fn as_slice(&self) -> &[Event] {
         &self.items[..self.len]
     }
+
+    /// The events, oldest first, to adjust in place.
+    pub fn as_mut_slice(&mut self) -> &mut [Event] {
+        &mut self.items[..self.len]
+    }
 }
 
 /// What a leg is doing.
@@ -276,6 +281,9 @@ pub enum GaitMode {
     Stopped,
     /// Deadlock: nothing moves until an operator intervenes.
     Halted,
+    /// Before the gait: the feet are being moved, one at a time, from where the robot stood
+    /// to the gait's initial pose ([`crate::reposition`]).
+    Repositioning,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -12,6 +12,7 @@
 //! | [`protrusion`] | protrusion control (eqs 24-27) |
 //! | [`stability`] | longitudinal stability margin |
 //! | [`engine`] | the state machine that combines them |
+//! | [`reposition`] | starting from a measured pose (not in the paper) |
 //!
 //! The crate reads no clock, does no I/O and allocates nothing per tick.
 
@@ -25,6 +26,7 @@ pub mod geometry;
 pub mod hollow;
 pub mod params;
 pub mod protrusion;
+pub mod reposition;
 pub mod stability;
 pub mod timing;
 
@@ -37,3 +39,4 @@ pub use engine::{
 pub use gait::Gait;
 pub use geometry::{Vec2, Vec3};
 pub use params::{ConfigError, ConfigErrors, GaitParams, RawGait, SpeedError};
+pub use reposition::{RepositionError, RepositionPlan, Walk};
