@@ -357,7 +357,19 @@ fn data(rec: &Recording) -> anyhow::Result<Data> {
             .map(|s| s.params.crab_angle_rad)
             .unwrap_or(0.0)
     };
-    let setpoints = crate::replay::recorded_setpoints(rec)?;
+    // The first coordinator run (a restart begins another, with its own ticks).
+    let runs = crate::replay::runs(rec)?;
+    let Some(&run) = runs.first() else {
+        anyhow::bail!("{}: no setpoints recorded", rec.path.display());
+    };
+    if runs.len() > 1 {
+        eprintln!(
+            "{}: {} coordinator runs recorded; plotting the first",
+            rec.path.display(),
+            runs.len()
+        );
+    }
+    let setpoints = crate::replay::recorded_setpoints(rec, run)?;
     anyhow::ensure!(!setpoints.is_empty(), "{}: no setpoints recorded", rec.path.display());
     let legs = (setpoints[0].legs as usize).clamp(1, wavecrab_messages::MAX_LEGS);
     Ok(Data {

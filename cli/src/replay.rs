@@ -12,7 +12,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
-use wavecrab_gait::{ContactReport, Engine};
+use wavecrab_gait::{ContactReport, Vec3, Walk};
 use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{
     command_kind, process, ContactBatch, ContactEvent, CoordinatorConfig, GaitEvent, Health, Setpoints, Topic, MAX_LEGS,
@@ -103,10 +103,13 @@ fn event_key(e: &GaitEvent) -> (u64, u8, u8, u8, [u64; 4], u64, u64, u64) {
 /// while nothing has come back (a reader may have joined late), so the logger can hold the
 /// same tick twice; a repeat is dropped when it is the same sample, and is an error when it
 /// is not.
-pub(crate) fn recorded_setpoints(rec: &Recording) -> anyhow::Result<Vec<Setpoints>> {
+pub(crate) fn recorded_setpoints(rec: &Recording, run: u64) -> anyhow::Result<Vec<Setpoints>> {
     let mut out: Vec<Setpoints> = Vec::new();
     for (i, m) in rec.of("setpoints").enumerate() {
         let sp: Setpoints = m.decode().map_err(|e| anyhow::anyhow!("{}: {e}", rec.path.display()))?;
+        if sp.run_id != run {
+            continue;
+        }
         if let Some(last) = out.last() {
             if sp.tick == last.tick {
                 let same = Setpoints {
@@ -129,18 +132,47 @@ pub(crate) fn recorded_setpoints(rec: &Recording) -> anyhow::Result<Vec<Setpoint
     Ok(out)
 }
 
-/// `--check`: the engine on the recorded inputs.
-pub fn check(rec: &Recording) -> Outcome {
+/// The coordinator runs in a recording, in the order they began (a coordinator restarted
+/// while the logger kept recording starts a new one).
+pub(crate) fn runs(rec: &Recording) -> anyhow::Result<Vec<u64>> {
+    let mut runs: Vec<u64> = Vec::new();
+    for m in rec.of("setpoints") {
+        let sp: Setpoints = m.decode().map_err(|e| anyhow::anyhow!("{}: {e}", rec.path.display()))?;
+        if !runs.contains(&sp.run_id) {
+            runs.push(sp.run_id);
+        }
+    }
+    Ok(runs)
+}
+
+/// `--check`: the engine on the recorded inputs of coordinator run `run`.
+pub fn check(rec: &Recording, run: u64) -> Outcome {
     let scenario = scenario_of(rec)?;
-    let config: CoordinatorConfig = rec
-        .of("config")
-        .next()
-        .with_context(|| format!("{}: no coordinator config in the recording", rec.path.display()))?
-        .decode()
-        .map_err(|e| anyhow::anyhow!("{}: {e}", rec.path.display()))?;
-    let setpoints = recorded_setpoints(rec)?;
-    let batches: Vec<ContactBatch> = rec.decode("contacts")?;
-    let events: Vec<GaitEvent> = rec.decode("gait_events")?;
+    let mut config: Option<CoordinatorConfig> = None;
+    for m in rec.of("config") {
+        let c: CoordinatorConfig = m.decode().map_err(|e| anyhow::anyhow!("{}: {e}", rec.path.display()))?;
+        if c.run_id == run {
+            config = Some(c);
+            break;
+        }
+    }
+    let config = config.with_context(|| {
+        format!(
+            "{}: no coordinator config of run {run} in the recording",
+            rec.path.display()
+        )
+    })?;
+    let setpoints = recorded_setpoints(rec, run)?;
+    let batches: Vec<ContactBatch> = rec
+        .decode::<ContactBatch>("contacts")?
+        .into_iter()
+        .filter(|b| b.run_id == run)
+        .collect();
+    let events: Vec<GaitEvent> = rec
+        .decode::<GaitEvent>("gait_events")?
+        .into_iter()
+        .filter(|e| e.run_id == run)
+        .collect();
     let Some(first) = setpoints.first() else {
         bail!("{}: no setpoints recorded", rec.path.display());
     };
@@ -151,7 +183,29 @@ pub fn check(rec: &Recording) -> Outcome {
             first.tick
         );
     }
-    let mut engine = Engine::new(scenario.params, config.tick_hz, config.contact_latency_ticks);
+    // The run began where the robot stood (recorded), and moved its feet to the initial pose
+    // first when they were elsewhere.
+    let legs = scenario.params.legs;
+    let mut start = [Vec3::zeros(); wavecrab_messages::MAX_LEGS];
+    for (i, p) in config.start_pose_mm.iter().enumerate().take(legs) {
+        start[i] = (*p).into();
+    }
+    let on_ground = config.start_loaded.map(|l| l != 0);
+    let mut walk = Walk::new(
+        scenario.params,
+        config.tick_hz,
+        config.contact_latency_ticks,
+        (config.reposition_ticks > 0).then_some((&start[..legs], &on_ground[..legs])),
+    )
+    .map_err(|e| anyhow::anyhow!("{}: the recorded start pose: {e}", rec.path.display()))?;
+    if walk.reposition_ticks() != config.reposition_ticks {
+        bail!(
+            "{}: the recorded start pose takes {} ticks to reposition here, {} in the recording",
+            rec.path.display(),
+            walk.reposition_ticks(),
+            config.reposition_ticks
+        );
+    }
     let mut next_batch = 0usize;
     let mut through = 0u64;
     let mut produced: Vec<GaitEvent> = Vec::new();
@@ -193,16 +247,16 @@ pub fn check(rec: &Recording) -> Outcome {
             match *kind {
                 0 => {}
                 command_kind::START => {
-                    engine.request_start();
+                    walk.engine_mut().request_start();
                 }
-                command_kind::STOP => engine.request_stop(),
+                command_kind::STOP => walk.engine_mut().request_stop(),
                 command_kind::SET_SPEED => {
-                    let _ = engine.request_speed(value);
+                    let _ = walk.engine_mut().request_speed(value);
                 }
                 k => bail!("tick {}: unknown command kind {k} in the recording", sp.tick),
             }
         }
-        let out = engine.step(&inputs);
+        let out = walk.step(&inputs);
         let mine = Setpoints::from_output(out);
         if let Some(d) = diff(sp, &mine) {
             return Ok(Some(format!("first difference at tick {}: {d}", sp.tick)));
@@ -267,13 +321,18 @@ fn kind_name(k: u8) -> &'static str {
     }
 }
 
-/// `--against fake`: recorded setpoints into the real bridge and monitor.
-pub fn against_fake(rec: &Recording) -> Outcome {
+/// `--against fake`: recorded setpoints of coordinator run `run` into the real bridge and
+/// monitor.
+pub fn against_fake(rec: &Recording, run: u64) -> Outcome {
     // The recorded scenario must parse: the bridge is started with it.
     scenario_of(rec)?;
     let header = rec.header.as_ref().expect("scenario_of checked it");
-    let setpoints = recorded_setpoints(rec)?;
-    let batches: Vec<ContactBatch> = rec.decode("contacts")?;
+    let setpoints = recorded_setpoints(rec, run)?;
+    let batches: Vec<ContactBatch> = rec
+        .decode::<ContactBatch>("contacts")?
+        .into_iter()
+        .filter(|b| b.run_id == run)
+        .collect();
     if setpoints.is_empty() {
         bail!("{}: no setpoints recorded", rec.path.display());
     }
@@ -404,17 +463,26 @@ pub fn command(file: &Path, check_only: bool, against: Option<Against>) -> anyho
             t.reason
         );
     }
-    let mut ok = true;
-    if check_only {
-        if let Some(d) = check(&rec)? {
-            println!("different: {d}");
-            ok = false;
-        }
+    let runs = runs(&rec)?;
+    if runs.is_empty() {
+        bail!("{}: no setpoints recorded", file.display());
     }
-    if let Some(Against::Fake) = against {
-        if let Some(d) = against_fake(&rec)? {
-            println!("different (against fake): {d}");
-            ok = false;
+    let mut ok = true;
+    for (k, &run) in runs.iter().enumerate() {
+        if runs.len() > 1 {
+            println!("coordinator run {} of {} (run {run}):", k + 1, runs.len());
+        }
+        if check_only {
+            if let Some(d) = check(&rec, run)? {
+                println!("different: {d}");
+                ok = false;
+            }
+        }
+        if let Some(Against::Fake) = against {
+            if let Some(d) = against_fake(&rec, run)? {
+                println!("different (against fake): {d}");
+                ok = false;
+            }
         }
     }
     Ok(ok)

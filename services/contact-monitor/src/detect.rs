@@ -57,7 +57,7 @@ impl Detector {
             tick: fb.tick,
             ..ContactBatch::default()
         };
-        if self.last_tick != 0 && fb.tick != self.last_tick + 1 {
+        if self.last_tick != 0 && fb.tick != 1 && fb.tick != self.last_tick + 1 {
             self.gaps += 1;
         }
         self.last_tick = fb.tick;

@@ -3,10 +3,10 @@
 
 mod detect;
 
+use clap::Parser;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use clap::Parser;
 use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{process, state, ContactBatch, Feedback, Health, Setpoints, Topic, VERSION};
 
@@ -39,7 +39,10 @@ static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Cou
 const WARMUP_ITERATIONS: u64 = 100;
 
 fn main() -> ExitCode {
-    let args = Args::parse();
+    let args: Args = match wavecrab_config::parse("contact-monitor") {
+        wavecrab_config::Parsed::Run(a) => a,
+        wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
+    };
     wavecrab_rt::init_diagnostics();
     match run(args) {
         Ok(c) => c,
@@ -101,6 +104,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 invalid += 1;
                 continue;
             }
+            if fb.holding != 0 {
+                // The bridge reports held legs: no setpoints are being followed, nothing to
+                // detect (and no batch: the coordinator counts batches as answers).
+                continue;
+            }
             // The setpoints of this tick normally arrived before its feedback.
             while let Some(sp) = setpoints_sub.try_recv()? {
                 if sp.version == VERSION {
@@ -108,10 +116,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 }
             }
             let sp = &ring[(fb.tick as usize) % RING];
-            let sp = (sp.tick == fb.tick).then_some(sp);
+            let sp = (sp.tick == fb.tick && sp.run_id == fb.run_id).then_some(sp);
             let dt = (fb.t_s - last_t).max(0.0);
             last_t = fb.t_s;
-            let batch = det.update(&fb, sp, dt);
+            let mut batch = det.update(&fb, sp, dt);
+            batch.run_id = fb.run_id;
             contacts_pub.send(&batch)?;
             health.tick = fb.tick;
             health.iterations += 1;

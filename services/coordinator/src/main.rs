@@ -1,17 +1,18 @@
 //! wavecrab-coordinator: the gait engine in a fixed-rate real-time loop (or in lockstep),
 //! publishing leg setpoints over iceoryx2.
 
+use clap::Parser;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use clap::Parser;
-use wavecrab_gait::{ContactReport, Engine, GaitParams};
+use wavecrab_gait::{ContactReport, GaitParams, Vec3, Walk};
 use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{
-    command_kind, process, state, Command, CommandReply, ContactBatch, CoordinatorConfig, Feedback, GaitEvent, Health,
-    Setpoints, Topic, MAX_LEGS, VERSION,
+    command_kind, process, reason, state, Command, CommandReply, ContactBatch, CoordinatorConfig, Feedback, GaitEvent,
+    Health, Setpoints, Topic, MAX_LEGS, VERSION,
 };
+use wavecrab_rt::supervisor::Heartbeat;
 use wavecrab_rt::{alloc_count, FixedRate, RtRequest};
 use wavecrab_sim::Scenario;
 
@@ -60,10 +61,24 @@ struct Args {
     /// Refuse to start unless every real-time request was granted.
     #[arg(long)]
     require_rt: bool,
+    /// With no feedback answered by the contact monitor for this many periods, stop the
+    /// gait at the next four-leg stance and hold; walk on when it returns (0: off; lockstep
+    /// runs wait instead).
+    #[arg(long, default_value_t = 100)]
+    feedback_timeout_periods: u64,
+    /// How long to wait for the servo bridge's report of where the feet are, ms.
+    #[arg(long, default_value_t = 3000)]
+    start_timeout_ms: u64,
+    /// A foot bears load above this contact force, N (for the start pose).
+    #[arg(long, default_value_t = 20.0)]
+    force_threshold_n: f64,
 }
 
 fn main() -> ExitCode {
-    let args = Args::parse();
+    let args: Args = match wavecrab_config::parse("coordinator") {
+        wavecrab_config::Parsed::Run(a) => a,
+        wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
+    };
     wavecrab_rt::init_diagnostics();
     match run(args) {
         Ok(code) => code,
@@ -173,7 +188,38 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         ));
     }
     tracing::info!("contact reports are applied exactly up to {latency} ticks late");
-    let mut engine = Engine::new(params, args.tick_hz, latency);
+    let run_id = wavecrab_messages::wall_ns();
+    // Where the robot stands: a restarted coordinator walks on from there (lockstep runs
+    // drive a fresh simulated robot, standing in the initial pose).
+    let start = if args.lockstep {
+        None
+    } else {
+        match measured_pose(&stack, &args, params.legs, &stop)? {
+            Ok(p) => Some(p),
+            Err(code) => return Ok(code),
+        }
+    };
+    let mut walk = match Walk::new(
+        params,
+        args.tick_hz,
+        latency,
+        start.as_ref().map(|(p, g)| (&p[..params.legs], &g[..params.legs])),
+    ) {
+        Ok(w) => w,
+        Err(e) => anyhow::bail!("cannot start from the measured pose: {e}"),
+    };
+    if walk.reposition_ticks() > 0 {
+        let order: Vec<String> = walk.plan().order().map(|l| (l + 1).to_string()).collect();
+        tracing::info!(
+            "the feet are not in the gait's initial pose: moving legs {} there first ({:.1} s)",
+            order.join(", "),
+            walk.reposition_ticks() as f64 / args.tick_hz
+        );
+    }
+    let mut start_pose_mm = [wavecrab_messages::PointMm::default(); MAX_LEGS];
+    for (i, p) in walk.output().setpoints_mm.iter().enumerate().take(params.legs) {
+        start_pose_mm[i] = (*p).into();
+    }
     let config = CoordinatorConfig {
         version: VERSION,
         legs: params.legs as u32,
@@ -181,9 +227,24 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         time_scale: if args.lockstep { 0.0 } else { args.time_scale },
         contact_latency_ticks: latency,
         lockstep: args.lockstep as u8,
+        run_id,
+        start_pose_mm,
+        start_loaded: {
+            let mut l = [1u8; MAX_LEGS];
+            if let Some((_, g)) = &start {
+                for i in 0..params.legs {
+                    l[i] = g[i] as u8;
+                }
+            }
+            l
+        },
+        reposition_ticks: walk.reposition_ticks(),
         publish_ns: 0,
     };
     config_pub.send(&config)?;
+    let heartbeat = Heartbeat::new();
+    let supervisor = wavecrab_rt::supervisor::spawn("coordinator", heartbeat.clone(), stop.clone(), reason::name)?;
+    heartbeat.ready();
     let config_every = (args.tick_hz.round() as u64).max(1);
     let mut event_seq: u64 = 0;
     let mut rate = FixedRate::new(args.tick_hz * args.time_scale);
@@ -207,8 +268,15 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // connections map shared memory); from then on the loop must not allocate.
     let warmup_ticks = ((args.tick_hz * 0.1) as u64).max(10);
     let mut tick: u64 = 0;
-    let mut last_sent = Setpoints::from_output(engine.output());
+    let mut last_sent = Setpoints::from_output(walk.output());
+    last_sent.run_id = run_id;
+    // The feedback watch (wall-clock runs): stopped for lack of feedback, and whether the
+    // operator stopped the gait (then a returning feedback does not restart it).
+    let watch_feedback = !args.lockstep && args.feedback_timeout_periods > 0;
+    let mut fault_stopped = false;
+    let mut operator_stopped = false;
     let result = loop {
+        heartbeat.beat();
         if wavecrab_rt::terminated(&stop) || (args.max_ticks > 0 && tick >= args.max_ticks) {
             break Ok(());
         }
@@ -217,11 +285,19 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             // Tick k needs the contact monitor's batch for tick k-1.
             let mut waited = 0u32;
             loop {
-                drain(&contacts_sub, &mut inputs, &mut n, &mut last_batch, &mut dropped)?;
+                drain(
+                    &contacts_sub,
+                    run_id,
+                    &mut inputs,
+                    &mut n,
+                    &mut last_batch,
+                    &mut dropped,
+                )?;
                 if tick == 0 || last_batch >= tick || wavecrab_rt::terminated(&stop) {
                     break;
                 }
                 wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 20_000);
+                heartbeat.beat();
                 waited += 1;
                 if last_batch == 0 && waited.is_multiple_of(10_000) {
                     // Nothing has come back yet: the servo bridge may have joined after the
@@ -242,7 +318,14 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         } else {
             rate.wait();
-            drain(&contacts_sub, &mut inputs, &mut n, &mut last_batch, &mut dropped)?;
+            drain(
+                &contacts_sub,
+                run_id,
+                &mut inputs,
+                &mut n,
+                &mut last_batch,
+                &mut dropped,
+            )?;
         }
         while let Ok(Some(_)) = feedback_sub.try_recv() {}
         // What the engine is given this tick is recorded with its setpoints (for replay).
@@ -252,15 +335,19 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             let Ok(cmd) = cmd_rx.try_recv() else { break };
             let (kind, value) = match cmd {
                 Apply::Start => {
-                    engine.request_start();
+                    operator_stopped = false;
+                    if !fault_stopped {
+                        walk.engine_mut().request_start();
+                    }
                     (command_kind::START, 0.0)
                 }
                 Apply::Stop => {
-                    engine.request_stop();
+                    operator_stopped = true;
+                    walk.engine_mut().request_stop();
                     (command_kind::STOP, 0.0)
                 }
                 Apply::Speed(v) => {
-                    let _ = engine.request_speed(v);
+                    let _ = walk.engine_mut().request_speed(v);
                     (command_kind::SET_SPEED, v)
                 }
             };
@@ -268,12 +355,36 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             applied.1[n_applied] = value;
             n_applied += 1;
         }
+        if watch_feedback {
+            // No feedback answered for the timeout: the bridge or the monitor is gone or
+            // hung. Stop at the next four-leg stance (recorded as a stop: replay sees it).
+            let silent = tick.saturating_sub(last_batch) > args.feedback_timeout_periods;
+            if silent && !fault_stopped && n_applied < applied.0.len() {
+                fault_stopped = true;
+                walk.engine_mut().request_stop();
+                applied.0[n_applied] = command_kind::STOP;
+                n_applied += 1;
+                health.reason = reason::NO_FEEDBACK;
+                heartbeat.set_reason(reason::NO_FEEDBACK);
+            } else if !silent && fault_stopped && n_applied < applied.0.len() {
+                fault_stopped = false;
+                if !operator_stopped {
+                    walk.engine_mut().request_start();
+                    applied.0[n_applied] = command_kind::START;
+                    n_applied += 1;
+                }
+                health.reason = reason::NONE;
+                heartbeat.set_reason(reason::NONE);
+            }
+        }
+        let _ = n_applied;
         if tick == warmup_ticks {
             alloc_count::start_counting_this_thread();
         }
-        let out = engine.step(&inputs[..n]);
+        let out = walk.step(&inputs[..n]);
         tick = out.tick;
         let mut sp = Setpoints::from_output(out);
+        sp.run_id = run_id;
         sp.contacts_through_tick = last_batch;
         sp.commands_applied = applied.0;
         sp.command_values = applied.1;
@@ -283,6 +394,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             event_seq += 1;
             let mut m = GaitEvent::from_event(tick, e);
             m.seq = event_seq;
+            m.run_id = run_id;
             events_pub.send(&m)?;
         }
         if tick.is_multiple_of(config_every) {
@@ -299,7 +411,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             health.lateness_max_ns = p.max_ns;
             health.dropped = dropped;
             health.loop_allocations = alloc_count::allocations();
-            health.state = if engine.output().mode == wavecrab_gait::GaitMode::Halted {
+            health.state = if fault_stopped || walk.output().mode == wavecrab_gait::GaitMode::Halted {
                 state::HOLDING
             } else {
                 state::RUNNING
@@ -330,11 +442,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // Let the command thread drop its node and service before the process ends.
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = commands.join();
+    let _ = supervisor.join();
     result.map(|_| ExitCode::SUCCESS)
 }
 
 fn drain(
     sub: &wavecrab_messages::ipc::Sub<ContactBatch>,
+    run_id: u64,
     inputs: &mut [ContactReport; 64],
     n: &mut usize,
     last_batch: &mut u64,
@@ -344,6 +458,9 @@ fn drain(
         if b.version != VERSION {
             *dropped += 1;
             continue;
+        }
+        if b.run_id != run_id {
+            continue; // concluded from another run's setpoints
         }
         *last_batch = (*last_batch).max(b.tick);
         let mut buf = [ContactReport {
@@ -362,6 +479,51 @@ fn drain(
         }
     }
     Ok(())
+}
+
+/// The feet as the servo bridge reports them while it holds (a fresh bridge reports its
+/// start pose), and which of them bear load. `Err(code)`: stop with that exit status.
+#[allow(clippy::type_complexity)]
+fn measured_pose(
+    stack: &Stack,
+    args: &Args,
+    legs: usize,
+    stop: &std::sync::atomic::AtomicBool,
+) -> anyhow::Result<Result<([Vec3; MAX_LEGS], [bool; MAX_LEGS]), ExitCode>> {
+    let sub = stack.subscriber::<Feedback>(Topic::Feedback)?;
+    let started = Instant::now();
+    loop {
+        if wavecrab_rt::terminated(stop) {
+            return Ok(Err(ExitCode::SUCCESS));
+        }
+        if started.elapsed() > Duration::from_millis(args.start_timeout_ms) {
+            anyhow::bail!(
+                "no feedback from the servo bridge within {} ms on instance `{}`: the coordinator does not move legs it cannot see",
+                args.start_timeout_ms,
+                args.instance
+            );
+        }
+        sub.wait(Duration::from_millis(20))?;
+        while let Some(fb) = sub.try_recv()? {
+            if fb.version != VERSION || fb.legs as usize != legs {
+                continue;
+            }
+            if fb.holding == 0 {
+                anyhow::bail!(
+                    "the servo bridge on instance `{}` is following another coordinator's setpoints (run {}): stop that coordinator first",
+                    args.instance,
+                    fb.run_id
+                );
+            }
+            let mut pose = [Vec3::zeros(); MAX_LEGS];
+            let mut loaded = [true; MAX_LEGS];
+            for i in 0..legs {
+                pose[i] = fb.foot_mm[i].into();
+                loaded[i] = fb.contact_force_n[i] > args.force_threshold_n;
+            }
+            return Ok(Ok((pose, loaded)));
+        }
+    }
 }
 
 fn serve_commands(

@@ -6,12 +6,12 @@
 //! per-tick topics and the event numbers of the gait events, and are recorded on the
 //! `logger_drops` topic, on the health topic and in the log.
 
+use clap::Parser;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use clap::Parser;
 use schemars::JsonSchema;
 use serde::Serialize;
 use wavecrab_messages::ipc::{Stack, Sub};
@@ -62,7 +62,10 @@ struct Args {
 static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Counting;
 
 fn main() -> ExitCode {
-    let args = Args::parse();
+    let args: Args = match wavecrab_config::parse("logger") {
+        wavecrab_config::Parsed::Run(a) => a,
+        wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
+    };
     wavecrab_rt::init_diagnostics();
     match run(args) {
         Ok(c) => c,

@@ -23,6 +23,11 @@ pub trait Backend {
     /// Moves towards `targets` over the tick `(t0_s, t0_s + dt_s]`, then fills `out` with
     /// the measured state at its end. Must not allocate.
     fn cycle(&mut self, t0_s: f64, dt_s: f64, targets: &[Vec3], out: &mut Feedback) -> Result<(), BackendError>;
+    /// Places the robot with its feet at `feet` and returns true, when the backend can (a
+    /// simulated robot joining a run in progress); real hardware is where it is: false.
+    fn adopt(&mut self, _feet: &[Vec3]) -> bool {
+        false
+    }
 }
 
 /// Contact-sensor model of the fake backend.
@@ -42,6 +47,8 @@ pub struct SensorModel {
 /// The simulated robot.
 pub struct Fake {
     plant: Plant,
+    gait: Gait,
+    scenario: Scenario,
     legs: usize,
     sensor: SensorModel,
     rng: u64,
@@ -56,6 +63,8 @@ impl Fake {
         let plant = Plant::new(&gait, scenario.terrain.clone(), scenario.limits, &start[..gait.legs]);
         Self {
             plant,
+            gait,
+            scenario: scenario.clone(),
             legs: gait.legs,
             sensor,
             rng: sensor.seed | 1,
@@ -76,6 +85,11 @@ impl Fake {
 impl Backend for Fake {
     fn name(&self) -> &'static str {
         "fake"
+    }
+
+    fn adopt(&mut self, feet: &[Vec3]) -> bool {
+        self.plant = Plant::new(&self.gait, self.scenario.terrain.clone(), self.scenario.limits, feet);
+        true
     }
 
     fn cycle(&mut self, t0_s: f64, dt_s: f64, targets: &[Vec3], out: &mut Feedback) -> Result<(), BackendError> {

@@ -10,7 +10,10 @@ use std::time::{Duration, Instant};
 use clap::{Parser, ValueEnum};
 use wavecrab_gait::{Gait, Vec3};
 use wavecrab_messages::ipc::Stack;
-use wavecrab_messages::{process, state, Feedback, Health, Setpoints, Topic, MAX_LEGS, VERSION};
+use wavecrab_messages::{
+    process, reason, state, CoordinatorConfig, Feedback, Health, Setpoints, Topic, MAX_LEGS, VERSION,
+};
+use wavecrab_rt::supervisor::Heartbeat;
 use wavecrab_sim::Scenario;
 
 use backend::{Backend, Fake, SensorModel};
@@ -56,6 +59,20 @@ struct Args {
     /// CPU to pin the bridge to.
     #[arg(long)]
     cpu: Option<usize>,
+    /// Dead-man switch: with no fresh setpoints for this many of the coordinator's periods
+    /// (wall clock), hold the legs (0: off; lockstep runs never trip it).
+    #[arg(long, default_value_t = 50)]
+    deadman_periods: u32,
+    /// Resume after a hold only on setpoints within this distance of every held target, mm.
+    #[arg(long, default_value_t = 5.0)]
+    resume_tolerance_mm: f64,
+    /// While holding, lower each foot that is off the ground at this speed until it bears
+    /// load (a settle to a stance on every leg), mm/s (0: hold in place).
+    #[arg(long, default_value_t = 0.0)]
+    settle_mm_s: f64,
+    /// Contact force above which a foot bears load, N (for the settle).
+    #[arg(long, default_value_t = 20.0)]
+    force_threshold_n: f64,
 }
 
 // Counts the loop's heap allocations after warm-up (reported on the health topic; must be 0).
@@ -66,7 +83,10 @@ static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Cou
 const WARMUP_ITERATIONS: u64 = 100;
 
 fn main() -> ExitCode {
-    let args = Args::parse();
+    let args: Args = match wavecrab_config::parse("servo-bridge") {
+        wavecrab_config::Parsed::Run(a) => a,
+        wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
+    };
     wavecrab_rt::init_diagnostics();
     match run(args) {
         Ok(c) => c,
@@ -117,88 +137,223 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let feedback_pub = stack.publisher::<Feedback>(Topic::Feedback)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
+    let config_sub = stack.polled_subscriber::<CoordinatorConfig>(Topic::Config)?;
     tracing::info!("backend {} on instance `{}`", backend.name(), args.instance);
+    let heartbeat = Heartbeat::new();
+    let supervisor = wavecrab_rt::supervisor::spawn("servo-bridge", heartbeat.clone(), stop.clone(), reason::name)?;
+    heartbeat.ready();
 
     let legs = gait.legs;
     let mut health = Health {
         version: VERSION,
         process: process::SERVO_BRIDGE,
-        state: state::RUNNING,
+        state: state::HOLDING,
         ..Health::default()
     };
-    let mut last_tick = 0u64;
-    let mut last_t = 0.0f64;
-    let mut held = HeldTargets::initial(&scenario);
-    let mut rejected = 0u64;
+    let mut bridge = Bridge {
+        legs,
+        held: wavecrab_gait::engine::initial_pose(scenario.params),
+        holding: true,
+        run_id: 0,
+        ever: false,
+        last_tick: 0,
+        last_t: 0.0,
+        rejected: 0,
+        reason: reason::NONE,
+    };
     let mut fb = Feedback {
         version: VERSION,
         ..Feedback::default()
     };
+    // The coordinator's wall-clock period (from its config topic); none yet: no dead-man.
+    let mut period: Option<Duration> = None;
+    let mut tick_s = 0.0;
+    let mut last_fresh = Instant::now();
+    let mut last_hold_report = Instant::now() - Duration::from_secs(1);
     let mut last_health = Instant::now() - Duration::from_secs(1);
+    let mut loaded = [true; MAX_LEGS];
     while !wavecrab_rt::terminated(&stop) {
+        heartbeat.beat();
         if last_health.elapsed() >= Duration::from_millis(100) {
-            health.tick = last_tick;
-            health.dropped = rejected;
+            health.tick = bridge.last_tick;
+            health.dropped = bridge.rejected;
+            health.reason = bridge.reason;
+            health.state = if bridge.holding {
+                state::HOLDING
+            } else if bridge.reason == reason::BACKEND {
+                state::FAULT
+            } else {
+                state::RUNNING
+            };
             health.loop_allocations = wavecrab_rt::alloc_count::allocations();
             health_pub.send(&health)?;
             last_health = Instant::now();
         }
+        while let Some(c) = config_sub.try_recv()? {
+            if c.version == VERSION && c.tick_hz > 0.0 {
+                tick_s = 1.0 / c.tick_hz;
+                period = (c.lockstep == 0 && c.time_scale > 0.0 && args.deadman_periods > 0)
+                    .then(|| Duration::from_secs_f64(1.0 / (c.tick_hz * c.time_scale)));
+            }
+        }
+        let deadman = period.map(|p| p * args.deadman_periods);
         if args.busy_poll {
             std::hint::spin_loop();
         } else {
-            setpoints_sub.wait(Duration::from_millis(20))?;
+            let mut timeout = Duration::from_millis(20);
+            if let (Some(d), false) = (deadman, bridge.holding) {
+                timeout = timeout.min(d.saturating_sub(last_fresh.elapsed()).max(Duration::from_micros(100)));
+            }
+            setpoints_sub.wait(timeout)?;
         }
         while let Some(sp) = setpoints_sub.try_recv()? {
             if sp.version != VERSION || sp.legs as usize != legs {
-                rejected += 1;
+                bridge.rejected += 1;
                 continue;
             }
-            if sp.tick <= last_tick {
-                continue; // a re-sent tick
-            }
-            // Targets outside the working volume, or NaN, never reach an actuator: hold the
-            // last valid target of that leg.
-            let mut targets = held.targets;
-            for i in 0..legs {
-                let p: Vec3 = sp.foot_mm[i].into();
-                if gait.in_working_volume(i, p) {
-                    targets[i] = p;
-                } else {
-                    rejected += 1;
-                    health.state = state::FAULT;
-                }
-            }
-            held.targets = targets;
-            let dt = sp.t_s - last_t;
+            let Some(targets) = bridge.accept(&sp, &gait, &mut *backend, args.resume_tolerance_mm) else {
+                continue;
+            };
+            let dt = sp.t_s - bridge.last_t;
             fb.tick = sp.tick;
-            if let Err(e) = backend.cycle(last_t, dt.max(0.0), &targets[..legs], &mut fb) {
-                health.state = state::FAULT;
+            fb.run_id = sp.run_id;
+            fb.holding = 0;
+            if let Err(e) = backend.cycle(bridge.last_t, dt.max(0.0), &targets[..legs], &mut fb) {
+                bridge.reason = reason::BACKEND;
                 tracing::error!("backend fault at tick {}: {e}", sp.tick);
             }
             feedback_pub.send(&fb)?;
-            last_tick = sp.tick;
-            last_t = sp.t_s;
+            bridge.last_tick = sp.tick;
+            bridge.last_t = sp.t_s;
+            last_fresh = Instant::now();
             health.iterations += 1;
             if health.iterations == WARMUP_ITERATIONS {
                 wavecrab_rt::alloc_count::start_counting_this_thread();
             }
         }
+        if let (Some(d), false) = (deadman, bridge.holding) {
+            if last_fresh.elapsed() > d {
+                // Dead-man: the coordinator is gone or hung. Hold the last valid targets.
+                bridge.holding = true;
+                bridge.reason = reason::NO_SETPOINTS;
+                heartbeat.set_reason(reason::NO_SETPOINTS);
+            }
+        }
+        // While holding, keep reporting the legs' state (a restarted coordinator starts from
+        // it), at the coordinator's period or every 20 ms; settle feet that bear no load.
+        let every = period
+            .unwrap_or(Duration::from_millis(20))
+            .max(Duration::from_millis(1));
+        if bridge.holding && last_hold_report.elapsed() >= every {
+            last_hold_report = Instant::now();
+            let mut dt = 0.0;
+            if args.settle_mm_s > 0.0 && tick_s > 0.0 {
+                dt = tick_s;
+                let bottom = scenario.params.min_foot_z_mm;
+                for i in 0..legs {
+                    if !loaded[i] {
+                        bridge.held[i].z = (bridge.held[i].z - args.settle_mm_s * dt).max(bottom);
+                    }
+                }
+            }
+            fb.tick = bridge.last_tick;
+            fb.run_id = bridge.run_id;
+            fb.holding = 1;
+            if let Err(e) = backend.cycle(bridge.last_t, dt, &bridge.held[..legs], &mut fb) {
+                bridge.reason = reason::BACKEND;
+                tracing::error!("backend fault while holding: {e}");
+            }
+            bridge.last_t += dt;
+            for i in 0..legs {
+                loaded[i] = fb.contact_force_n[i] > args.force_threshold_n;
+            }
+            feedback_pub.send(&fb)?;
+        }
+        heartbeat.set_reason(bridge.reason);
     }
     health.state = state::STOPPING;
     let _ = health_pub.send(&health);
-    tracing::info!("stopped at tick {last_tick}, {rejected} setpoints rejected");
+    tracing::info!(
+        "stopped at tick {}, {} setpoints rejected",
+        bridge.last_tick,
+        bridge.rejected
+    );
+    let _ = supervisor.join();
     Ok(ExitCode::SUCCESS)
 }
 
-/// The last valid target of each leg.
-struct HeldTargets {
-    targets: [Vec3; MAX_LEGS],
+/// What the bridge follows and holds.
+struct Bridge {
+    legs: usize,
+    /// The last valid target of each leg: where the legs are held.
+    held: [Vec3; MAX_LEGS],
+    /// Holding (at start, after the dead-man tripped, or after a start mismatch).
+    holding: bool,
+    /// The coordinator run followed.
+    run_id: u64,
+    /// Whether any setpoints were ever followed.
+    ever: bool,
+    last_tick: u64,
+    last_t: f64,
+    rejected: u64,
+    reason: u8,
 }
 
-impl HeldTargets {
-    fn initial(s: &Scenario) -> Self {
-        Self {
-            targets: wavecrab_gait::engine::initial_pose(s.params),
+impl Bridge {
+    /// The targets to drive for fresh setpoints `sp`, or `None` to ignore them (a re-sent
+    /// tick, or setpoints that do not start from the held pose). Targets outside the working
+    /// volume, or NaN, never reach an actuator: that leg keeps its held target.
+    fn accept(
+        &mut self,
+        sp: &Setpoints,
+        gait: &Gait,
+        backend: &mut dyn Backend,
+        tolerance_mm: f64,
+    ) -> Option<[Vec3; MAX_LEGS]> {
+        if sp.run_id != self.run_id {
+            // A new coordinator run: its ticks count from 1 again.
+            self.run_id = sp.run_id;
+            self.last_tick = 0;
+            self.last_t = sp.t_s - sp.t_s / sp.tick.max(1) as f64;
+            self.holding = true;
+        } else if sp.tick <= self.last_tick {
+            return None; // a re-sent tick
         }
+        let mut targets = self.held;
+        let mut rejected = false;
+        for i in 0..self.legs {
+            let p: Vec3 = sp.foot_mm[i].into();
+            if gait.in_working_volume(i, p) {
+                targets[i] = p;
+            } else {
+                self.rejected += 1;
+                rejected = true;
+            }
+        }
+        if self.holding {
+            let repositioning = sp.mode == wavecrab_messages::mode_code(wavecrab_gait::GaitMode::Repositioning);
+            if !self.ever && (sp.tick > 1 || repositioning) && backend.adopt(&targets[..self.legs]) {
+                // A simulated robot joining a run in progress (or a replay of a run that
+                // began elsewhere) stands where it is told.
+                self.held = targets;
+            }
+            let off = (0..self.legs)
+                .map(|i| (targets[i] - self.held[i]).norm())
+                .fold(0.0, f64::max);
+            if off.is_nan() || off > tolerance_mm {
+                self.reason = reason::START_MISMATCH;
+                self.last_tick = sp.tick;
+                return None;
+            }
+            self.holding = false;
+        }
+        self.ever = true;
+        self.held = targets;
+        self.reason = if rejected {
+            reason::REJECTED_SETPOINT
+        } else {
+            reason::NONE
+        };
+        Some(targets)
     }
 }

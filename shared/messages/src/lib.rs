@@ -16,7 +16,7 @@ use wavecrab_gait::{ContactReport, Event, EventKind, GaitMode, LegState, StopRea
 pub use wavecrab_gait::MAX_LEGS;
 
 /// Protocol version carried by every payload; a process refuses samples of another version.
-pub const VERSION: u32 = 2;
+pub const VERSION: u32 = 3;
 
 /// A point in the body frame, mm.
 #[derive(
@@ -103,7 +103,7 @@ pub struct Setpoints {
     pub travel_mm: f64,
     /// Gait time (cycles).
     pub gait_time: f64,
-    /// 0 walking, 1 hollow control, 2 stopped, 3 halted.
+    /// 0 walking, 1 hollow control, 2 stopped, 3 halted, 4 repositioning (before the gait).
     pub mode: u8,
     /// Engine inputs of this tick, for replay: the contact batches of every feedback tick up
     /// to this one were applied before the tick was computed.
@@ -113,6 +113,9 @@ pub struct Setpoints {
     pub commands_applied: [u8; 4],
     /// Values of `commands_applied` (mm/s for a speed).
     pub command_values: [f64; 4],
+    /// The coordinator run that computed them (its start time, ns since the Unix epoch): a
+    /// restarted coordinator counts ticks from 1 again under a new run.
+    pub run_id: u64,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -143,6 +146,11 @@ pub struct Feedback {
     pub contact_edge_t_s: [f64; MAX_LEGS],
     /// Per-axis status bits per leg (0: healthy).
     pub axis_fault: [u32; MAX_LEGS],
+    /// 1: the bridge holds the legs (no setpoints are being followed) and reports their
+    /// state; `tick` is then the last tick it carried out. Not a contact-detection sample.
+    pub holding: u8,
+    /// The coordinator run of the setpoints of `tick` ([`Setpoints::run_id`]).
+    pub run_id: u64,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -189,6 +197,8 @@ pub struct ContactBatch {
     pub tick: u64,
     /// The events.
     pub events: [ContactEvent; MAX_LEGS],
+    /// The coordinator run of the feedback it was concluded from ([`Setpoints::run_id`]).
+    pub run_id: u64,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -241,6 +251,8 @@ pub struct GaitEvent {
     pub values: [f64; 4],
     /// Number of this event in the run, from 1 (a gap means a lost event).
     pub seq: u64,
+    /// The coordinator run ([`Setpoints::run_id`]).
+    pub run_id: u64,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -309,6 +321,7 @@ impl GaitEvent {
             lsm_after_mm: e.lsm_after_mm,
             values: [0.0; 4],
             seq: 0,
+            run_id: 0,
             publish_ns: 0,
         };
         let (kind, code, values) = match e.kind {
@@ -435,6 +448,36 @@ pub mod state {
     pub const STOPPING: u8 = 4;
 }
 
+/// Why a process holds or faults ([`Health::reason`]).
+pub mod reason {
+    /// Nothing to report.
+    pub const NONE: u8 = 0;
+    /// Servo bridge: no fresh setpoints for the dead-man time; the legs hold.
+    pub const NO_SETPOINTS: u8 = 1;
+    /// Coordinator: no feedback (contact batches) for its timeout; the gait stops at the next
+    /// four-leg stance.
+    pub const NO_FEEDBACK: u8 = 2;
+    /// Servo bridge: fresh setpoints do not start from the held pose; the legs keep holding.
+    pub const START_MISMATCH: u8 = 3;
+    /// Servo bridge: a target was NaN or outside the leg's working volume; that leg holds.
+    pub const REJECTED_SETPOINT: u8 = 4;
+    /// Servo bridge: the backend reported a fault.
+    pub const BACKEND: u8 = 5;
+
+    /// A short name of a reason code.
+    pub fn name(code: u8) -> &'static str {
+        match code {
+            NONE => "none",
+            NO_SETPOINTS => "no setpoints",
+            NO_FEEDBACK => "no feedback",
+            START_MISMATCH => "setpoints do not start from the held pose",
+            REJECTED_SETPOINT => "setpoint rejected",
+            BACKEND => "backend fault",
+            _ => "unknown",
+        }
+    }
+}
+
 /// Health of one process (topic [`Topic::Health`]), published about ten times a second.
 #[derive(
     Debug, Clone, Copy, Default, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema,
@@ -467,6 +510,8 @@ pub struct Health {
     pub dropped: u64,
     /// Heap allocations inside the control loop after warm-up (must stay 0).
     pub loop_allocations: u64,
+    /// Why the process holds or faults ([`reason`] code, 0 for none).
+    pub reason: u8,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -490,6 +535,15 @@ pub struct CoordinatorConfig {
     pub contact_latency_ticks: u32,
     /// 1 lockstep, 0 wall clock.
     pub lockstep: u8,
+    /// This run ([`Setpoints::run_id`]).
+    pub run_id: u64,
+    /// Feet at start (the measured pose the run began from), body frame.
+    pub start_pose_mm: [PointMm; MAX_LEGS],
+    /// Per leg, 1 when that foot bore load at start.
+    pub start_loaded: [u8; MAX_LEGS],
+    /// Ticks spent moving the feet from `start_pose_mm` to the gait's initial pose, one leg
+    /// at a time, before the gait's first tick (0: the robot stood in the initial pose).
+    pub reposition_ticks: u64,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -702,6 +756,7 @@ pub fn mode_code(m: GaitMode) -> u8 {
         GaitMode::HollowControl => 1,
         GaitMode::Stopped => 2,
         GaitMode::Halted => 3,
+        GaitMode::Repositioning => 4,
     }
 }
 

@@ -9,6 +9,7 @@
 
 pub mod alloc_count;
 mod fingerprint;
+pub mod supervisor;
 pub use fingerprint::{fingerprint, Fingerprint};
 
 use std::fmt;
