@@ -1,0 +1,399 @@
+//! # wavecrab-config
+//!
+//! The stack's configuration file (`/etc/wavecrab/wavecrab.toml` when installed): a `[stack]`
+//! table for what every service shares (`instance`, `scenario`) and a table per service
+//! (`[coordinator]`, `[servo-bridge]`, `[contact-monitor]`, `[logger]`) whose keys are that
+//! service's command-line options without the leading `--` (`tick-hz = 500`,
+//! `lockstep = true`). A service started with `--config FILE` reads its table and its
+//! `[stack]` keys as if given first on its command line, so options given after them win.
+//!
+//! Every mistake is reported with the file, line and key, before anything starts: an
+//! unknown table or key, a value of the wrong type, a value the option refuses.
+
+#![warn(missing_docs)]
+
+use std::ffi::OsString;
+use std::path::{Path, PathBuf};
+
+use clap::error::{ContextKind, ContextValue, ErrorKind};
+use clap::{CommandFactory, FromArgMatches};
+
+/// The tables a configuration file may hold.
+pub const TABLES: [&str; 5] = ["stack", "coordinator", "servo-bridge", "contact-monitor", "logger"];
+
+/// A configuration mistake, located.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ConfigError {
+    /// File.
+    pub file: PathBuf,
+    /// Line, from 1 (0: the file as a whole).
+    pub line: usize,
+    /// `table.key` (or the table).
+    pub key: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+impl std::fmt::Display for ConfigError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if self.line > 0 {
+            write!(
+                f,
+                "{}:{}: {}: {}",
+                self.file.display(),
+                self.line,
+                self.key,
+                self.message
+            )
+        } else {
+            write!(f, "{}: {}: {}", self.file.display(), self.key, self.message)
+        }
+    }
+}
+
+impl std::error::Error for ConfigError {}
+
+/// One option read from the file.
+#[derive(Debug, Clone)]
+struct Entry {
+    table: String,
+    key: String,
+    line: usize,
+    /// `--key` and its value (none for a flag).
+    args: Vec<String>,
+}
+
+fn line_of(src: &str, at: usize) -> usize {
+    src[..at.min(src.len())].matches('\n').count() + 1
+}
+
+/// Reads `file` for `service` (one of [`TABLES`], not `stack`), checking every table and
+/// key against the service's options (`cmd`), and returns the arguments it stands for.
+fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result<Vec<Entry>, ConfigError> {
+    let err = |line: usize, key: &str, message: String| ConfigError {
+        file: file.to_owned(),
+        line,
+        key: key.to_owned(),
+        message,
+    };
+    let doc = toml::de::DeTable::parse(src).map_err(|e| {
+        let line = e.span().map(|s| line_of(src, s.start)).unwrap_or(0);
+        err(line, "syntax", e.message().trim().to_owned())
+    })?;
+    let mut out = Vec::new();
+    for (table, value) in doc.get_ref() {
+        let t = table.get_ref().as_ref();
+        let tline = line_of(src, table.span().start);
+        if !TABLES.contains(&t) {
+            return Err(err(tline, t, format!("unknown table (tables: {})", TABLES.join(", "))));
+        }
+        let Some(keys) = value.get_ref().as_table() else {
+            return Err(err(
+                tline,
+                t,
+                "must be a table ([name] followed by key = value lines)".into(),
+            ));
+        };
+        for (key, v) in keys {
+            let k = key.get_ref().as_ref();
+            let line = line_of(src, key.span().start);
+            let name = format!("{t}.{k}");
+            let arg = cmd
+                .get_arguments()
+                .find(|a| a.get_long() == Some(k) && !["config", "check-config"].contains(&k));
+            if t == "stack" {
+                if !["instance", "scenario"].contains(&k) {
+                    return Err(err(
+                        line,
+                        &name,
+                        "unknown key ([stack] holds instance and scenario)".into(),
+                    ));
+                }
+                if arg.is_none() {
+                    continue; // a service without that option (the contact monitor has no scenario)
+                }
+            } else if t != service {
+                continue;
+            }
+            let Some(arg) = arg else {
+                let mut known: Vec<&str> = cmd
+                    .get_arguments()
+                    .filter_map(|a| a.get_long())
+                    .filter(|l| !["config", "check-config", "help", "version"].contains(l))
+                    .collect();
+                known.sort();
+                return Err(err(
+                    line,
+                    &name,
+                    format!("unknown key (keys of [{t}]: {})", known.join(", ")),
+                ));
+            };
+            let is_flag = matches!(arg.get_action(), clap::ArgAction::SetTrue);
+            let flag = format!("--{k}");
+            let args = match v.get_ref() {
+                toml::de::DeValue::Boolean(b) if is_flag => {
+                    if *b {
+                        vec![flag]
+                    } else {
+                        vec![]
+                    }
+                }
+                _ if is_flag => return Err(err(line, &name, "must be true or false".into())),
+                toml::de::DeValue::String(s) => vec![flag, s.to_string()],
+                toml::de::DeValue::Integer(i) => {
+                    let n = i64::from_str_radix(&i.as_str().replace('_', ""), i.radix())
+                        .map_err(|e| err(line, &name, format!("not an integer: {e}")))?;
+                    vec![flag, n.to_string()]
+                }
+                toml::de::DeValue::Float(x) => {
+                    let f: f64 = x
+                        .as_str()
+                        .replace('_', "")
+                        .parse()
+                        .map_err(|e| err(line, &name, format!("not a number: {e}")))?;
+                    vec![flag, f.to_string()]
+                }
+                other => {
+                    return Err(err(
+                        line,
+                        &name,
+                        format!("must be a string or a number, not a {}", other.type_str()),
+                    ))
+                }
+            };
+            out.push(Entry {
+                table: t.to_owned(),
+                key: k.to_owned(),
+                line,
+                args,
+            });
+        }
+    }
+    Ok(out)
+}
+
+/// What a service should do with its command line.
+#[derive(Debug)]
+pub enum Parsed<A> {
+    /// Run with these arguments.
+    Run(A),
+    /// Stop with this exit status (2 for a configuration error), the message already printed.
+    Exit(i32),
+}
+
+/// Parses the command line of `service` (a table name of [`TABLES`]), merged with the file
+/// named by `--config FILE` when there is one. A configuration error is printed as
+/// `FILE:LINE: table.key: what` and ends with exit status 2; nothing is started.
+/// `--check-config` checks the command line and the file, says so and exits (0 when valid).
+pub fn parse<A: CommandFactory + FromArgMatches>(service: &str) -> Parsed<A> {
+    let argv: Vec<OsString> = std::env::args_os().collect();
+    let check = argv.iter().any(|a| a == "--check-config");
+    let argv = argv.into_iter().filter(|a| a != "--check-config");
+    match parse_from::<A>(service, argv) {
+        Ok(_) if check => {
+            println!("{service}: configuration ok");
+            Parsed::Exit(0)
+        }
+        Ok(a) => Parsed::Run(a),
+        Err(Failure::Config(e)) => {
+            eprintln!("{e}");
+            Parsed::Exit(2)
+        }
+        Err(Failure::Cli(e)) => {
+            let _ = e.print();
+            Parsed::Exit(e.exit_code())
+        }
+    }
+}
+
+/// Why a command line was refused.
+#[derive(Debug)]
+pub enum Failure {
+    /// A mistake in the configuration file.
+    Config(ConfigError),
+    /// A mistake on the command line itself (or `--help`, `--version`).
+    Cli(clap::Error),
+}
+
+/// [`parse`] from given arguments (the first is the program name).
+pub fn parse_from<A: CommandFactory + FromArgMatches>(
+    service: &str,
+    argv: impl IntoIterator<Item = impl Into<OsString>>,
+) -> Result<A, Failure> {
+    let argv: Vec<OsString> = argv.into_iter().map(Into::into).collect();
+    let cmd = A::command()
+        .args_override_self(true)
+        .arg(
+            clap::Arg::new("config")
+                .long("config")
+                .value_name("FILE")
+                .value_parser(clap::value_parser!(PathBuf))
+                .help("Stack configuration file (TOML): the [stack] table and this service's table"),
+        )
+        .arg(
+            clap::Arg::new("check-config")
+                .long("check-config")
+                .action(clap::ArgAction::SetTrue)
+                .help("Check the command line and the configuration file, then exit (0: valid)"),
+        );
+    // Find --config first (the file is read before the command line is checked).
+    let mut file: Option<PathBuf> = None;
+    for (i, a) in argv.iter().enumerate().skip(1) {
+        let a = a.to_string_lossy();
+        if a == "--" {
+            break;
+        } else if a == "--config" {
+            file = argv.get(i + 1).map(PathBuf::from);
+        } else if let Some(f) = a.strip_prefix("--config=") {
+            file = Some(PathBuf::from(f));
+        }
+    }
+    let Some(file) = file else {
+        let m = cmd.try_get_matches_from(&argv).map_err(Failure::Cli)?;
+        return A::from_arg_matches(&m).map_err(Failure::Cli);
+    };
+    let src = std::fs::read_to_string(&file).map_err(|e| {
+        Failure::Config(ConfigError {
+            file: file.clone(),
+            line: 0,
+            key: "file".into(),
+            message: format!("cannot read: {e}"),
+        })
+    })?;
+    let entries = entries(&file, &src, service, &cmd).map_err(Failure::Config)?;
+    let mut merged: Vec<OsString> = vec![argv.first().cloned().unwrap_or_default()];
+    for e in &entries {
+        merged.extend(e.args.iter().map(OsString::from));
+    }
+    merged.extend(argv.iter().skip(1).cloned());
+    let matches = cmd.try_get_matches_from(&merged).map_err(|e| {
+        // A value the option refuses: name the key it came from, when it came from the file.
+        let bad = match e.get(ContextKind::InvalidArg) {
+            Some(ContextValue::String(s)) => s
+                .split_whitespace()
+                .next()
+                .map(|f| f.trim_start_matches('-').to_owned()),
+            _ => None,
+        };
+        match bad.and_then(|k| entries.iter().find(|x| x.key == k)) {
+            Some(x) if matches!(e.kind(), ErrorKind::ValueValidation | ErrorKind::InvalidValue) => {
+                let value = match e.get(ContextKind::InvalidValue) {
+                    Some(ContextValue::String(v)) => format!(" `{v}`"),
+                    _ => String::new(),
+                };
+                Failure::Config(ConfigError {
+                    file: file.clone(),
+                    line: x.line,
+                    key: format!("{}.{}", x.table, x.key),
+                    message: format!(
+                        "invalid value{value}: {}",
+                        e.to_string().lines().next().unwrap_or("").trim_start_matches("error: ")
+                    ),
+                })
+            }
+            _ => Failure::Cli(e),
+        }
+    })?;
+    A::from_arg_matches(&matches).map_err(Failure::Cli)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser, Debug)]
+    struct Svc {
+        #[arg(long)]
+        scenario: PathBuf,
+        #[arg(long, default_value = "default")]
+        instance: String,
+        #[arg(long, default_value_t = 500.0)]
+        tick_hz: f64,
+        #[arg(long, default_value_t = 80)]
+        priority: i32,
+        #[arg(long)]
+        lockstep: bool,
+    }
+
+    fn write(name: &str, text: &str) -> PathBuf {
+        let dir = std::env::temp_dir().join(format!("wavecrab-config-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        p
+    }
+
+    fn run(file: &Path, extra: &[&str]) -> Result<Svc, Failure> {
+        let mut argv = vec!["svc".to_owned(), "--config".to_owned(), file.display().to_string()];
+        argv.extend(extra.iter().map(|s| s.to_string()));
+        parse_from::<Svc>("coordinator", argv)
+    }
+
+    fn config_error(r: Result<Svc, Failure>) -> ConfigError {
+        match r {
+            Err(Failure::Config(e)) => e,
+            other => panic!("expected a configuration error, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn the_file_fills_the_options_and_the_command_line_wins() {
+        let f = write(
+            "good.toml",
+            "[stack]\ninstance = \"robot\"\nscenario = \"/etc/wavecrab/terrain.toml\"\n\n[coordinator]\ntick-hz = 1_000\npriority = 90\nlockstep = false\n\n[servo-bridge]\nbusy-poll = true\n",
+        );
+        let a = run(&f, &[]).unwrap();
+        assert_eq!(a.instance, "robot");
+        assert_eq!(a.scenario, PathBuf::from("/etc/wavecrab/terrain.toml"));
+        assert_eq!(a.tick_hz, 1000.0);
+        assert_eq!(a.priority, 90);
+        assert!(!a.lockstep);
+        let a = run(&f, &["--tick-hz", "250", "--lockstep"]).unwrap();
+        assert_eq!(a.tick_hz, 250.0);
+        assert!(a.lockstep);
+    }
+
+    #[test]
+    fn mistakes_name_file_line_and_key() {
+        let e = config_error(run(
+            &write(
+                "k.toml",
+                "[stack]\nscenario = \"s.toml\"\n[coordinator]\ntick-hz = 500\ntick_hz = 5\n",
+            ),
+            &[],
+        ));
+        assert_eq!((e.line, e.key.as_str()), (5, "coordinator.tick_hz"));
+        assert!(
+            e.message.contains("unknown key") && e.message.contains("tick-hz"),
+            "{e}"
+        );
+        let e = config_error(run(&write("t.toml", "[coordinater]\ntick-hz = 500\n"), &[]));
+        assert_eq!((e.line, e.key.as_str()), (1, "coordinater"));
+        let e = config_error(run(
+            &write(
+                "v.toml",
+                "[stack]\nscenario = \"s\"\n[coordinator]\npriority = \"high\"\n",
+            ),
+            &[],
+        ));
+        assert_eq!((e.line, e.key.as_str()), (4, "coordinator.priority"));
+        assert!(e.message.contains("invalid value"), "{e}");
+        let e = config_error(run(
+            &write("b.toml", "[stack]\nscenario = \"s\"\n[coordinator]\nlockstep = 1\n"),
+            &[],
+        ));
+        assert_eq!((e.line, e.key.as_str()), (4, "coordinator.lockstep"));
+        let e = config_error(run(&write("a.toml", "[stack]\nscenario = [1, 2]\n"), &[]));
+        assert_eq!((e.line, e.key.as_str()), (2, "stack.scenario"));
+        let e = config_error(run(&write("s.toml", "[coordinator]\ntick-hz = = 5\n"), &[]));
+        assert_eq!((e.line, e.key.as_str()), (2, "syntax"));
+        let e = config_error(run(Path::new("/nonexistent/wavecrab.toml"), &[]));
+        assert_eq!(e.key, "file");
+        assert!(
+            e.to_string()
+                .starts_with("/nonexistent/wavecrab.toml: file: cannot read"),
+            "{e}"
+        );
+    }
+}
