@@ -250,6 +250,7 @@ pub fn check(rec: &Recording, run: u64) -> Outcome {
                     walk.engine_mut().request_start();
                 }
                 command_kind::STOP => walk.engine_mut().request_stop(),
+                command_kind::ASSUME_GROUND => walk.engine_mut().assume_ground(value != 0.0),
                 command_kind::SET_SPEED => {
                     let _ = walk.engine_mut().request_speed(value);
                 }

@@ -65,6 +65,7 @@ fn mode_name(m: u8) -> &'static str {
         1 => "hollow control",
         2 => "stopped",
         3 => "halted",
+        4 => "repositioning",
         _ => "?",
     }
 }
@@ -142,7 +143,7 @@ pub fn run(args: &TopArgs) -> anyhow::Result<()> {
                 Some((h, at)) => {
                     let _ = writeln!(
                         s,
-                        "{:<16} {:<9} {:>10} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>8} {:>7} {:>6.1} s",
+                        "{:<16} {:<9} {:>10} {:>8} {:>9.1} {:>9.1} {:>9.1} {:>9.1} {:>8} {:>7} {:>6.1} s{}",
                         process::name(code),
                         state_name(h.state),
                         h.tick,
@@ -153,7 +154,12 @@ pub fn run(args: &TopArgs) -> anyhow::Result<()> {
                         h.lateness_max_ns as f64 / 1e3,
                         h.dropped,
                         h.loop_allocations,
-                        at.elapsed().as_secs_f64()
+                        at.elapsed().as_secs_f64(),
+                        if h.reason == 0 {
+                            String::new()
+                        } else {
+                            format!("  {}", wavecrab_messages::reason::name(h.reason))
+                        }
                     );
                 }
                 None => {

@@ -15,8 +15,21 @@ pub struct Settings {
     pub tracking_mm: f64,
 }
 
+/// A foot this far above where its transfer began, its sensor reading loaded without a
+/// break since the lift-off, has a stuck sensor, mm. (A landing on a protrusion reads loaded
+/// high up too, but only after the sensor read unloaded in the air.)
+pub const STUCK_RISE_MM: f64 = 10.0;
+
 #[derive(Debug, Clone, Copy, Default)]
 struct LegTrack {
+    /// Leg state of the previous sample's setpoints.
+    prev_state: u8,
+    /// Foot height when its transfer began.
+    lift_z_mm: f64,
+    /// The force sensor of this leg is not believed any more.
+    stuck: bool,
+    /// The sensor read unloaded since the transfer began.
+    unloaded_in_transfer: bool,
     loaded: bool,
     run: u32,
     edge_t: f64,
@@ -31,6 +44,8 @@ pub struct Detector {
     legs: [LegTrack; MAX_LEGS],
     /// Feedback samples whose tick did not follow the previous one.
     pub gaps: u64,
+    /// Bit per leg (bit 0: leg 1) whose contact sensor was found stuck loaded.
+    pub stuck_legs: u32,
     last_tick: u64,
 }
 
@@ -45,6 +60,7 @@ impl Detector {
             s,
             legs,
             gaps: 0,
+            stuck_legs: 0,
             last_tick: 0,
         }
     }
@@ -65,7 +81,29 @@ impl Detector {
         for i in 0..legs {
             let leg_state = sp.map(|s| s.leg_state[i]);
             let force = fb.contact_force_n[i];
-            let by_force = force > self.s.force_threshold_n;
+            let t = &mut self.legs[i];
+            let state = leg_state.unwrap_or(t.prev_state);
+            if state == 1 && t.prev_state == 0 {
+                t.lift_z_mm = fb.foot_mm[i].z;
+                t.unloaded_in_transfer = false;
+            }
+            t.prev_state = state;
+            let raw_loaded = force > self.s.force_threshold_n;
+            if !raw_loaded {
+                t.unloaded_in_transfer = true;
+            }
+            // A sensor that has read loaded all the way from the lift-off to well up in the
+            // transfer is stuck: from then on that leg is read by its tracking error alone.
+            if !t.stuck
+                && raw_loaded
+                && !t.unloaded_in_transfer
+                && state == 1
+                && fb.foot_mm[i].z - t.lift_z_mm > STUCK_RISE_MM
+            {
+                t.stuck = true;
+                self.stuck_legs |= 1 << i;
+            }
+            let by_force = raw_loaded && !t.stuck;
             let by_tracking = self.s.tracking_mm > 0.0
                 && matches!(leg_state, Some(1) | Some(2))
                 && sp.is_some_and(|s| fb.foot_mm[i].z - s.foot_mm[i].z > self.s.tracking_mm);
@@ -222,5 +260,61 @@ mod tests {
         let b = d.update(&fb(4, 0.0, -380.0, f64::NAN), Some(&sp(1, -385.0)), 0.002);
         assert_eq!((b.count, b.events[0].kind), (1, contact_kind::EARLY_CONTACT));
         assert!((b.events[0].t_s - 0.004).abs() < 1e-12, "the first sample's start");
+    }
+
+    #[test]
+    fn a_sensor_stuck_loaded_is_found_in_the_air_and_tracking_takes_over() {
+        let mut d = Detector::new(S);
+        // Standing, then a transfer: the foot rises 30 mm while the sensor keeps reading 100 N.
+        d.update(&fb(1, 100.0, -400.0, f64::NAN), Some(&sp(0, -400.0)), 0.002);
+        let mut k = 2;
+        for z in [-400.0, -395.0, -385.0, -370.0] {
+            let b = d.update(&fb(k, 100.0, z, f64::NAN), Some(&sp(1, z)), 0.002);
+            assert_eq!(b.count, 0, "no touch-down is read from a stuck sensor");
+            k += 1;
+        }
+        assert_eq!(d.stuck_legs, 1, "leg 1 found stuck");
+        // Down again: the foot stops on the ground at -380 while its setpoint goes on down;
+        // the tracking error reports the touch-down (at the first blocked sample).
+        let mut got = Vec::new();
+        for (zf, zs) in [
+            (-375.0, -375.0),
+            (-380.0, -380.0),
+            (-380.0, -383.0),
+            (-380.0, -386.0),
+            (-380.0, -389.0),
+        ] {
+            let b = d.update(&fb(k, 100.0, zf, f64::NAN), Some(&sp(1, zs)), 0.002);
+            got.extend(b.events[..b.count as usize].iter().copied());
+            k += 1;
+        }
+        assert_eq!(got.len(), 1, "{got:?}");
+        assert_eq!(got[0].kind, contact_kind::EARLY_CONTACT);
+        assert_eq!(got[0].pos_mm.z, -380.0);
+    }
+
+    #[test]
+    fn a_healthy_sensor_is_not_taken_for_stuck() {
+        let mut d = Detector::new(S);
+        d.update(&fb(1, 100.0, -400.0, f64::NAN), Some(&sp(0, -400.0)), 0.002);
+        // Loaded only at the very start of the lift (the foot still pushing off), then in the
+        // air, then landing early on a protrusion 50 mm above the lift-off height.
+        let samples = [
+            (100.0, -400.0),
+            (100.0, -398.0),
+            (0.0, -390.0),
+            (0.0, -370.0),
+            (0.0, -350.0),
+            (100.0, -350.0),
+            (100.0, -350.0),
+        ];
+        let mut events = 0;
+        for (k, (f, z)) in samples.iter().enumerate() {
+            events += d
+                .update(&fb(k as u64 + 2, *f, *z, f64::NAN), Some(&sp(1, *z)), 0.002)
+                .count;
+        }
+        assert_eq!(d.stuck_legs, 0);
+        assert_eq!(events, 1, "the early contact on the protrusion");
     }
 }

@@ -8,7 +8,8 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use wavecrab_messages::ipc::Stack;
-use wavecrab_messages::{process, state, ContactBatch, Feedback, Health, Setpoints, Topic, VERSION};
+use wavecrab_messages::{process, reason, state, ContactBatch, Feedback, Health, Setpoints, Topic, VERSION};
+use wavecrab_rt::supervisor::Heartbeat;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -86,14 +87,33 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut last_health = Instant::now() - Duration::from_secs(1);
     let mut last_t = 0.0;
     let mut invalid = 0u64;
+    let mut last_batch = ContactBatch::default();
+    let mut reconnect_max_ns = 0u64;
+    let source_id = wavecrab_messages::wall_ns();
+    let mut batch_seq = 0u64;
+    let heartbeat = Heartbeat::new();
+    let supervisor = wavecrab_rt::supervisor::spawn("contact-monitor", heartbeat.clone(), stop.clone(), reason::name)?;
+    heartbeat.ready();
     while !wavecrab_rt::terminated(&stop) {
+        heartbeat.beat();
         if last_health.elapsed() >= Duration::from_millis(100) {
             health.dropped = invalid + det.gaps;
             health.loop_allocations = wavecrab_rt::alloc_count::allocations();
+            health.reconnect_allocations = wavecrab_rt::alloc_count::housekeeping_allocations();
+            health.reconnect_max_ns = reconnect_max_ns;
             health_pub.send(&health)?;
             last_health = Instant::now();
         }
         feedback_sub.wait(Duration::from_millis(20))?;
+        // Connect to peers that joined or restarted first (allocates, counted apart).
+        let t0 = wavecrab_rt::now_ns();
+        wavecrab_rt::alloc_count::housekeeping(|| -> Result<(), wavecrab_messages::ipc::IpcError> {
+            feedback_sub.update_connections()?;
+            setpoints_sub.update_connections()?;
+            contacts_pub.update_connections()?;
+            health_pub.update_connections()
+        })?;
+        reconnect_max_ns = reconnect_max_ns.max(wavecrab_rt::now_ns() - t0);
         while let Some(sp) = setpoints_sub.try_recv()? {
             if sp.version == VERSION {
                 ring[(sp.tick as usize) % RING] = sp;
@@ -102,6 +122,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         while let Some(fb) = feedback_sub.try_recv()? {
             if fb.version != VERSION {
                 invalid += 1;
+                continue;
+            }
+            if fb.tick == last_batch.tick && fb.run_id == last_batch.run_id && health.iterations > 0 {
+                // The same feedback again (the bridge answered a re-sent tick): answer with
+                // the same batch, without counting the sample twice.
+                contacts_pub.send(&last_batch)?;
                 continue;
             }
             if fb.holding != 0 {
@@ -121,7 +147,15 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             last_t = fb.t_s;
             let mut batch = det.update(&fb, sp, dt);
             batch.run_id = fb.run_id;
+            batch.source_id = source_id;
+            batch_seq += 1;
+            batch.seq = batch_seq;
             contacts_pub.send(&batch)?;
+            last_batch = batch;
+            if det.stuck_legs != 0 {
+                health.reason = reason::SENSOR_STUCK;
+                heartbeat.set_reason(reason::SENSOR_STUCK);
+            }
             health.tick = fb.tick;
             health.iterations += 1;
             if health.iterations == WARMUP_ITERATIONS {
@@ -131,5 +165,6 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     health.state = state::STOPPING;
     let _ = health_pub.send(&health);
+    let _ = supervisor.join();
     Ok(ExitCode::SUCCESS)
 }

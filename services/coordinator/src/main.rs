@@ -63,7 +63,7 @@ struct Args {
     require_rt: bool,
     /// With no feedback answered by the contact monitor for this many periods, stop the
     /// gait at the next four-leg stance and hold; walk on when it returns (0: off; lockstep
-    /// runs wait instead).
+    /// runs wait instead). Never shorter than 100 ms of wall clock.
     #[arg(long, default_value_t = 100)]
     feedback_timeout_periods: u64,
     /// How long to wait for the servo bridge's report of where the feet are, ms.
@@ -189,15 +189,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     tracing::info!("contact reports are applied exactly up to {latency} ticks late");
     let run_id = wavecrab_messages::wall_ns();
-    // Where the robot stands: a restarted coordinator walks on from there (lockstep runs
-    // drive a fresh simulated robot, standing in the initial pose).
-    let start = if args.lockstep {
-        None
-    } else {
-        match measured_pose(&stack, &args, params.legs, &stop)? {
-            Ok(p) => Some(p),
-            Err(code) => return Ok(code),
-        }
+    // Where the robot stands: a restarted coordinator walks on from there.
+    let start = match measured_pose(&stack, &args, params.legs, &stop)? {
+        Ok(p) => Some(p),
+        Err(code) => return Ok(code),
     };
     let mut walk = match Walk::new(
         params,
@@ -273,8 +268,30 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // The feedback watch (wall-clock runs): stopped for lack of feedback, and whether the
     // operator stopped the gait (then a returning feedback does not restart it).
     let watch_feedback = !args.lockstep && args.feedback_timeout_periods > 0;
+    // At least 100 ms of wall clock, whatever the rate and time scale.
+    let feedback_timeout_ticks = args
+        .feedback_timeout_periods
+        .max((0.1 * args.tick_hz * args.time_scale).ceil() as u64);
     let mut fault_stopped = false;
     let mut operator_stopped = false;
+    // Housekeeping, before a tick's work: connect to peers that joined or restarted (this
+    // maps their shared memory and allocates, counted apart), so that the tick's sends and
+    // receives find nothing new to connect.
+    let mut reconnect_max_ns = 0u64;
+    macro_rules! housekeep {
+        () => {{
+            let t0 = wavecrab_rt::now_ns();
+            alloc_count::housekeeping(|| -> Result<(), wavecrab_messages::ipc::IpcError> {
+                setpoints_pub.update_connections()?;
+                events_pub.update_connections()?;
+                health_pub.update_connections()?;
+                config_pub.update_connections()?;
+                contacts_sub.update_connections()?;
+                feedback_sub.update_connections()
+            })?;
+            reconnect_max_ns = reconnect_max_ns.max(wavecrab_rt::now_ns() - t0);
+        }};
+    }
     let result = loop {
         heartbeat.beat();
         if wavecrab_rt::terminated(&stop) || (args.max_ticks > 0 && tick >= args.max_ticks) {
@@ -282,6 +299,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         let mut n = 0;
         if args.lockstep {
+            housekeep!();
             // Tick k needs the contact monitor's batch for tick k-1.
             let mut waited = 0u32;
             loop {
@@ -299,11 +317,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 20_000);
                 heartbeat.beat();
                 waited += 1;
-                if last_batch == 0 && waited.is_multiple_of(10_000) {
-                    // Nothing has come back yet: the servo bridge may have joined after the
-                    // first setpoints went out, so send them again (the bridge ignores a
-                    // re-sent tick). Once batches flow, every sample arrives (lockstep keeps
-                    // one in flight), and a slow monitor is just waited for.
+                if waited.is_multiple_of(10_000) {
+                    // Nothing came back for 0.2 s: a reader may have joined (or restarted)
+                    // after these setpoints went out, so send them again. The bridge carries
+                    // out a tick once and answers a re-sent one with the same feedback; a
+                    // recording holds the repeat, which replay takes as one sample.
+                    housekeep!();
                     setpoints_pub.send(&last_sent)?;
                 }
                 if waited > 1_500_000 {
@@ -318,6 +337,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         } else {
             rate.wait();
+            housekeep!();
             drain(
                 &contacts_sub,
                 run_id,
@@ -331,7 +351,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         // What the engine is given this tick is recorded with its setpoints (for replay).
         let mut applied = ([0u8; 4], [0.0f64; 4]);
         let mut n_applied = 0;
-        while n_applied < applied.0.len() {
+        // Two operator commands a tick at most: the feedback watch below may add two inputs.
+        while n_applied < applied.0.len() - 2 {
             let Ok(cmd) = cmd_rx.try_recv() else { break };
             let (kind, value) = match cmd {
                 Apply::Start => {
@@ -358,16 +379,25 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if watch_feedback {
             // No feedback answered for the timeout: the bridge or the monitor is gone or
             // hung. Stop at the next four-leg stance (recorded as a stop: replay sees it).
-            let silent = tick.saturating_sub(last_batch) > args.feedback_timeout_periods;
-            if silent && !fault_stopped && n_applied < applied.0.len() {
+            // It walks blind to that stance: transfers end in on-time touch-downs. Both the
+            // stop and the blind mode are recorded as engine inputs (replay sees them).
+            let silent = tick.saturating_sub(last_batch) > feedback_timeout_ticks;
+            if silent && !fault_stopped && n_applied + 2 <= applied.0.len() {
                 fault_stopped = true;
+                walk.engine_mut().assume_ground(true);
                 walk.engine_mut().request_stop();
-                applied.0[n_applied] = command_kind::STOP;
-                n_applied += 1;
+                applied.0[n_applied] = command_kind::ASSUME_GROUND;
+                applied.1[n_applied] = 1.0;
+                applied.0[n_applied + 1] = command_kind::STOP;
+                n_applied += 2;
                 health.reason = reason::NO_FEEDBACK;
                 heartbeat.set_reason(reason::NO_FEEDBACK);
-            } else if !silent && fault_stopped && n_applied < applied.0.len() {
+            } else if !silent && fault_stopped && n_applied + 2 <= applied.0.len() {
                 fault_stopped = false;
+                walk.engine_mut().assume_ground(false);
+                applied.0[n_applied] = command_kind::ASSUME_GROUND;
+                applied.1[n_applied] = 0.0;
+                n_applied += 1;
                 if !operator_stopped {
                     walk.engine_mut().request_start();
                     applied.0[n_applied] = command_kind::START;
@@ -411,6 +441,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             health.lateness_max_ns = p.max_ns;
             health.dropped = dropped;
             health.loop_allocations = alloc_count::allocations();
+            health.reconnect_allocations = alloc_count::housekeeping_allocations();
+            health.reconnect_max_ns = reconnect_max_ns;
             health.state = if fault_stopped || walk.output().mode == wavecrab_gait::GaitMode::Halted {
                 state::HOLDING
             } else {

@@ -80,29 +80,56 @@ struct Recorder {
     out: Writer,
     counts: BTreeMap<&'static str, u64>,
     drops: Drops,
-    last_seq: BTreeMap<&'static str, u64>,
+    /// Last sequence number per topic and sender (a coordinator run, a bridge or monitor
+    /// process): a gap within one sender is a lost sample; a new sender starts its own.
+    last_seq: BTreeMap<(&'static str, u64), u64>,
+    /// The newest coordinator tick recorded.
+    last_tick: u64,
+}
+
+/// How a sample is recorded.
+struct Meta {
+    publish_ns: u64,
+    /// The MCAP message sequence (the tick, or the event number).
+    sequence: Option<u64>,
+    /// (sender, number): the sender's own count of what it sent, for loss accounting.
+    counted: Option<(u64, u64)>,
+}
+
+fn meta(publish_ns: u64, sequence: u64, sender: u64, n: u64) -> Meta {
+    Meta {
+        publish_ns,
+        sequence: Some(sequence),
+        counted: Some((sender, n)),
+    }
+}
+
+fn unsequenced(publish_ns: u64) -> Meta {
+    Meta {
+        publish_ns,
+        sequence: None,
+        counted: None,
+    }
 }
 
 impl Recorder {
-    fn write<T: Serialize + JsonSchema>(
-        &mut self,
-        name: &'static str,
-        sample: &T,
-        publish_ns: u64,
-        seq: Option<u64>,
-    ) -> anyhow::Result<()> {
-        if let Some(t) = seq {
-            let last = self.last_seq.entry(name).or_insert(0);
-            if t <= *last {
-                return Ok(()); // a re-sent tick
+    fn write<T: Serialize + JsonSchema>(&mut self, name: &'static str, sample: &T, meta: Meta) -> anyhow::Result<()> {
+        if let Some((sender, n)) = meta.counted {
+            let last = self.last_seq.entry((name, sender)).or_insert(0);
+            if n <= *last {
+                return Ok(()); // sent again (nothing came back to its sender): kept once
             }
-            if *last != 0 && t > *last + 1 {
-                *self.drops.per_topic.entry(name.to_owned()).or_insert(0) += t - *last - 1;
-                self.drops.total += t - *last - 1;
+            if *last != 0 && n > *last + 1 {
+                *self.drops.per_topic.entry(name.to_owned()).or_insert(0) += n - *last - 1;
+                self.drops.total += n - *last - 1;
             }
-            *last = t;
+            *last = n;
         }
-        self.out.write(name, seq, wall_ns(), publish_ns, sample)?;
+        if name == "setpoints" {
+            self.last_tick = meta.sequence.unwrap_or(self.last_tick);
+        }
+        self.out
+            .write(name, meta.sequence, wall_ns(), meta.publish_ns, sample)?;
         *self.counts.entry(name).or_insert(0) += 1;
         Ok(())
     }
@@ -111,12 +138,12 @@ impl Recorder {
         &mut self,
         topic: Topic,
         sub: &Sub<T>,
-        meta: impl Fn(&T) -> (u64, Option<u64>),
+        meta: impl Fn(&T) -> Meta,
     ) -> anyhow::Result<usize> {
         let mut n = 0;
         while let Some(s) = sub.try_recv()? {
-            let (publish_ns, seq) = meta(&s);
-            self.write(topic.name(), &s, publish_ns, seq)?;
+            let m = meta(&s);
+            self.write(topic.name(), &s, m)?;
             n += 1;
         }
         Ok(n)
@@ -214,6 +241,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         counts: BTreeMap::new(),
         drops: Drops::default(),
         last_seq: BTreeMap::new(),
+        last_tick: 0,
     };
     let mut health = Health {
         version: VERSION,
@@ -227,7 +255,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut last_drops = Instant::now();
     let mut draining_since: Option<Instant> = None;
     let mut iterations = 0u64;
+    let heartbeat = wavecrab_rt::supervisor::Heartbeat::new();
+    let supervisor = wavecrab_rt::supervisor::spawn("logger", heartbeat.clone(), stop.clone(), |_| "recording")?;
+    heartbeat.ready();
     loop {
+        heartbeat.beat();
         iterations += 1;
         if iterations == 100 {
             wavecrab_rt::alloc_count::start_counting_this_thread();
@@ -236,12 +268,20 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             draining_since = Some(Instant::now());
         }
         let mut n = 0;
-        n += rec.drain(Topic::Setpoints, &setpoints, |s| (s.publish_ns, Some(s.tick)))?;
-        n += rec.drain(Topic::Feedback, &feedback, |s| (s.publish_ns, Some(s.tick)))?;
-        n += rec.drain(Topic::Contacts, &contacts, |s| (s.publish_ns, Some(s.tick)))?;
-        n += rec.drain(Topic::GaitEvents, &events, |s| (s.publish_ns, Some(s.seq)))?;
-        n += rec.drain(Topic::Health, &healths, |s| (s.publish_ns, None))?;
-        n += rec.drain(Topic::Config, &configs, |s| (s.publish_ns, None))?;
+        n += rec.drain(Topic::Setpoints, &setpoints, |s| {
+            meta(s.publish_ns, s.tick, s.run_id, s.tick)
+        })?;
+        n += rec.drain(Topic::Feedback, &feedback, |s| {
+            meta(s.publish_ns, s.tick, s.source_id, s.seq)
+        })?;
+        n += rec.drain(Topic::Contacts, &contacts, |s| {
+            meta(s.publish_ns, s.tick, s.source_id, s.seq)
+        })?;
+        n += rec.drain(Topic::GaitEvents, &events, |s| {
+            meta(s.publish_ns, s.seq, s.run_id, s.seq)
+        })?;
+        n += rec.drain(Topic::Health, &healths, |s| unsequenced(s.publish_ns))?;
+        n += rec.drain(Topic::Config, &configs, |s| unsequenced(s.publish_ns))?;
         if last_drops.elapsed() >= Duration::from_secs(1) {
             rec.write_drops()?;
             last_drops = Instant::now();
@@ -254,7 +294,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             health.dropped = rec.drops.total;
             health.iterations = rec.counts.values().sum();
             health.loop_allocations = wavecrab_rt::alloc_count::allocations();
-            health.tick = rec.last_seq.get("setpoints").copied().unwrap_or(0);
+            health.tick = rec.last_tick;
             health_pub.send(&health)?;
             last_health = Instant::now();
         }
@@ -278,5 +318,6 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     health.state = state::STOPPING;
     health.dropped = lost;
     let _ = health_pub.send(&health);
+    let _ = supervisor.join();
     Ok(ExitCode::SUCCESS)
 }

@@ -42,6 +42,8 @@ pub struct SensorModel {
     pub bounce_after: u32,
     /// Seed of the noise.
     pub seed: u64,
+    /// This leg's sensor (1-based) always reads `force_n` (0: none).
+    pub stuck_leg: u32,
 }
 
 /// The simulated robot.
@@ -113,6 +115,9 @@ impl Backend for Fake {
                 if self.sensor.bounce_after > 0 && self.since_touch[i] == self.sensor.bounce_after + 1 {
                     f = 0.0;
                 }
+            }
+            if self.sensor.stuck_leg as usize == i + 1 {
+                f = self.sensor.force_n;
             }
             out.contact_force_n[i] = (f + self.noise()).max(0.0);
             out.axis_fault[i] = 0;

@@ -49,6 +49,9 @@ struct Args {
     /// Fake contact sensor: one-sample bounce this many samples after each touch-down (0: none).
     #[arg(long, default_value_t = 0)]
     contact_bounce_after: u32,
+    /// Fake contact sensor: the sensor of this leg (1-based) is stuck reading loaded (0: none).
+    #[arg(long, default_value_t = 0)]
+    contact_stuck_leg: u32,
     /// Fake contact sensor: noise seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -60,7 +63,8 @@ struct Args {
     #[arg(long)]
     cpu: Option<usize>,
     /// Dead-man switch: with no fresh setpoints for this many of the coordinator's periods
-    /// (wall clock), hold the legs (0: off; lockstep runs never trip it).
+    /// (wall clock; in lockstep, where ticks have no period, after one second), hold the
+    /// legs (0: off). Never shorter than 50 ms.
     #[arg(long, default_value_t = 50)]
     deadman_periods: u32,
     /// Resume after a hold only on setpoints within this distance of every held target, mm.
@@ -78,6 +82,9 @@ struct Args {
 // Counts the loop's heap allocations after warm-up (reported on the health topic; must be 0).
 #[global_allocator]
 static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Counting;
+
+/// Shortest dead-man time, whatever the period.
+const DEADMAN_MIN: Duration = Duration::from_millis(50);
 
 /// Loop iterations before allocations are counted (first samples map shared memory).
 const WARMUP_ITERATIONS: u64 = 100;
@@ -114,6 +121,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         force_n: args.contact_force_n,
         noise_n: args.contact_noise_n,
         bounce_after: args.contact_bounce_after,
+        stuck_leg: args.contact_stuck_leg,
         seed: args.seed,
     };
     let mut backend: Box<dyn Backend> = match args.backend {
@@ -163,8 +171,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let mut fb = Feedback {
         version: VERSION,
+        source_id: wavecrab_messages::wall_ns(),
         ..Feedback::default()
     };
+    let mut last_fb = fb;
     // The coordinator's wall-clock period (from its config topic); none yet: no dead-man.
     let mut period: Option<Duration> = None;
     let mut tick_s = 0.0;
@@ -172,6 +182,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut last_hold_report = Instant::now() - Duration::from_secs(1);
     let mut last_health = Instant::now() - Duration::from_secs(1);
     let mut loaded = [true; MAX_LEGS];
+    let mut reconnect_max_ns = 0u64;
     while !wavecrab_rt::terminated(&stop) {
         heartbeat.beat();
         if last_health.elapsed() >= Duration::from_millis(100) {
@@ -186,17 +197,29 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 state::RUNNING
             };
             health.loop_allocations = wavecrab_rt::alloc_count::allocations();
+            health.reconnect_allocations = wavecrab_rt::alloc_count::housekeeping_allocations();
+            health.reconnect_max_ns = reconnect_max_ns;
             health_pub.send(&health)?;
             last_health = Instant::now();
         }
         while let Some(c) = config_sub.try_recv()? {
             if c.version == VERSION && c.tick_hz > 0.0 {
                 tick_s = 1.0 / c.tick_hz;
-                period = (c.lockstep == 0 && c.time_scale > 0.0 && args.deadman_periods > 0)
-                    .then(|| Duration::from_secs_f64(1.0 / (c.tick_hz * c.time_scale)));
+                // Lockstep has no wall-clock period: its dead-man waits one second.
+                period = if args.deadman_periods == 0 {
+                    None
+                } else if c.lockstep != 0 {
+                    Some(Duration::from_secs(1) / args.deadman_periods)
+                } else if c.time_scale > 0.0 {
+                    Some(Duration::from_secs_f64(1.0 / (c.tick_hz * c.time_scale)))
+                } else {
+                    None
+                };
             }
         }
-        let deadman = period.map(|p| p * args.deadman_periods);
+        // Never shorter than DEADMAN_MIN: a faster-than-real-time run must not hold on
+        // every scheduling hiccup of a loaded machine.
+        let deadman = period.map(|p| (p * args.deadman_periods).max(DEADMAN_MIN));
         if args.busy_poll {
             std::hint::spin_loop();
         } else {
@@ -206,9 +229,26 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
             setpoints_sub.wait(timeout)?;
         }
+        // Connect to peers that joined or restarted before handling anything (allocates,
+        // counted apart from the loop's own allocations).
+        let t0 = wavecrab_rt::now_ns();
+        wavecrab_rt::alloc_count::housekeeping(|| -> Result<(), wavecrab_messages::ipc::IpcError> {
+            setpoints_sub.update_connections()?;
+            config_sub.update_connections()?;
+            feedback_pub.update_connections()?;
+            health_pub.update_connections()
+        })?;
+        reconnect_max_ns = reconnect_max_ns.max(wavecrab_rt::now_ns() - t0);
         while let Some(sp) = setpoints_sub.try_recv()? {
             if sp.version != VERSION || sp.legs as usize != legs {
                 bridge.rejected += 1;
+                continue;
+            }
+            if sp.run_id == bridge.run_id && sp.tick == bridge.last_tick && !bridge.holding && bridge.ever {
+                // A re-sent tick (its sender heard nothing back): answer it again, unchanged,
+                // for a reader that missed the answer (a restarted contact monitor).
+                // (the same sample, sequence number included: the logger keeps it once)
+                feedback_pub.send(&last_fb)?;
                 continue;
             }
             let Some(targets) = bridge.accept(&sp, &gait, &mut *backend, args.resume_tolerance_mm) else {
@@ -218,11 +258,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             fb.tick = sp.tick;
             fb.run_id = sp.run_id;
             fb.holding = 0;
+            fb.seq += 1;
             if let Err(e) = backend.cycle(bridge.last_t, dt.max(0.0), &targets[..legs], &mut fb) {
                 bridge.reason = reason::BACKEND;
                 tracing::error!("backend fault at tick {}: {e}", sp.tick);
             }
             feedback_pub.send(&fb)?;
+            last_fb = fb;
             bridge.last_tick = sp.tick;
             bridge.last_t = sp.t_s;
             last_fresh = Instant::now();
@@ -259,6 +301,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             fb.tick = bridge.last_tick;
             fb.run_id = bridge.run_id;
             fb.holding = 1;
+            fb.seq += 1;
             if let Err(e) = backend.cycle(bridge.last_t, dt, &bridge.held[..legs], &mut fb) {
                 bridge.reason = reason::BACKEND;
                 tracing::error!("backend fault while holding: {e}");

@@ -358,6 +358,10 @@ pub struct Core {
     stability_t: f64,
     /// An operator stop requested at this time: halt at the first four-leg stance after it.
     stop_request_t: Option<f64>,
+    /// No contact feedback is coming (a sensor path is down): a transfer that ends without a
+    /// report is taken as an on-time touch-down instead of a hole, so that a stop can reach
+    /// its four-leg stance blind.
+    assume_ground: bool,
     /// A new body speed requested at this time, applied at the next cycle boundary.
     speed_request: Option<(f64, f64)>,
     ignored_contacts: u32,
@@ -428,6 +432,7 @@ impl Core {
             freeze_t: f64::INFINITY,
             stability_t: f64::INFINITY,
             stop_request_t: None,
+            assume_ground: false,
             speed_request: None,
             ignored_contacts: 0,
         };
@@ -906,6 +911,14 @@ impl Core {
         let Leg::Transfer { plan, g_end, .. } = self.legs[i] else {
             return;
         };
+        if self.assume_ground {
+            // Blind: placed where the transfer ends, as on flat ground.
+            let before = self.lsm_at(t);
+            self.touch_down(i, plan.end_mm, t, g_end + self.g.p.duty_factor, g_end + 1.0, 0.0);
+            let after = self.lsm_at(t);
+            events.push(self.event(t, i + 1, EventKind::TouchDown { early: false }, before, after));
+            return;
+        }
         // No touch-down by the end of the transfer: hollow control over leg i (Section 5).
         let lsm = self.lsm_at(t);
         let r_prev = self.g.p.stroke_mm + 2.0 * self.max_hollow_shift();
@@ -1278,6 +1291,15 @@ impl Engine {
         self.rebuild_present = true;
     }
 
+    /// Whether contact feedback is missing (the coordinator lost its monitor or bridge): from
+    /// now on a transfer that ends without a contact report is taken as an on-time touch-down
+    /// rather than a hole, so that a stop reaches its four-leg stance blind. Off again when
+    /// feedback returns.
+    pub fn assume_ground(&mut self, on: bool) {
+        self.committed.assume_ground = on;
+        self.rebuild_present = true;
+    }
+
     /// Resumes after an operator stop; false (and nothing changes) when the gait is not
     /// stopped by the operator.
     pub fn request_start(&mut self) -> bool {
@@ -1401,5 +1423,52 @@ impl Engine {
         o.lsm_mm = core.lsm_at(t);
         o.travel_mm = core.travel_at(t);
         o.mode = core.mode();
+    }
+}
+
+#[cfg(test)]
+mod blind_tests {
+    use super::*;
+
+    /// Steps `e` for `ticks` without contact reports; the kinds of the events it produced.
+    fn run_blind(e: &mut Engine, ticks: u64) -> Vec<EventKind> {
+        let mut kinds = Vec::new();
+        for _ in 0..ticks {
+            kinds.extend(e.step(&[]).events.as_slice().iter().map(|ev| ev.kind));
+        }
+        kinds
+    }
+
+    #[test]
+    fn without_feedback_a_stop_reaches_its_four_leg_stance_blind() {
+        let p = GaitParams::section7();
+        let tick_hz = 100.0;
+        let cycle = (p.period_s * tick_hz) as u64;
+        // Without contact reports a transfer ends in a hole: hollow control.
+        let mut e = Engine::new(p, tick_hz, 1);
+        let kinds = run_blind(&mut e, cycle);
+        assert!(kinds.iter().any(|k| matches!(k, EventKind::NoContact)));
+        // Assuming ground, every transfer ends in an on-time touch-down, and a stop halts
+        // with all four legs down.
+        let mut e = Engine::new(p, tick_hz, 1);
+        e.assume_ground(true);
+        let kinds = run_blind(&mut e, cycle / 2);
+        assert!(!kinds.iter().any(|k| matches!(k, EventKind::NoContact)), "{kinds:?}");
+        let lifts = kinds.iter().filter(|k| matches!(k, EventKind::LiftOff { .. })).count();
+        let downs = kinds
+            .iter()
+            .filter(|k| matches!(k, EventKind::TouchDown { early: false }))
+            .count();
+        assert!(lifts >= 1 && downs >= lifts - 1, "{kinds:?}");
+        e.request_stop();
+        run_blind(&mut e, cycle);
+        let out = e.output();
+        assert_eq!(out.mode, GaitMode::Halted);
+        assert!(out.leg_state[..p.legs].iter().all(|s| *s == LegState::Support));
+        // Feedback back: walking resumes.
+        e.assume_ground(false);
+        assert!(e.request_start());
+        run_blind(&mut e, 10);
+        assert_eq!(e.output().mode, GaitMode::Walking);
     }
 }

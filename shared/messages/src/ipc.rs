@@ -228,6 +228,20 @@ impl<T: crate::Payload> Pub<T> {
         Ok(())
     }
 
+    /// Connects to readers that joined since the last call (a restarted process): maps
+    /// their shared memory, which allocates. A real-time loop calls it at a point of its own
+    /// choosing, so that [`Pub::send`] finds nothing new to connect; cheap when nothing
+    /// changed.
+    pub fn update_connections(&self) -> Result<(), IpcError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher
+            .update_connections()
+            .map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))?;
+        self.notifier
+            .update_connections()
+            .map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))
+    }
+
     /// Service name.
     pub fn name(&self) -> &str {
         &self.name
@@ -242,6 +256,14 @@ pub struct Sub<T: Debug + Copy + Default + ZeroCopySend + 'static> {
 }
 
 impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Sub<T> {
+    /// Connects to writers that joined since the last call (see [`Pub::update_connections`]).
+    pub fn update_connections(&self) -> Result<(), IpcError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.subscriber
+            .update_connections()
+            .map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))
+    }
+
     /// The next sample, copied out of shared memory, if one is there.
     pub fn try_recv(&self) -> Result<Option<T>, IpcError> {
         match self.subscriber.receive() {

@@ -151,6 +151,10 @@ pub struct Feedback {
     pub holding: u8,
     /// The coordinator run of the setpoints of `tick` ([`Setpoints::run_id`]).
     pub run_id: u64,
+    /// The servo bridge process that sent it (its start time, ns since the Unix epoch).
+    pub source_id: u64,
+    /// Feedback samples this bridge process sent, this one included (a gap is a lost one).
+    pub seq: u64,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -199,6 +203,10 @@ pub struct ContactBatch {
     pub events: [ContactEvent; MAX_LEGS],
     /// The coordinator run of the feedback it was concluded from ([`Setpoints::run_id`]).
     pub run_id: u64,
+    /// The contact monitor process that sent it (its start time, ns since the Unix epoch).
+    pub source_id: u64,
+    /// Batches this monitor process sent, this one included (a gap is a lost one).
+    pub seq: u64,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -463,6 +471,9 @@ pub mod reason {
     pub const REJECTED_SETPOINT: u8 = 4;
     /// Servo bridge: the backend reported a fault.
     pub const BACKEND: u8 = 5;
+    /// Contact monitor: a contact sensor read loaded on a foot in the air; that leg's
+    /// touch-downs are detected from its tracking error from then on.
+    pub const SENSOR_STUCK: u8 = 6;
 
     /// A short name of a reason code.
     pub fn name(code: u8) -> &'static str {
@@ -473,6 +484,7 @@ pub mod reason {
             START_MISMATCH => "setpoints do not start from the held pose",
             REJECTED_SETPOINT => "setpoint rejected",
             BACKEND => "backend fault",
+            SENSOR_STUCK => "a contact sensor is stuck (reads loaded in the air)",
             _ => "unknown",
         }
     }
@@ -512,6 +524,11 @@ pub struct Health {
     pub loop_allocations: u64,
     /// Why the process holds or faults ([`reason`] code, 0 for none).
     pub reason: u8,
+    /// Heap allocations of the loop's housekeeping (connecting to a peer that joined or
+    /// restarted), counted apart from `loop_allocations`.
+    pub reconnect_allocations: u64,
+    /// Longest housekeeping step of the loop, ns (it runs before the tick's work).
+    pub reconnect_max_ns: u64,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -621,6 +638,9 @@ pub mod command_kind {
     pub const SET_SPEED: u8 = 3;
     /// Set the crab angle, degrees (while stopped).
     pub const SET_CRAB_ANGLE: u8 = 4;
+    /// Not an operator command, recorded as an engine input: contact feedback lost (value 1)
+    /// or back (value 0); see `Engine::assume_ground`.
+    pub const ASSUME_GROUND: u8 = 5;
 }
 
 /// Reply to a [`Command`].

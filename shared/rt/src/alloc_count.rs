@@ -1,5 +1,7 @@
 //! A global allocator that counts the heap allocations of one thread (the real-time loop)
-//! while counting is on. The figure is reported at exit and must be 0.
+//! while counting is on. The figure is reported at exit and must be 0. Connecting to a peer
+//! that (re)joined maps its shared memory and allocates: a loop does that in a housekeeping
+//! step of its own, counted apart.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU64, Ordering};
@@ -10,6 +12,8 @@ pub struct Counting;
 static ON: AtomicBool = AtomicBool::new(false);
 static TID: AtomicI64 = AtomicI64::new(-1);
 static COUNT: AtomicU64 = AtomicU64::new(0);
+static HOUSEKEEPING: AtomicBool = AtomicBool::new(false);
+static HOUSEKEEPING_COUNT: AtomicU64 = AtomicU64::new(0);
 
 fn gettid() -> i64 {
     // SAFETY: gettid takes no arguments and cannot fail.
@@ -18,7 +22,11 @@ fn gettid() -> i64 {
 
 fn note() {
     if ON.load(Ordering::Relaxed) && TID.load(Ordering::Relaxed) == gettid() {
-        COUNT.fetch_add(1, Ordering::Relaxed);
+        if HOUSEKEEPING.load(Ordering::Relaxed) {
+            HOUSEKEEPING_COUNT.fetch_add(1, Ordering::Relaxed);
+        } else {
+            COUNT.fetch_add(1, Ordering::Relaxed);
+        }
     }
 }
 
@@ -60,7 +68,21 @@ pub fn stop_counting() {
     ON.store(false, Ordering::SeqCst);
 }
 
-/// Allocations counted so far.
+/// Allocations counted so far (outside [`housekeeping`]).
 pub fn allocations() -> u64 {
     COUNT.load(Ordering::Relaxed)
+}
+
+/// Runs `f` as the loop's housekeeping (connecting to a restarted peer): its allocations are
+/// counted apart, in [`housekeeping_allocations`], not as the tick's.
+pub fn housekeeping<R>(f: impl FnOnce() -> R) -> R {
+    HOUSEKEEPING.store(true, Ordering::Relaxed);
+    let r = f();
+    HOUSEKEEPING.store(false, Ordering::Relaxed);
+    r
+}
+
+/// Allocations counted inside [`housekeeping`].
+pub fn housekeeping_allocations() -> u64 {
+    HOUSEKEEPING_COUNT.load(Ordering::Relaxed)
 }
