@@ -228,3 +228,34 @@ fn a_service_refuses_a_bad_config_before_it_starts() {
         assert!(wavecrab_messages::ipc::nodes_of("bad-config").is_empty());
     }
 }
+
+#[test]
+fn a_service_refuses_a_bad_scenario_before_it_starts() {
+    let dir = tmp("bad-scenarios");
+    std::fs::create_dir_all(&dir).unwrap();
+    let cases: [(&str, &str, &str); 4] = [
+        ("malformed.toml", "[gait]\nlegs = = 4\n", ":2:"),
+        ("truncated.toml", "[gait]\nlegs = 4\n[terrain\n", ":3:"),
+        ("wrong-type.toml", "[gait]\nlegs = \"four\"\n", ":2:"),
+        ("out-of-range.toml", "[gait]\nlegs = 5\n", ":2:8: key `gait.legs`"),
+    ];
+    for service in ["coordinator", "servo-bridge"] {
+        let exe = bin_dir().join(format!("wavecrab-{service}"));
+        for (name, text, expect) in cases {
+            let f = dir.join(name);
+            std::fs::write(&f, text).unwrap();
+            let out = Command::new(&exe)
+                .args(["--instance", "bad-scenario", "--scenario"])
+                .arg(&f)
+                .output()
+                .unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{service} {name}: {err}");
+            assert!(
+                err.starts_with(&format!("{}{expect}", f.display())),
+                "{service} {name}: {err}"
+            );
+            assert!(wavecrab_messages::ipc::nodes_of("bad-scenario").is_empty());
+        }
+    }
+}

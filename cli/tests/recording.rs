@@ -78,7 +78,11 @@ fn log_info_and_export_describe_the_recording() {
     assert_eq!(sp["first_sequence"], 1);
     assert_eq!(sp["last_sequence"].as_u64(), Some(ticks));
     assert_eq!(sp["missing"], 0);
-    assert_eq!(info["topics"]["feedback"]["messages"].as_u64(), Some(ticks));
+    // One feedback sample per tick, besides those the bridge sends while it holds the legs
+    // (before the first setpoints and after the last).
+    let fb: Vec<wavecrab_messages::Feedback> = wavecrab_recording::read(&rec).unwrap().decode("feedback").unwrap();
+    assert_eq!(fb.iter().filter(|f| f.holding == 0).count() as u64, ticks);
+    assert_eq!(info["topics"]["feedback"]["messages"].as_u64(), Some(fb.len() as u64));
     let human = wavecrab().args(["log", "info"]).arg(&rec).output().unwrap();
     let h = text(&human);
     assert!(

@@ -159,13 +159,15 @@ fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
         sa.len(),
         sb.len()
     );
-    // One sample per tick (the first setpoints may be sent again while the bridge joins),
-    // without the publication stamp.
+    // One sample per tick (setpoints are sent again while nothing comes back), without the
+    // publication stamp and the run id.
     let strip = |v: &[Value]| -> Vec<Value> {
         let mut out: Vec<Value> = Vec::new();
         for s in v {
             let mut s = s.clone();
-            s.as_object_mut().unwrap().remove("publish_ns");
+            let o = s.as_object_mut().unwrap();
+            o.remove("publish_ns");
+            o.remove("run_id"); // each run has its own
             if out.last().is_some_and(|l| l["tick"] == s["tick"]) {
                 assert_eq!(out.last().unwrap(), &s, "a re-sent tick is the same sample");
                 continue;

@@ -1,0 +1,768 @@
+//! Fault injection against the real processes, started one by one as systemd would start
+//! them: kill -9 of each in turn while walking, a hung coordinator (SIGSTOP), NaN and
+//! out-of-volume setpoints, a flooded topic, a bouncing and a stuck contact sensor. Each test
+//! watches the stack's own topics (health, setpoints, feedback) from this process, and the
+//! recordings must lose no sample but those a dead process never produced.
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use common::{inst, scenario, tmp};
+use wavecrab_messages::ipc::Stack;
+use wavecrab_messages::{process, reason, state, Feedback, Health, Setpoints, Topic, VERSION};
+
+const SERVICES: [&str; 4] = ["logger", "servo-bridge", "contact-monitor", "coordinator"];
+
+fn exe(service: &str) -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_wavecrab"))
+        .parent()
+        .unwrap()
+        .join(format!("wavecrab-{service}"))
+}
+
+/// The four services of one instance, each started, killed and restarted on its own.
+struct Services {
+    instance: String,
+    args: HashMap<&'static str, Vec<String>>,
+    children: HashMap<&'static str, Child>,
+}
+
+impl Services {
+    fn new(instance: &str, args: &[(&'static str, Vec<String>)]) -> Self {
+        Self {
+            instance: instance.to_owned(),
+            args: args.iter().cloned().collect(),
+            children: HashMap::new(),
+        }
+    }
+
+    fn start(&mut self, service: &'static str) {
+        let mut a = vec!["--instance".to_owned(), self.instance.clone()];
+        a.extend(self.args.get(service).cloned().unwrap_or_default());
+        let log = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(tmp(&format!("{}-{service}.log", self.instance)))
+            .unwrap();
+        let child = Command::new(exe(service))
+            .args(&a)
+            .stdout(Stdio::null())
+            .stderr(log)
+            .spawn()
+            .unwrap();
+        self.children.insert(service, child);
+    }
+
+    fn signal(&mut self, service: &str, sig: i32) {
+        let pid = self.children[service].id() as i32;
+        // SAFETY: kill() with the pid of our own child and a valid signal.
+        unsafe { libc::kill(pid, sig) };
+        if sig == libc::SIGKILL || sig == libc::SIGTERM {
+            let _ = self.children.get_mut(service).unwrap().wait();
+            self.children.remove(service);
+        }
+    }
+
+    fn log(&self, service: &str) -> String {
+        std::fs::read_to_string(tmp(&format!("{}-{service}.log", self.instance))).unwrap_or_default()
+    }
+}
+
+impl Drop for Services {
+    fn drop(&mut self) {
+        // Coordinator first, logger last: nothing new is commanded while the rest stop.
+        for s in SERVICES.iter().rev() {
+            if self.children.contains_key(s) {
+                let pid = self.children[s].id() as i32;
+                // SAFETY: kill() with the pid of our own child and a valid signal.
+                unsafe {
+                    libc::kill(pid, libc::SIGCONT);
+                    libc::kill(pid, libc::SIGTERM);
+                }
+                let _ = self.children.get_mut(s).unwrap().wait();
+            }
+        }
+    }
+}
+
+/// What this process has seen of the stack.
+#[derive(Debug, Default, Clone)]
+struct Seen {
+    health: HashMap<u8, Health>,
+    setpoints: Option<Setpoints>,
+    runs: Vec<u64>,
+    /// Modes seen per run.
+    modes: HashMap<u64, Vec<u8>>,
+    /// (process, reason) pairs seen on health.
+    reasons: Vec<(u8, u8)>,
+    /// Feedback samples, and those with a foot NaN or outside every sane bound.
+    feedback: u64,
+    bad_feedback: u64,
+    last_feedback: Option<Feedback>,
+}
+
+impl Seen {
+    fn health_of(&self, p: u8) -> Option<&Health> {
+        self.health.get(&p)
+    }
+
+    fn run(&self) -> u64 {
+        self.runs.last().copied().unwrap_or(0)
+    }
+}
+
+/// Watches health, setpoints and feedback of an instance from a thread of this process.
+struct Watch {
+    seen: Arc<Mutex<Seen>>,
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Watch {
+    fn new(instance: &str) -> Self {
+        let seen = Arc::new(Mutex::new(Seen::default()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (s2, st2, i2) = (seen.clone(), stop.clone(), instance.to_owned());
+        let thread = std::thread::spawn(move || {
+            let stack = Stack::open_with(&i2, "fault-watch", false).unwrap();
+            let health = stack.polled_subscriber::<Health>(Topic::Health).unwrap();
+            let sps = stack.polled_subscriber::<Setpoints>(Topic::Setpoints).unwrap();
+            let fbs = stack.polled_subscriber::<Feedback>(Topic::Feedback).unwrap();
+            while !st2.load(Ordering::Relaxed) {
+                {
+                    let mut s = s2.lock().unwrap();
+                    while let Ok(Some(h)) = health.try_recv() {
+                        if !s.reasons.contains(&(h.process, h.reason)) {
+                            s.reasons.push((h.process, h.reason));
+                        }
+                        s.health.insert(h.process, h);
+                    }
+                    while let Ok(Some(sp)) = sps.try_recv() {
+                        if sp.version != VERSION {
+                            continue;
+                        }
+                        if !s.runs.contains(&sp.run_id) {
+                            s.runs.push(sp.run_id);
+                        }
+                        let modes = s.modes.entry(sp.run_id).or_default();
+                        if modes.last() != Some(&sp.mode) {
+                            modes.push(sp.mode);
+                        }
+                        s.setpoints = Some(sp);
+                    }
+                    while let Ok(Some(fb)) = fbs.try_recv() {
+                        s.feedback += 1;
+                        let bad = (0..fb.legs as usize).any(|i| {
+                            ![fb.foot_mm[i].x, fb.foot_mm[i].y, fb.foot_mm[i].z]
+                                .iter()
+                                .all(|v| v.is_finite() && v.abs() < 2000.0)
+                        });
+                        s.bad_feedback += bad as u64;
+                        s.last_feedback = Some(fb);
+                    }
+                }
+                std::thread::sleep(Duration::from_millis(1));
+            }
+        });
+        Self {
+            seen,
+            stop,
+            thread: Some(thread),
+        }
+    }
+
+    fn now(&self) -> Seen {
+        self.seen.lock().unwrap().clone()
+    }
+
+    /// Waits up to `timeout` for `pred`; panics with `what` and the last state otherwise.
+    fn wait_for(&self, what: &str, timeout: Duration, pred: impl Fn(&Seen) -> bool) -> Seen {
+        let start = Instant::now();
+        loop {
+            let s = self.now();
+            if pred(&s) {
+                return s;
+            }
+            if start.elapsed() > timeout {
+                let h: Vec<String> = s
+                    .health
+                    .values()
+                    .map(|h| {
+                        format!(
+                            "process {} state {} reason {} tick {}",
+                            h.process, h.state, h.reason, h.tick
+                        )
+                    })
+                    .collect();
+                panic!(
+                    "{what}: not within {timeout:?}. health: {h:?}; last setpoints tick {:?} mode {:?} run {:?}; runs {:?}; reasons {:?}",
+                    s.setpoints.map(|p| p.tick),
+                    s.setpoints.map(|p| p.mode),
+                    s.setpoints.map(|p| p.run_id),
+                    s.runs,
+                    s.reasons
+                );
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+
+    /// Waits until the current run's setpoints advance by `ticks` in walking mode.
+    fn walking(&self, what: &str, ticks: u64, timeout: Duration) -> Seen {
+        let s = self.wait_for(&format!("{what}: setpoints"), timeout, |s| {
+            s.setpoints.is_some_and(|p| p.mode == 0)
+        });
+        let (run, from) = (s.run(), s.setpoints.unwrap().tick);
+        self.wait_for(&format!("{what}: walking on"), timeout, move |s| {
+            s.setpoints
+                .is_some_and(|p| p.run_id == run && p.mode == 0 && p.tick >= from + ticks)
+        })
+    }
+}
+
+impl Drop for Watch {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+fn bridge_state(s: &Seen) -> Option<(u8, u8)> {
+    s.health_of(process::SERVO_BRIDGE).map(|h| (h.state, h.reason))
+}
+
+fn coordinator_state(s: &Seen) -> Option<(u8, u8)> {
+    s.health_of(process::COORDINATOR).map(|h| (h.state, h.reason))
+}
+
+/// Every coordinator run in a recording has contiguous setpoint ticks (from 1 when the
+/// logger saw the run start), the logger lost nothing, and no feedback foot is NaN.
+fn nothing_lost(rec: &Path, from_first_tick: bool) -> Vec<u64> {
+    let r = wavecrab_recording::read(rec).unwrap();
+    assert_eq!(r.drops().unwrap().total, 0, "{}: {:?}", rec.display(), r.drops());
+    let sps: Vec<Setpoints> = r.decode("setpoints").unwrap();
+    let mut runs: Vec<u64> = Vec::new();
+    let mut last: HashMap<u64, u64> = HashMap::new();
+    for sp in &sps {
+        match last.get(&sp.run_id) {
+            None => {
+                runs.push(sp.run_id);
+                if from_first_tick || runs.len() > 1 {
+                    assert_eq!(sp.tick, 1, "{}: run {} starts at tick 1", rec.display(), sp.run_id);
+                }
+            }
+            Some(&t) => assert!(
+                sp.tick == t + 1 || sp.tick == t,
+                "{}: run {} jumps from tick {t} to {}",
+                rec.display(),
+                sp.run_id,
+                sp.tick
+            ),
+        }
+        last.insert(sp.run_id, sp.tick);
+    }
+    let fbs: Vec<Feedback> = r.decode("feedback").unwrap();
+    assert!(fbs
+        .iter()
+        .all(|f| (0..f.legs as usize).all(|i| f.foot_mm[i].z.is_finite())));
+    runs
+}
+
+#[test]
+fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_again() {
+    let instance = inst("f-rt");
+    let scen = scenario("flat").display().to_string();
+    let rec1 = tmp("f-rt-1.mcap");
+    let rec2 = tmp("f-rt-2.mcap");
+    // 5x the wall clock: a 0.4 ms period, a 100 ms dead-man and a 200 ms feedback timeout.
+    let coordinator: Vec<String> = [
+        "--scenario",
+        &scen,
+        "--time-scale",
+        "5",
+        "--priority",
+        "0",
+        "--no-mlock",
+        "--feedback-timeout-periods",
+        "500",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let mut svc = Services::new(
+        &instance,
+        &[
+            (
+                "logger",
+                vec![
+                    "--record".into(),
+                    rec1.display().to_string(),
+                    "--scenario".into(),
+                    scen.clone(),
+                ],
+            ),
+            (
+                "servo-bridge",
+                vec![
+                    "--scenario".into(),
+                    scen.clone(),
+                    "--deadman-periods".into(),
+                    "250".into(),
+                ],
+            ),
+            ("contact-monitor", vec![]),
+            ("coordinator", coordinator),
+        ],
+    );
+    let watch = Watch::new(&instance);
+    for s in SERVICES {
+        svc.start(s);
+    }
+    let t = Duration::from_secs(30);
+    watch.walking("the stack starts", 2500, t);
+
+    // 1. The coordinator is killed: the bridge holds; a new coordinator starts from the
+    //    held pose (repositioning when it is not the initial one) and walks.
+    let run1 = watch.now().run();
+    svc.signal("coordinator", libc::SIGKILL);
+    watch.wait_for("the bridge holds after the coordinator died", t, |s| {
+        bridge_state(s) == Some((state::HOLDING, reason::NO_SETPOINTS))
+    });
+    svc.start("coordinator");
+    watch.wait_for("a second coordinator run", t, |s| s.runs.len() == 2);
+    let s = watch.walking("after the coordinator's restart", 2500, Duration::from_secs(60));
+    let run2 = s.run();
+    assert_ne!(run1, run2);
+    assert!(
+        s.modes[&run2].first() == Some(&4),
+        "the restarted coordinator first moves the feet to the initial pose: modes {:?}",
+        s.modes[&run2]
+    );
+    assert_eq!(bridge_state(&s).map(|b| b.0), Some(state::RUNNING));
+
+    // 2. The coordinator hangs: the bridge holds, and takes the same run back on resume.
+    svc.signal("coordinator", libc::SIGSTOP);
+    watch.wait_for("the bridge holds while the coordinator hangs", t, |s| {
+        bridge_state(s) == Some((state::HOLDING, reason::NO_SETPOINTS))
+    });
+    svc.signal("coordinator", libc::SIGCONT);
+    watch.wait_for("the bridge follows the resumed coordinator", t, |s| {
+        bridge_state(s).map(|b| b.0) == Some(state::RUNNING)
+    });
+    let s = watch.walking("after the hang", 1000, t);
+    assert_eq!(s.run(), run2, "the same run goes on");
+
+    // 3. and 4. The servo bridge, then the contact monitor, are killed: the coordinator
+    //    stops at the next four-leg stance and holds; restarted, the stack walks on.
+    for dead in ["servo-bridge", "contact-monitor"] {
+        svc.signal(dead, libc::SIGKILL);
+        watch.wait_for(&format!("the coordinator notices the {dead} is gone"), t, |s| {
+            coordinator_state(s) == Some((state::HOLDING, reason::NO_FEEDBACK))
+        });
+        let s = watch.wait_for(
+            &format!("the gait stops at a four-leg stance without the {dead}"),
+            t,
+            |s| {
+                s.setpoints
+                    .is_some_and(|p| p.mode == 3 && p.leg_state[..4].iter().all(|l| *l == 0))
+            },
+        );
+        assert_eq!(s.run(), run2);
+        svc.start(dead);
+        watch.wait_for(
+            &format!("the coordinator sees feedback again after the {dead}'s restart"),
+            t,
+            |s| coordinator_state(s) == Some((state::RUNNING, reason::NONE)),
+        );
+        let s = watch.walking(&format!("after the {dead}'s restart"), 2500, t);
+        assert_eq!(s.run(), run2, "the same coordinator run walks on");
+    }
+
+    // 5. The logger is killed and restarted on a new file: the loop never waited for it.
+    let misses_before = watch.now().health_of(process::COORDINATOR).unwrap().deadline_misses;
+    svc.signal("logger", libc::SIGKILL);
+    svc.args.insert(
+        "logger",
+        vec![
+            "--record".into(),
+            rec2.display().to_string(),
+            "--scenario".into(),
+            scen.clone(),
+        ],
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    svc.start("logger");
+    watch.wait_for("the restarted logger reports", t, |s| {
+        s.health_of(process::LOGGER).is_some_and(|h| h.iterations > 1000)
+    });
+    let s = watch.walking("while the logger reconnects", 1000, t);
+    let coord = *s.health_of(process::COORDINATOR).unwrap();
+    // The reconnections (bridge, monitor, logger) are made in the loop's housekeeping,
+    // before a tick's work, and counted apart; one that lands between the housekeeping and
+    // the tick's send (a preempted loop) is made by the send. Once the peers are back, the
+    // ticks allocate nothing.
+    assert!(coord.reconnect_allocations > 0, "the reconnects were counted apart");
+    let s = watch.walking("with every peer back", 2500, t);
+    let quiet = s.health_of(process::COORDINATOR).unwrap();
+    assert_eq!(
+        quiet.loop_allocations, coord.loop_allocations,
+        "no allocation in the ticks once the peers are connected"
+    );
+    eprintln!(
+        "coordinator across the restarts: deadline misses {} -> {}, lateness max {} us, longest reconnect {} us ({} allocations; {} in ticks)",
+        misses_before,
+        coord.deadline_misses,
+        coord.lateness_max_ns / 1000,
+        coord.reconnect_max_ns / 1000,
+        coord.reconnect_allocations,
+        coord.loop_allocations
+    );
+    assert!(
+        s.bad_feedback == 0 && s.feedback > 0,
+        "no NaN or wild foot in any feedback"
+    );
+    assert!(
+        !s.reasons.contains(&(process::SERVO_BRIDGE, reason::START_MISMATCH)),
+        "no restart asked the legs to jump: {:?}",
+        s.reasons
+    );
+    drop(svc);
+    drop(watch);
+
+    // The first recording holds both coordinator runs, each complete from tick 1; the
+    // second starts mid-run and is contiguous from there.
+    let runs = nothing_lost(&rec1, true);
+    assert_eq!(runs, vec![run1, run2]);
+    assert_eq!(nothing_lost(&rec2, false), vec![run2]);
+    let out = common::wavecrab()
+        .arg("replay")
+        .arg(&rec1)
+        .arg("--check")
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
+    assert_eq!(text.matches("identical:").count(), 2, "both runs replay: {text}");
+}
+
+#[test]
+fn lockstep_kill_9_of_each_process_then_the_walk_goes_on() {
+    let instance = inst("f-lock");
+    let scen = scenario("flat").display().to_string();
+    let rec = tmp("f-lock.mcap");
+    let mut svc = Services::new(
+        &instance,
+        &[
+            (
+                "logger",
+                vec![
+                    "--record".into(),
+                    rec.display().to_string(),
+                    "--scenario".into(),
+                    scen.clone(),
+                ],
+            ),
+            ("servo-bridge", vec!["--scenario".into(), scen.clone()]),
+            ("contact-monitor", vec![]),
+            (
+                "coordinator",
+                ["--scenario", &scen, "--lockstep", "--priority", "0", "--no-mlock"]
+                    .iter()
+                    .map(|s| s.to_string())
+                    .collect(),
+            ),
+        ],
+    );
+    let watch = Watch::new(&instance);
+    for s in SERVICES {
+        svc.start(s);
+    }
+    let t = Duration::from_secs(60);
+    watch.walking("the lockstep stack starts", 5000, t);
+    for dead in ["servo-bridge", "contact-monitor", "logger", "coordinator"] {
+        let before = watch.now();
+        svc.signal(dead, libc::SIGKILL);
+        std::thread::sleep(Duration::from_millis(300));
+        svc.start(dead);
+        if dead == "coordinator" {
+            watch.wait_for("a new lockstep run", t, |s| s.runs.len() > before.runs.len());
+        }
+        watch.walking(&format!("lockstep, after the {dead}'s restart"), 5000, t);
+    }
+    let s = watch.now();
+    assert_eq!(s.bad_feedback, 0);
+    assert!(
+        !s.reasons.contains(&(process::SERVO_BRIDGE, reason::START_MISMATCH)),
+        "{:?}\n{}",
+        s.reasons,
+        svc.log("servo-bridge")
+    );
+}
+
+/// A bridge and a monitor driven by this process's own setpoints.
+fn bridge_alone(instance: &str, extra: &[&str]) -> (Services, Watch) {
+    let scen = scenario("flat").display().to_string();
+    let mut bridge = vec!["--scenario".to_owned(), scen];
+    bridge.extend(extra.iter().map(|s| s.to_string()));
+    let mut svc = Services::new(instance, &[("servo-bridge", bridge), ("contact-monitor", vec![])]);
+    let watch = Watch::new(instance);
+    svc.start("servo-bridge");
+    svc.start("contact-monitor");
+    watch.wait_for("the bridge reports", Duration::from_secs(30), |s| {
+        s.health_of(process::SERVO_BRIDGE).is_some() && s.last_feedback.is_some()
+    });
+    (svc, watch)
+}
+
+#[test]
+fn nan_and_out_of_volume_setpoints_never_reach_the_legs() {
+    let instance = inst("f-nan");
+    let (_svc, watch) = bridge_alone(&instance, &[]);
+    let params = wavecrab_gait::GaitParams::section7();
+    let pose = wavecrab_gait::engine::initial_pose(params);
+    let stack = Stack::open_with(&instance, "fault-injector", false).unwrap();
+    let pub_sp = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut sp = Setpoints {
+        version: VERSION,
+        legs: 4,
+        run_id: 77,
+        ..Setpoints::default()
+    };
+    let send = |sp: &mut Setpoints, tick: u64, change: &dyn Fn(&mut Setpoints)| {
+        sp.tick = tick;
+        sp.t_s = tick as f64 * 0.002;
+        for i in 0..4 {
+            sp.foot_mm[i] = pose[i].into();
+        }
+        change(sp);
+        pub_sp.send(sp).unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    for tick in 1..=20 {
+        send(&mut sp, tick, &|_| {});
+    }
+    watch.wait_for("the bridge follows", Duration::from_secs(10), |s| {
+        bridge_state(s) == Some((state::RUNNING, reason::NONE))
+    });
+    type Corrupt = fn(&mut Setpoints);
+    let bad: [(&str, Corrupt); 4] = [
+        ("NaN x", |s| s.foot_mm[0].x = f64::NAN),
+        ("infinite z", |s| s.foot_mm[1].z = f64::NEG_INFINITY),
+        ("beyond the working area", |s| s.foot_mm[2].y += 1000.0),
+        ("above the working volume", |s| s.foot_mm[3].z += 500.0),
+    ];
+    let mut tick = 21;
+    for (what, change) in bad {
+        send(&mut sp, tick, &|s| change(s));
+        tick += 1;
+        let s = watch.wait_for(what, Duration::from_secs(10), |s| {
+            s.last_feedback.is_some_and(|f| f.tick == tick - 1)
+                && s.health_of(process::SERVO_BRIDGE)
+                    .is_some_and(|h| h.reason == reason::REJECTED_SETPOINT)
+        });
+        let fb = s.last_feedback.unwrap();
+        for i in 0..4 {
+            let p: wavecrab_gait::Vec3 = fb.foot_mm[i].into();
+            assert!(
+                (p - pose[i]).norm() < 1e-6,
+                "{what}: leg {} held where it was, at {p:?}",
+                i + 1
+            );
+        }
+    }
+    // Valid setpoints again: the fault clears, and the count says what was refused.
+    send(&mut sp, tick, &|_| {});
+    let s = watch.wait_for("valid setpoints clear the fault", Duration::from_secs(10), |s| {
+        s.health_of(process::SERVO_BRIDGE)
+            .is_some_and(|h| h.reason == reason::NONE && h.dropped == 4)
+    });
+    assert_eq!(s.bad_feedback, 0);
+}
+
+#[test]
+fn a_flooded_topic_is_counted_and_the_walk_goes_on() {
+    let instance = inst("f-flood");
+    let scen = scenario("flat").display().to_string();
+    let mut svc = Services::new(
+        &instance,
+        &[
+            ("servo-bridge", vec!["--scenario".into(), scen.clone()]),
+            ("contact-monitor", vec![]),
+            (
+                "coordinator",
+                [
+                    "--scenario",
+                    &scen,
+                    "--time-scale",
+                    "2",
+                    "--priority",
+                    "0",
+                    "--no-mlock",
+                ]
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            ),
+        ],
+    );
+    let watch = Watch::new(&instance);
+    for s in ["servo-bridge", "contact-monitor", "coordinator"] {
+        svc.start(s);
+    }
+    let t = Duration::from_secs(30);
+    watch.walking("the stack starts", 1000, t);
+    // 2 s of setpoints and contact batches of a foreign protocol version, as fast as this
+    // process can send them.
+    let stack = Stack::open_with(&instance, "fault-flood", false).unwrap();
+    let sp_pub = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
+    let cb_pub = stack
+        .publisher::<wavecrab_messages::ContactBatch>(Topic::Contacts)
+        .unwrap();
+    let junk_sp = Setpoints {
+        version: VERSION + 100,
+        ..Setpoints::default()
+    };
+    let junk_cb = wavecrab_messages::ContactBatch {
+        version: VERSION + 100,
+        ..Default::default()
+    };
+    let start = Instant::now();
+    let mut sent = 0u64;
+    while start.elapsed() < Duration::from_secs(2) {
+        sp_pub.send(&junk_sp).unwrap();
+        cb_pub.send(&junk_cb).unwrap();
+        sent += 1;
+    }
+    assert!(sent > 1000);
+    let s = watch.walking("during and after the flood", 1000, t);
+    let bridge = s.health_of(process::SERVO_BRIDGE).unwrap();
+    let coord = s.health_of(process::COORDINATOR).unwrap();
+    assert!(bridge.dropped > 0, "the bridge counts the foreign setpoints");
+    assert!(coord.dropped > 0, "the coordinator counts the foreign batches");
+    assert_eq!(coord.loop_allocations, 0);
+    drop(svc);
+}
+
+/// A lockstep walk with the given fake-sensor flags; its JSON report.
+fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json::Value, Seen) {
+    let instance = inst(name);
+    let scen = scenario(scen).display().to_string();
+    let mut bridge = vec!["--scenario".to_owned(), scen.clone()];
+    bridge.extend(sensor.iter().map(|s| s.to_string()));
+    let rec = tmp(&format!("{name}.mcap"));
+    let mut svc = Services::new(
+        &instance,
+        &[
+            (
+                "logger",
+                vec![
+                    "--record".into(),
+                    rec.display().to_string(),
+                    "--scenario".into(),
+                    scen.clone(),
+                ],
+            ),
+            ("servo-bridge", bridge),
+            ("contact-monitor", vec![]),
+            (
+                "coordinator",
+                [
+                    "--scenario",
+                    &scen,
+                    "--lockstep",
+                    "--priority",
+                    "0",
+                    "--no-mlock",
+                    "--max-ticks",
+                    "40000",
+                ]
+                .iter()
+                .map(|s| s.to_string())
+                .collect(),
+            ),
+        ],
+    );
+    let watch = Watch::new(&instance);
+    for s in SERVICES {
+        svc.start(s);
+    }
+    let start = Instant::now();
+    while svc
+        .children
+        .get_mut("coordinator")
+        .unwrap()
+        .try_wait()
+        .unwrap()
+        .is_none()
+    {
+        assert!(start.elapsed() < Duration::from_secs(120), "the walk ends");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+    let seen = watch.now();
+    drop(svc);
+    let r = wavecrab_recording::read(&rec).unwrap();
+    let events: Vec<wavecrab_messages::GaitEvent> = r.decode("gait_events").unwrap();
+    let kinds: Vec<serde_json::Value> = events
+        .iter()
+        .map(|e| serde_json::json!({"kind": e.kind, "leg": e.leg, "tick": e.tick}))
+        .collect();
+    (serde_json::Value::Array(kinds), seen)
+}
+
+#[test]
+fn a_bouncing_sensor_changes_nothing_and_a_stuck_one_is_found_and_worked_around() {
+    // A one-sample bounce three samples after each touch-down: the monitor's debounce
+    // filters it, so the gait sees exactly what a clean sensor gives.
+    let (clean, _) = lockstep_with_sensor("f-clean", "o-type", &[]);
+    let (bouncy, _) = lockstep_with_sensor("f-bounce", "o-type", &["--contact-bounce-after", "3"]);
+    assert_eq!(clean, bouncy, "the same gait events with a bouncing sensor");
+    // Leg 2's sensor stuck loaded on flat ground: found on its first transfer and reported,
+    // touch-downs read from the tracking error; the walk goes on, never halting.
+    let (stuck, seen) = lockstep_with_sensor("f-stuck", "flat", &["--contact-stuck-leg", "2"]);
+    assert!(
+        seen.reasons.contains(&(process::CONTACT_MONITOR, reason::SENSOR_STUCK)),
+        "the monitor reports the stuck sensor: {:?}",
+        seen.reasons
+    );
+    let sp = seen.setpoints.unwrap();
+    assert_eq!(sp.tick, 40000, "walked to the end");
+    assert_ne!(sp.mode, 3, "not halted");
+    // Leg 2 lands again: read late from its tracking error, the landing comes as a contact
+    // in the extra-transfer (a hollow of no depth), and the walk goes on.
+    let landed = |code: wavecrab_messages::EventCode| {
+        stuck
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|e| e["leg"] == 2 && e["kind"] == code as u8)
+            .count()
+    };
+    assert!(
+        landed(wavecrab_messages::EventCode::TouchDown) + landed(wavecrab_messages::EventCode::Contact) >= 1,
+        "leg 2 keeps landing: {stuck}"
+    );
+    assert!(
+        stuck.as_array().unwrap().iter().any(|e| e["leg"] != 2
+            && e["kind"] == wavecrab_messages::EventCode::LiftOff as u8
+            && e["tick"].as_u64()
+                > stuck
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .filter(|e| e["leg"] == 2)
+                    .map(|e| e["tick"].as_u64())
+                    .max()
+                    .flatten()),
+        "the other legs walk on after it: {stuck}"
+    );
+}
