@@ -145,6 +145,11 @@ pub(crate) fn runs(rec: &Recording) -> anyhow::Result<Vec<u64>> {
     Ok(runs)
 }
 
+/// The samples of coordinator run `run`.
+fn of_run<T>(all: Vec<T>, run: u64, run_of: impl Fn(&T) -> u64) -> Vec<T> {
+    all.into_iter().filter(|x| run_of(x) == run).collect()
+}
+
 /// `--check`: the engine on the recorded inputs of coordinator run `run`.
 pub fn check(rec: &Recording, run: u64) -> Outcome {
     let scenario = scenario_of(rec)?;
@@ -163,16 +168,8 @@ pub fn check(rec: &Recording, run: u64) -> Outcome {
         )
     })?;
     let setpoints = recorded_setpoints(rec, run)?;
-    let batches: Vec<ContactBatch> = rec
-        .decode::<ContactBatch>("contacts")?
-        .into_iter()
-        .filter(|b| b.run_id == run)
-        .collect();
-    let events: Vec<GaitEvent> = rec
-        .decode::<GaitEvent>("gait_events")?
-        .into_iter()
-        .filter(|e| e.run_id == run)
-        .collect();
+    let batches = of_run(rec.decode::<ContactBatch>("contacts")?, run, |b| b.run_id);
+    let events = of_run(rec.decode::<GaitEvent>("gait_events")?, run, |e| e.run_id);
     let Some(first) = setpoints.first() else {
         bail!("{}: no setpoints recorded", rec.path.display());
     };
@@ -329,11 +326,7 @@ pub fn against_fake(rec: &Recording, run: u64) -> Outcome {
     scenario_of(rec)?;
     let header = rec.header.as_ref().expect("scenario_of checked it");
     let setpoints = recorded_setpoints(rec, run)?;
-    let batches: Vec<ContactBatch> = rec
-        .decode::<ContactBatch>("contacts")?
-        .into_iter()
-        .filter(|b| b.run_id == run)
-        .collect();
+    let batches = of_run(rec.decode::<ContactBatch>("contacts")?, run, |b| b.run_id);
     if setpoints.is_empty() {
         bail!("{}: no setpoints recorded", rec.path.display());
     }

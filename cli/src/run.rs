@@ -206,6 +206,13 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         .record
         .clone()
         .unwrap_or_else(|| PathBuf::from("recordings").join(format!("{}-{}.mcap", utc_stamp(), scenario.name)));
+    if record.exists() {
+        eprintln!(
+            "--record {}: the file exists; a recording is never overwritten (choose another path or remove it)",
+            record.display()
+        );
+        return Ok(ExitCode::from(2));
+    }
 
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(&instance, "front-door")?;

@@ -6,24 +6,13 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use common::tmp;
+use common::{bin_dir, repo, tmp};
 
 /// Exposure score (systemd-analyze security, ×10) every unit must stay at or below; the
 /// README states it.
 const SECURITY_THRESHOLD: u32 = 25;
 
 const SERVICES: [&str; 4] = ["coordinator", "servo-bridge", "contact-monitor", "logger"];
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn bin_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_wavecrab"))
-        .parent()
-        .unwrap()
-        .to_owned()
-}
 
 fn install(root: &Path, extra: &[&str]) -> std::process::Output {
     Command::new("sh")

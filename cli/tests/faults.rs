@@ -7,7 +7,7 @@
 mod common;
 
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -19,11 +19,16 @@ use wavecrab_messages::{process, reason, state, Feedback, Health, Setpoints, Top
 
 const SERVICES: [&str; 4] = ["logger", "servo-bridge", "contact-monitor", "coordinator"];
 
-fn exe(service: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_wavecrab"))
-        .parent()
-        .unwrap()
-        .join(format!("wavecrab-{service}"))
+/// The logger's arguments: recording to `rec`, with the scenario in its header.
+fn logger(rec: &Path, scen: &str) -> (&'static str, Vec<String>) {
+    (
+        "logger",
+        args(&["--record", &rec.display().to_string(), "--scenario", scen]),
+    )
+}
+
+fn args(list: &[&str]) -> Vec<String> {
+    list.iter().map(|s| s.to_string()).collect()
 }
 
 /// The four services of one instance, each started, killed and restarted on its own.
@@ -50,7 +55,7 @@ impl Services {
             .append(true)
             .open(tmp(&format!("{}-{service}.log", self.instance)))
             .unwrap();
-        let child = Command::new(exe(service))
+        let child = Command::new(common::service_exe(service))
             .args(&a)
             .stdout(Stdio::null())
             .stderr(log)
@@ -280,10 +285,10 @@ fn nothing_lost(rec: &Path, from_first_tick: bool) -> Vec<u64> {
 fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_again() {
     let instance = inst("f-rt");
     let scen = scenario("flat").display().to_string();
-    let rec1 = tmp("f-rt-1.mcap");
+    let rec1 = tmp("f-rt.mcap");
     let rec2 = tmp("f-rt-2.mcap");
     // 5x the wall clock: a 0.4 ms period, a 100 ms dead-man and a 200 ms feedback timeout.
-    let coordinator: Vec<String> = [
+    let coordinator: Vec<String> = args(&[
         "--scenario",
         &scen,
         "--time-scale",
@@ -293,22 +298,11 @@ fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_a
         "--no-mlock",
         "--feedback-timeout-periods",
         "500",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    ]);
     let mut svc = Services::new(
         &instance,
         &[
-            (
-                "logger",
-                vec![
-                    "--record".into(),
-                    rec1.display().to_string(),
-                    "--scenario".into(),
-                    scen.clone(),
-                ],
-            ),
+            logger(rec1.as_path(), &scen),
             (
                 "servo-bridge",
                 vec![
@@ -386,18 +380,10 @@ fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_a
         assert_eq!(s.run(), run2, "the same coordinator run walks on");
     }
 
-    // 5. The logger is killed and restarted on a new file: the loop never waited for it.
+    // 5. The logger is killed and restarted as systemd restarts it, with the same --record:
+    //    it writes beside the first file, never over it, and the loop never waited for it.
     let misses_before = watch.now().health_of(process::COORDINATOR).unwrap().deadline_misses;
     svc.signal("logger", libc::SIGKILL);
-    svc.args.insert(
-        "logger",
-        vec![
-            "--record".into(),
-            rec2.display().to_string(),
-            "--scenario".into(),
-            scen.clone(),
-        ],
-    );
     std::thread::sleep(Duration::from_millis(300));
     svc.start("logger");
     watch.wait_for("the restarted logger reports", t, |s| {
@@ -461,23 +447,12 @@ fn lockstep_kill_9_of_each_process_then_the_walk_goes_on() {
     let mut svc = Services::new(
         &instance,
         &[
-            (
-                "logger",
-                vec![
-                    "--record".into(),
-                    rec.display().to_string(),
-                    "--scenario".into(),
-                    scen.clone(),
-                ],
-            ),
+            logger(rec.as_path(), &scen),
             ("servo-bridge", vec!["--scenario".into(), scen.clone()]),
             ("contact-monitor", vec![]),
             (
                 "coordinator",
-                ["--scenario", &scen, "--lockstep", "--priority", "0", "--no-mlock"]
-                    .iter()
-                    .map(|s| s.to_string())
-                    .collect(),
+                args(&["--scenario", &scen, "--lockstep", "--priority", "0", "--no-mlock"]),
             ),
         ],
     );
@@ -505,6 +480,12 @@ fn lockstep_kill_9_of_each_process_then_the_walk_goes_on() {
         s.reasons,
         svc.log("servo-bridge")
     );
+    drop(svc);
+    // The logger's first file holds the start; its restart wrote the second, beside it.
+    // Neither lost a sample a live process sent.
+    assert_eq!(nothing_lost(&rec, true).len(), 1);
+    let runs = nothing_lost(&tmp("f-lock-2.mcap"), false);
+    assert_eq!(runs.len(), 2, "the restarted coordinator's run is recorded too");
 }
 
 /// A bridge and a monitor driven by this process's own setpoints.
@@ -586,6 +567,100 @@ fn nan_and_out_of_volume_setpoints_never_reach_the_legs() {
             .is_some_and(|h| h.reason == reason::NONE && h.dropped == 4)
     });
     assert_eq!(s.bad_feedback, 0);
+    // A new coordinator run that does not start where the legs are is not followed: the
+    // legs hold (no jump) until setpoints start from the held pose.
+    sp.run_id = 78;
+    send(&mut sp, 1, &|s| {
+        for i in 0..4 {
+            s.foot_mm[i].x += 20.0;
+        }
+    });
+    let s = watch.wait_for("a run starting elsewhere is refused", Duration::from_secs(10), |s| {
+        bridge_state(s) == Some((state::HOLDING, reason::START_MISMATCH))
+    });
+    let fb = s.last_feedback.unwrap();
+    assert!(
+        (wavecrab_gait::Vec3::from(fb.foot_mm[0]) - pose[0]).norm() < 1e-6,
+        "no jump"
+    );
+    send(&mut sp, 2, &|_| {});
+    watch.wait_for(
+        "a run starting at the held pose is followed",
+        Duration::from_secs(10),
+        |s| bridge_state(s) == Some((state::RUNNING, reason::NONE)) && s.last_feedback.is_some_and(|f| f.run_id == 78),
+    );
+}
+
+#[test]
+fn a_dead_man_hold_settles_a_lifted_foot_to_the_ground() {
+    let instance = inst("f-settle");
+    // A one-second dead-man (500 periods): a loaded machine's delays while this test sends
+    // do not trip it early.
+    let (_svc, watch) = bridge_alone(&instance, &["--settle-mm-s", "50", "--deadman-periods", "500"]);
+    let params = wavecrab_gait::GaitParams::section7();
+    let pose = wavecrab_gait::engine::initial_pose(params);
+    let stack = Stack::open_with(&instance, "fault-injector", false).unwrap();
+    let pub_sp = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
+    let pub_cfg = stack
+        .publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config)
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    // A coordinator at 500 Hz in real time.
+    pub_cfg
+        .send(&wavecrab_messages::CoordinatorConfig {
+            version: VERSION,
+            legs: 4,
+            tick_hz: 500.0,
+            time_scale: 1.0,
+            run_id: 5,
+            ..Default::default()
+        })
+        .unwrap();
+    let mut sp = Setpoints {
+        version: VERSION,
+        legs: 4,
+        run_id: 5,
+        ..Setpoints::default()
+    };
+    // Standing, then leg 1 lifted 30 mm, 0.05 mm a tick (25 mm/s), then the setpoints stop.
+    for tick in 1..=620u64 {
+        sp.tick = tick;
+        sp.t_s = tick as f64 * 0.002;
+        for i in 0..4 {
+            sp.foot_mm[i] = pose[i].into();
+        }
+        sp.foot_mm[0].z += (tick.saturating_sub(20) as f64 * 0.05).min(30.0);
+        pub_sp.send(&sp).unwrap();
+        std::thread::sleep(Duration::from_micros(1500));
+    }
+    let lifted = watch
+        .wait_for("leg 1 in the air", Duration::from_secs(10), |s| {
+            s.last_feedback.is_some_and(|f| {
+                f.tick == 620 && f.holding == 0 && f.foot_mm[0].z > pose[0].z + 29.0 && f.contact_force_n[0] < 1.0
+            })
+        })
+        .last_feedback
+        .unwrap();
+    assert_eq!(lifted.run_id, 5);
+    // The dead-man trips, and the hold lowers the unloaded foot until it bears load.
+    let s = watch.wait_for("the foot settles on the ground", Duration::from_secs(10), |s| {
+        bridge_state(s) == Some((state::HOLDING, reason::NO_SETPOINTS))
+            && s.last_feedback
+                .is_some_and(|f| f.holding == 1 && f.contact_force_n[0] > 20.0)
+    });
+    let fb = s.last_feedback.unwrap();
+    assert!(
+        (fb.foot_mm[0].z - pose[0].z).abs() < 1.0,
+        "on the ground: {:?}",
+        fb.foot_mm[0]
+    );
+    for i in 1..4 {
+        assert!(
+            (wavecrab_gait::Vec3::from(fb.foot_mm[i]) - pose[i]).norm() < 1e-6,
+            "leg {} held",
+            i + 1
+        );
+    }
 }
 
 #[test]
@@ -599,7 +674,7 @@ fn a_flooded_topic_is_counted_and_the_walk_goes_on() {
             ("contact-monitor", vec![]),
             (
                 "coordinator",
-                [
+                args(&[
                     "--scenario",
                     &scen,
                     "--time-scale",
@@ -607,10 +682,7 @@ fn a_flooded_topic_is_counted_and_the_walk_goes_on() {
                     "--priority",
                     "0",
                     "--no-mlock",
-                ]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
+                ]),
             ),
         ],
     );
@@ -662,20 +734,12 @@ fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json:
     let mut svc = Services::new(
         &instance,
         &[
-            (
-                "logger",
-                vec![
-                    "--record".into(),
-                    rec.display().to_string(),
-                    "--scenario".into(),
-                    scen.clone(),
-                ],
-            ),
+            logger(rec.as_path(), &scen),
             ("servo-bridge", bridge),
             ("contact-monitor", vec![]),
             (
                 "coordinator",
-                [
+                args(&[
                     "--scenario",
                     &scen,
                     "--lockstep",
@@ -684,10 +748,7 @@ fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json:
                     "--no-mlock",
                     "--max-ticks",
                     "40000",
-                ]
-                .iter()
-                .map(|s| s.to_string())
-                .collect(),
+                ]),
             ),
         ],
     );
@@ -710,6 +771,7 @@ fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json:
     std::thread::sleep(Duration::from_millis(300));
     let seen = watch.now();
     drop(svc);
+    nothing_lost(&rec, true);
     let r = wavecrab_recording::read(&rec).unwrap();
     let events: Vec<wavecrab_messages::GaitEvent> = r.decode("gait_events").unwrap();
     let kinds: Vec<serde_json::Value> = events

@@ -437,6 +437,22 @@ fn a_malformed_scenario_exits_2_and_starts_nothing() {
 }
 
 #[test]
+fn an_existing_recording_is_never_overwritten() {
+    let rec = tmp("existing.mcap");
+    std::fs::write(&rec, b"an earlier recording").unwrap();
+    let out = wavecrab()
+        .args(["run", "--lockstep", "--instance", &inst("t-exists"), "--record"])
+        .arg(&rec)
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("the file exists"), "{err}");
+    assert_eq!(std::fs::read(&rec).unwrap(), b"an earlier recording");
+    assert!(wavecrab_messages::ipc::nodes_of(&inst("t-exists")).is_empty());
+}
+
+#[test]
 fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     let instance = &inst("t-kill");
     let mut child = wavecrab()

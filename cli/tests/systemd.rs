@@ -9,22 +9,13 @@
 
 mod common;
 
+use common::{bin_dir, repo};
+
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 const SERVICES: [&str; 4] = ["logger", "servo-bridge", "contact-monitor", "coordinator"];
-
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
-fn bin_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_wavecrab"))
-        .parent()
-        .unwrap()
-        .to_owned()
-}
 
 fn os_release(key: &str) -> Option<String> {
     std::fs::read_to_string("/etc/os-release").ok()?.lines().find_map(|l| {

@@ -14,6 +14,24 @@ pub fn wavecrab() -> Command {
     Command::new(env!("CARGO_BIN_EXE_wavecrab"))
 }
 
+/// The checkout.
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// Where the built binaries are (the services beside `wavecrab`).
+pub fn bin_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_wavecrab"))
+        .parent()
+        .unwrap()
+        .to_owned()
+}
+
+/// A service's binary (`coordinator`, `servo-bridge`, `contact-monitor`, `logger`).
+pub fn service_exe(service: &str) -> PathBuf {
+    bin_dir().join(format!("wavecrab-{service}"))
+}
+
 pub fn scenario(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("..")

@@ -227,6 +227,16 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         max_bytes: args.rotate_mib.saturating_mul(1 << 20),
         max_duration: (args.rotate_s > 0).then(|| Duration::from_secs(args.rotate_s)),
     };
+    // A recording is never overwritten: a restarted logger (systemd restarts it with the same
+    // --record) writes beside the earlier file.
+    let record = wavecrab_recording::free_path(&args.record);
+    if record != args.record {
+        tracing::info!(
+            "{} exists: recording to {} instead",
+            args.record.display(),
+            record.display()
+        );
+    }
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(&args.instance, "logger")?;
     let setpoints = stack.subscriber::<Setpoints>(Topic::Setpoints)?;
@@ -237,7 +247,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let configs = stack.polled_subscriber::<CoordinatorConfig>(Topic::Config)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
     let mut rec = Recorder {
-        out: Writer::create(&args.record, header, rotation)?,
+        out: Writer::create(&record, header, rotation)?,
         counts: BTreeMap::new(),
         drops: Drops::default(),
         last_seq: BTreeMap::new(),

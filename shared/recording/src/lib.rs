@@ -129,6 +129,25 @@ pub fn part_path(path: &Path, n: u32) -> PathBuf {
     if n == 0 {
         return path.to_owned();
     }
+    let (stem, ext) = stem_and_extension(path);
+    path.with_file_name(format!("{stem}.{n}.{ext}"))
+}
+
+/// `path` when neither it nor its rotation parts exist, else the first free
+/// `<stem>-N.<extension>` beside it (N from 2): a recording is never overwritten.
+pub fn free_path(path: &Path) -> PathBuf {
+    let taken = |p: &Path| p.exists() || part_path(p, 1).exists();
+    if !taken(path) {
+        return path.to_owned();
+    }
+    let (stem, ext) = stem_and_extension(path);
+    (2u32..)
+        .map(|n| path.with_file_name(format!("{stem}-{n}.{ext}")))
+        .find(|p| !taken(p))
+        .expect("a free file name")
+}
+
+fn stem_and_extension(path: &Path) -> (String, String) {
     let stem = path
         .file_stem()
         .map(|s| s.to_string_lossy().into_owned())
@@ -137,7 +156,7 @@ pub fn part_path(path: &Path, n: u32) -> PathBuf {
         .extension()
         .map(|s| s.to_string_lossy().into_owned())
         .unwrap_or_else(|| "mcap".into());
-    path.with_file_name(format!("{stem}.{n}.{ext}"))
+    (stem, ext)
 }
 
 struct Channel {
