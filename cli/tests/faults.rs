@@ -813,18 +813,14 @@ fn a_bouncing_sensor_changes_nothing_and_a_stuck_one_is_found_and_worked_around(
         landed(wavecrab_messages::EventCode::TouchDown) + landed(wavecrab_messages::EventCode::Contact) >= 1,
         "leg 2 keeps landing: {stuck}"
     );
-    assert!(
-        stuck.as_array().unwrap().iter().any(|e| e["leg"] != 2
-            && e["kind"] == wavecrab_messages::EventCode::LiftOff as u8
-            && e["tick"].as_u64()
-                > stuck
-                    .as_array()
-                    .unwrap()
-                    .iter()
-                    .filter(|e| e["leg"] == 2)
-                    .map(|e| e["tick"].as_u64())
-                    .max()
-                    .flatten()),
-        "the other legs walk on after it: {stuck}"
-    );
+    let events = stuck.as_array().unwrap();
+    let last_of_leg_2 = events
+        .iter()
+        .filter(|e| e["leg"] == 2)
+        .filter_map(|e| e["tick"].as_u64())
+        .max();
+    let lift_after = events.iter().any(|e| {
+        e["leg"] != 2 && e["kind"] == wavecrab_messages::EventCode::LiftOff as u8 && e["tick"].as_u64() > last_of_leg_2
+    });
+    assert!(lift_after, "the other legs walk on after it: {stuck}");
 }

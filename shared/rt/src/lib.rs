@@ -341,8 +341,9 @@ mod tests {
 
     #[test]
     fn the_loop_keeps_its_rate_and_counts_lateness() {
-        let mut l = FixedRate::new(1000.0);
+        // Timed from before the loop is made: its first deadline is one period after that.
         let start = now_ns();
+        let mut l = FixedRate::new(1000.0);
         for _ in 0..50 {
             l.wait();
         }
