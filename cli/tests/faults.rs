@@ -251,11 +251,37 @@ fn coordinator_state(s: &Seen) -> Option<(u8, u8)> {
 /// Every coordinator run in a recording has contiguous setpoint ticks (from 1 when the
 /// logger saw the run start), the logger lost nothing, and no feedback foot is NaN.
 fn nothing_lost(rec: &Path, from_first_tick: bool) -> Vec<u64> {
+    let (runs, missing) = recorded_runs(rec, from_first_tick);
+    let drops = wavecrab_recording::read(rec).unwrap().drops().unwrap();
+    assert_eq!(drops.total, 0, "{}: {drops:?}", rec.display());
+    assert_eq!(missing, 0);
+    runs
+}
+
+/// Lockstep runs as fast as the machine allows and never waits for the logger: on a loaded
+/// machine the logger may fall behind and lose samples. None may be lost silently: every
+/// setpoint tick missing from a run is counted in the logger's drops.
+fn nothing_lost_silently(rec: &Path, from_first_tick: bool) -> Vec<u64> {
+    let (runs, missing) = recorded_runs(rec, from_first_tick);
+    let drops = wavecrab_recording::read(rec).unwrap().drops().unwrap();
+    let counted = drops.per_topic.get("setpoints").copied().unwrap_or(0);
+    assert!(
+        missing <= counted,
+        "{}: {missing} setpoints missing, {drops:?}",
+        rec.display()
+    );
+    runs
+}
+
+/// The coordinator runs of a recording in order, and the setpoint ticks missing inside them.
+/// Checks that each run starts at tick 1 when the logger saw it start, and that no feedback
+/// foot is NaN.
+fn recorded_runs(rec: &Path, from_first_tick: bool) -> (Vec<u64>, u64) {
     let r = wavecrab_recording::read(rec).unwrap();
-    assert_eq!(r.drops().unwrap().total, 0, "{}: {:?}", rec.display(), r.drops());
     let sps: Vec<Setpoints> = r.decode("setpoints").unwrap();
     let mut runs: Vec<u64> = Vec::new();
     let mut last: HashMap<u64, u64> = HashMap::new();
+    let mut missing = 0;
     for sp in &sps {
         match last.get(&sp.run_id) {
             None => {
@@ -264,13 +290,15 @@ fn nothing_lost(rec: &Path, from_first_tick: bool) -> Vec<u64> {
                     assert_eq!(sp.tick, 1, "{}: run {} starts at tick 1", rec.display(), sp.run_id);
                 }
             }
-            Some(&t) => assert!(
-                sp.tick == t + 1 || sp.tick == t,
-                "{}: run {} jumps from tick {t} to {}",
-                rec.display(),
-                sp.run_id,
-                sp.tick
-            ),
+            Some(&t) => {
+                assert!(
+                    sp.tick >= t,
+                    "{}: run {} goes back from tick {t}",
+                    rec.display(),
+                    sp.run_id
+                );
+                missing += sp.tick.saturating_sub(t + 1);
+            }
         }
         last.insert(sp.run_id, sp.tick);
     }
@@ -278,7 +306,7 @@ fn nothing_lost(rec: &Path, from_first_tick: bool) -> Vec<u64> {
     assert!(fbs
         .iter()
         .all(|f| (0..f.legs as usize).all(|i| f.foot_mm[i].z.is_finite())));
-    runs
+    (runs, missing)
 }
 
 #[test]
@@ -465,7 +493,9 @@ fn lockstep_kill_9_of_each_process_then_the_walk_goes_on() {
     for dead in ["servo-bridge", "contact-monitor", "logger", "coordinator"] {
         let before = watch.now();
         svc.signal(dead, libc::SIGKILL);
-        std::thread::sleep(Duration::from_millis(300));
+        // Down for longer than the bridge's lockstep dead-man (1 s): it holds meanwhile, and
+        // takes the walk back from the coordinator's re-sent tick.
+        std::thread::sleep(Duration::from_millis(1500));
         svc.start(dead);
         if dead == "coordinator" {
             watch.wait_for("a new lockstep run", t, |s| s.runs.len() > before.runs.len());
@@ -482,9 +512,9 @@ fn lockstep_kill_9_of_each_process_then_the_walk_goes_on() {
     );
     drop(svc);
     // The logger's first file holds the start; its restart wrote the second, beside it.
-    // Neither lost a sample a live process sent.
-    assert_eq!(nothing_lost(&rec, true).len(), 1);
-    let runs = nothing_lost(&tmp("f-lock-2.mcap"), false);
+    // Neither lost a sample without counting it.
+    assert_eq!(nothing_lost_silently(&rec, true).len(), 1);
+    let runs = nothing_lost_silently(&tmp("f-lock-2.mcap"), false);
     assert_eq!(runs.len(), 2, "the restarted coordinator's run is recorded too");
 }
 
@@ -771,7 +801,7 @@ fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json:
     std::thread::sleep(Duration::from_millis(300));
     let seen = watch.now();
     drop(svc);
-    nothing_lost(&rec, true);
+    nothing_lost_silently(&rec, true);
     let r = wavecrab_recording::read(&rec).unwrap();
     let events: Vec<wavecrab_messages::GaitEvent> = r.decode("gait_events").unwrap();
     let kinds: Vec<serde_json::Value> = events

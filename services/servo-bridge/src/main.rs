@@ -244,11 +244,21 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 bridge.rejected += 1;
                 continue;
             }
-            if sp.run_id == bridge.run_id && sp.tick == bridge.last_tick && !bridge.holding && bridge.ever {
+            if sp.run_id == bridge.run_id && sp.tick == bridge.last_tick && bridge.ever {
                 // A re-sent tick (its sender heard nothing back): answer it again, unchanged,
-                // for a reader that missed the answer (a restarted contact monitor).
-                // (the same sample, sequence number included: the logger keeps it once)
+                // for a reader that missed the answer (a restarted contact monitor); the same
+                // sample, sequence number included, so the logger keeps it once. Its sender is
+                // alive: a dead-man hold ends if the legs are still where it puts them.
+                if bridge.holding {
+                    if bridge.off_held(&sp, &gait) > args.resume_tolerance_mm {
+                        bridge.reason = reason::START_MISMATCH;
+                        continue;
+                    }
+                    bridge.holding = false;
+                    bridge.reason = reason::NONE;
+                }
                 feedback_pub.send(&last_fb)?;
+                last_fresh = Instant::now();
                 continue;
             }
             let Some(targets) = bridge.accept(&sp, &gait, &mut *backend, args.resume_tolerance_mm) else {
@@ -343,6 +353,26 @@ struct Bridge {
 }
 
 impl Bridge {
+    /// How far `targets` are from the held pose, mm (the largest over the legs).
+    fn off(&self, targets: &[Vec3; MAX_LEGS]) -> f64 {
+        (0..self.legs)
+            .map(|i| (targets[i] - self.held[i]).norm())
+            .fold(0.0, f64::max)
+    }
+
+    /// How far the valid targets of `sp` are from the held pose, mm (NaN or out-of-volume
+    /// targets count as the held ones: they are never driven).
+    fn off_held(&self, sp: &Setpoints, gait: &Gait) -> f64 {
+        let mut targets = self.held;
+        for i in 0..self.legs {
+            let p: Vec3 = sp.foot_mm[i].into();
+            if gait.in_working_volume(i, p) {
+                targets[i] = p;
+            }
+        }
+        self.off(&targets)
+    }
+
     /// The targets to drive for fresh setpoints `sp`, or `None` to ignore them (a re-sent
     /// tick, or setpoints that do not start from the held pose). Targets outside the working
     /// volume, or NaN, never reach an actuator: that leg keeps its held target.
@@ -380,9 +410,7 @@ impl Bridge {
                 // began elsewhere) stands where it is told.
                 self.held = targets;
             }
-            let off = (0..self.legs)
-                .map(|i| (targets[i] - self.held[i]).norm())
-                .fold(0.0, f64::max);
+            let off = self.off(&targets);
             if off.is_nan() || off > tolerance_mm {
                 self.reason = reason::START_MISMATCH;
                 self.last_tick = sp.tick;
