@@ -53,15 +53,42 @@ fn debian_mirror() -> String {
     "http://deb.debian.org/debian".to_owned()
 }
 
-fn need(tool: &str) {
-    let found = Command::new("sh")
+fn found(tool: &str) -> bool {
+    Command::new("sh")
         .args(["-c", &format!("command -v {tool}")])
         .output()
-        .is_ok_and(|o| o.status.success());
-    assert!(
-        found,
-        "{tool} is needed by the systemd test (apt-get install systemd-container debootstrap; .ci/run does)"
-    );
+        .is_ok_and(|o| o.status.success())
+}
+
+/// Why the test cannot run on this machine (None: it can).
+fn cannot_run() -> Option<String> {
+    // SAFETY: geteuid() has no preconditions.
+    if unsafe { libc::geteuid() } != 0 {
+        return Some("it boots a container: run it as root".into());
+    }
+    let missing: Vec<&str> = ["systemd-nspawn", "debootstrap", "nsenter"]
+        .into_iter()
+        .filter(|t| !found(t))
+        .collect();
+    (!missing.is_empty()).then(|| format!("{} not installed (tests/setup installs them)", missing.join(", ")))
+}
+
+/// Runs the test, or lists it as ignored with the reason where it cannot run. Under CI
+/// (`CI` set) a missing prerequisite is a failure: CI installs them.
+fn main() {
+    let args = libtest_mimic::Arguments::from_args();
+    const NAME: &str = "the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang";
+    let trial = match cannot_run() {
+        None => libtest_mimic::Trial::test(NAME, || {
+            the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang();
+            Ok(())
+        }),
+        Some(why) if std::env::var_os("CI").is_some() => {
+            libtest_mimic::Trial::test(NAME, move || Err(format!("CI must run this test: {why}").into()))
+        }
+        Some(why) => libtest_mimic::Trial::test(format!("{NAME} -- NOT RUN: {why}"), || Ok(())).with_ignored_flag(true),
+    };
+    libtest_mimic::run(&args, vec![trial]).exit();
 }
 
 /// A minimal Debian of this machine's release with systemd, built once per target folder.
@@ -273,14 +300,7 @@ fn child_named(parent: i32, name: &str) -> Option<i32> {
     None
 }
 
-#[test]
 fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
-    // SAFETY: geteuid() has no preconditions.
-    let euid = unsafe { libc::geteuid() };
-    assert_eq!(euid, 0, "the systemd test boots a container: run it as root");
-    for t in ["systemd-nspawn", "debootstrap", "nsenter"] {
-        need(t);
-    }
     let root = rootfs();
     // A fresh install into the container (an earlier run's config and recordings removed).
     let _ = std::fs::remove_dir_all(root.join("etc/wavecrab"));

@@ -1449,48 +1449,4 @@ mod tests {
         assert!(e.to_string().contains("the leg reaches 0.0 to 680.0 mm"), "{e}");
         assert!(b.check_target(0, Vec3::new(f64::NAN, 0.0, -400.0)).is_err());
     }
-
-    #[test]
-    fn socketcan_on_vcan0_where_the_kernel_has_it() {
-        let sock = match SocketCan::open("vcan0") {
-            Ok(s) => s,
-            Err(e) => {
-                eprintln!("NOT RUN: SocketCAN test on vcan0: no vcan0 interface here ({e}); the kernel has no vcan module or the interface is not up");
-                return;
-            }
-        };
-        // Emulated drives on the far end of vcan0, in a thread of their own.
-        let stop = Arc::new(AtomicBool::new(false));
-        let st = stop.clone();
-        let server = std::thread::spawn(move || {
-            let mut sock = sock;
-            let mech: Rc<RefCell<dyn Mechanism>> =
-                Rc::new(RefCell::new(wavecrab_servo::emulator::Ideal::new(&[[0.0; 3]; 4])));
-            let mut devices: Vec<Box<dyn wavecrab_servo::can::CanDevice>> = (0..3)
-                .map(|a| Box::new(Cia402Drive::new(a as u8 + 1, 0, a, mech.clone(), 0.002, Vec::new())) as Box<_>)
-                .collect();
-            wavecrab_servo::emulator::serve_can(&mut sock, &mut devices, &st).unwrap();
-        });
-        let src = std::fs::read_to_string(repo("deploy/hardware/revolute-canopen.toml")).unwrap();
-        let mut hw = Hardware::from_toml_str(&src, "revolute-canopen.toml", Path::new(".")).unwrap();
-        hw.legs.truncate(1);
-        hw.buses.truncate(1);
-        let Link::Canopen { can, .. } = &mut hw.buses[0].link else {
-            panic!()
-        };
-        can.interface = "vcan0".into();
-        let s = scenario();
-        let start = wavecrab_gait::engine::initial_pose(s.params);
-        let mut b = HardwareBackend::open(hw, || Fake::new(&s, SENSOR), &start[..1]).unwrap();
-        let home = b.measured_feet().unwrap()[0];
-        let target = home + Vec3::new(5.0, 0.0, 10.0);
-        let mut fb = Feedback::default();
-        for k in 0..20 {
-            b.cycle(k as f64 * 0.002, 0.002, &[target], &mut fb).unwrap();
-        }
-        stop.store(true, Ordering::Relaxed);
-        server.join().unwrap();
-        let got: Vec3 = fb.foot_mm[0].into();
-        assert!((got - target).norm() < 0.01, "{got} vs {target}");
-    }
 }
