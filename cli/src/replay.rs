@@ -188,8 +188,11 @@ pub fn check(rec: &Recording, run: u64) -> Outcome {
         start[i] = (*p).into();
     }
     let on_ground = config.start_loaded.map(|l| l != 0);
+    // The landing tolerance the coordinator ran with (what its sensors called for).
+    let mut params = scenario.params;
+    params.touchdown_tolerance_mm = config.landing_tolerance_mm;
     let mut walk = Walk::new(
-        scenario.params,
+        params,
         config.tick_hz,
         config.contact_latency_ticks,
         (config.reposition_ticks > 0).then_some((&start[..legs], &on_ground[..legs])),

@@ -60,6 +60,10 @@ pub struct RunArgs {
     /// simulated robot of the scenario), for a bench run without the hardware.
     #[arg(long, requires = "hardware")]
     pub emulate: bool,
+    /// Fresh feedback samples the contact monitor needs to confirm a touch-down or a lift
+    /// (default: the monitor's, 2).
+    #[arg(long)]
+    pub debounce: Option<u32>,
 }
 
 #[derive(Serialize)]
@@ -248,7 +252,17 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let record_s = record.display().to_string();
     let tick_hz = args.tick_hz.to_string();
     let scale = args.time_scale.to_string();
-    let mut coord: Vec<&str> = vec!["--scenario", &scen, "--tick-hz", &tick_hz];
+    // The coordinator ends the walk itself (at the same tick in every lockstep run).
+    let end_s = match args.duration {
+        Some(d) => d.to_string(),
+        None => cycles.to_string(),
+    };
+    let end_flag = if args.duration.is_some() {
+        "--end-time-s"
+    } else {
+        "--end-cycles"
+    };
+    let mut coord: Vec<&str> = vec!["--scenario", &scen, "--tick-hz", &tick_hz, end_flag, &end_s];
     if args.lockstep {
         coord.extend(["--lockstep", "--priority", "0", "--no-mlock"]);
     } else {
@@ -270,7 +284,11 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             bridge.push("--emulate");
         }
     }
-    let monitor: Vec<&str> = vec![];
+    let debounce_s = args.debounce.map(|d| d.to_string());
+    let mut monitor: Vec<&str> = vec![];
+    if let Some(d) = &debounce_s {
+        monitor.extend(["--debounce", d]);
+    }
     // Each process's settings go into the recording's header (replay starts the same).
     let settings_path = std::env::temp_dir().join(format!("wavecrab-{instance}-settings.json"));
     let settings = serde_json::json!({
@@ -329,7 +347,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let mut events: Vec<Event> = Vec::new();
     let mut last = Setpoints::default();
     let mut health: [Option<Health>; 5] = [None; 5];
-    let mut done_at: Option<Instant> = None;
     let mut last_progress = Instant::now();
     let tty = std::io::stderr().is_terminal();
     let mut failure = None;
@@ -353,6 +370,10 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             break;
         }
         if let Some((name, st)) = children.dead() {
+            if name == "coordinator" && st.success() {
+                // The walk ended: the coordinator stopped itself past its end.
+                break;
+            }
             failure = Some(format!("{name} exited unexpectedly ({st})"));
             break;
         }
@@ -369,17 +390,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
                 ));
                 break;
             }
-        }
-        let finished = match args.duration {
-            Some(d) => last.t_s >= d,
-            None => last.gait_time > cycles as f64,
-        } || last.mode == 3;
-        if finished && done_at.is_none() {
-            done_at = Some(Instant::now());
-        }
-        // Let the last committed events and samples arrive.
-        if done_at.is_some_and(|d| d.elapsed() > Duration::from_millis(300)) {
-            break;
         }
         if last_progress.elapsed() >= Duration::from_secs(if tty { 1 } else { 5 }) {
             last_progress = Instant::now();
@@ -419,6 +429,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         if let Some(ev) = e.to_event() {
             events.push(ev);
         }
+    }
+    while let Some(s) = setpoints_sub.try_recv()? {
+        last = s;
     }
     let end = End {
         t_s: last.t_s,

@@ -34,7 +34,16 @@ struct LegTrack {
     run: u32,
     edge_t: f64,
     edge_pos: PointMm,
-    no_contact_sent: bool,
+    /// The change being confirmed began more than the landing tolerance above the planned
+    /// end of the transfer: an early contact.
+    edge_early: bool,
+    /// The end of this transfer has been decided (a touch-down, or no contact).
+    end_decided: bool,
+    /// Planned end of the current transfer, s (the last setpoints in transfer said so).
+    end_t: f64,
+    /// Time and place of the first sample after the end of the transfer (NaN: none yet).
+    nc_t: f64,
+    nc_pos: PointMm,
     /// Foot height of the previous sample (NaN: none).
     prev_z_mm: f64,
 }
@@ -58,6 +67,8 @@ impl Detector {
         for l in &mut legs {
             l.loaded = true;
             l.prev_z_mm = f64::NAN;
+            l.nc_t = f64::NAN;
+            l.end_t = f64::NAN;
         }
         Self {
             s,
@@ -68,27 +79,50 @@ impl Detector {
         }
     }
 
-    /// Updates with one feedback sample and the setpoints of the same tick (if known), and
-    /// returns what it concluded.
+    /// Notes the tick of a feedback sample, fresh or repeated: a tick that does not follow
+    /// the previous one is a lost sample.
+    pub fn note_tick(&mut self, tick: u64) {
+        if self.last_tick != 0 && tick != 1 && tick != self.last_tick + 1 {
+            self.gaps += 1;
+        }
+        self.last_tick = tick;
+    }
+
+    /// Updates with one fresh feedback sample and the setpoints of the tick it was measured
+    /// at (if known); `dt_s` is the time since the previous fresh sample. Returns what it
+    /// concluded.
     pub fn update(&mut self, fb: &Feedback, sp: Option<&Setpoints>, dt_s: f64) -> ContactBatch {
         let mut out = ContactBatch {
             version: VERSION,
             tick: fb.tick,
             ..ContactBatch::default()
         };
-        if self.last_tick != 0 && fb.tick != 1 && fb.tick != self.last_tick + 1 {
-            self.gaps += 1;
-        }
-        self.last_tick = fb.tick;
+        // When the values were measured (older feedback carries no stamp: the tick's end).
+        let t_sample = if fb.sample_tick != 0 && fb.sample_t_s.is_finite() {
+            fb.sample_t_s
+        } else {
+            fb.t_s
+        };
         let legs = (fb.legs as usize).min(MAX_LEGS);
         for i in 0..legs {
             let leg_state = sp.map(|s| s.leg_state[i]);
             let force = fb.contact_force_n[i];
             let t = &mut self.legs[i];
             let state = leg_state.unwrap_or(t.prev_state);
-            if state == 1 && t.prev_state == 0 {
+            if state == 1 && t.prev_state != 1 {
                 t.lift_z_mm = fb.foot_mm[i].z;
                 t.unloaded_in_transfer = false;
+                t.end_decided = false;
+                t.nc_t = f64::NAN;
+            }
+            if state == 1 {
+                if let Some(end) = sp.map(|s| s.landing_t_s[i]).filter(|e| e.is_finite()) {
+                    t.end_t = end;
+                }
+            }
+            if state == 2 && t.nc_t.is_nan() {
+                t.nc_t = t_sample;
+                t.nc_pos = fb.foot_mm[i];
             }
             t.prev_state = state;
             let raw_loaded = force > self.s.force_threshold_n;
@@ -116,31 +150,39 @@ impl Detector {
                 if t.run == 0 {
                     // First sample of a possible change: remember when and where. Without a
                     // sensor timestamp, a foot that stopped on the ground on its way down to
-                    // its setpoint touched it when it had covered the share of the tick's
+                    // its setpoint touched it when it had covered the share of the sample's
                     // descent it did cover (a position-controlled leg moves at the setpoint's
-                    // pace); otherwise the start of the tick.
+                    // pace); otherwise the time of the sample.
                     let edge = fb.contact_edge_t_s[i];
                     let (z0, z1) = (t.prev_z_mm, fb.foot_mm[i].z);
                     let to = sp.map_or(f64::NAN, |s| s.foot_mm[i].z);
                     t.edge_t = if edge.is_finite() {
                         edge
                     } else if contact_now && z0 - to > 1e-9 && z0 >= z1 {
-                        fb.t_s - dt_s + dt_s * ((z0 - z1) / (z0 - to)).clamp(0.0, 1.0)
+                        t_sample - dt_s + dt_s * ((z0 - z1) / (z0 - to)).clamp(0.0, 1.0)
                     } else {
-                        fb.t_s - dt_s
+                        t_sample
                     };
                     t.edge_pos = fb.foot_mm[i];
+                    // Early only when it began above the planned end by more than the
+                    // landing tolerance (mm of descent).
+                    t.edge_early = leg_state == Some(1)
+                        && sp.is_some_and(|s| {
+                            let end_z = s.landing_z_mm[i];
+                            end_z.is_finite() && t.edge_pos.z > end_z + s.landing_tolerance_mm
+                        });
                 }
                 t.run += 1;
                 if t.run >= self.s.debounce.max(1) {
                     t.loaded = contact_now;
                     t.run = 0;
                     if contact_now {
-                        let kind = if leg_state == Some(1) {
+                        let kind = if t.edge_early {
                             contact_kind::EARLY_CONTACT
                         } else {
                             contact_kind::TOUCH_DOWN
                         };
+                        t.end_decided = true;
                         push(
                             &mut out,
                             ContactEvent {
@@ -150,24 +192,25 @@ impl Detector {
                                 pos_mm: t.edge_pos,
                             },
                         );
-                    } else {
-                        t.no_contact_sent = false;
                     }
                 }
             } else {
                 t.run = 0;
             }
             t.prev_z_mm = fb.foot_mm[i].z;
-            // A transfer that ended with the foot in the air.
-            if leg_state == Some(2) && !t.loaded && !t.no_contact_sent {
-                t.no_contact_sent = true;
+            // A transfer that ended with the foot in the air: decided once the debounce can
+            // no longer confirm a touch-down that began at or before the end (one still
+            // being confirmed decides it as a touch-down instead).
+            let confirming = t.run > 0 && !t.loaded && !(t.edge_t > t.end_t + 1e-9);
+            if leg_state == Some(2) && !t.loaded && !t.end_decided && !confirming {
+                t.end_decided = true;
                 push(
                     &mut out,
                     ContactEvent {
                         leg: i as u8 + 1,
                         kind: contact_kind::NO_CONTACT,
-                        t_s: fb.t_s,
-                        pos_mm: fb.foot_mm[i],
+                        t_s: t.nc_t,
+                        pos_mm: t.nc_pos,
                     },
                 );
             }
@@ -209,6 +252,10 @@ mod tests {
         };
         s.leg_state[0] = state;
         s.foot_mm[0].z = z;
+        // Transfers end at the base plane, 400 mm down.
+        s.landing_z_mm[0] = if state == 1 { -400.0 } else { f64::NAN };
+        s.landing_t_s[0] = if state == 1 { 1.0 } else { f64::NAN };
+        s.landing_tolerance_mm = 0.001;
         s
     }
 

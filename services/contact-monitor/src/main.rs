@@ -82,10 +82,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         version: VERSION,
         process: process::CONTACT_MONITOR,
         state: state::RUNNING,
+        debounce: args.debounce,
         ..Health::default()
     };
     let mut last_health = Instant::now() - Duration::from_secs(1);
-    let mut last_t = 0.0;
+    // The last fresh measurement: its tick and time (a bus that measures every k-th tick
+    // repeats one; a repeat is no new sample for the debounce).
+    let mut last_sample: (u64, u64, f64) = (0, 0, 0.0);
     let mut invalid = 0u64;
     let mut last_batch = ContactBatch::default();
     let mut reconnect_max_ns = 0u64;
@@ -141,11 +144,25 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                     ring[(sp.tick as usize) % RING] = sp;
                 }
             }
-            let sp = &ring[(fb.tick as usize) % RING];
-            let sp = (sp.tick == fb.tick && sp.run_id == fb.run_id).then_some(sp);
-            let dt = (fb.t_s - last_t).max(0.0);
-            last_t = fb.t_s;
-            let mut batch = det.update(&fb, sp, dt);
+            det.note_tick(fb.tick);
+            // Read against the setpoints of the tick it was measured at (late feedback is
+            // paired with the targets it shows the legs following).
+            let sample_tick = if fb.sample_tick != 0 { fb.sample_tick } else { fb.tick };
+            let sample_t = if fb.sample_tick != 0 { fb.sample_t_s } else { fb.t_s };
+            let mut batch = if (fb.run_id, sample_tick) == (last_sample.0, last_sample.1) {
+                // The same measurement again: nothing new to conclude.
+                ContactBatch {
+                    version: VERSION,
+                    tick: fb.tick,
+                    ..ContactBatch::default()
+                }
+            } else {
+                let sp = &ring[(sample_tick as usize) % RING];
+                let sp = (sp.tick == sample_tick && sp.run_id == fb.run_id).then_some(sp);
+                let dt = (sample_t - last_sample.2).max(0.0);
+                last_sample = (fb.run_id, sample_tick, sample_t);
+                det.update(&fb, sp, dt)
+            };
             batch.run_id = fb.run_id;
             batch.source_id = source_id;
             batch_seq += 1;

@@ -42,10 +42,24 @@ struct Args {
     #[arg(long, default_value_t = 1.0)]
     time_scale: f64,
     /// Ticks by which contact reports may arrive late and still be applied exactly (default:
-    /// 4 ticks of debounce and handling plus 2 ms of wall-clock delivery at this rate and
-    /// time scale).
+    /// what the sensors need to confirm a touch-down, from the servo bridge's feedback delay
+    /// and period and the contact monitor's debounce, plus 2 ticks of handling and 2 ms of
+    /// wall-clock delivery at this rate and time scale).
     #[arg(long)]
     contact_latency_ticks: Option<u32>,
+    /// A touch-down reported within this descent of a transfer's planned end is on time, mm
+    /// (default: the larger of the scenario's `gait.touchdown-tolerance-mm` and what the
+    /// servo bridge's sensors call for).
+    #[arg(long)]
+    landing_tolerance_mm: Option<f64>,
+    /// End the walk by itself once the gait time passes this many cycles (or the gait
+    /// halts), after the ticks that make its last events final: a run that ends at the same
+    /// tick every time.
+    #[arg(long)]
+    end_cycles: Option<f64>,
+    /// End the walk by itself at this time, s (as --end-cycles).
+    #[arg(long)]
+    end_time_s: Option<f64>,
     /// Stop after this many ticks (0: run until terminated).
     #[arg(long, default_value_t = 0)]
     max_ticks: u64,
@@ -119,7 +133,23 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     if let Err(e) = wavecrab_messages::check_instance(&args.instance) {
         return usage(format!("--instance: {e}"));
     }
-    let params = scenario.params;
+    let mut params = scenario.params;
+    if let Some(t) = args.landing_tolerance_mm {
+        if !(t.is_finite() && t >= wavecrab_gait::sensor::MIN_TOLERANCE_MM && t <= 50.0) {
+            return usage(format!(
+                "--landing-tolerance-mm must be from {} to 50 mm, got {t}",
+                wavecrab_gait::sensor::MIN_TOLERANCE_MM
+            ));
+        }
+    }
+    for (flag, v) in [("--end-cycles", args.end_cycles), ("--end-time-s", args.end_time_s)] {
+        if v.is_some_and(|v| !(v.is_finite() && v > 0.0)) {
+            return usage(format!(
+                "{flag} must be a positive number, got {}",
+                v.unwrap_or_default()
+            ));
+        }
+    }
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(&args.instance, "coordinator")?;
     let setpoints_pub = stack.publisher::<Setpoints>(Topic::Setpoints)?;
@@ -147,6 +177,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // otherwise be lost and the first ticks walk blind.
     let started = Instant::now();
     let (mut bridge, mut monitor) = (false, false);
+    let mut sensor = wavecrab_gait::SensorModel::IDEAL;
+    let mut debounce = 1;
+    let mut bridge_tolerance_mm = 0.0;
     while !(bridge && monitor) {
         if wavecrab_rt::terminated(&stop) {
             return Ok(ExitCode::SUCCESS);
@@ -160,10 +193,26 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         health_sub.wait(Duration::from_millis(100))?;
         while let Some(h) = health_sub.try_recv()? {
-            bridge |= h.process == process::SERVO_BRIDGE;
-            monitor |= h.process == process::CONTACT_MONITOR;
+            if h.version != VERSION {
+                continue;
+            }
+            if h.process == process::SERVO_BRIDGE {
+                bridge = true;
+                sensor.delay_samples = h.feedback_delay_samples;
+                sensor.every_ticks = h.feedback_every_ticks.max(1);
+                bridge_tolerance_mm = h.landing_tolerance_mm;
+            }
+            if h.process == process::CONTACT_MONITOR {
+                monitor = true;
+                debounce = h.debounce.max(1);
+            }
         }
     }
+    // What the sensors need: every transfer's end is decided with the report of a touch-down
+    // at that end in hand, and a landing within the sensors' tolerance of it is on time.
+    params.touchdown_tolerance_mm = args
+        .landing_tolerance_mm
+        .unwrap_or(params.touchdown_tolerance_mm.max(bridge_tolerance_mm));
 
     drop(health_sub);
     let rt = wavecrab_rt::preflight(&RtRequest {
@@ -178,16 +227,21 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::from(2));
     }
 
-    let latency = args
-        .contact_latency_ticks
-        .unwrap_or_else(|| 4 + (0.002 * args.tick_hz * args.time_scale).ceil() as u32);
+    let latency = args.contact_latency_ticks.unwrap_or_else(|| {
+        2 + sensor.confirmation_ticks(debounce) + (0.002 * args.tick_hz * args.time_scale).ceil() as u32
+    });
     if latency > wavecrab_gait::engine::MAX_LATENCY_TICKS {
         return usage(format!(
             "--contact-latency-ticks: {latency} exceeds the engine's window of {} ticks",
             wavecrab_gait::engine::MAX_LATENCY_TICKS
         ));
     }
-    tracing::info!("contact reports are applied exactly up to {latency} ticks late");
+    tracing::info!(
+        "contact reports are applied exactly up to {latency} ticks late (feedback {} sample(s) late every {} tick(s), debounce {debounce}); landings within {:.4} mm of a transfer's planned end are on time",
+        sensor.delay_samples,
+        sensor.every_ticks,
+        params.touchdown_tolerance_mm
+    );
     let run_id = wavecrab_messages::wall_ns();
     // Where the robot stands: a restarted coordinator walks on from there.
     let start = match measured_pose(&stack, &args, params.legs, &stop)? {
@@ -234,6 +288,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             l
         },
         reposition_ticks: walk.reposition_ticks(),
+        landing_tolerance_mm: params.touchdown_tolerance_mm,
+        feedback_delay_samples: sensor.delay_samples,
+        feedback_every_ticks: sensor.every_ticks,
+        debounce,
         publish_ns: 0,
     };
     config_pub.send(&config)?;
@@ -248,8 +306,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         process: process::COORDINATOR,
         state: state::RUNNING,
         rt_granted: rt.all_granted() as u8,
+        landing_tolerance_mm: params.touchdown_tolerance_mm,
         ..Health::default()
     };
+    // The walk ends by itself at this tick (the first past the end, plus the latency window
+    // that makes its events final).
+    let mut end_tick: Option<u64> = None;
     let health_every = ((args.tick_hz / 10.0).round() as u64).max(1);
     let mut inputs = [ContactReport {
         leg: 1,
@@ -294,7 +356,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let result = loop {
         heartbeat.beat();
-        if wavecrab_rt::terminated(&stop) || (args.max_ticks > 0 && tick >= args.max_ticks) {
+        if wavecrab_rt::terminated(&stop)
+            || (args.max_ticks > 0 && tick >= args.max_ticks)
+            || end_tick.is_some_and(|e| tick >= e)
+        {
             break Ok(());
         }
         let mut n = 0;
@@ -425,7 +490,20 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         sp.command_values = applied.1;
         setpoints_pub.send(&sp)?;
         last_sent = sp;
+        if end_tick.is_none()
+            && (args.end_cycles.is_some_and(|c| out.gait_time > c)
+                || args.end_time_s.is_some_and(|t| out.t_s >= t)
+                || ((args.end_cycles.is_some() || args.end_time_s.is_some())
+                    && out.mode == wavecrab_gait::GaitMode::Halted))
+        {
+            end_tick = Some(tick + latency as u64);
+        }
         for e in out.events.as_slice() {
+            if let wavecrab_gait::EventKind::TouchDown { early, early_mm } = e.kind {
+                if let Some(h) = health.landings.get_mut(e.leg as usize - 1) {
+                    h.add(early_mm, early);
+                }
+            }
             event_seq += 1;
             let mut m = GaitEvent::from_event(tick, e);
             m.seq = event_seq;

@@ -6,10 +6,10 @@ use wavecrab_servo::emulator::{mono_ns, take_wire_probe};
 use wavecrab_servo::hardware::Hardware;
 use wavecrab_sim::Scenario;
 
-use crate::backend::{Backend, Fake, SensorModel};
+use crate::backend::{Backend, Fake, FakeSensor};
 use crate::hw::HardwareBackend;
 
-const SENSOR: SensorModel = SensorModel::CLEAN;
+const SENSOR: FakeSensor = FakeSensor::CLEAN;
 
 /// Runs `cycles` backend cycles at `tick_hz` with the feet swaying 0.5 mm about the start
 /// pose and returns one latency per cycle, ns. With `hardware` (its buses emulated): from

@@ -240,6 +240,9 @@ pub struct HardwareBackend {
     fault: [u32; MAX_LEGS],
     clock: Arc<Clock>,
     safe_hold: bool,
+    /// Ticks carried out (cycles with time passing): places each reading on the declared
+    /// sensor's sample grid.
+    ticks: u64,
 }
 
 fn bus_err(bus: &str, msg: impl std::fmt::Display) -> String {
@@ -259,6 +262,7 @@ impl HardwareBackend {
             fault: [0; MAX_LEGS],
             clock: clock.clone(),
             safe_hold: false,
+            ticks: 0,
             hw: hw.clone(),
         };
         // One simulated robot behind every emulated CAN bus (they share it, in this thread).
@@ -1041,6 +1045,18 @@ impl Backend for HardwareBackend {
         "hardware"
     }
 
+    fn sensor(&self) -> (wavecrab_gait::SensorModel, f64) {
+        (self.hw.sensor, self.hw.foot_resolution_mm())
+    }
+
+    fn sample_lag(&self) -> u64 {
+        // The declared feedback path: `delay` samples late, measured every k-th tick.
+        let s = self.hw.sensor;
+        let every = s.every_ticks.max(1) as u64;
+        let sampled = self.ticks.saturating_sub(s.delay_samples as u64) / every * every;
+        self.ticks - sampled
+    }
+
     fn check_target(&self, leg: usize, p: Vec3) -> Result<(), wavecrab_servo::kinematics::KinematicsError> {
         self.hw.legs[leg].kinematics.to_actuators(p).map(|_| ())
     }
@@ -1055,6 +1071,9 @@ impl Backend for HardwareBackend {
 
     fn cycle(&mut self, t0_s: f64, dt_s: f64, targets: &[Vec3], out: &mut Feedback) -> Result<(), BackendError> {
         self.clock.set(t0_s, t0_s + dt_s);
+        if dt_s > 0.0 {
+            self.ticks += 1;
+        }
         for (i, l) in self.hw.legs.iter().enumerate() {
             // The bridge checked every target; one that still fails keeps the last valid.
             if let Ok(u) = l.kinematics.to_actuators(targets[i]) {
@@ -1085,6 +1104,7 @@ impl Backend for HardwareBackend {
         let legs = self.hw.legs.len();
         out.legs = legs as u32;
         out.t_s = t0_s + dt_s;
+        out.sample_t_s = out.t_s - self.sample_lag() as f64 * dt_s;
         for (i, l) in self.hw.legs.iter().enumerate() {
             out.foot_mm[i] = PointMm::from(l.kinematics.to_foot(self.present[i]));
             out.contact_force_n[i] = match l.load_axis {
@@ -1168,12 +1188,12 @@ impl Backend for HardwareBackend {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::backend::SensorModel;
+    use crate::backend::FakeSensor;
     use std::path::{Path, PathBuf};
     use wavecrab_servo::emulator::{Fault, FaultKind};
     use wavecrab_sim::Scenario;
 
-    const SENSOR: SensorModel = SensorModel::CLEAN;
+    const SENSOR: FakeSensor = FakeSensor::CLEAN;
 
     fn repo(p: &str) -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(p)

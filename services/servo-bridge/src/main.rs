@@ -17,7 +17,7 @@ use wavecrab_messages::{
 use wavecrab_rt::supervisor::Heartbeat;
 use wavecrab_sim::Scenario;
 
-use backend::{Backend, Fake, SensorModel};
+use backend::{Backend, Fake, FakeSensor};
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 enum BackendKind {
@@ -59,9 +59,10 @@ struct Args {
     /// Fake contact sensor: force of a loaded foot, N.
     #[arg(long, default_value_t = 100.0)]
     contact_force_n: f64,
-    /// Fake contact sensor: noise amplitude, N.
-    #[arg(long, default_value_t = 0.0)]
-    contact_noise_n: f64,
+    /// Fake contact sensor: noise amplitude, N (default: the scenario's
+    /// `plant.sensor.load-noise-n`).
+    #[arg(long)]
+    contact_noise_n: Option<f64>,
     /// Fake contact sensor: one-sample bounce this many samples after each touch-down (0: none).
     #[arg(long, default_value_t = 0)]
     contact_bounce_after: u32,
@@ -133,9 +134,20 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::from(2));
     }
     let gait = Gait::new(scenario.params);
-    let sensor = SensorModel {
+    let mut model = scenario.sensor;
+    if let Some(n) = args.contact_noise_n {
+        if !(n.is_finite() && (0.0..=wavecrab_gait::sensor::bounds::LOAD_NOISE_N).contains(&n)) {
+            eprintln!(
+                "--contact-noise-n must be from 0 to {} N, got {n}",
+                wavecrab_gait::sensor::bounds::LOAD_NOISE_N
+            );
+            return Ok(ExitCode::from(2));
+        }
+        model.load_noise_n = n;
+    }
+    let sensor = FakeSensor {
+        model,
         force_n: args.contact_force_n,
-        noise_n: args.contact_noise_n,
         bounce_after: args.contact_bounce_after,
         stuck_leg: args.contact_stuck_leg,
         seed: args.seed,
@@ -200,7 +212,16 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
             hw_rate_hz = hw.loop_hz;
             let start = wavecrab_gait::engine::initial_pose(scenario.params);
-            match hw::HardwareBackend::open(hw, || Fake::new(&scenario, sensor), &start[..gait.legs]) {
+            // The emulated robot reads as the description says the real one does (its
+            // positions are whole units of each bus already).
+            let emulated = FakeSensor {
+                model: wavecrab_gait::SensorModel {
+                    quantum_mm: 0.0,
+                    ..hw.sensor
+                },
+                ..sensor
+            };
+            match hw::HardwareBackend::open(hw, || Fake::new(&scenario, emulated), &start[..gait.legs]) {
                 Ok(b) => Box::new(b),
                 Err(e) => {
                     eprintln!("{}: bring-up failed, nothing moved: {e}", path.display());
@@ -234,10 +255,27 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     heartbeat.ready();
 
     let legs = gait.legs;
+    // What the coordinator sizes its contact latency window and landing tolerance from.
+    let (sensor_model, quantum_mm) = backend.sensor();
+    let landing_tolerance_mm = sensor_model.landing_tolerance_mm(quantum_mm);
+    tracing::info!(
+        "sensors: {} foot{}, positions to {:.4} mm, load noise {} N, feedback {} sample(s) late every {} tick(s), {}: landings within {:.4} mm of a transfer's planned end are on time",
+        if sensor_model.compliance_mm > 0.0 { "compliant" } else { "rigid" },
+        if sensor_model.compliance_mm > 0.0 { format!(" ({} mm)", sensor_model.compliance_mm) } else { String::new() },
+        sensor_model.quantum_mm.max(quantum_mm),
+        sensor_model.load_noise_n,
+        sensor_model.delay_samples,
+        sensor_model.every_ticks,
+        if sensor_model.edge_timestamp { "timestamped edges" } else { "no edge timestamps" },
+        landing_tolerance_mm
+    );
     let mut health = Health {
         version: VERSION,
         process: process::SERVO_BRIDGE,
         state: state::HOLDING,
+        feedback_delay_samples: sensor_model.delay_samples,
+        feedback_every_ticks: sensor_model.every_ticks.max(1),
+        landing_tolerance_mm,
         ..Health::default()
     };
     let mut bridge = Bridge::new(
@@ -378,6 +416,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                     heartbeat.set_reason(reason::SAFE_HOLD);
                 }
             }
+            fb.sample_tick = sp.tick.saturating_sub(backend.sample_lag());
             feedback_pub.send(&fb)?;
             last_fb = fb;
             bridge.last_tick = sp.tick;
@@ -414,6 +453,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 }
             }
             fb.tick = bridge.last_tick;
+            fb.sample_tick = bridge.last_tick;
             fb.run_id = bridge.run_id;
             fb.holding = 1;
             fb.seq += 1;

@@ -15,7 +15,7 @@ use wavecrab_messages::Feedback;
 use wavecrab_servo::can::SocketCan;
 use wavecrab_servo::emulator::{Cia402Drive, Mechanism};
 use wavecrab_servo::hardware::{Hardware, Link};
-use wavecrab_servo_bridge::backend::{Backend, Fake, SensorModel};
+use wavecrab_servo_bridge::backend::{Backend, Fake, FakeSensor};
 use wavecrab_servo_bridge::hw::HardwareBackend;
 use wavecrab_sim::Scenario;
 
@@ -60,7 +60,7 @@ fn walk_on_vcan0(sock: SocketCan) -> Result<(), Failed> {
     can.interface = "vcan0".into();
     let s = Scenario::load(&repo("scenarios/o-type.toml")).unwrap();
     let start = wavecrab_gait::engine::initial_pose(s.params);
-    let mut b = HardwareBackend::open(hw, || Fake::new(&s, SensorModel::CLEAN), &start[..1])?;
+    let mut b = HardwareBackend::open(hw, || Fake::new(&s, FakeSensor::CLEAN), &start[..1])?;
     let home = b.measured_feet().unwrap()[0];
     let target = home + Vec3::new(5.0, 0.0, 10.0);
     let mut fb = Feedback::default();

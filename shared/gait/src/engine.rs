@@ -119,6 +119,10 @@ pub enum EventKind {
     TouchDown {
         /// Whether it was early (a protrusion).
         early: bool,
+        /// How early the report put it against the planned end of the transfer, in mm of
+        /// descent at v_z ((t_end − t_report)·v_z; negative: late; NaN: not reported, a
+        /// blind touch-down). Within the landing tolerance it counts as on time.
+        early_mm: f64,
     },
     /// A transfer ended in the air (`nc`): hollow control starts.
     NoContact,
@@ -541,6 +545,16 @@ impl Core {
         }
     }
 
+    /// Where and when leg `i`'s transfer is planned to end: (t_end s, foot z mm), or None
+    /// when it is not in transfer (the end moves with the gait clock: this is the present
+    /// estimate).
+    pub fn planned_landing(&self, i: usize) -> Option<(f64, f64)> {
+        match self.legs[i] {
+            Leg::Transfer { plan, g_end, .. } => Some((self.t_of_g(g_end), plan.end_mm.z)),
+            _ => None,
+        }
+    }
+
     /// Local phase φ_L of leg `i` at `t`: [0, β] in support, (β, 1) in transfer, 1 beyond.
     pub fn local_phase(&self, i: usize, t: f64) -> f64 {
         let beta = self.g.p.duty_factor;
@@ -842,11 +856,13 @@ impl Core {
             Leg::Transfer { plan, g_lift, g_end } => {
                 let t_end = self.t_of_g(g_end);
                 let before = self.lsm_at(t);
+                let early_mm = (t_end - c.t_s) * p.vz_mm_s;
                 if t >= t_end - 1e-12 {
                     // On time: placed exactly where the transfer ends.
                     self.touch_down(i, plan.end_mm, t, g_end + beta, g_end + 1.0, 0.0);
                     let after = self.lsm_at(t);
-                    events.push(self.event(t, i + 1, EventKind::TouchDown { early: false }, before, after));
+                    let kind = EventKind::TouchDown { early: false, early_mm };
+                    events.push(self.event(t, i + 1, kind, before, after));
                     return;
                 }
                 let g_c = self.gait_time_at(t);
@@ -878,7 +894,8 @@ impl Core {
                 };
                 self.touch_down(i, pos, t, liftoff_g, g_end + 1.0, ext);
                 let after = self.lsm_at(t);
-                events.push(self.event(t, i + 1, EventKind::TouchDown { early: true }, before, after));
+                let kind = EventKind::TouchDown { early: true, early_mm };
+                events.push(self.event(t, i + 1, kind, before, after));
                 let stroke = protrusion::protrusion_stroke(p.stroke_mm, t_m, p.speed_mm_s);
                 events.push(self.event(
                     t,
@@ -939,7 +956,11 @@ impl Core {
             let before = self.lsm_at(t);
             self.touch_down(i, plan.end_mm, t, g_end + self.g.p.duty_factor, g_end + 1.0, 0.0);
             let after = self.lsm_at(t);
-            events.push(self.event(t, i + 1, EventKind::TouchDown { early: false }, before, after));
+            let kind = EventKind::TouchDown {
+                early: false,
+                early_mm: f64::NAN,
+            };
+            events.push(self.event(t, i + 1, kind, before, after));
             return;
         }
         // No touch-down by the end of the transfer: hollow control over leg i (Section 5).
@@ -1190,6 +1211,12 @@ pub struct TickOutput {
     pub leg_state: [LegState; MAX_LEGS],
     /// Local phase of each leg.
     pub local_phase: [f64; MAX_LEGS],
+    /// Planned end of each leg's transfer, s (NaN when not in transfer).
+    pub landing_t_s: [f64; MAX_LEGS],
+    /// Foot height at the planned end of each leg's transfer, mm (NaN when not in transfer).
+    pub landing_z_mm: [f64; MAX_LEGS],
+    /// A touch-down reported within this descent of a transfer's planned end is on time, mm.
+    pub landing_tolerance_mm: f64,
     /// The gait's stroke, mm (as committed: lags `t_s` by the latency window).
     pub stroke_mm: f64,
     /// Current period, s (as committed).
@@ -1269,6 +1296,9 @@ impl Engine {
                 setpoints_mm: [Vec3::zeros(); MAX_LEGS],
                 leg_state: [LegState::Support; MAX_LEGS],
                 local_phase: [0.0; MAX_LEGS],
+                landing_t_s: [f64::NAN; MAX_LEGS],
+                landing_z_mm: [f64::NAN; MAX_LEGS],
+                landing_tolerance_mm: params.touchdown_tolerance_mm,
                 stroke_mm: 0.0,
                 period_s: 0.0,
                 speed_mm_s: 0.0,
@@ -1439,6 +1469,9 @@ impl Engine {
             o.setpoints_mm[i] = core.foot(i, t);
             o.leg_state[i] = core.leg_state(i);
             o.local_phase[i] = core.local_phase(i, t);
+            let (lt, lz) = core.planned_landing(i).unwrap_or((f64::NAN, f64::NAN));
+            o.landing_t_s[i] = lt;
+            o.landing_z_mm[i] = lz;
         }
         o.stroke_mm = core.stroke_mm();
         let (period, speed) = core.period_and_speed();
@@ -1481,7 +1514,7 @@ mod blind_tests {
         let lifts = kinds.iter().filter(|k| matches!(k, EventKind::LiftOff { .. })).count();
         let downs = kinds
             .iter()
-            .filter(|k| matches!(k, EventKind::TouchDown { early: false }))
+            .filter(|k| matches!(k, EventKind::TouchDown { early: false, .. }))
             .count();
         assert!(lifts >= 1 && downs >= lifts - 1, "{kinds:?}");
         e.request_stop();

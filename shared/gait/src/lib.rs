@@ -13,6 +13,7 @@
 //! | [`stability`] | longitudinal stability margin |
 //! | [`engine`] | the state machine that combines them |
 //! | [`reposition`] | starting from a measured pose (not in the paper) |
+//! | [`sensor`] | reading landings from real sensors: tolerance and confirmation delay (not in the paper) |
 //!
 //! The crate reads no clock, does no I/O and allocates nothing per tick.
 
@@ -27,6 +28,7 @@ pub mod hollow;
 pub mod params;
 pub mod protrusion;
 pub mod reposition;
+pub mod sensor;
 pub mod stability;
 pub mod timing;
 
@@ -40,3 +42,4 @@ pub use gait::Gait;
 pub use geometry::{Vec2, Vec3};
 pub use params::{ConfigError, ConfigErrors, GaitParams, RawGait, SpeedError};
 pub use reposition::{RepositionError, RepositionPlan, Walk};
+pub use sensor::SensorModel;

@@ -463,19 +463,19 @@ fn key_at(src: &str, line: usize) -> String {
         .unwrap_or_default()
 }
 
-struct Validator<'a> {
-    src: &'a str,
-    file: &'a str,
-    table: &'a str,
-    errors: Vec<ConfigError>,
+pub(crate) struct Validator<'a> {
+    pub(crate) src: &'a str,
+    pub(crate) file: &'a str,
+    pub(crate) table: &'a str,
+    pub(crate) errors: Vec<ConfigError>,
 }
 
 impl Validator<'_> {
-    fn get<T: Copy>(&mut self, v: &Option<Spanned<T>>, _key: &str, default: T) -> T {
+    pub(crate) fn get<T: Copy>(&mut self, v: &Option<Spanned<T>>, _key: &str, default: T) -> T {
         v.as_ref().map_or(default, |s| *s.get_ref())
     }
 
-    fn fail<T>(&mut self, v: &Option<Spanned<T>>, key: &str, message: String) {
+    pub(crate) fn fail<T>(&mut self, v: &Option<Spanned<T>>, key: &str, message: String) {
         let span = v.as_ref().map(|s| s.span());
         let full = if self.table.is_empty() {
             key.to_owned()

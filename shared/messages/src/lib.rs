@@ -16,7 +16,7 @@ use wavecrab_gait::{ContactReport, Event, EventKind, GaitMode, LegState, StopRea
 pub use wavecrab_gait::MAX_LEGS;
 
 /// Protocol version carried by every payload; a process refuses samples of another version.
-pub const VERSION: u32 = 4;
+pub const VERSION: u32 = 5;
 
 /// A point in the body frame, mm.
 #[derive(
@@ -91,6 +91,17 @@ pub struct Setpoints {
     pub leg_state: [u8; MAX_LEGS],
     /// Local phase of each leg.
     pub local_phase: [f64; MAX_LEGS],
+    /// Planned end of each leg's transfer, s (NaN: not in transfer; `null` when recorded).
+    #[serde(deserialize_with = "nan::array")]
+    #[schemars(with = "[Option<f64>; MAX_LEGS]")]
+    pub landing_t_s: [f64; MAX_LEGS],
+    /// Foot height at that planned end, body frame, mm (NaN: not in transfer).
+    #[serde(deserialize_with = "nan::array")]
+    #[schemars(with = "[Option<f64>; MAX_LEGS]")]
+    pub landing_z_mm: [f64; MAX_LEGS],
+    /// A touch-down this close above the planned end (mm of descent) is on time; only an
+    /// earlier one is an early contact.
+    pub landing_tolerance_mm: f64,
     /// Gait stroke, mm.
     pub stroke_mm: f64,
     /// Period, s.
@@ -134,6 +145,12 @@ pub struct Feedback {
     pub tick: u64,
     /// Time at the end of the tick, s.
     pub t_s: f64,
+    /// The tick at whose end the values below were measured: `tick` minus the feedback
+    /// delay, or earlier where the bus measures only every k-th tick (a repeated value is
+    /// not a new measurement). 0: unknown, taken as `tick`.
+    pub sample_tick: u64,
+    /// Time of that measurement, s.
+    pub sample_t_s: f64,
     /// Measured foot positions, body frame.
     pub foot_mm: [PointMm; MAX_LEGS],
     /// Foot contact force, N (a switch reports 0 or its nominal force).
@@ -334,7 +351,7 @@ impl GaitEvent {
         };
         let (kind, code, values) = match e.kind {
             EventKind::LiftOff { stroke_mm } => (EventCode::LiftOff, 0, [stroke_mm, 0.0, 0.0, 0.0]),
-            EventKind::TouchDown { early } => (EventCode::TouchDown, early as u8, [0.0; 4]),
+            EventKind::TouchDown { early, early_mm } => (EventCode::TouchDown, early as u8, [early_mm, 0.0, 0.0, 0.0]),
             EventKind::NoContact => (EventCode::NoContact, 0, [0.0; 4]),
             EventKind::Contact => (EventCode::Contact, 0, [0.0; 4]),
             EventKind::ExtraTransferEnd => (EventCode::ExtraTransferEnd, 0, [0.0; 4]),
@@ -378,7 +395,10 @@ impl GaitEvent {
         let v = self.values;
         let kind = match self.kind {
             1 => EventKind::LiftOff { stroke_mm: v[0] },
-            2 => EventKind::TouchDown { early: self.code != 0 },
+            2 => EventKind::TouchDown {
+                early: self.code != 0,
+                early_mm: v[0],
+            },
             3 => EventKind::NoContact,
             4 => EventKind::Contact,
             5 => EventKind::ExtraTransferEnd,
@@ -545,8 +565,91 @@ pub struct Health {
     pub fault_bus: u8,
     /// Servo bridge: that device's ID (servo ID, CANopen node, motor ID).
     pub fault_device: u16,
+    /// Servo bridge: samples by which its feedback lags the tick it answers.
+    pub feedback_delay_samples: u32,
+    /// Servo bridge: its feedback is measured every this many ticks (0: not a bridge).
+    pub feedback_every_ticks: u32,
+    /// Contact monitor: fresh samples that confirm a touch-down or a lift.
+    pub debounce: u32,
+    /// Servo bridge: the landing tolerance its sensors call for, mm of descent; coordinator:
+    /// the one in force.
+    pub landing_tolerance_mm: f64,
+    /// Coordinator: per leg, how early each touch-down was reported against its transfer's
+    /// planned end, binned at [`LANDING_EDGES_MM`].
+    pub landings: [LandingHistogram; MAX_LEGS],
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
+}
+
+/// Upper edges of the landing histogram's bins, mm of descent: how early a touch-down was
+/// reported against its transfer's planned end (negative: late). Bin k holds values below
+/// edge k and at or above edge k-1; the last bin the rest.
+pub const LANDING_EDGES_MM: [f64; 8] = [-0.5, -0.1, -0.02, 0.0, 0.02, 0.1, 0.5, 2.0];
+/// Bins of a [`LandingHistogram`].
+pub const LANDING_BINS: usize = LANDING_EDGES_MM.len() + 1;
+
+/// One leg's touch-downs against their planned ends (allocation-free).
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend, serde::Serialize, serde::Deserialize, schemars::JsonSchema)]
+#[repr(C)]
+pub struct LandingHistogram {
+    /// Touch-downs per bin of [`LANDING_EDGES_MM`].
+    pub counts: [u32; LANDING_BINS],
+    /// Touch-downs taken as on time.
+    pub on_time: u32,
+    /// Touch-downs taken as early contacts (protrusion control).
+    pub early: u32,
+    /// Earliest on-time touch-down, mm of descent (its margin to a spurious early contact
+    /// is the tolerance minus this); NaN: none yet.
+    #[serde(deserialize_with = "nan::f64")]
+    #[schemars(with = "Option<f64>")]
+    pub on_time_early_max_mm: f64,
+    /// Latest touch-down, mm of descent after the planned end (positive); NaN: none late.
+    #[serde(deserialize_with = "nan::f64")]
+    #[schemars(with = "Option<f64>")]
+    pub late_max_mm: f64,
+}
+
+impl Default for LandingHistogram {
+    fn default() -> Self {
+        Self {
+            counts: [0; LANDING_BINS],
+            on_time: 0,
+            early: 0,
+            on_time_early_max_mm: f64::NAN,
+            late_max_mm: f64::NAN,
+        }
+    }
+}
+
+impl LandingHistogram {
+    /// Counts a touch-down reported `early_mm` before its planned end (NaN: a blind one,
+    /// not counted), taken as early or on time.
+    pub fn add(&mut self, early_mm: f64, early: bool) {
+        if early_mm.is_nan() {
+            return;
+        }
+        let bin = LANDING_EDGES_MM
+            .iter()
+            .position(|e| early_mm < *e)
+            .unwrap_or(LANDING_BINS - 1);
+        self.counts[bin] += 1;
+        if early {
+            self.early += 1;
+        } else {
+            self.on_time += 1;
+            if !(self.on_time_early_max_mm >= early_mm) {
+                self.on_time_early_max_mm = early_mm;
+            }
+        }
+        if early_mm < 0.0 && !(self.late_max_mm >= -early_mm) {
+            self.late_max_mm = -early_mm;
+        }
+    }
+
+    /// Touch-downs counted.
+    pub fn total(&self) -> u32 {
+        self.on_time + self.early
+    }
 }
 
 /// The coordinator's settings (topic [`Topic::Config`]): what a replay needs besides the
@@ -577,6 +680,14 @@ pub struct CoordinatorConfig {
     /// Ticks spent moving the feet from `start_pose_mm` to the gait's initial pose, one leg
     /// at a time, before the gait's first tick (0: the robot stood in the initial pose).
     pub reposition_ticks: u64,
+    /// The landing tolerance in force, mm of descent (the engine's on-time window).
+    pub landing_tolerance_mm: f64,
+    /// The servo bridge's feedback delay, samples, that widened `contact_latency_ticks`.
+    pub feedback_delay_samples: u32,
+    /// The servo bridge's feedback period, ticks, that widened it.
+    pub feedback_every_ticks: u32,
+    /// The contact monitor's debounce, samples, that widened it.
+    pub debounce: u32,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -621,6 +732,9 @@ impl Setpoints {
             travel_mm: out.travel_mm,
             gait_time: out.gait_time,
             mode: mode_code(out.mode),
+            landing_t_s: out.landing_t_s,
+            landing_z_mm: out.landing_z_mm,
+            landing_tolerance_mm: out.landing_tolerance_mm,
             ..Setpoints::default()
         };
         for i in 0..out.legs {
@@ -804,7 +918,10 @@ mod tests {
     fn gait_events_round_trip() {
         let kinds = [
             EventKind::LiftOff { stroke_mm: 512.0 },
-            EventKind::TouchDown { early: true },
+            EventKind::TouchDown {
+                early: true,
+                early_mm: 12.5,
+            },
             EventKind::NoContact,
             EventKind::Contact,
             EventKind::ExtraTransferEnd,

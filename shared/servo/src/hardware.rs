@@ -27,7 +27,8 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 use toml::Spanned;
-use wavecrab_gait::{ConfigError, ConfigErrors, Vec3};
+use wavecrab_gait::sensor::RawSensor;
+use wavecrab_gait::{ConfigError, ConfigErrors, SensorModel, Vec3};
 
 use crate::budget::{self, Load};
 use crate::emulator::{Fault, FaultKind};
@@ -52,6 +53,8 @@ struct RawHardware {
     motor_model: Vec<Spanned<RawModel>>,
     #[serde(default)]
     emulator: RawEmulator,
+    #[serde(default)]
+    sensor: RawSensor,
 }
 
 #[derive(Debug, Deserialize)]
@@ -159,6 +162,10 @@ pub struct Hardware {
     pub buses: Vec<Bus>,
     /// Legs, in order.
     pub legs: Vec<LegHw>,
+    /// The feet's sensors and the feedback path (`[sensor]`): the bridge derives the landing
+    /// tolerance and its feedback's sample ticks from it, and `--emulate` reproduces it.
+    /// Positions are whole units of each bus, so the quantum follows from the kinematics.
+    pub sensor: SensorModel,
 }
 
 /// One bus.
@@ -247,6 +254,21 @@ pub struct LegHw {
 }
 
 impl Hardware {
+    /// Resolution of the feet the legs report, mm: the largest foot travel of one step of
+    /// an actuator reading (an encoder count; a 16-bit packed MIT position).
+    pub fn foot_resolution_mm(&self) -> f64 {
+        self.legs
+            .iter()
+            .map(|l| {
+                let q = match &self.buses[l.bus].link {
+                    Link::Mit { ranges, .. } => 2.0 * ranges.p_max_rad / 65535.0,
+                    _ => 1.0,
+                };
+                l.kinematics.foot_resolution_mm([q; AXES])
+            })
+            .fold(0.0, f64::max)
+    }
+
     /// Reads and checks a description file.
     pub fn load(path: &Path) -> Result<Self, String> {
         let src = std::fs::read_to_string(path)
@@ -735,7 +757,26 @@ impl Hardware {
                 count: f.count,
             });
         }
+        if let Some(e) = raw.sensor.edge_timestamp.as_ref().filter(|e| *e.get_ref()) {
+            v.err(
+                Some(e.span()),
+                "sensor.edge-timestamp",
+                "the buses carry no contact timestamps (Dynamixel, CiA 402 and MIT replies have none): leave it out"
+                    .into(),
+            );
+        }
+        let sensor = match SensorModel::from_raw(&raw.sensor, src, file, "sensor", false) {
+            Ok(s) => SensorModel {
+                edge_timestamp: false,
+                ..s
+            },
+            Err(e) => {
+                v.errors.extend(e.0);
+                SensorModel::IDEAL
+            }
+        };
         let hw = Hardware {
+            sensor,
             name: raw.name.unwrap_or_else(|| {
                 Path::new(file)
                     .file_stem()

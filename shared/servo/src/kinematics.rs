@@ -225,6 +225,19 @@ impl Leg {
         Ok(out)
     }
 
+    /// Largest foot travel, mm, that one step of `unit_quantum[k]` actuator units (a count
+    /// of the encoder, the step of a packed reply) can move the foot by: the resolution of
+    /// the feet this leg reports. A revolute joint's step is taken at the leg's full reach.
+    pub fn foot_resolution_mm(&self, unit_quantum: [f64; AXES]) -> f64 {
+        let (map, lever_mm) = match self {
+            Leg::Pantograph(l) => (&l.map, 1.0),
+            Leg::Revolute(l) => (&l.map, l.thigh_mm + l.shank_mm + l.abduction_offset_mm.abs()),
+        };
+        (0..AXES)
+            .map(|k| unit_quantum[k] / map[k].gain.abs() * lever_mm)
+            .fold(0.0, f64::max)
+    }
+
     /// Body-frame foot position of actuator values.
     pub fn to_foot(&self, units: [f64; AXES]) -> Vec3 {
         match self {

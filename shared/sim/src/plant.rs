@@ -104,6 +104,17 @@ impl Plant {
         &self.on_ground[..self.legs]
     }
 
+    /// Height of the ground under foot `i` where it is now, mm (its foothold's cell inside
+    /// the cell, the base plane elsewhere).
+    pub fn ground_z_mm(&self, i: usize) -> f64 {
+        let d = self.foot[i].xy() - self.cell_centre[i];
+        if d.x.abs() <= self.half_cell && d.y.abs() <= self.half_cell {
+            self.cell_z(i)
+        } else {
+            self.base_z
+        }
+    }
+
     /// Ground of the cell under leg `i`'s current foothold target.
     fn cell_z(&self, i: usize) -> f64 {
         self.base_z + self.terrain.height(i, self.foothold[i])
@@ -114,6 +125,11 @@ impl Plant {
     /// quantization).
     pub fn set_lift_threshold_mm(&mut self, mm: f64) {
         self.lift_mm = mm;
+    }
+
+    /// See [`Plant::set_lift_threshold_mm`].
+    pub fn lift_threshold_mm(&self) -> f64 {
+        self.lift_mm
     }
 
     /// Moves every foot toward its setpoint over `(t0_s, t0_s + dt_s]` and returns the
@@ -150,7 +166,9 @@ impl Plant {
             }
             let new = old + step;
             if self.on_ground[i] {
-                if new.z > self.stand_z[i] + self.lift_mm {
+                // It lifts once its target is above the threshold (not the tick's step: the
+                // step is bounded by the speed limit and may be shorter than the threshold).
+                if sp.z > self.stand_z[i] + self.lift_mm && new.z > self.stand_z[i] {
                     self.on_ground[i] = false;
                     self.foothold[i] += 1;
                     self.foot[i] = new;

@@ -11,6 +11,14 @@
 //! vxy-max-mm-s = 100   # per horizontal axis; default: the gait's vxy-max-mm-s
 //! vz-max-mm-s = 50     # default: the gait's vz-max-mm-s
 //! accel-max-mm-s2 = 500  # per-axis acceleration limit; default: none
+//! [plant.sensor]       # the fake backend's sensors (wavecrab_gait::sensor); default: ideal
+//! foot = "compliant"   # or "rigid" (default)
+//! compliance-mm = 0.5  # the load reading rises over the last 0.5 mm above the ground
+//! position-quantum-mm = 0.005
+//! load-noise-n = 5
+//! feedback-delay-samples = 1
+//! feedback-every-ticks = 2
+//! edge-timestamp = false
 //! [terrain]
 //! cell-mm = 120        # side of a foothold cell
 //! [[terrain.cell]]
@@ -26,7 +34,8 @@
 
 use serde::Deserialize;
 use toml::Spanned;
-use wavecrab_gait::{ConfigErrors, GaitParams, RawGait};
+use wavecrab_gait::sensor::RawSensor;
+use wavecrab_gait::{ConfigErrors, GaitParams, RawGait, SensorModel};
 
 use crate::plant::PlantLimits;
 use crate::terrain::{Terrain, MAX_FOOTHOLDS};
@@ -59,6 +68,8 @@ struct RawPlant {
     vxy_max_mm_s: Option<Spanned<f64>>,
     vz_max_mm_s: Option<Spanned<f64>>,
     accel_max_mm_s2: Option<Spanned<f64>>,
+    #[serde(default)]
+    sensor: RawSensor,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -102,6 +113,9 @@ pub struct Scenario {
     pub tick_hz: f64,
     /// Simulated leg limits.
     pub limits: PlantLimits,
+    /// The simulated robot's sensors (the stack's fake backend; the offline simulator's
+    /// contacts are exact).
+    pub sensor: SensorModel,
     /// Terrain.
     pub terrain: Terrain,
 }
@@ -164,6 +178,13 @@ impl Scenario {
                 .accel_max_mm_s2
                 .as_ref()
                 .map(|_| e.positive(&raw.plant.accel_max_mm_s2, "plant.accel-max-mm-s2", 1.0)),
+        };
+        let sensor = match SensorModel::from_raw(&raw.plant.sensor, src, file, "plant.sensor", true) {
+            Ok(s) => s,
+            Err(se) => {
+                e.list.extend(se.0);
+                SensorModel::IDEAL
+            }
         };
         let cell_mm = e.positive(&raw.terrain.cell_mm, "terrain.cell-mm", DEFAULT_CELL_MM);
         let legs = params.as_ref().map(|p| p.legs).unwrap_or(4);
@@ -251,6 +272,7 @@ impl Scenario {
             cycles,
             tick_hz,
             limits,
+            sensor,
             terrain,
         })
     }

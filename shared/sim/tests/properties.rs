@@ -23,6 +23,7 @@ fn scenario(p: GaitParams, terrain: Terrain, cycles: u32) -> Scenario {
             vz_max_mm_s: p.vz_max_mm_s,
             accel_max_mm_s2: None,
         },
+        sensor: wavecrab_gait::SensorModel::IDEAL,
         terrain,
     }
 }
