@@ -33,6 +33,8 @@ struct LegTrack {
     loaded: bool,
     run: u32,
     edge_t: f64,
+    /// Time of the fresh sample before the change was first seen: it began after this.
+    edge_after_t: f64,
     edge_pos: PointMm,
     /// The change being confirmed began more than the landing tolerance above the planned
     /// end of the transfer: an early contact.
@@ -164,6 +166,7 @@ impl Detector {
                         t_sample
                     };
                     t.edge_pos = fb.foot_mm[i];
+                    t.edge_after_t = t_sample - dt_s;
                     // Early only when it began above the planned end by more than the
                     // landing tolerance (mm of descent).
                     t.edge_early = leg_state == Some(1)
@@ -201,7 +204,7 @@ impl Detector {
             // A transfer that ended with the foot in the air: decided once the debounce can
             // no longer confirm a touch-down that began at or before the end (one still
             // being confirmed decides it as a touch-down instead).
-            let confirming = t.run > 0 && !t.loaded && !(t.edge_t > t.end_t + 1e-9);
+            let confirming = t.run > 0 && !t.loaded && !(t.edge_after_t > t.end_t + 1e-9);
             if leg_state == Some(2) && !t.loaded && !t.end_decided && !confirming {
                 t.end_decided = true;
                 push(

@@ -1,7 +1,7 @@
 //! wavecrab-contact-monitor: turns servo feedback into touch-down, early-contact and
 //! no-contact events for the coordinator (its only source of contact information).
 
-mod detect;
+use wavecrab_contact_monitor::{detect, Monitor};
 
 use clap::Parser;
 use std::process::ExitCode;
@@ -70,14 +70,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let setpoints_sub = stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?;
     let contacts_pub = stack.publisher::<ContactBatch>(Topic::Contacts)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
-    let mut det = detect::Detector::new(detect::Settings {
+    let mut mon = Monitor::new(detect::Settings {
         force_threshold_n: args.force_threshold_n,
         debounce: args.debounce,
         tracking_mm: args.tracking_mm,
     });
-    // Recent setpoints by tick, to read each feedback against the targets of its tick.
-    const RING: usize = 64;
-    let mut ring = [Setpoints::default(); RING];
     let mut health = Health {
         version: VERSION,
         process: process::CONTACT_MONITOR,
@@ -86,9 +83,6 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         ..Health::default()
     };
     let mut last_health = Instant::now() - Duration::from_secs(1);
-    // The last fresh measurement: its tick and time (a bus that measures every k-th tick
-    // repeats one; a repeat is no new sample for the debounce).
-    let mut last_sample: (u64, u64, f64) = (0, 0, 0.0);
     let mut invalid = 0u64;
     let mut last_batch = ContactBatch::default();
     let mut reconnect_max_ns = 0u64;
@@ -100,7 +94,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     while !wavecrab_rt::terminated(&stop) {
         heartbeat.beat();
         if last_health.elapsed() >= Duration::from_millis(100) {
-            health.dropped = invalid + det.gaps;
+            health.dropped = invalid + mon.det.gaps;
             health.loop_allocations = wavecrab_rt::alloc_count::allocations();
             health.reconnect_allocations = wavecrab_rt::alloc_count::housekeeping_allocations();
             health.reconnect_max_ns = reconnect_max_ns;
@@ -118,9 +112,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         })?;
         reconnect_max_ns = reconnect_max_ns.max(wavecrab_rt::now_ns() - t0);
         while let Some(sp) = setpoints_sub.try_recv()? {
-            if sp.version == VERSION {
-                ring[(sp.tick as usize) % RING] = sp;
-            }
+            mon.setpoints(&sp);
         }
         while let Some(fb) = feedback_sub.try_recv()? {
             if fb.version != VERSION {
@@ -140,36 +132,16 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
             // The setpoints of this tick normally arrived before its feedback.
             while let Some(sp) = setpoints_sub.try_recv()? {
-                if sp.version == VERSION {
-                    ring[(sp.tick as usize) % RING] = sp;
-                }
+                mon.setpoints(&sp);
             }
-            det.note_tick(fb.tick);
-            // Read against the setpoints of the tick it was measured at (late feedback is
-            // paired with the targets it shows the legs following).
-            let sample_tick = if fb.sample_tick != 0 { fb.sample_tick } else { fb.tick };
-            let sample_t = if fb.sample_tick != 0 { fb.sample_t_s } else { fb.t_s };
-            let mut batch = if (fb.run_id, sample_tick) == (last_sample.0, last_sample.1) {
-                // The same measurement again: nothing new to conclude.
-                ContactBatch {
-                    version: VERSION,
-                    tick: fb.tick,
-                    ..ContactBatch::default()
-                }
-            } else {
-                let sp = &ring[(sample_tick as usize) % RING];
-                let sp = (sp.tick == sample_tick && sp.run_id == fb.run_id).then_some(sp);
-                let dt = (sample_t - last_sample.2).max(0.0);
-                last_sample = (fb.run_id, sample_tick, sample_t);
-                det.update(&fb, sp, dt)
-            };
+            let mut batch = mon.feedback(&fb);
             batch.run_id = fb.run_id;
             batch.source_id = source_id;
             batch_seq += 1;
             batch.seq = batch_seq;
             contacts_pub.send(&batch)?;
             last_batch = batch;
-            if det.stuck_legs != 0 {
+            if mon.det.stuck_legs != 0 {
                 health.reason = reason::SENSOR_STUCK;
                 heartbeat.set_reason(reason::SENSOR_STUCK);
             }

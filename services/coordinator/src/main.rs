@@ -43,8 +43,8 @@ struct Args {
     time_scale: f64,
     /// Ticks by which contact reports may arrive late and still be applied exactly (default:
     /// what the sensors need to confirm a touch-down, from the servo bridge's feedback delay
-    /// and period and the contact monitor's debounce, plus 2 ticks of handling and 2 ms of
-    /// wall-clock delivery at this rate and time scale).
+    /// and period and the contact monitor's debounce, plus 2 ticks of handling and, in real
+    /// time, 5 ms of wall-clock delivery at this rate and time scale).
     #[arg(long)]
     contact_latency_ticks: Option<u32>,
     /// A touch-down reported within this descent of a transfer's planned end is on time, mm
@@ -227,9 +227,16 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::from(2));
     }
 
-    let latency = args.contact_latency_ticks.unwrap_or_else(|| {
-        2 + sensor.confirmation_ticks(debounce) + (0.002 * args.tick_hz * args.time_scale).ceil() as u32
-    });
+    // 5 ms of wall clock for the delivery from the bridge through the monitor (lockstep
+    // waits for each batch: none).
+    let delivery = if args.lockstep {
+        0
+    } else {
+        (0.005 * args.tick_hz * args.time_scale).ceil() as u32
+    };
+    let latency = args
+        .contact_latency_ticks
+        .unwrap_or_else(|| sensor.contact_latency_ticks(debounce, delivery));
     if latency > wavecrab_gait::engine::MAX_LATENCY_TICKS {
         return usage(format!(
             "--contact-latency-ticks: {latency} exceeds the engine's window of {} ticks",

@@ -89,6 +89,13 @@ impl SensorModel {
         self.delay_samples + every * debounce.max(1)
     }
 
+    /// The engine's contact latency window, ticks: the confirmation delay at `debounce`, 2
+    /// ticks of handling (a batch concluded at one tick is applied at the next), and
+    /// `delivery_ticks` of wall-clock delivery between the processes.
+    pub fn contact_latency_ticks(&self, debounce: u32, delivery_ticks: u32) -> u32 {
+        2 + self.confirmation_ticks(debounce) + delivery_ticks
+    }
+
     /// Reads a `[... .sensor]` table (see the README's sensor table). `quantum_key`: whether
     /// the table may set `position-quantum-mm` (hardware descriptions derive it from the
     /// counts instead).
