@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 use wavecrab_sim::{run, Report, RunOptions, Scenario};
 
 mod bench;
+mod landings;
 mod log;
 mod plot;
 mod replay;

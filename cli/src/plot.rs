@@ -36,6 +36,8 @@ struct Data {
     name: String,
     legs: usize,
     crab_angle_rad: f64,
+    /// Depth of the base plane below the body, mm (heights are drawn relative to it).
+    base_height_mm: f64,
     setpoints: Vec<Setpoints>,
     feedback: Vec<Feedback>,
     contacts: Vec<ContactBatch>,
@@ -267,7 +269,8 @@ fn footholds(d: &Data) -> Vec<Foothold> {
                 leg: e.leg,
                 x_mm: e.pos_mm.x + travel * cos,
                 y_mm: e.pos_mm.y + travel * sin,
-                z_mm: e.pos_mm.z,
+                // Relative to the base plane: the heights scenario files give.
+                z_mm: e.pos_mm.z + d.base_height_mm,
                 hole: e.kind == contact_kind::NO_CONTACT,
             });
         }
@@ -284,7 +287,7 @@ fn terrain<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d
     let mut c = ChartBuilder::on(root)
         .caption(
             format!(
-                "{}: terrain found by the feet (world frame; colour and label: height in mm; x: hole)",
+                "{}: terrain found by the feet (world frame; colour and label: leg and height above the base plane, mm; x: hole)",
                 d.name
             ),
             ("sans-serif", 18),
@@ -312,12 +315,13 @@ fn terrain<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d
     )?
     .label("hole (no contact)")
     .legend(|(x, y)| Cross::new((x + 10, y), 5, BLACK));
-    for p in f.iter().filter(|p| !p.hole) {
-        c.draw_series([Text::new(
-            format!("{} {:.0}", p.leg, p.z_mm),
-            (p.x_mm, p.y_mm),
-            ("sans-serif", 10),
-        )])?;
+    for p in &f {
+        let label = if p.hole {
+            format!("{} hole", p.leg)
+        } else {
+            format!("{} {:+.0}", p.leg, p.z_mm)
+        };
+        c.draw_series([Text::new(label, (p.x_mm, p.y_mm), ("sans-serif", 10))])?;
     }
     c.configure_series_labels()
         .border_style(BLACK)
@@ -350,13 +354,17 @@ fn data(rec: &Recording) -> anyhow::Result<Data> {
         .header
         .as_ref()
         .with_context(|| format!("{}: no header: not a wavecrab recording", rec.path.display()))?;
-    let crab_angle_rad = if h.scenario_toml.is_empty() {
-        0.0
+    let params = if h.scenario_toml.is_empty() {
+        None
     } else {
         Scenario::from_toml_str(&h.scenario_toml, "header scenario")
-            .map(|s| s.params.crab_angle_rad)
-            .unwrap_or(0.0)
+            .ok()
+            .map(|s| s.params)
     };
+    let crab_angle_rad = params.map_or(0.0, |p| p.crab_angle_rad);
+    let base_height_mm = params.map_or(wavecrab_gait::GaitParams::section7().base_height_mm, |p| {
+        p.base_height_mm
+    });
     // The first coordinator run (a restart begins another, with its own ticks).
     let runs = crate::replay::runs(rec)?;
     let Some(&run) = runs.first() else {
@@ -376,6 +384,7 @@ fn data(rec: &Recording) -> anyhow::Result<Data> {
         name: h.scenario_name.clone(),
         legs,
         crab_angle_rad,
+        base_height_mm,
         setpoints,
         feedback: rec.decode("feedback")?,
         contacts: rec.decode("contacts")?,

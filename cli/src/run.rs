@@ -90,6 +90,11 @@ struct RunSummary<'a> {
     #[serde(flatten)]
     report: &'a Report,
     processes: Vec<ProcessSummary>,
+    /// Per leg: how early each touch-down was reported against its planned end (the
+    /// coordinator's figures; bins at `landing_edges_mm`).
+    landings: Vec<wavecrab_messages::LandingHistogram>,
+    landing_edges_mm: [f64; 8],
+    landing_tolerance_mm: f64,
 }
 
 /// Processes started by the front door, stopped (SIGTERM, then SIGKILL after 5 s) in the
@@ -207,6 +212,19 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     if let Some(d) = args.duration {
         if !(d.is_finite() && d > 0.0) {
             eprintln!("--duration must be a positive number of seconds, got {d}");
+            return Ok(ExitCode::from(2));
+        }
+    }
+    if let Some(d) = args.debounce {
+        if !(1..=50).contains(&d) {
+            eprintln!("--debounce must be from 1 to 50 samples, got {d}");
+            return Ok(ExitCode::from(2));
+        }
+    }
+    // A bad hardware description is refused before anything starts (no recording is made).
+    if let Some(h) = &args.hardware {
+        if let Err(e) = wavecrab_servo::hardware::Hardware::load(h) {
+            eprintln!("{e}");
             return Ok(ExitCode::from(2));
         }
     }
@@ -474,12 +492,17 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         reason: reason::name(h.reason),
     })
     .collect();
+    let coordinator = health[process::COORDINATOR as usize];
+    let legs = scenario.params.legs;
     let summary = RunSummary {
         mode: if args.lockstep { "lockstep" } else { "real_time" },
         instance: &instance,
         recording: record_s.clone(),
         report: &report,
         processes,
+        landings: coordinator.map_or(Vec::new(), |h| h.landings[..legs].to_vec()),
+        landing_edges_mm: wavecrab_messages::LANDING_EDGES_MM,
+        landing_tolerance_mm: coordinator.map_or(f64::NAN, |h| h.landing_tolerance_mm),
     };
     let text = crate::human_summary(&report);
     let mut human = text;
@@ -488,6 +511,15 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             "  {:<16} {:>8} ticks, {} deadline misses, lateness p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, {} dropped\n",
             p.process, p.ticks, p.deadline_misses, p.lateness_p50_us, p.lateness_p99_us, p.lateness_p999_us, p.lateness_max_us, p.dropped
         ));
+    }
+    if let Some(h) = &coordinator {
+        human.push_str(&format!(
+            "  landings against their planned ends (mm of descent, early positive; on time within {:.4} mm):\n",
+            h.landing_tolerance_mm
+        ));
+        for l in crate::landings::lines(h, legs) {
+            human.push_str(&format!("    {l}\n"));
+        }
     }
     human.push_str(&format!("  recording: {record_s}\n"));
     let to_stdout = args.json.as_deref() == Some("-");

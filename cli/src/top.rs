@@ -200,6 +200,19 @@ pub fn run(args: &TopArgs) -> anyhow::Result<()> {
                 let _ = writeln!(s, "gait: no setpoints yet");
             }
         }
+        if let (Some((h, _)), Some(sp)) = (&health[process::COORDINATOR as usize], &last_sp) {
+            let lines = crate::landings::lines(h, sp.legs as usize);
+            if !lines.is_empty() {
+                let _ = writeln!(
+                    s,
+                    "landings (mm of descent before the planned end; on time within {:.4} mm):",
+                    h.landing_tolerance_mm
+                );
+                for l in lines {
+                    let _ = writeln!(s, "  {l}");
+                }
+            }
+        }
         match last_adaptation.and_then(|e| e.to_event().map(|ev| (e, ev))) {
             Some((e, ev)) => {
                 let _ = writeln!(s, "last adaptation: tick {} leg {}: {:?}", e.tick, e.leg, ev.kind);

@@ -214,7 +214,7 @@ fn a_bad_hardware_description_exits_2_naming_file_line_and_key_and_starts_nothin
         .output()
         .unwrap();
     let e = stderr(&o);
-    assert_ne!(o.status.code(), Some(0), "{e}");
+    assert_eq!(o.status.code(), Some(2), "a refused start exits 2: {e}");
     assert!(
         e.contains("bad-hw.toml:") && e.contains("key `bus[1].bitrate`: must be from 10000 to 1000000, got 2000000"),
         "{e}"

@@ -117,24 +117,26 @@ fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
         &inst("t-otype-b"),
     );
     same_results(&a, &b, 1e-9);
-    let (sa, sb) = (samples(&rec_a, "setpoints"), samples(&rec_b, "setpoints"));
-    let n = sa.len().min(sb.len());
-    assert!(
-        n > 100_000,
-        "both recordings hold the whole walk ({} and {})",
-        sa.len(),
-        sb.len()
-    );
-    // One sample per tick (setpoints are sent again while nothing comes back), without the
-    // publication stamp and the run id.
-    let strip = |v: &[Value]| -> Vec<Value> {
+    same_streams(&rec_a, &rec_b);
+    replays_identically(&rec_a);
+    an_altered_contact_event_is_found_by_replay(&rec_a);
+    a_resent_tick_is_one_sample(&rec_a);
+}
+
+/// Two lockstep recordings hold the same walk from the first tick to the last: the same
+/// number of ticks, and identical setpoint, contact and gait-event streams (one sample per
+/// tick: setpoints re-sent while nothing came back are the same sample; publication stamps,
+/// run and process ids are each run's own).
+fn same_streams(rec_a: &Path, rec_b: &Path) {
+    let strip = |v: Vec<Value>, topic: &str| -> Vec<Value> {
         let mut out: Vec<Value> = Vec::new();
         for s in v {
             let mut s = s.clone();
             let o = s.as_object_mut().unwrap();
-            o.remove("publish_ns");
-            o.remove("run_id"); // each run has its own
-            if out.last().is_some_and(|l| l["tick"] == s["tick"]) {
+            for k in ["publish_ns", "run_id", "source_id"] {
+                o.remove(k);
+            }
+            if topic == "setpoints" && out.last().is_some_and(|l| l["tick"] == s["tick"]) {
                 assert_eq!(out.last().unwrap(), &s, "a re-sent tick is the same sample");
                 continue;
             }
@@ -142,17 +144,43 @@ fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
         }
         out
     };
-    let (sa, sb) = (strip(&sa), strip(&sb));
-    let n = sa.len().min(sb.len());
-    if let Some(k) = (0..n).find(|&k| sa[k] != sb[k]) {
-        panic!(
-            "two lockstep runs give different setpoints at tick {}:\n{}\n{}",
-            sa[k]["tick"], sa[k], sb[k]
+    for topic in ["setpoints", "contacts", "gait_events"] {
+        let a = strip(samples(rec_a, topic), topic);
+        let b = strip(samples(rec_b, topic), topic);
+        if let Some(k) = (0..a.len().min(b.len())).find(|&k| a[k] != b[k]) {
+            panic!(
+                "two lockstep runs differ in `{topic}` at sample {k}:\n{}\n{}",
+                a[k], b[k]
+            );
+        }
+        assert_eq!(
+            a.len(),
+            b.len(),
+            "two lockstep runs hold different numbers of `{topic}` samples (last: {} vs {})",
+            a.last().map_or(Value::Null, |v| v["tick"].clone()),
+            b.last().map_or(Value::Null, |v| v["tick"].clone())
         );
+        assert!(!a.is_empty(), "no `{topic}` recorded");
     }
-    replays_identically(&rec_a);
-    an_altered_contact_event_is_found_by_replay(&rec_a);
-    a_resent_tick_is_one_sample(&rec_a);
+    let ticks = |r: &Path| samples(r, "setpoints").last().unwrap()["tick"].as_u64().unwrap();
+    assert_eq!(ticks(rec_a), ticks(rec_b), "both runs end at the same tick");
+    assert!(ticks(rec_a) > 100_000, "the whole walk: {} ticks", ticks(rec_a));
+}
+
+#[test]
+fn lockstep_flat_and_hollows_repeat_exactly() {
+    for name in ["flat", "hollows"] {
+        let mut recs = Vec::new();
+        for run_name in ["a", "b"] {
+            let (_, v, rec) = run(
+                &["--lockstep", "--scenario", scenario(name).to_str().unwrap()],
+                &inst(&format!("t-rep-{name}-{run_name}")),
+            );
+            same_results(&v, &sim(name), 0.05);
+            recs.push(rec);
+        }
+        same_streams(&recs[0], &recs[1]);
+    }
 }
 
 /// Copies a recording (header, setpoints, contacts, config, gait events) to `name`; `edit`
@@ -524,6 +552,13 @@ fn top_shows_a_running_stack_in_a_terminal_and_updates() {
     }
     std::thread::sleep(Duration::from_millis(1500));
     let second = capture();
+    // The first landing (leg 4, 19.5 s of gait time) shows with its margin to the tolerance.
+    let mut landed = second.clone();
+    let start = Instant::now();
+    while !landed.contains("leg 4: 1 on time") && start.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(300));
+        landed = capture();
+    }
     tmux(&["kill-session", "-t", &session]);
     // SAFETY: kill() with our child's pid and a valid signal.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
@@ -541,4 +576,10 @@ fn top_shows_a_running_stack_in_a_terminal_and_updates() {
     }
     let (a, b) = (top_tick(&first).unwrap(), top_tick(&second).unwrap_or(0));
     assert!(b > a, "the view updates (tick {a} then {b}):\n{first}\n---\n{second}");
+    assert!(
+        landed.contains("landings (mm of descent before the planned end; on time within")
+            && landed.contains("leg 4: 1 on time, 0 early")
+            && landed.contains("margin"),
+        "top shows each leg's landings:\n{landed}"
+    );
 }

@@ -317,6 +317,72 @@ mod tests {
         );
     }
 
+    /// Feedback measured at `tick` (stamped), the leg's transfer ending at 1.0 s.
+    fn stamped(tick: u64, force: f64, z: f64) -> Feedback {
+        let mut f = fb(tick, force, z, f64::NAN);
+        f.sample_tick = tick;
+        f.sample_t_s = f.t_s;
+        f
+    }
+
+    #[test]
+    fn a_touch_down_still_being_confirmed_at_the_end_is_one_touch_down() {
+        // A stiff foot: the load appears on the sample at which the transfer ends (tick 500,
+        // 1.0 s); the debounce confirms it one sample later. No no-contact in between.
+        let mut d = Detector::new(S);
+        d.update(&stamped(497, 0.0, -399.86), Some(&sp(1, -399.86)), 0.002);
+        d.update(&stamped(498, 0.0, -399.86), Some(&sp(1, -399.86)), 0.002);
+        let b = d.update(&stamped(499, 0.0, -399.93), Some(&sp(1, -399.93)), 0.002);
+        assert_eq!(b.count, 0);
+        let b = d.update(&stamped(500, 100.0, -400.0), Some(&sp(2, -400.0)), 0.002);
+        assert_eq!(b.count, 0, "being confirmed: {:?}", &b.events[..b.count as usize]);
+        let b = d.update(&stamped(501, 100.0, -400.0), Some(&sp(2, -400.07)), 0.002);
+        assert_eq!(b.count, 1);
+        assert_eq!(b.events[0].kind, contact_kind::TOUCH_DOWN);
+        assert!((b.events[0].t_s - 1.0).abs() < 1e-9, "{}", b.events[0].t_s);
+        for k in 502..510 {
+            let b = d.update(&stamped(k, 100.0, -400.0), Some(&sp(0, -400.0)), 0.002);
+            assert_eq!(b.count, 0, "nothing more for this landing");
+        }
+    }
+
+    #[test]
+    fn a_rise_that_breaks_off_at_the_end_is_a_no_contact() {
+        let mut d = Detector::new(S);
+        d.update(&stamped(498, 0.0, -399.86), Some(&sp(1, -399.86)), 0.002);
+        d.update(&stamped(499, 0.0, -399.93), Some(&sp(1, -399.93)), 0.002);
+        // One loaded sample (a brush against something), then nothing: a hole.
+        let b = d.update(&stamped(500, 100.0, -400.0), Some(&sp(2, -400.0)), 0.002);
+        assert_eq!(b.count, 0);
+        let b = d.update(&stamped(501, 0.0, -400.07), Some(&sp(2, -400.07)), 0.002);
+        assert_eq!((b.count, b.events[0].kind), (1, contact_kind::NO_CONTACT));
+        assert!(
+            (b.events[0].t_s - 1.0).abs() < 1e-9,
+            "the end of the transfer: {}",
+            b.events[0].t_s
+        );
+    }
+
+    #[test]
+    fn a_compliant_pad_within_the_tolerance_is_on_time_and_above_it_early() {
+        let mut s = sp(1, -399.5);
+        s.landing_tolerance_mm = 0.501;
+        // The pad reads loaded 0.4 mm above the planned end: on time.
+        let mut d = Detector::new(S);
+        d.update(&stamped(10, 0.0, -399.3), Some(&s), 0.002);
+        d.update(&stamped(11, 0.0, -399.3), Some(&s), 0.002);
+        d.update(&stamped(12, 60.0, -399.6), Some(&s), 0.002);
+        let b = d.update(&stamped(13, 100.0, -399.7), Some(&s), 0.002);
+        assert_eq!((b.count, b.events[0].kind), (1, contact_kind::TOUCH_DOWN));
+        // 0.6 mm above it: an early contact.
+        let mut d = Detector::new(S);
+        d.update(&stamped(10, 0.0, -399.3), Some(&s), 0.002);
+        d.update(&stamped(11, 0.0, -399.3), Some(&s), 0.002);
+        d.update(&stamped(12, 60.0, -399.4), Some(&s), 0.002);
+        let b = d.update(&stamped(13, 100.0, -399.5), Some(&s), 0.002);
+        assert_eq!((b.count, b.events[0].kind), (1, contact_kind::EARLY_CONTACT));
+    }
+
     #[test]
     fn a_foot_without_a_sensor_is_found_by_its_tracking_error() {
         let mut d = Detector::new(S);

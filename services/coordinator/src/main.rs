@@ -44,7 +44,7 @@ struct Args {
     /// Ticks by which contact reports may arrive late and still be applied exactly (default:
     /// what the sensors need to confirm a touch-down, from the servo bridge's feedback delay
     /// and period and the contact monitor's debounce, plus 2 ticks of handling and, in real
-    /// time, 5 ms of wall-clock delivery at this rate and time scale).
+    /// time, 20 ms of wall-clock delivery at this rate and time scale).
     #[arg(long)]
     contact_latency_ticks: Option<u32>,
     /// A touch-down reported within this descent of a transfer's planned end is on time, mm
@@ -102,6 +102,9 @@ fn main() -> ExitCode {
         }
     }
 }
+
+/// Wall-clock allowance for a contact report's way from the bridge through the monitor, s.
+const DELIVERY_S: f64 = 0.02;
 
 fn usage(msg: String) -> anyhow::Result<ExitCode> {
     eprintln!("{msg}");
@@ -227,12 +230,14 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::from(2));
     }
 
-    // 5 ms of wall clock for the delivery from the bridge through the monitor (lockstep
-    // waits for each batch: none).
+    // 20 ms of wall clock for the delivery from the bridge through the monitor: a
+    // normal-priority process on a loaded machine can wait that long to run. The window only
+    // delays when decisions become final (the setpoints follow the provisional present),
+    // so it is cheap. Lockstep waits for each batch: none.
     let delivery = if args.lockstep {
         0
     } else {
-        (0.005 * args.tick_hz * args.time_scale).ceil() as u32
+        (DELIVERY_S * args.tick_hz * args.time_scale).ceil() as u32
     };
     let latency = args
         .contact_latency_ticks
@@ -314,6 +319,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         state: state::RUNNING,
         rt_granted: rt.all_granted() as u8,
         landing_tolerance_mm: params.touchdown_tolerance_mm,
+        vz_mm_s: params.vz_mm_s,
         ..Health::default()
     };
     // The walk ends by itself at this tick (the first past the end, plus the latency window

@@ -50,6 +50,11 @@ mod nan {
         let v = <[Option<f64>; super::MAX_LEGS]>::deserialize(d)?;
         Ok(v.map(|x| x.unwrap_or(f64::NAN)))
     }
+
+    pub fn array4<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 4], D::Error> {
+        let v = <[Option<f64>; 4]>::deserialize(d)?;
+        Ok(v.map(|x| x.unwrap_or(f64::NAN)))
+    }
 }
 
 impl From<Vec3> for PointMm {
@@ -272,7 +277,10 @@ pub struct GaitEvent {
     pub lsm_before_mm: f64,
     /// LSM after, mm.
     pub lsm_after_mm: f64,
-    /// Kind-specific values (see [`GaitEvent::from_event`]).
+    /// Kind-specific values (see [`GaitEvent::from_event`]; NaN, recorded as `null`, where a
+    /// value is unknown: a blind touch-down's `early_mm`).
+    #[serde(deserialize_with = "nan::array4")]
+    #[schemars(with = "[Option<f64>; 4]")]
     pub values: [f64; 4],
     /// Number of this event in the run, from 1 (a gap means a lost event).
     pub seq: u64,
@@ -577,6 +585,9 @@ pub struct Health {
     /// Coordinator: per leg, how early each touch-down was reported against its transfer's
     /// planned end, binned at [`LANDING_EDGES_MM`].
     pub landings: [LandingHistogram; MAX_LEGS],
+    /// Coordinator: the transfers' vertical speed v_z, mm/s (mm of descent per second, to
+    /// read the landing figures as times); 0: not the coordinator.
+    pub vz_mm_s: f64,
     /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
     pub publish_ns: u64,
 }
@@ -987,6 +998,36 @@ mod tests {
         let schema = serde_json::to_value(schemars::schema_for!(Feedback)).unwrap();
         let items = &schema["properties"]["contact_edge_t_s"]["items"];
         assert!(items.to_string().contains("null"), "{items}");
+        // A blind touch-down has no early_mm: recorded as null, read back as NaN.
+        let blind = Event {
+            t_s: 1.0,
+            gait_time: 0.1,
+            leg: 2,
+            kind: EventKind::TouchDown {
+                early: false,
+                early_mm: f64::NAN,
+            },
+            lsm_before_mm: 1.0,
+            lsm_after_mm: 2.0,
+        };
+        let text = serde_json::to_string(&GaitEvent::from_event(3, &blind)).unwrap();
+        let back: GaitEvent = serde_json::from_str(&text).unwrap();
+        let Some(Event {
+            kind: EventKind::TouchDown { early_mm, .. },
+            ..
+        }) = back.to_event()
+        else {
+            panic!("{text}")
+        };
+        assert!(early_mm.is_nan(), "{text}");
+        // The setpoints' planned landings are NaN for legs not in transfer.
+        let sp = Setpoints {
+            landing_t_s: [f64::NAN; MAX_LEGS],
+            landing_z_mm: [f64::NAN; MAX_LEGS],
+            ..Setpoints::default()
+        };
+        let back: Setpoints = serde_json::from_str(&serde_json::to_string(&sp).unwrap()).unwrap();
+        assert!(back.landing_t_s[0].is_nan() && back.landing_z_mm[7].is_nan());
     }
 
     #[test]
