@@ -12,8 +12,12 @@ pub fn inst(name: &str) -> String {
     format!("{name}-{}", std::process::id())
 }
 
+/// The front door, run in this test process's temporary folder: whatever a command writes
+/// by default (recordings/, plots) never lands in the source tree.
 pub fn wavecrab() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_wavecrab"))
+    let mut c = Command::new(env!("CARGO_BIN_EXE_wavecrab"));
+    c.current_dir(tmp_dir());
+    c
 }
 
 /// The checkout.
@@ -41,10 +45,15 @@ pub fn scenario(name: &str) -> PathBuf {
         .join(format!("{name}.toml"))
 }
 
-pub fn tmp(name: &str) -> PathBuf {
+/// This test process's temporary folder.
+pub fn tmp_dir() -> PathBuf {
     let dir = std::env::temp_dir().join(format!("wavecrab-stack-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+    dir
+}
+
+pub fn tmp(name: &str) -> PathBuf {
+    tmp_dir().join(name)
 }
 
 /// Waits until the four processes of `instance` run.

@@ -884,7 +884,7 @@ impl Core {
                 let pos = c.pos_mm;
                 let ext = t_m * p.speed_mm_s;
                 // Rear limit: eq (27), never beyond the stroke R_max allows.
-                let limit = (-p.stroke_mm / 2.0 - ext).max(-self.g.r_max_mm / 2.0);
+                let limit = protrusion::rear_limit_along(p.stroke_mm, t_m, p.speed_mm_s).max(-self.g.r_max_mm / 2.0);
                 let allowed = self.g.along(i, pos.xy()) - limit;
                 let scheduled = (g_end - g_c + beta) * self.g.travel_per_cycle_mm;
                 let liftoff_g = if allowed < scheduled - 1e-6 {
@@ -997,7 +997,7 @@ impl Core {
         let p = self.g.p;
         let d_r = p.stroke_step_mm;
         let r_next = h.r_n + d_r;
-        let step_s = d_r / 2.0 / self.v; // eq (18) for one step
+        let step_s = hollow::extra_return_time(r_next, h.r_n, self.v); // eq (18) for one step
         let descent = p.vz_mm_s * (t + step_s - h.t_nc);
         let reason = if !control::stroke_allowed(r_next, self.g.stroke_bounds_mm)
             || self.support_leg_beyond_rmax(t, d_r / 2.0)

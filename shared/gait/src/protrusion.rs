@@ -25,7 +25,13 @@ pub fn early_time_forward(target_mm: Vec3, contact_mm: Vec3, vz_mm_s: f64, vxy_m
 /// New rear limit of the leg, eq (27): `NRLP = RLP-R_0 − [t_m v_0, 0]` in crab coordinates,
 /// rotated into the body frame along the direction of motion `dir`.
 pub fn protrusion_rear_limit(rlp_r0_mm: Vec2, dir: Vec2, t_m_s: f64, v0_mm_s: f64) -> Vec2 {
-    rlp_r0_mm - dir * (t_m_s * v0_mm_s)
+    rlp_r0_mm + dir * (rear_limit_along(0.0, t_m_s, v0_mm_s))
+}
+
+/// Eq (27) along the direction of motion, relative to the leg's centre: the rear limit of
+/// stroke `R_0` (at `−R_0/2`) moved back by `t_m v_0`.
+pub fn rear_limit_along(r0_mm: f64, t_m_s: f64, v0_mm_s: f64) -> f64 {
+    -r0_mm / 2.0 - t_m_s * v0_mm_s
 }
 
 #[cfg(test)]
