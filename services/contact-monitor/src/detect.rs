@@ -204,7 +204,7 @@ impl Detector {
             // A transfer that ended with the foot in the air: decided once the debounce can
             // no longer confirm a touch-down that began at or before the end (one still
             // being confirmed decides it as a touch-down instead).
-            let confirming = t.run > 0 && !t.loaded && !(t.edge_after_t > t.end_t + 1e-9);
+            let confirming = t.run > 0 && !t.loaded && (t.end_t.is_nan() || t.edge_after_t <= t.end_t + 1e-9);
             if leg_state == Some(2) && !t.loaded && !t.end_decided && !confirming {
                 t.end_decided = true;
                 push(

@@ -138,7 +138,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let mut params = scenario.params;
     if let Some(t) = args.landing_tolerance_mm {
-        if !(t.is_finite() && t >= wavecrab_gait::sensor::MIN_TOLERANCE_MM && t <= 50.0) {
+        if !(wavecrab_gait::sensor::MIN_TOLERANCE_MM..=50.0).contains(&t) {
             return usage(format!(
                 "--landing-tolerance-mm must be from {} to 50 mm, got {t}",
                 wavecrab_gait::sensor::MIN_TOLERANCE_MM

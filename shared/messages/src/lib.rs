@@ -648,11 +648,11 @@ impl LandingHistogram {
             self.early += 1;
         } else {
             self.on_time += 1;
-            if !(self.on_time_early_max_mm >= early_mm) {
+            if self.on_time_early_max_mm.is_nan() || early_mm > self.on_time_early_max_mm {
                 self.on_time_early_max_mm = early_mm;
             }
         }
-        if early_mm < 0.0 && !(self.late_max_mm >= -early_mm) {
+        if early_mm < 0.0 && (self.late_max_mm.is_nan() || -early_mm > self.late_max_mm) {
             self.late_max_mm = -early_mm;
         }
     }
@@ -973,6 +973,21 @@ mod tests {
             };
             assert_eq!(GaitEvent::from_event(7, &e).to_event(), Some(e));
         }
+    }
+
+    #[test]
+    fn landings_are_binned_with_their_extremes() {
+        let mut h = LandingHistogram::default();
+        h.add(0.004, false); // on time, just early: bin [0, 0.02)
+        h.add(-0.03, false); // on time, late: bin [-0.1, -0.02)
+        h.add(20.0, true); // a protrusion: the last bin
+        h.add(f64::NAN, false); // blind: not counted
+        assert_eq!((h.total(), h.on_time, h.early), (3, 2, 1));
+        assert_eq!(h.counts[4], 1);
+        assert_eq!(h.counts[2], 1);
+        assert_eq!(h.counts[LANDING_BINS - 1], 1);
+        assert_eq!(h.on_time_early_max_mm, 0.004);
+        assert_eq!(h.late_max_mm, 0.03);
     }
 
     #[test]
