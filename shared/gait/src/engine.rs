@@ -81,7 +81,7 @@ pub enum EarlyBranch {
     Placement,
     /// Contact during transfer-forward, eq (26).
     TransferForward,
-    /// Touch-down inside a hollow-control step: the rest of the step (interpretation 3).
+    /// Touch-down inside a hollow-control step: the rest of the step (decision: hollow-start, docs/decisions.md).
     HollowStep,
 }
 
@@ -197,7 +197,7 @@ pub struct Event {
 
 impl Event {
     /// The locomotion cycle the event belongs to: cycle k covers gait time (k−1, k]
-    /// (interpretation 12).
+    /// (decision: cycles, docs/decisions.md).
     pub fn cycle(&self) -> u32 {
         cycle_of(self.gait_time)
     }
@@ -389,7 +389,7 @@ enum Next {
 
 impl Core {
     /// The state at t = 0: every leg where its phase puts it, leg 1 just placed
-    /// (interpretation 12).
+    /// (decision: cycles, docs/decisions.md).
     pub fn new(g: Gait) -> Self {
         let p = &g.p;
         let mut legs = [Leg::Extra {
@@ -579,7 +579,7 @@ impl Core {
     }
 
     /// The gait's stroke: R_n during hollow control, else R0 plus twice the largest hollow
-    /// shift among the support legs (interpretation 10).
+    /// shift among the support legs (decision: stroke-bookkeeping, docs/decisions.md).
     pub fn stroke_mm(&self) -> f64 {
         match self.mode {
             Mode::Hollow(h) => h.r_n,

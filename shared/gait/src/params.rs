@@ -523,7 +523,7 @@ mod tests {
         let p = GaitParams::section7();
         assert_eq!(p.legs, 4);
         assert_eq!(p.stroke_mm, 500.0);
-        // Interpretation 13: T0 = R0 / (beta v0) exactly.
+        // decision: period (docs/decisions.md): T0 = R0 / (beta v0) exactly.
         assert!((p.period_s - 72.150072).abs() < 1e-6);
         assert_eq!(p.max_stroke_mm(), 600.0);
     }
