@@ -70,11 +70,13 @@ pub struct RunArgs {
 struct ProcessSummary {
     process: &'static str,
     ticks: u64,
-    deadline_misses: u64,
-    lateness_p50_us: f64,
-    lateness_p99_us: f64,
-    lateness_p999_us: f64,
-    lateness_max_us: f64,
+    /// Measured only by a loop that paces itself (the coordinator in real time): `null`
+    /// for the others, which react to samples and have no deadline.
+    deadline_misses: Option<u64>,
+    lateness_p50_us: Option<f64>,
+    lateness_p99_us: Option<f64>,
+    lateness_p999_us: Option<f64>,
+    lateness_max_us: Option<f64>,
     dropped: u64,
     loop_allocations: u64,
     rt_granted: bool,
@@ -95,6 +97,44 @@ struct RunSummary<'a> {
     landings: Vec<wavecrab_messages::LandingHistogram>,
     landing_edges_mm: [f64; 8],
     landing_tolerance_mm: f64,
+}
+
+/// One process's line of the summary: only what it measured.
+fn process_line(p: &ProcessSummary) -> String {
+    let what = if p.process == process::name(process::LOGGER) {
+        format!("recorded through tick {}", p.ticks)
+    } else {
+        format!("{} ticks", p.ticks)
+    };
+    let timing = match (
+        p.deadline_misses,
+        p.lateness_p50_us,
+        p.lateness_p99_us,
+        p.lateness_p999_us,
+        p.lateness_max_us,
+    ) {
+        (Some(m), Some(a), Some(b), Some(c), Some(d)) => format!(
+            ", {m} deadline misses, wake-up lateness p50 {a:.0} us, p99 {b:.0} us, p99.9 {c:.0} us, max {d:.0} us"
+        ),
+        _ => String::new(),
+    };
+    let bus = if p.bus_errors > 0 {
+        format!(", {} bus errors", p.bus_errors)
+    } else {
+        String::new()
+    };
+    format!("  {:<16} {what}{timing}, {} dropped{bus}\n", p.process, p.dropped)
+}
+
+/// What deadline misses mean and what avoids them, when there were any.
+fn deadline_hint(p: &ProcessSummary) -> Option<String> {
+    let misses = p.deadline_misses.filter(|m| *m > 0)?;
+    let share = misses as f64 / p.ticks.max(1) as f64 * 100.0;
+    Some(format!(
+        "  {misses} deadline misses ({share:.2} % of ticks): the {} woke more than one period late (the machine did not run it in time; \
+the gait stays exact, the setpoints of those ticks came late). Fewer with --time-scale 1, a core of its own (--cpu, isolcpus) and SCHED_FIFO (run as root, without --no-rt).\n",
+        p.process
+    ))
 }
 
 /// Processes started by the front door, stopped (SIGTERM, then SIGKILL after 5 s) in the
@@ -477,19 +517,24 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     ]
     .iter()
     .filter_map(|p| health[*p as usize].map(|h| (p, h)))
-    .map(|(p, h)| ProcessSummary {
-        process: process::name(*p),
-        ticks: h.tick,
-        deadline_misses: h.deadline_misses,
-        lateness_p50_us: h.lateness_p50_ns as f64 / 1e3,
-        lateness_p99_us: h.lateness_p99_ns as f64 / 1e3,
-        lateness_p999_us: h.lateness_p999_ns as f64 / 1e3,
-        lateness_max_us: h.lateness_max_ns as f64 / 1e3,
-        dropped: h.dropped,
-        loop_allocations: h.loop_allocations,
-        rt_granted: h.rt_granted != 0,
-        bus_errors: h.bus_errors,
-        reason: reason::name(h.reason),
+    .map(|(p, h)| {
+        // Only the coordinator paces itself, and only by the wall clock.
+        let paced = *p == process::COORDINATOR && !args.lockstep;
+        let us = |ns: u64| paced.then_some(ns as f64 / 1e3);
+        ProcessSummary {
+            process: process::name(*p),
+            ticks: h.tick,
+            deadline_misses: paced.then_some(h.deadline_misses),
+            lateness_p50_us: us(h.lateness_p50_ns),
+            lateness_p99_us: us(h.lateness_p99_ns),
+            lateness_p999_us: us(h.lateness_p999_ns),
+            lateness_max_us: us(h.lateness_max_ns),
+            dropped: h.dropped,
+            loop_allocations: h.loop_allocations,
+            rt_granted: h.rt_granted != 0,
+            bus_errors: h.bus_errors,
+            reason: reason::name(h.reason),
+        }
     })
     .collect();
     let coordinator = health[process::COORDINATOR as usize];
@@ -507,10 +552,10 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let text = crate::human_summary(&report);
     let mut human = text;
     for p in &summary.processes {
-        human.push_str(&format!(
-            "  {:<16} {:>8} ticks, {} deadline misses, lateness p50 {:.0} us, p99 {:.0} us, p99.9 {:.0} us, max {:.0} us, {} dropped\n",
-            p.process, p.ticks, p.deadline_misses, p.lateness_p50_us, p.lateness_p99_us, p.lateness_p999_us, p.lateness_max_us, p.dropped
-        ));
+        human.push_str(&process_line(p));
+    }
+    if let Some(hint) = summary.processes.iter().find_map(deadline_hint) {
+        human.push_str(&hint);
     }
     if let Some(h) = &coordinator {
         human.push_str(&format!(
@@ -540,4 +585,48 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::FAILURE);
     }
     Ok(ExitCode::SUCCESS)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn summary(process: u8, misses: Option<u64>) -> ProcessSummary {
+        let t = misses.map(|_| 12.0);
+        ProcessSummary {
+            process: process::name(process),
+            ticks: 110_000,
+            deadline_misses: misses,
+            lateness_p50_us: t,
+            lateness_p99_us: t,
+            lateness_p999_us: t,
+            lateness_max_us: t,
+            dropped: 0,
+            loop_allocations: 0,
+            rt_granted: false,
+            bus_errors: 0,
+            reason: "none",
+        }
+    }
+
+    #[test]
+    fn the_summary_prints_only_measured_values_and_explains_misses() {
+        let bridge = process_line(&summary(process::SERVO_BRIDGE, None));
+        assert!(!bridge.contains("lateness") && !bridge.contains("deadline"), "{bridge}");
+        let logger = process_line(&summary(process::LOGGER, None));
+        assert!(logger.contains("recorded through tick 110000"), "{logger}");
+        let coord = process_line(&summary(process::COORDINATOR, Some(153)));
+        assert!(
+            coord.contains("153 deadline misses, wake-up lateness p50 12 us"),
+            "{coord}"
+        );
+        assert!(deadline_hint(&summary(process::COORDINATOR, Some(0))).is_none());
+        let hint = deadline_hint(&summary(process::COORDINATOR, Some(153))).unwrap();
+        assert!(
+            hint.contains("153 deadline misses (0.14 % of ticks)")
+                && hint.contains("--time-scale 1")
+                && hint.contains("--cpu"),
+            "{hint}"
+        );
+    }
 }

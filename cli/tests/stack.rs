@@ -79,6 +79,10 @@ fn lockstep_hollows_matches_the_offline_simulator() {
     );
     same_results(&v, &sim("hollows"), 0.05);
     assert_eq!(v["mode"], "lockstep");
+    // Lockstep has no wall-clock deadlines: no lateness is printed or reported.
+    for p in v["processes"].as_array().unwrap() {
+        assert!(p["lateness_p50_us"].is_null() && p["deadline_misses"].is_null(), "{p}");
+    }
     // A hole: the monitor reports no-contact for leg 2, then the coordinator's hollow control.
     let nc = contact_events(&rec)
         .into_iter()
@@ -320,6 +324,12 @@ fn real_time_o_type_walks_with_the_lockstep_controls() {
         "lateness_max_us",
     ] {
         assert!(coord[k].as_f64().unwrap() > 0.0, "{k} measured: {coord}");
+    }
+    // The others react to samples and have no deadline: nothing is reported as measured.
+    for p in rt["processes"].as_array().unwrap() {
+        if p["process"] != "coordinator" {
+            assert!(p["lateness_p99_us"].is_null() && p["deadline_misses"].is_null(), "{p}");
+        }
     }
 }
 

@@ -44,7 +44,7 @@ fn main() -> ExitCode {
         wavecrab_config::Parsed::Run(a) => a,
         wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
     };
-    wavecrab_rt::init_diagnostics();
+    wavecrab_rt::init_diagnostics("contact-monitor");
     match run(args) {
         Ok(c) => c,
         Err(e) => {
@@ -89,7 +89,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let source_id = wavecrab_messages::wall_ns();
     let mut batch_seq = 0u64;
     let heartbeat = Heartbeat::new();
-    let supervisor = wavecrab_rt::supervisor::spawn("contact-monitor", heartbeat.clone(), stop.clone(), reason::name)?;
+    let supervisor = wavecrab_rt::supervisor::spawn(
+        "contact-monitor",
+        heartbeat.clone(),
+        stop.clone(),
+        reason::name,
+        reason::is_fault,
+    )?;
     heartbeat.ready();
     while !wavecrab_rt::terminated(&stop) {
         heartbeat.beat();

@@ -93,7 +93,7 @@ fn main() -> ExitCode {
         wavecrab_config::Parsed::Run(a) => a,
         wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
     };
-    wavecrab_rt::init_diagnostics();
+    wavecrab_rt::init_diagnostics("coordinator");
     match run(args) {
         Ok(code) => code,
         Err(e) => {
@@ -308,7 +308,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     config_pub.send(&config)?;
     let heartbeat = Heartbeat::new();
-    let supervisor = wavecrab_rt::supervisor::spawn("coordinator", heartbeat.clone(), stop.clone(), reason::name)?;
+    let supervisor = wavecrab_rt::supervisor::spawn(
+        "coordinator",
+        heartbeat.clone(),
+        stop.clone(),
+        reason::name,
+        reason::is_fault,
+    )?;
     heartbeat.ready();
     let config_every = (args.tick_hz.round() as u64).max(1);
     let mut event_seq: u64 = 0;

@@ -66,7 +66,7 @@ fn main() -> ExitCode {
         wavecrab_config::Parsed::Run(a) => a,
         wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
     };
-    wavecrab_rt::init_diagnostics();
+    wavecrab_rt::init_diagnostics("logger");
     match run(args) {
         Ok(c) => c,
         Err(e) => {
@@ -266,7 +266,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut draining_since: Option<Instant> = None;
     let mut iterations = 0u64;
     let heartbeat = wavecrab_rt::supervisor::Heartbeat::new();
-    let supervisor = wavecrab_rt::supervisor::spawn("logger", heartbeat.clone(), stop.clone(), |_| "recording")?;
+    let supervisor =
+        wavecrab_rt::supervisor::spawn("logger", heartbeat.clone(), stop.clone(), |_| "recording", |_| true)?;
     heartbeat.ready();
     loop {
         heartbeat.beat();

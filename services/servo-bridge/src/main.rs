@@ -111,7 +111,7 @@ fn main() -> ExitCode {
         wavecrab_config::Parsed::Run(a) => a,
         wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
     };
-    wavecrab_rt::init_diagnostics();
+    wavecrab_rt::init_diagnostics("servo-bridge");
     match run(args) {
         Ok(c) => c,
         Err(e) => {
@@ -249,9 +249,19 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let feedback_pub = stack.publisher::<Feedback>(Topic::Feedback)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
     let config_sub = stack.polled_subscriber::<CoordinatorConfig>(Topic::Config)?;
+    // The coordinator's last health says whether it ended its run (then a hold is the
+    // normal end, not a lost coordinator).
+    let health_sub = stack.polled_subscriber::<Health>(Topic::Health)?;
+    let mut coordinator_stopped = false;
     tracing::info!("backend {} on instance `{}`", backend.name(), args.instance);
     let heartbeat = Heartbeat::new();
-    let supervisor = wavecrab_rt::supervisor::spawn("servo-bridge", heartbeat.clone(), stop.clone(), reason::name)?;
+    let supervisor = wavecrab_rt::supervisor::spawn(
+        "servo-bridge",
+        heartbeat.clone(),
+        stop.clone(),
+        reason::name,
+        reason::is_fault,
+    )?;
     heartbeat.ready();
 
     let legs = gait.legs;
@@ -320,6 +330,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             health_pub.send(&health)?;
             last_health = Instant::now();
         }
+        while let Some(h) = health_sub.try_recv()? {
+            if h.version == VERSION && h.process == process::COORDINATOR {
+                coordinator_stopped = h.state == state::STOPPING;
+            }
+        }
         while let Some(c) = config_sub.try_recv()? {
             if c.version == VERSION && c.tick_hz > 0.0 {
                 tick_s = 1.0 / c.tick_hz;
@@ -363,6 +378,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         wavecrab_rt::alloc_count::housekeeping(|| -> Result<(), wavecrab_messages::ipc::IpcError> {
             setpoints_sub.update_connections()?;
             config_sub.update_connections()?;
+            health_sub.update_connections()?;
             feedback_pub.update_connections()?;
             health_pub.update_connections()
         })?;
@@ -429,10 +445,15 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         if let (Some(d), false) = (deadman, bridge.holding) {
             if last_fresh.elapsed() > d {
-                // Dead-man: the coordinator is gone or hung. Hold the last valid targets.
+                // Dead-man: the coordinator is gone or hung (or ended its run). Hold the last
+                // valid targets.
                 bridge.holding = true;
-                bridge.reason = reason::NO_SETPOINTS;
-                heartbeat.set_reason(reason::NO_SETPOINTS);
+                bridge.reason = if coordinator_stopped {
+                    reason::COORDINATOR_STOPPED
+                } else {
+                    reason::NO_SETPOINTS
+                };
+                heartbeat.set_reason(bridge.reason);
             }
         }
         // While holding, keep reporting the legs' state (a restarted coordinator starts from

@@ -59,8 +59,7 @@ impl Stack {
     /// clients, which should not race a starting stack's own clean-up).
     pub fn open_with(instance: &str, process: &str, cleanup: bool) -> Result<Self, IpcError> {
         crate::check_instance(instance).map_err(|e| err(instance, e))?;
-        // iceoryx2 reports through its own logger; the stack reports errors itself.
-        set_log_level(LogLevel::Error);
+        quiet_iceoryx2();
         if cleanup {
             let _ = Node::<ipc::Service>::try_cleanup_dead_nodes(Config::global_config());
         }
@@ -317,9 +316,17 @@ impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Sub<T> {
     }
 }
 
+/// iceoryx2 reports through its own logger (its default configuration file, missing by
+/// design, is a warning there): only its errors are shown, unless `IOX2_LOG_LEVEL` asks for
+/// more. The stack reports what matters itself.
+fn quiet_iceoryx2() {
+    iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
+}
+
 /// The nodes of stack `instance` registered with iceoryx2: `(name, alive)`. Dead ones are
 /// what a killed process left behind (removed by the next [`Stack::open`]).
 pub fn nodes_of(instance: &str) -> Vec<(String, bool)> {
+    quiet_iceoryx2();
     let prefix = format!("wavecrab-{instance}-");
     let mut out = Vec::new();
     let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {

@@ -508,6 +508,14 @@ pub mod reason {
     /// Servo bridge: the coordinator runs faster than the hardware's buses are budgeted for;
     /// the legs hold.
     pub const OVER_BUDGET: u8 = 8;
+    /// Servo bridge: the coordinator it followed ended its run (a normal stop); the legs
+    /// hold where it left them.
+    pub const COORDINATOR_STOPPED: u8 = 9;
+
+    /// Whether a reason code is a fault (logged as a warning) rather than a normal state.
+    pub fn is_fault(code: u8) -> bool {
+        !matches!(code, NONE | COORDINATOR_STOPPED)
+    }
 
     /// A short name of a reason code.
     pub fn name(code: u8) -> &'static str {
@@ -521,6 +529,7 @@ pub mod reason {
             SENSOR_STUCK => "a contact sensor is stuck (reads loaded in the air)",
             SAFE_HOLD => "safe hold: a bus device failed",
             OVER_BUDGET => "the loop rate is over the bus budget",
+            COORDINATOR_STOPPED => "holding: the coordinator ended its run",
             _ => "unknown",
         }
     }

@@ -294,17 +294,45 @@ impl FixedRate {
     }
 }
 
-/// Diagnostics of a service to standard error through `tracing`, filtered by the
+/// Diagnostics of a service to standard error through `tracing`, each line starting with
+/// the process name, in colour only on a terminal, filtered by the
 /// `WAVECRAB_LOG` environment variable (default `info`). Never call `tracing` macros inside a
 /// control tick: they format and may allocate.
-pub fn init_diagnostics() {
+pub fn init_diagnostics(process: &'static str) {
+    use std::io::IsTerminal;
     let filter = tracing_subscriber::EnvFilter::try_from_env("WAVECRAB_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let ansi = std::io::stderr().is_terminal();
+    let format = tracing_subscriber::fmt::format().with_target(false).with_ansi(ansi);
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
-        .with_target(false)
+        .with_ansi(ansi)
+        .event_format(Named { process, inner: format })
         .try_init();
+}
+
+/// Every log line names the process that wrote it (several share one terminal or journal).
+struct Named<F> {
+    process: &'static str,
+    inner: F,
+}
+
+impl<S, N, F> tracing_subscriber::fmt::FormatEvent<S, N> for Named<F>
+where
+    S: tracing::Subscriber + for<'a> tracing_subscriber::registry::LookupSpan<'a>,
+    N: for<'a> tracing_subscriber::fmt::FormatFields<'a> + 'static,
+    F: tracing_subscriber::fmt::FormatEvent<S, N>,
+{
+    fn format_event(
+        &self,
+        ctx: &tracing_subscriber::fmt::FmtContext<'_, S, N>,
+        mut writer: tracing_subscriber::fmt::format::Writer<'_>,
+        event: &tracing::Event<'_>,
+    ) -> std::fmt::Result {
+        write!(writer, "{}: ", self.process)?;
+        self.inner.format_event(ctx, writer, event)
+    }
 }
 
 /// A flag set by SIGTERM or SIGINT (checking it allocates nothing).

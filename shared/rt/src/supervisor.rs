@@ -56,6 +56,7 @@ pub fn spawn(
     heartbeat: Arc<Heartbeat>,
     stop: Arc<AtomicBool>,
     describe: fn(u8) -> &'static str,
+    is_fault: fn(u8) -> bool,
 ) -> std::io::Result<JoinHandle<()>> {
     let watchdog = sd_notify::watchdog_enabled();
     std::thread::Builder::new()
@@ -81,9 +82,11 @@ pub fn spawn(
                 let r = heartbeat.reason.load(Ordering::Relaxed);
                 if r != reason {
                     if r == 0 {
-                        tracing::info!("{service}: {} cleared", describe(reason));
+                        tracing::info!("{} cleared", describe(reason));
+                    } else if is_fault(r) {
+                        tracing::warn!("{}", describe(r));
                     } else {
-                        tracing::warn!("{service}: {}", describe(r));
+                        tracing::info!("{}", describe(r));
                     }
                     let status = if r == 0 { "running" } else { describe(r) };
                     let _ = sd_notify::notify(&[sd_notify::NotifyState::Status(status)]);
