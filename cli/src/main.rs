@@ -30,6 +30,7 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Run a scenario offline: the gait engine in lockstep with a simulated robot.
+    #[command(allow_negative_numbers = true)]
     Sim {
         /// Scenario file (TOML).
         #[arg(long)]
@@ -49,8 +50,10 @@ enum Command {
     },
     /// Run the multi-process stack: coordinator, servo bridge (fake backend), contact monitor
     /// and logger. With no arguments it walks the built-in O-type terrain for three cycles.
+    #[command(allow_negative_numbers = true)]
     Run(run::RunArgs),
     /// Inspect a recording: `info` or `export`.
+    #[command(allow_negative_numbers = true)]
     Log {
         #[command(subcommand)]
         what: Log,
@@ -58,6 +61,7 @@ enum Command {
     /// Re-run a recording: the gait engine on its inputs (`--check`), or its setpoints into
     /// the fake servo bridge and the contact monitor (`--against fake`). Exit 0 identical,
     /// 1 different.
+    #[command(allow_negative_numbers = true)]
     Replay {
         /// Recording (MCAP).
         file: PathBuf,
@@ -71,6 +75,7 @@ enum Command {
     },
     /// SVG plots of a recording: LSM, gait diagram, foot trajectories, stroke and speed,
     /// terrain map.
+    #[command(allow_negative_numbers = true)]
     Plot {
         /// Recording (MCAP).
         file: PathBuf,
@@ -81,12 +86,15 @@ enum Command {
     /// Latency benchmarks of this machine, each with its baseline measured in the same run:
     /// engine tick, loop lateness against a bare clock_nanosleep loop, setpoint delivery
     /// against raw iceoryx2 and a Unix socket, reaction, allocations and memory per process.
+    #[command(allow_negative_numbers = true)]
     Bench(bench::BenchArgs),
     /// A live view of a running stack: per process state, health and loop lateness, topic
     /// rates and ages, leg phases, stroke, LSM, the last adaptation.
+    #[command(allow_negative_numbers = true)]
     Top(top::TopArgs),
     /// The receiving process of `wavecrab bench`'s delivery measurement.
     #[command(hide = true)]
+    #[command(allow_negative_numbers = true)]
     BenchPeer {
         #[arg(long)]
         transport: String,
@@ -102,6 +110,7 @@ enum Command {
         priority: i32,
     },
     /// Send an operator command to a running stack's coordinator.
+    #[command(allow_negative_numbers = true)]
     Ctl {
         /// Stack instance.
         #[arg(long, default_value = "default")]
@@ -115,6 +124,7 @@ enum Command {
 enum Log {
     /// Topics, message counts, rates, duration, drops and gaps; says whether the file was
     /// truncated.
+    #[command(allow_negative_numbers = true)]
     Info {
         /// Recording (MCAP).
         file: PathBuf,
@@ -123,6 +133,7 @@ enum Log {
         json: bool,
     },
     /// The messages of one topic as CSV or JSON lines.
+    #[command(allow_negative_numbers = true)]
     Export {
         /// Recording (MCAP).
         file: PathBuf,
@@ -141,15 +152,19 @@ enum Log {
 #[derive(Subcommand)]
 enum Ctl {
     /// Start, or resume after a stop.
+    #[command(allow_negative_numbers = true)]
     Start,
     /// Stop at the next four-leg stance and hold.
+    #[command(allow_negative_numbers = true)]
     Stop,
     /// Set the body speed (mm/s) from the next cycle boundary.
+    #[command(allow_negative_numbers = true)]
     Speed {
         /// mm/s.
         mm_s: f64,
     },
     /// Set the crab angle (degrees).
+    #[command(allow_negative_numbers = true)]
     CrabAngle {
         /// Degrees.
         deg: f64,

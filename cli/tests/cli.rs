@@ -114,6 +114,34 @@ fn a_bad_scenario_exits_2_naming_file_line_and_key_and_runs_nothing() {
 }
 
 #[test]
+fn negative_numbers_are_values_and_get_the_range_error() {
+    for (args, msg) in [
+        (
+            vec!["run", "--time-scale", "-1"],
+            "--time-scale must be above 0 and at most 1000, got -1",
+        ),
+        (
+            vec!["run", "--duration", "-3"],
+            "--duration must be a positive number of seconds, got -3",
+        ),
+        (
+            vec!["sim", "--tick-hz", "-5", "--scenario"],
+            "--tick-hz must be from 10 to 100000, got -5",
+        ),
+    ] {
+        let mut c = wavecrab();
+        c.args(&args).current_dir(temp(""));
+        if args[0] == "sim" {
+            c.arg(scenario("flat"));
+        }
+        let out = c.output().unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(msg), "{args:?}: {err}");
+    }
+}
+
+#[test]
 fn malformed_truncated_and_wrong_type_files_exit_2() {
     for (name, text, needle) in [
         ("syntax.toml", "[gait\nlegs = 4\n", ":1:"),
