@@ -204,6 +204,93 @@ fn flatten(prefix: &str, v: &serde_json::Value, out: &mut Vec<(String, String)>)
     }
 }
 
+/// Codes on the wire, named as the simulator's JSON names them.
+fn event_name(code: u64) -> Option<&'static str> {
+    Some(match code {
+        1 => "lift_off",
+        2 => "touch_down",
+        3 => "no_contact",
+        4 => "contact",
+        5 => "extra_transfer_end",
+        6 => "hollow_step",
+        7 => "hollow_control",
+        8 => "protrusion_control",
+        9 => "velocity_control",
+        10 => "stop",
+        11 => "resume",
+        _ => return None,
+    })
+}
+
+fn contact_name(code: u64) -> Option<&'static str> {
+    Some(match code as u8 {
+        wavecrab_messages::contact_kind::TOUCH_DOWN => "touch_down",
+        wavecrab_messages::contact_kind::EARLY_CONTACT => "early_contact",
+        wavecrab_messages::contact_kind::NO_CONTACT => "no_contact",
+        _ => return None,
+    })
+}
+
+fn leg_state_name(code: u64) -> Option<&'static str> {
+    Some(match code {
+        0 => "support",
+        1 => "transfer",
+        2 => "extra_transfer",
+        _ => return None,
+    })
+}
+
+fn mode_name(code: u64) -> Option<&'static str> {
+    Some(match code {
+        0 => "walking",
+        1 => "hollow_control",
+        2 => "stopped",
+        3 => "halted",
+        4 => "repositioning",
+        _ => return None,
+    })
+}
+
+/// Replaces a numeric code at `v` by its name (an unknown code stays a number).
+fn rename(v: &mut serde_json::Value, name: fn(u64) -> Option<&'static str>) {
+    if let Some(n) = v.as_u64().and_then(name) {
+        *v = serde_json::Value::String(n.to_owned());
+    }
+}
+
+/// The kinds and states of a message by name, as in the simulator's JSON (the recording
+/// keeps the codes).
+fn name_kinds(topic: &str, v: &mut serde_json::Value) {
+    match topic {
+        "gait_events" => rename(&mut v["kind"], event_name),
+        "contacts" => {
+            if let Some(events) = v["events"].as_array_mut() {
+                for e in events {
+                    rename(&mut e["kind"], contact_name);
+                }
+            }
+        }
+        "setpoints" => {
+            rename(&mut v["mode"], mode_name);
+            if let Some(states) = v["leg_state"].as_array_mut() {
+                for s in states {
+                    rename(s, leg_state_name);
+                }
+            }
+        }
+        "health" => {
+            let process = v["process"].as_u64();
+            if let Some(p) = process {
+                v["process"] = serde_json::Value::String(wavecrab_messages::process::name(p as u8).to_owned());
+            }
+            if let Some(r) = v["reason"].as_u64() {
+                v["reason"] = serde_json::Value::String(wavecrab_messages::reason::name(r as u8).to_owned());
+            }
+        }
+        _ => {}
+    }
+}
+
 /// `wavecrab log export FILE --topic T --format F [--out PATH]`; exit 2 for an unknown topic.
 pub fn export_command(file: &Path, topic: &str, format: Format, out: Option<&Path>) -> anyhow::Result<bool> {
     let rec = read(file)?;
@@ -222,8 +309,9 @@ pub fn export_command(file: &Path, topic: &str, format: Format, out: Option<&Pat
         Format::Jsonl => {
             let mut w = sink;
             for m in rec.of(topic) {
-                let v: serde_json::Value = serde_json::from_slice(&m.data)
+                let mut v: serde_json::Value = serde_json::from_slice(&m.data)
                     .with_context(|| format!("{}: {topic} message {} is not JSON", file.display(), m.sequence))?;
+                name_kinds(topic, &mut v);
                 let line = serde_json::json!({
                     "log_ns": m.log_ns,
                     "publish_ns": m.publish_ns,
@@ -238,8 +326,9 @@ pub fn export_command(file: &Path, topic: &str, format: Format, out: Option<&Pat
             let mut w = csv::Writer::from_writer(sink);
             let mut columns: Option<Vec<String>> = None;
             for m in rec.of(topic) {
-                let v: serde_json::Value = serde_json::from_slice(&m.data)
+                let mut v: serde_json::Value = serde_json::from_slice(&m.data)
                     .with_context(|| format!("{}: {topic} message {} is not JSON", file.display(), m.sequence))?;
+                name_kinds(topic, &mut v);
                 let mut fields = Vec::new();
                 flatten("", &v, &mut fields);
                 if columns.is_none() {
