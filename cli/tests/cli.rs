@@ -114,6 +114,30 @@ fn a_bad_scenario_exits_2_naming_file_line_and_key_and_runs_nothing() {
 }
 
 #[test]
+fn every_misspelt_key_of_a_scenario_is_named_with_its_table() {
+    let bad = temp("typos.toml");
+    std::fs::write(
+        &bad,
+        "name = \"typos\"\n[gait]\nduty-facter = 0.8\nspeed-mm-s = 9.0\n[plant]\nvz-max-mms = 50.0\n",
+    )
+    .unwrap();
+    let out = wavecrab().args(["sim", "--scenario"]).arg(&bad).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    let file = bad.display().to_string();
+    let lines: Vec<&str> = err.lines().collect();
+    assert_eq!(lines.len(), 2, "{err}");
+    assert!(
+        lines[0].starts_with(&format!("{file}:3:1: key `gait.duty-facter`: unknown key")),
+        "{err}"
+    );
+    assert!(
+        lines[1].starts_with(&format!("{file}:6:1: key `plant.vz-max-mms`: unknown key")),
+        "{err}"
+    );
+}
+
+#[test]
 fn negative_numbers_are_values_and_get_the_range_error() {
     for (args, msg) in [
         (

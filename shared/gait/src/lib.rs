@@ -25,6 +25,7 @@ pub mod engine;
 pub mod gait;
 pub mod geometry;
 pub mod hollow;
+pub mod keys;
 pub mod params;
 pub mod protrusion;
 pub mod reposition;

@@ -2,21 +2,31 @@
 //! (engine tick and plant step) after start-up.
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::cell::Cell;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use wavecrab_gait::{Engine, GaitParams};
 use wavecrab_sim::{Plant, PlantLimits, Terrain};
 
 struct Counting;
 
-static COUNTING: AtomicBool = AtomicBool::new(false);
 static ALLOCS: AtomicU64 = AtomicU64::new(0);
 
+thread_local! {
+    // Only the walking thread is counted: the test harness's own threads allocate at times
+    // of their choosing (on a loaded machine, inside the walk).
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+}
+
+fn counting() -> bool {
+    COUNTING.try_with(Cell::get).unwrap_or(false)
+}
+
 // SAFETY: every call is forwarded unchanged to the system allocator; the counter is a
-// relaxed atomic and allocates nothing.
+// relaxed atomic and the thread flag a const-initialised thread local: neither allocates.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
+        if counting() {
             ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as our caller's.
@@ -29,7 +39,7 @@ unsafe impl GlobalAlloc for Counting {
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
+        if counting() {
             ALLOCS.fetch_add(1, Ordering::Relaxed);
         }
         // SAFETY: same contract as our caller's.
@@ -60,7 +70,7 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
     let mut contacts = wavecrab_sim::plant::Contacts::default();
     let mut controls = 0u32;
 
-    COUNTING.store(true, Ordering::SeqCst);
+    COUNTING.with(|c| c.set(true));
     loop {
         let out = engine.step(contacts.as_slice());
         for e in out.events.as_slice() {
@@ -77,7 +87,7 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
         let (t, sp) = (out.t_s, out.setpoints_mm);
         contacts = plant.step(t - dt, dt, &sp[..4]);
     }
-    COUNTING.store(false, Ordering::SeqCst);
+    COUNTING.with(|c| c.set(false));
 
     assert!(controls >= 12, "the walk must exercise both controls, saw {controls}");
     assert_eq!(
