@@ -95,8 +95,9 @@ count = 2
     );
     let (o, v) = run(&hw, &inst("t-dxl"));
     let b = walks_like_the_fake(&o, &v, "dynamixel");
-    assert_eq!(b["bus_errors"], 5, "{b}");
     let log = stderr(&o);
+    let report: Vec<&str> = log.lines().filter(|l| l.contains("bus `rs485` device")).collect();
+    assert_eq!(b["bus_errors"], 5, "{b}\n{}", report.join("\n"));
     assert!(log.contains("bus `rs485` device 5: 3 wrong CRC, 0 no reply"), "{log}");
     assert!(log.contains("bus `rs485` device 9: 0 wrong CRC, 2 no reply"), "{log}");
 }
