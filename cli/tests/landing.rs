@@ -166,6 +166,16 @@ fn main() {
     libtest_mimic::run(&args, trials).exit();
 }
 
+/// Runs a front-door command; its standard error is the failure when it does not succeed.
+fn succeed(cmd: &mut std::process::Command) -> Result<std::process::Output, String> {
+    let out = cmd.output().unwrap();
+    if out.status.success() {
+        Ok(out)
+    } else {
+        Err(String::from_utf8_lossy(&out.stderr).into_owned())
+    }
+}
+
 /// A copy of `src` with `table` appended holding `lines`.
 fn with_table(src: &Path, table: &str, lines: &str, name: &str) -> PathBuf {
     let mut text = std::fs::read_to_string(src).unwrap();
@@ -225,10 +235,8 @@ fn cell(index: usize, m: &Model, backend: &str, hw: Option<&str>, sc: &str) -> R
     let json = tmp(&format!("{tag}.json"));
     let rec = tmp(&format!("{tag}.mcap"));
     let _ = std::fs::remove_file(&rec);
-    let out = cmd.arg("--json").arg(&json).arg("--record").arg(&rec).output().unwrap();
-    if !out.status.success() {
-        return Err(format!("{tag}: wavecrab run failed\n{}", String::from_utf8_lossy(&out.stderr)).into());
-    }
+    succeed(cmd.arg("--json").arg(&json).arg("--record").arg(&rec))
+        .map_err(|e| format!("{tag}: wavecrab run failed\n{e}"))?;
     let got: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     let controls = got["controls"].as_array().unwrap();
     if sc == "flat" {
@@ -300,36 +308,24 @@ fn terrain_map() -> Result<(), Failed> {
     let instance = inst("l-map");
     let rec = tmp("map.mcap");
     let _ = std::fs::remove_file(&rec);
-    let out = wavecrab()
-        .args([
-            "run",
-            "--lockstep",
-            "--cycles",
-            "2",
-            "--instance",
-            &instance,
-            "--scenario",
-        ])
-        .arg(scenario("o-type"))
-        .arg("--record")
-        .arg(&rec)
-        .output()
-        .unwrap();
-    if !out.status.success() {
-        return Err(String::from_utf8_lossy(&out.stderr).into_owned().into());
-    }
+    succeed(
+        wavecrab()
+            .args([
+                "run",
+                "--lockstep",
+                "--cycles",
+                "2",
+                "--instance",
+                &instance,
+                "--scenario",
+            ])
+            .arg(scenario("o-type"))
+            .arg("--record")
+            .arg(&rec),
+    )?;
     let dir = tmp("map-plots");
     let _ = std::fs::remove_dir_all(&dir);
-    let out = wavecrab()
-        .arg("plot")
-        .arg(&rec)
-        .arg("--out")
-        .arg(&dir)
-        .output()
-        .unwrap();
-    if !out.status.success() {
-        return Err(String::from_utf8_lossy(&out.stderr).into_owned().into());
-    }
+    succeed(wavecrab().arg("plot").arg(&rec).arg("--out").arg(&dir))?;
     let svg = std::fs::read_to_string(dir.join("terrain.svg")).unwrap();
     let doc = roxmltree::Document::parse(&svg).unwrap();
     let (mut holes, mut bumps, mut bottoms, mut flat) = (0, 0, 0, 0);
@@ -388,30 +384,27 @@ fn real_time_flat() -> Result<(), Failed> {
     let json = tmp("rt-flat.json");
     let rec = tmp("rt-flat.mcap");
     let _ = std::fs::remove_file(&rec);
-    let out = wavecrab()
-        .args([
-            "run",
-            "--time-scale",
-            "1",
-            "--cycles",
-            "3",
-            "--instance",
-            &instance,
-            "--scenario",
-        ])
-        .arg(scenario("flat"))
-        .arg("--hardware")
-        .arg(repo().join("deploy/hardware/rimho-dynamixel.toml"))
-        .arg("--emulate")
-        .arg("--json")
-        .arg(&json)
-        .arg("--record")
-        .arg(&rec)
-        .output()
-        .unwrap();
-    if !out.status.success() {
-        return Err(String::from_utf8_lossy(&out.stderr).into_owned().into());
-    }
+    succeed(
+        wavecrab()
+            .args([
+                "run",
+                "--time-scale",
+                "1",
+                "--cycles",
+                "3",
+                "--instance",
+                &instance,
+                "--scenario",
+            ])
+            .arg(scenario("flat"))
+            .arg("--hardware")
+            .arg(repo().join("deploy/hardware/rimho-dynamixel.toml"))
+            .arg("--emulate")
+            .arg("--json")
+            .arg(&json)
+            .arg("--record")
+            .arg(&rec),
+    )?;
     let got: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     if got["mode"] != "real_time" {
         return Err(format!("not a real-time run: {}", got["mode"]).into());
