@@ -170,7 +170,7 @@ fn malformed_truncated_and_wrong_type_files_exit_2() {
     for (name, text, needle) in [
         ("syntax.toml", "[gait\nlegs = 4\n", ":1:"),
         ("type.toml", "[gait]\nlegs = \"four\"\n", ":2:8:"),
-        ("unknown.toml", "[gait]\nduty = 0.8\n", "key `duty`"),
+        ("unknown.toml", "[gait]\nduty = 0.8\n", "key `gait.duty`: unknown key"),
         ("truncated.toml", "[[terrain.cell]]\nleg = 2\n", "height-mm"),
     ] {
         let f = temp(name);
