@@ -373,12 +373,24 @@ fn sim(
     } else {
         print!("{summary}");
     }
+    // Every file written is named (on standard error when standard output holds the JSON).
+    let say = |what: &str, path: &std::path::Path| {
+        if to_stdout {
+            eprintln!("  {what}: {}", path.display());
+        } else {
+            println!("  {what}: {}", path.display());
+        }
+    };
     if let Some(dest) = json {
         write_json(&dest, &report)?;
+        if dest != "-" {
+            say("json", std::path::Path::new(&dest));
+        }
     }
     if let Some(svg) = plot {
         let text = wavecrab_sim::plot::svg(&report);
         std::fs::write(&svg, text).with_context(|| format!("writing {}", svg.display()))?;
+        say("plot", &svg);
     }
     Ok(())
 }

@@ -79,6 +79,9 @@ fn sim_writes_json_and_plot_files() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("cycle 1: min LSM 12.987 mm at fs4"), "{stdout}");
+    // It says where it wrote.
+    assert!(stdout.contains(&format!("json: {}", json.display())), "{stdout}");
+    assert!(stdout.contains(&format!("plot: {}", svg.display())), "{stdout}");
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["tick_hz"], 500.0);
     assert_eq!(v["cycles"].as_array().unwrap().len(), 1);

@@ -279,6 +279,24 @@ impl Hardware {
 
     /// Parses and checks a description; relative paths (logs) are taken from `base`.
     pub fn from_toml_str(src: &str, file: &str, base: &Path) -> Result<Self, ConfigErrors> {
+        // Every misspelt key at once, each with its table (serde would stop at the first).
+        use wavecrab_gait::keys::{fields_of, unknown_keys};
+        let unknown = unknown_keys(
+            src,
+            file,
+            &[
+                ("", fields_of::<RawHardware>()),
+                ("bus", fields_of::<RawBus>()),
+                ("leg", fields_of::<RawLeg>()),
+                ("motor-model", fields_of::<RawModel>()),
+                ("emulator", fields_of::<RawEmulator>()),
+                ("emulator.fault", fields_of::<RawFault>()),
+                ("sensor", fields_of::<RawSensor>()),
+            ],
+        );
+        if !unknown.is_empty() {
+            return Err(ConfigErrors(unknown));
+        }
         let raw: RawHardware = toml::from_str(src).map_err(|e| ConfigErrors::from_toml(&e, src, file))?;
         let mut v = V {
             src,
@@ -891,6 +909,26 @@ impl V<'_> {
             return None;
         }
         Some(n)
+    }
+}
+
+#[cfg(test)]
+mod unknown_key_tests {
+    use super::*;
+
+    #[test]
+    fn every_misspelt_key_is_named_with_its_table() {
+        let src = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/hardware/rimho-dynamixel.toml"),
+        )
+        .unwrap()
+        .replacen("timeout-us", "timeout-usec", 1)
+        .replacen("load-axis", "load-axle", 1);
+        let e = Hardware::from_toml_str(&src, "h.toml", Path::new(".")).unwrap_err();
+        let t = e.to_string();
+        assert_eq!(e.0.len(), 2, "{t}");
+        assert!(t.contains("key `bus.timeout-usec`: unknown key"), "{t}");
+        assert!(t.contains("key `leg.load-axle`: unknown key"), "{t}");
     }
 }
 
