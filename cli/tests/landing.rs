@@ -326,6 +326,18 @@ fn terrain_map() -> Result<(), Failed> {
     let dir = tmp("map-plots");
     let _ = std::fs::remove_dir_all(&dir);
     succeed(wavecrab().arg("plot").arg(&rec).arg("--out").arg(&dir))?;
+    // The export names the contact kinds the map is drawn from.
+    let csv = succeed(
+        wavecrab()
+            .args(["log", "export", "--topic", "contacts", "--format", "csv"])
+            .arg(&rec),
+    )?;
+    let csv = String::from_utf8_lossy(&csv.stdout);
+    for kind in [",no_contact,", ",early_contact,", ",touch_down,"] {
+        if !csv.contains(kind) {
+            return Err(format!("`log export` of the contacts names no {kind}").into());
+        }
+    }
     let svg = std::fs::read_to_string(dir.join("terrain.svg")).unwrap();
     let doc = roxmltree::Document::parse(&svg).unwrap();
     let (mut holes, mut bumps, mut bottoms, mut flat) = (0, 0, 0, 0);

@@ -121,25 +121,15 @@ fn log_info_and_export_describe_the_recording() {
     assert!(!events.is_empty());
     assert!(events.iter().all(|e| e["message"]["seq"] == e["sequence"]));
     // Kinds by name, as in the simulator's JSON.
-    let kinds: Vec<&str> = events.iter().map(|e| e["message"]["kind"].as_str().unwrap()).collect();
     assert!(
-        kinds.contains(&"lift_off") && kinds.contains(&"touch_down"),
-        "{kinds:?}"
+        events.iter().all(|e| e["message"]["kind"].is_string()),
+        "every kind by name: {events:?}"
     );
+    assert_eq!(events[0]["message"]["kind"], "lift_off", "leg 4 lifts first");
     assert!(
         head.contains(&"leg_state.0") && rows[0].contains("support"),
         "{}",
         rows[0]
-    );
-    let contacts = wavecrab()
-        .args(["log", "export", "--topic", "contacts", "--format", "csv"])
-        .arg(&rec)
-        .output()
-        .unwrap();
-    let contacts = String::from_utf8(contacts.stdout).unwrap();
-    assert!(
-        contacts.contains(",touch_down,") || contacts.contains(",no_contact,"),
-        "contact kinds by name"
     );
 
     let bad = wavecrab()
