@@ -169,11 +169,6 @@ impl Fake {
             .set_lift_threshold_mm(mm.max(self.sensor.model.compliance_mm));
     }
 
-    /// The sensor model of the readings.
-    pub fn sensor(&self) -> SensorModel {
-        self.sensor.model
-    }
-
     fn draw_noise(&mut self) -> f64 {
         // xorshift64*: deterministic, allocation-free.
         self.rng ^= self.rng >> 12;

@@ -64,6 +64,16 @@ pub fn unknown_keys(src: &str, file: &str, tables: Tables<'_>) -> Vec<ConfigErro
     out
 }
 
+/// [`unknown_keys`] as a check: every unknown key at once, or nothing.
+pub fn check_keys(src: &str, file: &str, tables: Tables<'_>) -> Result<(), crate::ConfigErrors> {
+    let unknown = unknown_keys(src, file, tables);
+    if unknown.is_empty() {
+        Ok(())
+    } else {
+        Err(crate::ConfigErrors(unknown))
+    }
+}
+
 fn walk(
     src: &str,
     file: &str,

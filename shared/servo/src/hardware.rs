@@ -280,8 +280,8 @@ impl Hardware {
     /// Parses and checks a description; relative paths (logs) are taken from `base`.
     pub fn from_toml_str(src: &str, file: &str, base: &Path) -> Result<Self, ConfigErrors> {
         // Every misspelt key at once, each with its table (serde would stop at the first).
-        use wavecrab_gait::keys::{fields_of, unknown_keys};
-        let unknown = unknown_keys(
+        use wavecrab_gait::keys::{check_keys, fields_of};
+        check_keys(
             src,
             file,
             &[
@@ -293,10 +293,7 @@ impl Hardware {
                 ("emulator.fault", fields_of::<RawFault>()),
                 ("sensor", fields_of::<RawSensor>()),
             ],
-        );
-        if !unknown.is_empty() {
-            return Err(ConfigErrors(unknown));
-        }
+        )?;
         let raw: RawHardware = toml::from_str(src).map_err(|e| ConfigErrors::from_toml(&e, src, file))?;
         let mut v = V {
             src,

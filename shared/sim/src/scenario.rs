@@ -136,8 +136,8 @@ impl Scenario {
     /// Parses and validates a scenario; `file` names it in errors and gives the default name.
     pub fn from_toml_str(src: &str, file: &str) -> Result<Self, ConfigErrors> {
         // Every misspelt key at once, each with its table (serde would stop at the first).
-        use wavecrab_gait::keys::{fields_of, unknown_keys};
-        let unknown = unknown_keys(
+        use wavecrab_gait::keys::{check_keys, fields_of};
+        check_keys(
             src,
             file,
             &[
@@ -150,10 +150,7 @@ impl Scenario {
                 ("terrain.cell", fields_of::<RawCell>()),
                 ("terrain.random", fields_of::<RawRandom>()),
             ],
-        );
-        if !unknown.is_empty() {
-            return Err(ConfigErrors(unknown));
-        }
+        )?;
         let raw: RawScenario = toml::from_str(src).map_err(|e| ConfigErrors::from_toml(&e, src, file))?;
         let params = GaitParams::from_raw(&raw.gait, src, file, "gait");
         let mut e = Errs {
