@@ -1,5 +1,6 @@
 //! Branches of the method that Section 7 does not exercise: protrusions taller than the foot
-//! clearance (eq 26), velocity control (eqs 13-16), and gaits of more than four legs.
+//! clearance (eq 26), velocity control (eqs 13-16), the stroke limit of hollow control
+//! (eq 12), and gaits of more than four legs.
 
 use wavecrab_sim::{run, RunOptions, Scenario};
 
@@ -73,8 +74,35 @@ fn velocity_control_slows_the_gait_when_a_transfer_is_too_fast() {
         "the body slowed: {}",
         r.summary.mean_speed_mm_s
     );
+    // Eqs 14 and 16: T = mu T0 and v = v0 / mu, so one cycle still covers beta T0 v0.
+    for e in &vc {
+        let (mu, period, speed) = (e.mu.unwrap(), e.period_s.unwrap(), e.speed_mm_s.unwrap());
+        assert!((period - mu * 500.0 / (0.77 * 9.0)).abs() < 1e-6, "{e:?}");
+        assert!((speed - 9.0 / mu).abs() < 1e-9, "{e:?}");
+    }
     assert!(r.summary.completed);
     assert!(r.cycles.iter().all(|c| c.min_lsm_mm > 0.0));
+    assert_eq!(r.summary.setpoints_outside_volume, 0);
+}
+
+#[test]
+fn hollow_control_stops_at_the_stroke_limit_of_eq12() {
+    // A largest working area 520 mm long gives R_max = 520 mm: five steps of dR = 4 mm from
+    // R0 = 500 mm. A 40 mm hole needs six (eq 19: 24 mm * 35 / 18 = 46.7 mm >= 40 mm), so the
+    // robot stops after the fifth, with the stroke at R_max, before the kinematic limit; the
+    // foot goes on down, finds the ground and the robot walks on.
+    let r = sim("[gait]\nmax-working-area-mm = [520.0, 300.0]\n[sim]\ncycles = 2\n[[terrain.cell]]\nleg = 4\nheight-mm = -40.0\ncycles = [1]\n");
+    let stop = r.events.iter().find(|e| e.kind == "stop").expect("the robot stops");
+    assert_eq!(stop.reason, Some(wavecrab_gait::StopReason::StrokeLimit), "{stop:?}");
+    assert_eq!(stop.leg, 4);
+    let h = r
+        .controls
+        .iter()
+        .find(|c| c.kind == "hollow" && c.leg == 4)
+        .expect("hollow control on leg 4");
+    assert_eq!(h.steps, Some(5), "{h:?}");
+    assert!((h.stroke_mm - 520.0).abs() < 1e-9, "{h:?}");
+    assert!(r.summary.completed, "{:?}", r.summary);
     assert_eq!(r.summary.setpoints_outside_volume, 0);
 }
 

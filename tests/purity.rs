@@ -25,8 +25,19 @@ fn the_gait_crate_reads_no_clock_and_touches_no_os() {
         "new dependency of the pure core"
     );
     let mut checked = 0;
-    for entry in std::fs::read_dir(root.join("src")).unwrap() {
-        let path = entry.unwrap().path();
+    let mut dirs = vec![root.join("src")];
+    let mut files = Vec::new();
+    while let Some(dir) = dirs.pop() {
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                dirs.push(path);
+            } else {
+                files.push(path);
+            }
+        }
+    }
+    for path in files {
         let text = std::fs::read_to_string(&path).unwrap();
         for banned in [
             "std::time",
@@ -43,7 +54,7 @@ fn the_gait_crate_reads_no_clock_and_touches_no_os() {
         }
         checked += 1;
     }
-    assert!(checked >= 9);
+    assert!(checked >= 15, "only {checked} source files found");
     let lib = std::fs::read_to_string(root.join("src/lib.rs")).unwrap();
     assert!(lib.contains("#![forbid(unsafe_code)]"));
 }

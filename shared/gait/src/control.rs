@@ -1,11 +1,5 @@
-//! Methods of controlling gait parameters (Section 4): stroke control (eqs 10-12) and
+//! Methods of controlling gait parameters (Section 4): the bounds of stroke control (eq 12) and
 //! velocity control (eqs 13-16).
-
-/// Period that keeps the body speed when the stroke changes from `r0` to `r1`, eq (10):
-/// `R_0 / (β T_0) = R_1 / (β T_1)`.
-pub fn period_for_stroke(r0_mm: f64, t0_s: f64, r1_mm: f64) -> f64 {
-    t0_s * r1_mm / r0_mm
-}
 
 /// Bounds on a new stroke under the stroke-control method, eq (12):
 /// `R_0 t_r,min / (T_0 (1 − β)) ≤ R_1 ≤ R_max`.
@@ -26,13 +20,6 @@ pub fn slowed_gait(t0_s: f64, v0_mm_s: f64, mu: f64) -> (f64, f64) {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn eq10_keeps_speed() {
-        let (r0, t0, beta) = (500.0, 72.150072, 0.77);
-        let t1 = period_for_stroke(r0, t0, 520.0);
-        assert!((r0 / (beta * t0) - 520.0 / (beta * t1)).abs() < 1e-12);
-    }
 
     #[test]
     fn eq12_bounds_by_hand() {

@@ -1,7 +1,5 @@
 //! Hollow control: the straight extra-transfer phase (Section 5, eqs 17-23).
 
-use crate::geometry::Vec2;
-
 /// Extra-return time of a leg descending `h_e` at `v_z`, eq (17).
 pub fn extra_return_time_from_depth(h_e_mm: f64, vz_mm_s: f64) -> f64 {
     h_e_mm / vz_mm_s
@@ -25,11 +23,11 @@ pub fn max_descent(min_foot_z_mm: f64, base_height_mm: f64) -> f64 {
     -min_foot_z_mm - base_height_mm
 }
 
-/// New rear limit of a support leg after a stroke increase, eq (22):
-/// `NRLP = ORLP − [(R_n − R_(n−1))/2, 0]` in crab coordinates, here rotated into the body
-/// frame along the direction of motion `dir`.
-pub fn new_rear_limit(orlp_mm: Vec2, dir: Vec2, r_n_mm: f64, r_prev_mm: f64) -> Vec2 {
-    orlp_mm - dir * ((r_n_mm - r_prev_mm) / 2.0)
+/// How far a support leg's rear limit moves back after a stroke increase, eq (22):
+/// `NRLP = ORLP − [(R_n − R_(n−1))/2, 0]` in crab coordinates, that is along the direction
+/// of motion.
+pub fn rear_limit_shift(r_n_mm: f64, r_prev_mm: f64) -> f64 {
+    (r_n_mm - r_prev_mm) / 2.0
 }
 
 #[cfg(test)]
@@ -53,8 +51,6 @@ mod tests {
 
     #[test]
     fn eq22_moves_the_rear_limit_back_by_half_the_increase() {
-        let dir = Vec2::new(1.0, 0.0);
-        let n = new_rear_limit(Vec2::new(100.0, -50.0), dir, 512.0, 500.0);
-        assert_eq!(n, Vec2::new(94.0, -50.0));
+        assert_eq!(rear_limit_shift(512.0, 500.0), 6.0);
     }
 }

@@ -7,7 +7,7 @@
 //! |---|---|
 //! | [`geometry`] | working areas and centres, crab frame, stroke (eqs 1-4) |
 //! | [`timing`] | wave-gait phases, transfer trajectory and return time (eqs 5-9) |
-//! | [`control`] | stroke control and velocity control (eqs 10-16) |
+//! | [`control`] | bounds of stroke control and velocity control (eqs 12-16) |
 //! | [`hollow`] | hollow control, straight extra-transfer (eqs 17-23) |
 //! | [`protrusion`] | protrusion control (eqs 24-27) |
 //! | [`stability`] | longitudinal stability margin |

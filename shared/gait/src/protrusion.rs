@@ -1,6 +1,6 @@
 //! Protrusion control (Section 6, eqs 24-27): a leg that lands early keeps its support longer.
 
-use crate::geometry::{Vec2, Vec3};
+use crate::geometry::Vec3;
 
 /// New stroke of the leg that landed `t_m` early, symmetric about its centre, eq (24):
 /// `R_1 = R_0 + 2 t_m v_0`.
@@ -23,12 +23,7 @@ pub fn early_time_forward(target_mm: Vec3, contact_mm: Vec3, vz_mm_s: f64, vxy_m
 }
 
 /// New rear limit of the leg, eq (27): `NRLP = RLP-R_0 − [t_m v_0, 0]` in crab coordinates,
-/// rotated into the body frame along the direction of motion `dir`.
-pub fn protrusion_rear_limit(rlp_r0_mm: Vec2, dir: Vec2, t_m_s: f64, v0_mm_s: f64) -> Vec2 {
-    rlp_r0_mm + dir * (rear_limit_along(0.0, t_m_s, v0_mm_s))
-}
-
-/// Eq (27) along the direction of motion, relative to the leg's centre: the rear limit of
+/// that is along the direction of motion, relative to the leg's centre: the rear limit of
 /// stroke `R_0` (at `−R_0/2`) moved back by `t_m v_0`.
 pub fn rear_limit_along(r0_mm: f64, t_m_s: f64, v0_mm_s: f64) -> f64 {
     -r0_mm / 2.0 - t_m_s * v0_mm_s
@@ -57,7 +52,6 @@ mod tests {
 
     #[test]
     fn eq27_rear_limit() {
-        let n = protrusion_rear_limit(Vec2::new(100.0, -50.0), Vec2::new(1.0, 0.0), 0.5, 9.0);
-        assert_eq!(n, Vec2::new(95.5, -50.0));
+        assert_eq!(rear_limit_along(500.0, 0.5, 9.0), -254.5);
     }
 }

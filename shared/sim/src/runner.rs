@@ -73,6 +73,15 @@ pub struct EventReport {
     /// (R0 + 2 × its hollow shift + 2 t_m v0 after a protrusion).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub stroke_mm: Option<f64>,
+    /// For `velocity_control`: the factor mu (eq 15).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub mu: Option<f64>,
+    /// For `velocity_control`: the new period (eq 14), s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub period_s: Option<f64>,
+    /// For `velocity_control`: the new body speed (eq 16), mm/s.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub speed_mm_s: Option<f64>,
 }
 
 /// Totals of a run.
@@ -312,6 +321,18 @@ pub fn build_report(
                 },
                 stroke_mm: match e.kind {
                     EventKind::LiftOff { stroke_mm } => Some(stroke_mm),
+                    _ => None,
+                },
+                mu: match e.kind {
+                    EventKind::VelocityControl { mu, .. } => Some(mu),
+                    _ => None,
+                },
+                period_s: match e.kind {
+                    EventKind::VelocityControl { period_s, .. } => Some(period_s),
+                    _ => None,
+                },
+                speed_mm_s: match e.kind {
+                    EventKind::VelocityControl { speed_mm_s, .. } => Some(speed_mm_s),
                     _ => None,
                 },
             });
