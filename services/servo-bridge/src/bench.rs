@@ -1,8 +1,8 @@
 //! Setpoint-in to frame-on-the-wire latency of each backend, for `wavecrab bench`.
 
+use wavecrab_emulator::{mono_ns, take_wire_probe};
 use wavecrab_gait::Vec3;
 use wavecrab_messages::Feedback;
-use wavecrab_servo::emulator::{mono_ns, take_wire_probe};
 use wavecrab_servo::hardware::Hardware;
 use wavecrab_sim::Scenario;
 

@@ -9,59 +9,22 @@
 //! safe hold naming it. Nothing here allocates after bring-up.
 
 use std::cell::RefCell;
-use std::io::{Read, Write};
 use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use serialport::SerialPort;
+use wavecrab_emulator::{Cia402Drive, DynamixelBus, EmuServo, Mechanism, MitMotor};
 use wavecrab_gait::Vec3;
 use wavecrab_messages::{Feedback, PointMm, MAX_LEGS};
-use wavecrab_servo::can::{CanTransport, Frame, Logged, MemoryBus, Replay, SocketCan};
-use wavecrab_servo::canopen::{self, DriveState, SdoReply};
-use wavecrab_servo::dynamixel::{self, addr, Packet, PacketError, Parser, Received};
-use wavecrab_servo::emulator::{Cia402Drive, DynamixelBus, EmuServo, Mechanism, MitMotor};
+use wavecrab_servo::can::{CanTransport, Logged, MemoryBus, Replay, SocketCan};
+use wavecrab_servo::canopen;
 use wavecrab_servo::hardware::{Bus, CanLink, Hardware, LegHw, Link};
 use wavecrab_servo::kinematics::AXES;
-use wavecrab_servo::mit;
+use wavecrab_servo::master::{bus_err, BusMaster, CanBus, DeviceStats, DxlBus, Failure, Slot};
 
 use crate::backend::{Backend, BackendError, Fake};
-
-/// Counters of one device.
-#[derive(Debug, Default, Clone, Copy)]
-pub struct DeviceStats {
-    /// Replies with a wrong CRC.
-    pub bad_crc: u64,
-    /// Replies that did not come in time.
-    pub no_reply: u64,
-    /// Replies that came a cycle late.
-    pub late: u64,
-    /// Frames cut short.
-    pub short: u64,
-    /// Status packets with an error, or drives reporting a fault.
-    pub status_errors: u64,
-    /// EMCY messages (CANopen).
-    pub emcy: u64,
-    /// Cycles failed in a row.
-    pub in_a_row: u32,
-    /// The last EMCY code (CANopen).
-    pub last_emcy: u16,
-}
-
-impl DeviceStats {
-    fn errors(&self) -> u64 {
-        self.bad_crc + self.no_reply + self.late + self.short + self.status_errors
-    }
-}
-
-/// Where each actuator of a bus sits.
-#[derive(Debug, Clone, Copy)]
-struct Slot {
-    id: u8,
-    leg: usize,
-    axis: usize,
-}
 
 /// The simulation clock an emulated bus's mechanism moves by: the start and end of the
 /// cycle about to run, s (f64 bits).
@@ -167,71 +130,12 @@ impl Mechanism for SimRobot {
     }
 }
 
-/// A Dynamixel bus.
-struct DxlBus {
-    name: String,
-    port: serialport::TTYPort,
-    slots: Vec<Slot>,
-    ids: Vec<u8>,
-    goals: Vec<i32>,
-    got: Vec<bool>,
-    stats: Vec<DeviceStats>,
-    pkt: Packet,
-    parser: Parser,
-    rx: Received,
-    inbuf: [u8; 512],
-    in_pos: usize,
-    in_len: usize,
-    /// The last cycle had failures: answers may still be on their way.
-    unsettled: bool,
-    /// What the serial port reported when it failed.
-    link_error: Option<String>,
-    timeout: Duration,
-    max_failures: u32,
-    emulator: Option<(Arc<AtomicBool>, std::thread::JoinHandle<()>)>,
-}
-
-/// A CAN bus (CiA 402 drives or MIT motors).
-struct CanBus {
-    name: String,
-    t: Box<dyn CanTransport>,
-    slots: Vec<Slot>,
-    stats: Vec<DeviceStats>,
-    kind: CanKind,
-    timeout: Duration,
-    max_failures: u32,
-    got: Vec<bool>,
-    /// What the interface reported when it failed.
-    link_error: Option<String>,
-}
-
-enum CanKind {
-    Canopen {
-        state: Vec<DriveState>,
-        /// Cycles since each drive's last heartbeat.
-        since_heartbeat: Vec<u32>,
-        /// Cycles each drive has not been in "operation enabled".
-        not_enabled: Vec<u32>,
-        timeout_cycles: u32,
-        heartbeat_ms: u16,
-    },
-    Mit {
-        master: u16,
-        ranges: mit::Ranges,
-        kp: f64,
-        kd: f64,
-    },
-}
-
-enum BusDriver {
-    Dxl(Box<DxlBus>),
-    Can(Box<CanBus>),
-}
-
 /// The hardware backend.
 pub struct HardwareBackend {
     hw: Hardware,
-    buses: Vec<BusDriver>,
+    buses: Vec<Box<dyn BusMaster>>,
+    /// Emulator threads of emulated serial buses: stopped and joined before the ports close.
+    emulators: Vec<(Arc<AtomicBool>, std::thread::JoinHandle<()>)>,
     /// Last actuator targets written, per leg (held when a target is refused).
     targets: [[f64; AXES]; MAX_LEGS],
     /// Last actuator values read, per leg.
@@ -245,10 +149,6 @@ pub struct HardwareBackend {
     ticks: u64,
 }
 
-fn bus_err(bus: &str, msg: impl std::fmt::Display) -> String {
-    format!("bus `{bus}`: {msg}")
-}
-
 impl HardwareBackend {
     /// Opens every bus of `hw` and brings its devices up (torque on, drives enabled) at their
     /// present positions. `fake` is the simulated robot behind emulated buses.
@@ -256,6 +156,7 @@ impl HardwareBackend {
         let clock = Arc::new(Clock::default());
         let mut me = Self {
             buses: Vec::new(),
+            emulators: Vec::new(),
             targets: [[0.0; AXES]; MAX_LEGS],
             present: [[0.0; AXES]; MAX_LEGS],
             load: [[0.0; AXES]; MAX_LEGS],
@@ -281,10 +182,27 @@ impl HardwareBackend {
                     })
                 })
                 .collect();
-            let driver = match &b.link {
-                Link::Dynamixel { .. } => {
-                    let robot = SimRobot::new(fake(), &hw.legs, start, clock.clone());
-                    BusDriver::Dxl(Box::new(DxlBus::open(b, slots, robot)?))
+            let driver: Box<dyn BusMaster> = match &b.link {
+                Link::Dynamixel { port, baud, .. } => {
+                    // An emulator is a thread a loaded machine may not run for a while: emulated
+                    // buses wait at least EMULATED_TIMEOUT for an answer.
+                    let timeout = if b.emulate {
+                        Duration::from_secs_f64(b.timeout_s).max(EMULATED_TIMEOUT)
+                    } else {
+                        Duration::from_secs_f64(b.timeout_s)
+                    };
+                    let p = if b.emulate {
+                        let robot = SimRobot::new(fake(), &hw.legs, start, clock.clone());
+                        let (p, emulator) = spawn_dxl_emulator(b, &slots, robot, timeout)?;
+                        me.emulators.push(emulator);
+                        p
+                    } else {
+                        serialport::new(port, *baud)
+                            .timeout(timeout)
+                            .open_native()
+                            .map_err(|e| bus_err(&b.name, format!("cannot open {port}: {e}")))?
+                    };
+                    Box::new(DxlBus::open(b, slots, p, timeout))
                 }
                 Link::Canopen { can, .. } | Link::Mit { can, .. } => {
                     let t: Box<dyn CanTransport> = if b.emulate {
@@ -337,7 +255,7 @@ impl HardwareBackend {
                         })?;
                         wrap_log(s, can)?
                     };
-                    BusDriver::Can(Box::new(CanBus::open(b, slots, t, hw.loop_hz)?))
+                    Box::new(CanBus::open(b, slots, t, hw.loop_hz)?)
                 }
             };
             me.buses.push(driver);
@@ -348,10 +266,7 @@ impl HardwareBackend {
 
     fn bring_up(&mut self) -> Result<(), String> {
         for b in &mut self.buses {
-            match b {
-                BusDriver::Dxl(d) => d.bring_up(&mut self.present)?,
-                BusDriver::Can(c) => c.bring_up(&mut self.present)?,
-            }
+            b.bring_up(&mut self.present)?;
         }
         self.targets = self.present;
         Ok(())
@@ -361,11 +276,8 @@ impl HardwareBackend {
     pub fn report(&self) -> String {
         let mut s = String::new();
         for b in &self.buses {
-            let (name, slots, stats) = match b {
-                BusDriver::Dxl(d) => (&d.name, &d.slots, &d.stats),
-                BusDriver::Can(c) => (&c.name, &c.slots, &c.stats),
-            };
-            for (sl, st) in slots.iter().zip(stats) {
+            let name = b.name();
+            for (sl, st) in b.slots().iter().zip(b.stats()) {
                 if st.errors() + st.emcy > 0 {
                     s += &format!(
                         "bus `{name}` device {}: {} wrong CRC, {} no reply, {} late, {} short, {} status errors, {} EMCY\n",
@@ -373,13 +285,11 @@ impl HardwareBackend {
                     );
                 }
             }
-            if let BusDriver::Can(c) = b {
-                let lost = c.t.log_dropped();
-                if lost > 0 {
-                    s += &format!(
-                        "bus `{name}`: {lost} frames are missing from its candump log (the log writer fell behind or failed)\n"
-                    );
-                }
+            let lost = b.log_dropped();
+            if lost > 0 {
+                s += &format!(
+                    "bus `{name}`: {lost} frames are missing from its candump log (the log writer fell behind or failed)\n"
+                );
             }
         }
         s
@@ -395,649 +305,41 @@ fn wrap_log<T: CanTransport + 'static>(t: T, can: &CanLink) -> Result<Box<dyn Ca
     })
 }
 
-impl DxlBus {
-    fn open(b: &Bus, slots: Vec<Slot>, robot: SimRobot) -> Result<Self, String> {
-        let Link::Dynamixel { port, baud, .. } = &b.link else {
-            unreachable!()
-        };
-        // An emulator is a thread a loaded machine may not run for a while: emulated buses
-        // wait at least EMULATED_TIMEOUT for an answer.
-        let timeout = if b.emulate {
-            Duration::from_secs_f64(b.timeout_s).max(EMULATED_TIMEOUT)
-        } else {
-            Duration::from_secs_f64(b.timeout_s)
-        };
-        let (p, emulator) = if b.emulate {
-            let (master, mut slave) =
-                serialport::TTYPort::pair().map_err(|e| bus_err(&b.name, format!("cannot open a pty pair: {e}")))?;
-            slave.set_timeout(timeout).map_err(|e| bus_err(&b.name, e))?;
-            let servos = slots.iter().map(|s| EmuServo::new(s.id, s.leg, s.axis)).collect();
-            let bus = DynamixelBus::new(servos, Box::new(robot), b.faults.clone());
-            let stop = Arc::new(AtomicBool::new(false));
-            let st = stop.clone();
-            let mut master = master;
-            master
-                .set_timeout(Duration::from_millis(50))
-                .map_err(|e| bus_err(&b.name, e))?;
-            let h = std::thread::Builder::new()
-                .name("dxl-emulator".into())
-                .spawn(move || bus.serve(master, st))
-                .map_err(|e| bus_err(&b.name, e))?;
-            (slave, Some((stop, h)))
-        } else {
-            let p = serialport::new(port, *baud)
-                .timeout(timeout)
-                .open_native()
-                .map_err(|e| bus_err(&b.name, format!("cannot open {port}: {e}")))?;
-            (p, None)
-        };
-        let n = slots.len();
-        Ok(Self {
-            name: b.name.clone(),
-            port: p,
-            ids: slots.iter().map(|s| s.id).collect(),
-            goals: vec![0; n],
-            got: vec![false; n],
-            stats: vec![DeviceStats::default(); n],
-            slots,
-            pkt: Packet::default(),
-            parser: Parser::default(),
-            rx: Received::default(),
-            inbuf: [0; 512],
-            in_pos: 0,
-            in_len: 0,
-            unsettled: false,
-            link_error: None,
-            timeout,
-            max_failures: b.max_failures,
-            emulator,
-        })
-    }
-
-    fn send(&mut self) -> std::io::Result<()> {
-        self.port.write_all(self.pkt.bytes())
-    }
-
-    /// Waits until bytes can be read or `deadline` passes (a timed-out read of the serial
-    /// port would build an error message: allocate).
-    fn readable_before(&self, deadline: Instant) -> bool {
-        use std::os::fd::AsRawFd;
-        let left = deadline.saturating_duration_since(Instant::now());
-        let mut fd = libc::pollfd {
-            fd: self.port.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
-        let ms = left.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
-        // SAFETY: one valid pollfd for the port's open descriptor, for the call only.
-        let n = unsafe { libc::poll(&mut fd, 1, ms) };
-        n > 0 && fd.revents & libc::POLLIN != 0
-    }
-
-    /// The next byte from the port, waiting until `deadline` for one. Bytes read past a
-    /// packet stay for the next reader (a late answer is counted, never dropped unseen).
-    fn next_byte(&mut self, deadline: Instant) -> Option<u8> {
-        if self.in_pos == self.in_len {
-            if !self.readable_before(deadline) {
-                return None;
-            }
-            match self.port.read(&mut self.inbuf) {
-                Ok(n) if n > 0 => {
-                    self.in_len = n;
-                    self.in_pos = 0;
-                }
-                _ => return None,
-            }
-        }
-        let b = self.inbuf[self.in_pos];
-        self.in_pos += 1;
-        Some(b)
-    }
-
-    /// Counts a status packet no one waits for (a late answer).
-    fn count_late(&mut self) {
-        if let Some(k) = self.ids.iter().position(|&i| i == self.rx.id) {
-            self.stats[k].late += 1;
-        }
-    }
-
-    /// One instruction to one servo and its status packet.
-    fn transact(&mut self, id: u8) -> Result<(), String> {
-        self.parser.reset();
-        self.send().map_err(|e| bus_err(&self.name, e))?;
-        let deadline = Instant::now() + self.timeout * 4;
-        while let Some(b) = self.next_byte(deadline) {
-            match self.parser.push(b, &mut self.rx) {
-                Some(Ok(())) if self.rx.id == id => {
-                    return match self.rx.error() & dynamixel::status_error::NUMBER {
-                        0 => Ok(()),
-                        e => Err(bus_err(&self.name, format!("servo {id} answers with error {e}"))),
-                    }
-                }
-                Some(Err(e)) => return Err(bus_err(&self.name, format!("servo {id}: {e}"))),
-                _ => {}
-            }
-        }
-        Err(bus_err(&self.name, format!("servo {id} does not answer")))
-    }
-
-    fn bring_up(&mut self, present: &mut [[f64; AXES]; MAX_LEGS]) -> Result<(), String> {
-        let slots = self.slots.clone();
-        for s in &slots {
-            self.pkt.ping(s.id);
-            self.transact(s.id)?;
-            self.pkt.write(s.id, addr::TORQUE_ENABLE, &[0]).expect("fits");
-            self.transact(s.id)?;
-            self.pkt
-                .write(s.id, addr::OPERATING_MODE, &[addr::MODE_EXTENDED_POSITION])
-                .expect("fits");
-            self.transact(s.id)?;
-            self.pkt.write(s.id, addr::RETURN_DELAY_TIME, &[0]).expect("fits");
-            self.transact(s.id)?;
-            self.pkt.read(s.id, addr::PRESENT_POSITION, 4);
-            self.transact(s.id)?;
-            let d = self.rx.data();
-            if d.len() != 4 {
-                return Err(bus_err(&self.name, format!("servo {}: short present position", s.id)));
-            }
-            let p = i32::from_le_bytes([d[0], d[1], d[2], d[3]]);
-            present[s.leg][s.axis] = p as f64;
-            // Hold where it is, then torque on.
-            self.pkt
-                .write(s.id, addr::GOAL_POSITION, &p.to_le_bytes())
-                .expect("fits");
-            self.transact(s.id)?;
-            self.pkt.write(s.id, addr::TORQUE_ENABLE, &[1]).expect("fits");
-            self.transact(s.id)?;
-        }
-        Ok(())
-    }
-
-    /// Reads any stale bytes (late answers of the last cycle) and counts them. After a
-    /// cycle with failures, answers may still be on their way (a servo that answers late
-    /// delays the ones after it): it waits until the bus has been quiet for a timeout, so
-    /// that a late answer is never taken for this cycle's.
-    fn drain(&mut self) {
-        self.parser.reset();
-        let quiet = if self.unsettled { self.timeout } else { Duration::ZERO };
-        while let Some(b) = self.next_byte(Instant::now() + quiet) {
-            if let Some(Ok(())) = self.parser.push(b, &mut self.rx) {
-                self.count_late();
-            }
-        }
-        self.unsettled = false;
-        self.parser.reset();
-    }
-
-    fn store(&mut self, k: usize, present: &mut [[f64; AXES]; MAX_LEGS], load: &mut [[f64; AXES]; MAX_LEGS]) -> bool {
-        let d = self.rx.data();
-        if self.rx.error() != 0 || d.len() != wavecrab_servo::budget::DYNAMIXEL_READ_LEN {
-            self.stats[k].status_errors += 1;
-            return false;
-        }
-        let s = self.slots[k];
-        load[s.leg][s.axis] = i16::from_le_bytes([d[0], d[1]]) as f64;
-        present[s.leg][s.axis] = i32::from_le_bytes([d[6], d[7], d[8], d[9]]) as f64;
-        true
-    }
-
-    /// One cycle: sync write of the goals, sync read of the present state.
-    fn cycle(
-        &mut self,
-        targets: &[[f64; AXES]; MAX_LEGS],
-        present: &mut [[f64; AXES]; MAX_LEGS],
-        load: &mut [[f64; AXES]; MAX_LEGS],
-    ) -> Result<(), Failure> {
-        self.drain();
-        for (k, s) in self.slots.iter().enumerate() {
-            self.goals[k] = targets[s.leg][s.axis].round() as i32;
-        }
-        self.pkt
-            .sync_write_i32(addr::GOAL_POSITION, &self.ids, &self.goals)
-            .expect("fits");
-        if let Err(e) = self.send() {
-            self.link_error = Some(format!("the serial port refused a write: {e}"));
-            return Err(Failure::Link);
-        }
-        self.pkt
-            .sync_read(
-                addr::PRESENT_CURRENT,
-                wavecrab_servo::budget::DYNAMIXEL_READ_LEN as u16,
-                &self.ids,
-            )
-            .expect("fits");
-        if let Err(e) = self.send() {
-            self.link_error = Some(format!("the serial port refused a write: {e}"));
-            return Err(Failure::Link);
-        }
-        self.got.iter_mut().for_each(|g| *g = false);
-        let mut next = 0;
-        let deadline = Instant::now() + self.timeout;
-        while next < self.ids.len() {
-            let Some(b) = self.next_byte(deadline) else {
-                break;
-            };
-            match self.parser.push(b, &mut self.rx) {
-                None => {}
-                Some(Ok(())) => match self.ids[next..].iter().position(|&i| i == self.rx.id) {
-                    Some(off) => {
-                        // Servos answer in order: the ones skipped did not answer.
-                        for k in next..next + off {
-                            self.stats[k].no_reply += 1;
-                        }
-                        let k = next + off;
-                        self.got[k] = self.store(k, present, load);
-                        next = k + 1;
-                    }
-                    None => self.count_late(),
-                },
-                // A reply that did not check out belongs to the servo next in order.
-                Some(Err(PacketError::BadCrc)) => {
-                    self.stats[next].bad_crc += 1;
-                    next += 1;
-                }
-                Some(Err(_)) => {
-                    self.stats[next].short += 1;
-                    next += 1;
-                }
-            }
-        }
-        if next < self.ids.len() {
-            if self.parser.in_packet() {
-                self.stats[next].short += 1;
-                next += 1;
-            }
-            for k in next..self.ids.len() {
-                self.stats[k].no_reply += 1;
-            }
-        }
-        self.parser.reset();
-        // One retry, by a read of its own, for each servo that failed.
-        for k in 0..self.ids.len() {
-            if self.got[k] {
-                self.stats[k].in_a_row = 0;
-                continue;
-            }
-            self.unsettled = true;
-            let id = self.ids[k];
-            self.pkt.read(
-                id,
-                addr::PRESENT_CURRENT,
-                wavecrab_servo::budget::DYNAMIXEL_READ_LEN as u16,
-            );
-            let ok = self.send().is_ok() && self.read_one(id, k, present, load);
-            if ok {
-                self.stats[k].in_a_row = 0;
-            } else {
-                self.stats[k].in_a_row += 1;
-                if self.stats[k].in_a_row >= self.max_failures {
-                    return Err(Failure::InARow(k));
-                }
-            }
-        }
-        Ok(())
-    }
-
-    fn read_one(
-        &mut self,
-        id: u8,
-        k: usize,
-        present: &mut [[f64; AXES]; MAX_LEGS],
-        load: &mut [[f64; AXES]; MAX_LEGS],
-    ) -> bool {
-        let deadline = Instant::now() + self.timeout;
-        self.parser.reset();
-        while let Some(b) = self.next_byte(deadline) {
-            match self.parser.push(b, &mut self.rx) {
-                Some(Ok(())) if self.rx.id == id => {
-                    self.parser.reset();
-                    return self.store(k, present, load);
-                }
-                Some(Ok(())) => self.count_late(),
-                Some(Err(PacketError::BadCrc)) => {
-                    self.stats[k].bad_crc += 1;
-                    self.parser.reset();
-                    return false;
-                }
-                Some(Err(_)) => {
-                    self.stats[k].short += 1;
-                    self.parser.reset();
-                    return false;
-                }
-                None => {}
-            }
-        }
-        self.stats[k].no_reply += 1;
-        self.parser.reset();
-        false
-    }
+/// Serves emulated Dynamixel servos on one end of a pty pair, in a thread; the other end is
+/// the master's port.
+#[allow(clippy::type_complexity)]
+fn spawn_dxl_emulator(
+    b: &Bus,
+    slots: &[Slot],
+    robot: SimRobot,
+    timeout: Duration,
+) -> Result<(serialport::TTYPort, (Arc<AtomicBool>, std::thread::JoinHandle<()>)), String> {
+    let (mut master, mut slave) =
+        serialport::TTYPort::pair().map_err(|e| bus_err(&b.name, format!("cannot open a pty pair: {e}")))?;
+    slave.set_timeout(timeout).map_err(|e| bus_err(&b.name, e))?;
+    let servos = slots.iter().map(|s| EmuServo::new(s.id, s.leg, s.axis)).collect();
+    let bus = DynamixelBus::new(servos, Box::new(robot), b.faults.clone());
+    let stop = Arc::new(AtomicBool::new(false));
+    let st = stop.clone();
+    master
+        .set_timeout(Duration::from_millis(50))
+        .map_err(|e| bus_err(&b.name, e))?;
+    let h = std::thread::Builder::new()
+        .name("dxl-emulator".into())
+        .spawn(move || bus.serve(master, st))
+        .map_err(|e| bus_err(&b.name, e))?;
+    Ok((slave, (stop, h)))
 }
 
-impl Drop for DxlBus {
+impl Drop for HardwareBackend {
     fn drop(&mut self) {
-        if let Some((stop, h)) = self.emulator.take() {
+        for (stop, _) in &self.emulators {
             stop.store(true, Ordering::Relaxed);
+        }
+        for (_, h) in self.emulators.drain(..) {
             let _ = h.join();
         }
     }
-}
-
-impl CanBus {
-    fn open(b: &Bus, slots: Vec<Slot>, t: Box<dyn CanTransport>, loop_hz: f64) -> Result<Self, String> {
-        let n = slots.len();
-        let kind = match &b.link {
-            Link::Canopen {
-                heartbeat_timeout_ms,
-                heartbeat_ms,
-                ..
-            } => CanKind::Canopen {
-                heartbeat_ms: *heartbeat_ms,
-                state: vec![DriveState::NotReadyToSwitchOn; n],
-                since_heartbeat: vec![0; n],
-                not_enabled: vec![0; n],
-                timeout_cycles: ((*heartbeat_timeout_ms as f64 * 1e-3 * loop_hz).ceil() as u32).max(2),
-            },
-            Link::Mit {
-                master_id,
-                ranges,
-                kp,
-                kd,
-                ..
-            } => CanKind::Mit {
-                master: *master_id,
-                ranges: *ranges,
-                kp: *kp,
-                kd: *kd,
-            },
-            Link::Dynamixel { .. } => unreachable!(),
-        };
-        Ok(Self {
-            name: b.name.clone(),
-            t,
-            stats: vec![DeviceStats::default(); n],
-            got: vec![false; n],
-            slots,
-            kind,
-            timeout: Duration::from_secs_f64(b.timeout_s),
-            max_failures: b.max_failures,
-            link_error: None,
-        })
-    }
-
-    /// Keeps the transport's error for the safe-hold message (allocates once, on the
-    /// failure that ends the walk).
-    fn link_failed(&mut self, e: wavecrab_servo::can::TransportError) -> Failure {
-        if self.link_error.is_none() {
-            self.link_error = Some(format!("the CAN interface failed: {e}"));
-        }
-        Failure::Link
-    }
-
-    fn sdo(&mut self, node: u8, f: Frame) -> Result<SdoReply, String> {
-        self.t.send(&f).map_err(|e| bus_err(&self.name, e))?;
-        let deadline = Instant::now() + self.timeout * 10;
-        while Instant::now() < deadline {
-            if let Some(g) = self.t.recv(self.timeout).map_err(|e| bus_err(&self.name, e))? {
-                if let Some(r) = canopen::parse_sdo(node, &g) {
-                    return match r {
-                        SdoReply::Abort { index, sub, code } => Err(bus_err(
-                            &self.name,
-                            format!("drive {node} refused SDO {index:#06x}:{sub}: abort code {code:#010x}"),
-                        )),
-                        r => Ok(r),
-                    };
-                }
-            }
-        }
-        Err(bus_err(&self.name, format!("drive {node} does not answer SDO")))
-    }
-
-    fn bring_up(&mut self, present: &mut [[f64; AXES]; MAX_LEGS]) -> Result<(), String> {
-        let slots = self.slots.clone();
-        match &self.kind {
-            CanKind::Canopen { .. } => {
-                let CanKind::Canopen { heartbeat_ms: hb, .. } = self.kind else {
-                    unreachable!()
-                };
-                self.t
-                    .send(&canopen::nmt(canopen::nmt::PRE_OPERATIONAL, 0))
-                    .map_err(|e| bus_err(&self.name, e))?;
-                for s in &slots {
-                    for (i, sub, v, n) in canopen::bring_up_writes(s.id, hb) {
-                        self.sdo(s.id, canopen::sdo_write(s.id, i, sub, v, n))?;
-                    }
-                    match self.sdo(s.id, canopen::sdo_read(s.id, canopen::od::POSITION_ACTUAL, 0))? {
-                        SdoReply::Read { value, .. } => present[s.leg][s.axis] = value as i32 as f64,
-                        _ => return Err(bus_err(&self.name, format!("drive {}: no position", s.id))),
-                    }
-                }
-                for s in &slots {
-                    self.t
-                        .send(&canopen::nmt(canopen::nmt::START, s.id))
-                        .map_err(|e| bus_err(&self.name, e))?;
-                }
-            }
-            CanKind::Mit { master, ranges, .. } => {
-                let (master, ranges) = (*master, *ranges);
-                for s in &slots {
-                    self.t
-                        .send(&mit::enter_motor_mode(s.id))
-                        .map_err(|e| bus_err(&self.name, e))?;
-                    let deadline = Instant::now() + self.timeout * 10;
-                    let mut found = false;
-                    while !found && Instant::now() < deadline {
-                        match self.t.recv(self.timeout).map_err(|e| bus_err(&self.name, e))? {
-                            Some(f) => {
-                                if let Some(r) = mit::parse_reply(master, &f, &ranges) {
-                                    if r.motor == s.id {
-                                        present[s.leg][s.axis] = r.p_rad;
-                                        found = true;
-                                    }
-                                }
-                            }
-                            None => break,
-                        }
-                    }
-                    if !found {
-                        return Err(bus_err(&self.name, format!("motor {} does not answer", s.id)));
-                    }
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// Handles one received frame outside the expected replies (heartbeat, EMCY, late).
-    fn other(&mut self, f: &Frame) {
-        let CanKind::Canopen { since_heartbeat, .. } = &mut self.kind else {
-            return;
-        };
-        if (0x701..=0x77F).contains(&f.id) {
-            if let Some(k) = self.slots.iter().position(|s| s.id as u16 == f.id - 0x700) {
-                since_heartbeat[k] = 0;
-            }
-        } else if let Some(e) = canopen::parse_emcy(f) {
-            if let Some(k) = self.slots.iter().position(|s| s.id == e.node) {
-                self.stats[k].emcy += 1;
-                self.stats[k].last_emcy = e.code;
-            }
-        } else if (0x181..=0x1FF).contains(&f.id) {
-            if let Some(k) = self.slots.iter().position(|s| s.id as u16 == f.id - 0x180) {
-                self.stats[k].late += 1;
-            }
-        }
-    }
-
-    /// First phase of a cycle: the targets (RPDOs, or MIT commands and their replies).
-    fn command(
-        &mut self,
-        targets: &[[f64; AXES]; MAX_LEGS],
-        present: &mut [[f64; AXES]; MAX_LEGS],
-        load: &mut [[f64; AXES]; MAX_LEGS],
-    ) -> Result<(), Failure> {
-        // Stale frames first.
-        while let Some(f) = self.t.recv(Duration::ZERO).map_err(|e| self.link_failed(e))? {
-            if let CanKind::Mit { master, ranges, .. } = &self.kind {
-                if let Some(r) = mit::parse_reply(*master, &f, ranges) {
-                    if let Some(k) = self.slots.iter().position(|s| s.id == r.motor) {
-                        self.stats[k].late += 1;
-                    }
-                    continue;
-                }
-            }
-            self.other(&f);
-        }
-        self.got.iter_mut().for_each(|g| *g = false);
-        match &self.kind {
-            CanKind::Canopen { state, .. } => {
-                let mut failed = None;
-                for (k, s) in self.slots.iter().enumerate() {
-                    let (cw, target) = if state[k] == DriveState::OperationEnabled {
-                        (canopen::controlword::ENABLE_OPERATION, targets[s.leg][s.axis])
-                    } else {
-                        // Not enabled: step it towards "operation enabled" with the target
-                        // where the drive is, so enabling does not jump.
-                        (state[k].towards_enabled(), present[s.leg][s.axis])
-                    };
-                    if let Err(e) = self.t.send(&canopen::rpdo1(s.id, cw, target.round() as i32)) {
-                        failed = Some(e);
-                        break;
-                    }
-                }
-                if let Some(e) = failed {
-                    return Err(self.link_failed(e));
-                }
-            }
-            CanKind::Mit { master, ranges, kp, kd } => {
-                let (master, ranges, kp, kd) = (*master, *ranges, *kp, *kd);
-                for k in 0..self.slots.len() {
-                    let s = self.slots[k];
-                    let c = mit::Command {
-                        p_rad: targets[s.leg][s.axis],
-                        v_rad_s: 0.0,
-                        kp,
-                        kd,
-                        t_ff: 0.0,
-                    };
-                    self.t
-                        .send(&mit::command(s.id, &c, &ranges))
-                        .map_err(|e| self.link_failed(e))?;
-                }
-                let deadline = Instant::now() + self.timeout;
-                let mut left = self.slots.len();
-                while left > 0 {
-                    let wait = deadline.saturating_duration_since(Instant::now());
-                    let Some(f) = self.t.recv(wait).map_err(|e| self.link_failed(e))? else {
-                        break;
-                    };
-                    if let Some(r) = mit::parse_reply(master, &f, &ranges) {
-                        if let Some(k) = self.slots.iter().position(|s| s.id == r.motor) {
-                            if !self.got[k] {
-                                let s = self.slots[k];
-                                present[s.leg][s.axis] = r.p_rad;
-                                load[s.leg][s.axis] = r.current;
-                                self.got[k] = true;
-                                left -= 1;
-                            }
-                        }
-                    }
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// Second phase: SYNC and the TPDOs (CANopen); then the failure accounting.
-    fn collect(
-        &mut self,
-        present: &mut [[f64; AXES]; MAX_LEGS],
-        load: &mut [[f64; AXES]; MAX_LEGS],
-        fault: &mut [u32; MAX_LEGS],
-    ) -> Result<(), Failure> {
-        if let CanKind::Canopen { .. } = self.kind {
-            self.t.send(&canopen::sync()).map_err(|e| self.link_failed(e))?;
-            let deadline = Instant::now() + self.timeout;
-            let mut left = self.slots.len();
-            while left > 0 {
-                let wait = deadline.saturating_duration_since(Instant::now());
-                let f = match self.t.recv(wait) {
-                    Ok(Some(f)) => f,
-                    Ok(None) => break,
-                    Err(e) => return Err(self.link_failed(e)),
-                };
-                let k = if (0x181..=0x1FF).contains(&f.id) {
-                    self.slots.iter().position(|s| s.id as u16 == f.id - 0x180)
-                } else {
-                    None
-                };
-                match k.and_then(|k| canopen::parse_tpdo1(self.slots[k].id, &f).map(|t| (k, t))) {
-                    Some((k, t)) if !self.got[k] => {
-                        let s = self.slots[k];
-                        present[s.leg][s.axis] = t.position as f64;
-                        load[s.leg][s.axis] = t.torque as f64;
-                        if let CanKind::Canopen { state, .. } = &mut self.kind {
-                            state[k] = DriveState::from_statusword(t.statusword);
-                        }
-                        self.got[k] = true;
-                        left -= 1;
-                    }
-                    _ => self.other(&f),
-                }
-            }
-        }
-        for k in 0..self.slots.len() {
-            let s = self.slots[k];
-            let mut failed = !self.got[k];
-            if failed {
-                self.stats[k].no_reply += 1;
-            }
-            if let CanKind::Canopen {
-                state,
-                since_heartbeat,
-                not_enabled,
-                timeout_cycles,
-                ..
-            } = &mut self.kind
-            {
-                since_heartbeat[k] = since_heartbeat[k].saturating_add(1);
-                if since_heartbeat[k] > *timeout_cycles {
-                    return Err(Failure::Lost(k));
-                }
-                if state[k] == DriveState::OperationEnabled {
-                    not_enabled[k] = 0;
-                    fault[s.leg] &= !(1 << s.axis);
-                } else {
-                    if matches!(state[k], DriveState::Fault | DriveState::FaultReactionActive) && not_enabled[k] == 0 {
-                        self.stats[k].status_errors += 1;
-                    }
-                    not_enabled[k] += 1;
-                    fault[s.leg] |= 1 << s.axis;
-                    // Bring-up and a fault reset take a few cycles; longer is a failure.
-                    failed |= not_enabled[k] > 8;
-                }
-            }
-            if failed {
-                self.stats[k].in_a_row += 1;
-                if self.stats[k].in_a_row >= self.max_failures {
-                    return Err(Failure::InARow(k));
-                }
-            } else {
-                self.stats[k].in_a_row = 0;
-            }
-        }
-        Ok(())
-    }
-}
-
-/// Why a bus puts the bridge into safe hold.
-#[derive(Debug, Clone, Copy)]
-enum Failure {
-    /// The device at this index failed `max-failures` cycles in a row.
-    InARow(usize),
-    /// The drive at this index sent no heartbeat for `heartbeat-timeout-ms`.
-    Lost(usize),
-    /// The serial port or CAN interface itself failed (its error is kept on the bus).
-    Link,
 }
 
 impl Backend for HardwareBackend {
@@ -1082,23 +384,18 @@ impl Backend for HardwareBackend {
         }
         let mut first_err: Option<(usize, Failure)> = None;
         for (k, b) in self.buses.iter_mut().enumerate() {
-            let r = match b {
-                BusDriver::Dxl(d) => d.cycle(&self.targets, &mut self.present, &mut self.load),
-                BusDriver::Can(c) => c.command(&self.targets, &mut self.present, &mut self.load),
-            };
+            let r = b.command(&self.targets, &mut self.present, &mut self.load);
             if let (Err(f), None) = (r, &first_err) {
                 first_err = Some((k, f));
             }
         }
         // CANopen: every bus's targets are out before any SYNC.
         for (k, b) in self.buses.iter_mut().enumerate() {
-            if let BusDriver::Can(c) = b {
-                if let (Err(f), None) = (
-                    c.collect(&mut self.present, &mut self.load, &mut self.fault),
-                    &first_err,
-                ) {
-                    first_err = Some((k, f));
-                }
+            if let (Err(f), None) = (
+                b.collect(&mut self.present, &mut self.load, &mut self.fault),
+                &first_err,
+            ) {
+                first_err = Some((k, f));
             }
         }
         let legs = self.hw.legs.len();
@@ -1117,10 +414,8 @@ impl Backend for HardwareBackend {
         match first_err {
             Some((bus, failure)) if !self.safe_hold => {
                 self.safe_hold = true;
-                let (name, slots, stats, link_error) = match &self.buses[bus] {
-                    BusDriver::Dxl(d) => (&d.name, &d.slots, &d.stats, &d.link_error),
-                    BusDriver::Can(c) => (&c.name, &c.slots, &c.stats, &c.link_error),
-                };
+                let m = &self.buses[bus];
+                let (name, slots, stats, link_error) = (m.name(), m.slots(), m.stats(), m.link_error());
                 let kind = match &self.hw.buses[bus].link {
                     Link::Dynamixel { .. } => "servo",
                     Link::Canopen { .. } => "drive",
@@ -1155,7 +450,7 @@ impl Backend for HardwareBackend {
                         0,
                         format!(
                             "safe hold: bus `{name}`: {}",
-                            link_error.as_deref().unwrap_or("the interface failed")
+                            link_error.unwrap_or("the interface failed")
                         ),
                     ),
                 };
@@ -1173,10 +468,7 @@ impl Backend for HardwareBackend {
     fn bus_errors(&self) -> u64 {
         self.buses
             .iter()
-            .map(|b| match b {
-                BusDriver::Dxl(d) => d.stats.iter().map(DeviceStats::errors).sum::<u64>(),
-                BusDriver::Can(c) => c.stats.iter().map(DeviceStats::errors).sum::<u64>(),
-            })
+            .map(|b| b.stats().iter().map(DeviceStats::errors).sum::<u64>())
             .sum()
     }
 
@@ -1190,7 +482,7 @@ mod tests {
     use super::*;
     use crate::backend::FakeSensor;
     use std::path::{Path, PathBuf};
-    use wavecrab_servo::emulator::{Fault, FaultKind};
+    use wavecrab_emulator::{Fault, FaultKind};
     use wavecrab_sim::Scenario;
 
     const SENSOR: FakeSensor = FakeSensor::CLEAN;

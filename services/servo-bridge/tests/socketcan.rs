@@ -10,10 +10,10 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use libtest_mimic::{Arguments, Failed, Trial};
+use wavecrab_emulator::{Cia402Drive, Mechanism};
 use wavecrab_gait::Vec3;
 use wavecrab_messages::Feedback;
 use wavecrab_servo::can::SocketCan;
-use wavecrab_servo::emulator::{Cia402Drive, Mechanism};
 use wavecrab_servo::hardware::{Hardware, Link};
 use wavecrab_servo_bridge::backend::{Backend, Fake, FakeSensor};
 use wavecrab_servo_bridge::hw::HardwareBackend;
@@ -43,12 +43,11 @@ fn walk_on_vcan0(sock: SocketCan) -> Result<(), Failed> {
     let st = stop.clone();
     let server = std::thread::spawn(move || {
         let mut sock = sock;
-        let mech: Rc<RefCell<dyn Mechanism>> =
-            Rc::new(RefCell::new(wavecrab_servo::emulator::Ideal::new(&[[0.0; 3]; 4])));
+        let mech: Rc<RefCell<dyn Mechanism>> = Rc::new(RefCell::new(wavecrab_emulator::Ideal::new(&[[0.0; 3]; 4])));
         let mut devices: Vec<Box<dyn wavecrab_servo::can::CanDevice>> = (0..3)
             .map(|a| Box::new(Cia402Drive::new(a as u8 + 1, 0, a, mech.clone(), 0.002, Vec::new())) as Box<_>)
             .collect();
-        wavecrab_servo::emulator::serve_can(&mut sock, &mut devices, &st).unwrap();
+        wavecrab_emulator::serve_can(&mut sock, &mut devices, &st).unwrap();
     });
     let src = std::fs::read_to_string(repo("deploy/hardware/revolute-canopen.toml")).unwrap();
     let mut hw = Hardware::from_toml_str(&src, "revolute-canopen.toml", Path::new(".")).unwrap();

@@ -189,7 +189,6 @@ impl CanTransport for MemoryBus {
     }
 
     fn send(&mut self, f: &Frame) -> Result<(), TransportError> {
-        crate::emulator::probe();
         self.out.host_frame();
         for d in &mut self.devices {
             d.on_frame(f, &mut self.out);

@@ -31,7 +31,7 @@ use wavecrab_gait::sensor::RawSensor;
 use wavecrab_gait::{ConfigError, ConfigErrors, SensorModel, Vec3};
 
 use crate::budget::{self, Load};
-use crate::emulator::{Fault, FaultKind};
+use crate::fault::{Fault, FaultKind};
 use crate::kinematics::{Knee, Leg, Limits, Linear, Pantograph, Revolute, AXES};
 use crate::mit::Ranges;
 

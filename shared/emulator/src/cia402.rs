@@ -1,0 +1,220 @@
+//! An emulated CiA 402 drive on a CAN bus: SDO server, NMT, SYNC-driven PDOs, heartbeat and
+//! EMCY.
+
+use std::cell::RefCell;
+use std::rc::Rc;
+
+use wavecrab_servo::can::{CanDevice, Frame, Outbox};
+use wavecrab_servo::canopen::{self, cob, nmt, nmt_state, od, DriveState, SdoReply};
+
+use crate::{probe, Fault, FaultKind, Mechanism};
+
+/// An emulated CiA 402 drive in cyclic synchronous position.
+pub struct Cia402Drive {
+    node: u8,
+    leg: usize,
+    axis: usize,
+    mech: Rc<RefCell<dyn Mechanism>>,
+    faults: Vec<Fault>,
+    nmt: u8,
+    state: DriveState,
+    last_cw: u16,
+    mode: u8,
+    heartbeat_ms: u16,
+    period_ms: f64,
+    since_heartbeat_ms: f64,
+    syncs: u64,
+    od: Vec<(u16, u8, u32)>,
+    booted: bool,
+}
+
+impl Cia402Drive {
+    /// Drive `node` moving actuator `(leg, axis)` of `mech`; SYNCs come every `period_s`.
+    pub fn new(
+        node: u8,
+        leg: usize,
+        axis: usize,
+        mech: Rc<RefCell<dyn Mechanism>>,
+        period_s: f64,
+        faults: Vec<Fault>,
+    ) -> Self {
+        Self {
+            node,
+            leg,
+            axis,
+            mech,
+            faults,
+            nmt: nmt_state::PRE_OPERATIONAL,
+            state: DriveState::SwitchOnDisabled,
+            last_cw: 0,
+            mode: 0,
+            heartbeat_ms: 0,
+            period_ms: period_s * 1e3,
+            since_heartbeat_ms: 0.0,
+            syncs: 0,
+            od: Vec::new(),
+            booted: false,
+        }
+    }
+
+    fn silent(&self) -> bool {
+        self.faults
+            .iter()
+            .any(|f| f.device == self.node && f.kind == FaultKind::HeartbeatLoss && f.active(self.syncs))
+    }
+
+    fn position(&self) -> i32 {
+        self.mech.borrow().actual(self.leg, self.axis).round() as i32
+    }
+
+    fn on_controlword(&mut self, cw: u16) {
+        use canopen::controlword as c;
+        let rising_reset = cw & 0x80 != 0 && self.last_cw & 0x80 == 0;
+        self.last_cw = cw;
+        self.state = match self.state {
+            DriveState::Fault if rising_reset => DriveState::SwitchOnDisabled,
+            DriveState::Fault | DriveState::FaultReactionActive => self.state,
+            s => match cw & 0x8F {
+                x if x & 0x02 == 0 => DriveState::SwitchOnDisabled, // disable voltage
+                x if x & 0x07 == 0x02 => DriveState::SwitchOnDisabled, // quick stop
+                x if x & 0x0F == c::SHUTDOWN => DriveState::ReadyToSwitchOn,
+                x if x & 0x0F == c::SWITCH_ON && s != DriveState::SwitchOnDisabled => DriveState::SwitchedOn,
+                x if x & 0x0F == c::ENABLE_OPERATION
+                    && matches!(s, DriveState::SwitchedOn | DriveState::OperationEnabled) =>
+                {
+                    DriveState::OperationEnabled
+                }
+                _ => s,
+            },
+        };
+    }
+
+    fn sdo(&mut self, f: &Frame, out: &mut Outbox) {
+        let d = f.data;
+        let index = u16::from_le_bytes([d[1], d[2]]);
+        let sub = d[3];
+        let value = u32::from_le_bytes([d[4], d[5], d[6], d[7]]);
+        let reply = match d[0] & 0xE0 {
+            0x20 => {
+                match index {
+                    od::PRODUCER_HEARTBEAT => self.heartbeat_ms = value as u16,
+                    od::MODES_OF_OPERATION => self.mode = value as u8,
+                    od::CONTROLWORD => self.on_controlword(value as u16),
+                    _ => {}
+                }
+                match self.od.iter_mut().find(|e| e.0 == index && e.1 == sub) {
+                    Some(e) => e.2 = value,
+                    None => self.od.push((index, sub, value)),
+                }
+                SdoReply::Written { index, sub }
+            }
+            0x40 => {
+                let value = match index {
+                    od::STATUSWORD => Some(self.state.statusword() as u32),
+                    od::POSITION_ACTUAL => Some(self.position() as u32),
+                    od::MODES_DISPLAY => Some(self.mode as u32),
+                    _ => self.od.iter().find(|e| e.0 == index && e.1 == sub).map(|e| e.2),
+                };
+                match value {
+                    Some(value) => SdoReply::Read { index, sub, value },
+                    None => SdoReply::Abort {
+                        index,
+                        sub,
+                        code: 0x0602_0000,
+                    },
+                }
+            }
+            _ => SdoReply::Abort {
+                index,
+                sub,
+                code: 0x0504_0001,
+            },
+        };
+        out.send(canopen::sdo_answer(self.node, reply));
+    }
+
+    fn on_sync(&mut self, out: &mut Outbox) {
+        let n = self.syncs;
+        self.syncs += 1;
+        let mut late = false;
+        let mut drop = false;
+        for f in &self.faults {
+            if f.device != self.node || !f.active(n) {
+                continue;
+            }
+            match f.kind {
+                FaultKind::DriveFault(code) if n == f.after && self.state != DriveState::Fault => {
+                    self.state = DriveState::Fault;
+                    out.send(
+                        canopen::Emcy {
+                            node: self.node,
+                            code,
+                            register: 0x81,
+                            vendor: [0; 5],
+                        }
+                        .frame(),
+                    );
+                }
+                FaultKind::DelayReply(_) => late = true,
+                FaultKind::DropReply => drop = true,
+                _ => {}
+            }
+        }
+        // The targets of this cycle were taken with their RPDOs; the mechanism moves once
+        // per cycle, at the first SYNC of every bus.
+        self.mech.borrow_mut().advance();
+        if self.nmt == nmt_state::OPERATIONAL && !drop {
+            let t = {
+                let m = self.mech.borrow();
+                canopen::Tpdo1 {
+                    statusword: self.state.statusword(),
+                    position: m.actual(self.leg, self.axis).round() as i32,
+                    torque: m.load(self.leg, self.axis).round().clamp(-32768.0, 32767.0) as i16,
+                }
+            };
+            let f = canopen::tpdo1(self.node, t);
+            if late {
+                out.send_late(1, f);
+            } else {
+                out.send(f);
+            }
+        }
+        if self.heartbeat_ms > 0 && !self.silent() {
+            self.since_heartbeat_ms += self.period_ms;
+            if self.since_heartbeat_ms >= self.heartbeat_ms as f64 {
+                self.since_heartbeat_ms = 0.0;
+                out.send(canopen::heartbeat(self.node, self.nmt));
+            }
+        }
+    }
+}
+
+impl CanDevice for Cia402Drive {
+    fn on_frame(&mut self, f: &Frame, out: &mut Outbox) {
+        probe();
+        if !self.booted {
+            self.booted = true;
+            out.send(canopen::heartbeat(self.node, nmt_state::BOOT_UP));
+        }
+        if f.id == cob::NMT && f.len == 2 && (f.data[1] == 0 || f.data[1] == self.node) {
+            self.nmt = match f.data[0] {
+                nmt::START => nmt_state::OPERATIONAL,
+                nmt::STOP => nmt_state::STOPPED,
+                nmt::PRE_OPERATIONAL => nmt_state::PRE_OPERATIONAL,
+                _ => self.nmt,
+            };
+        } else if f.id == cob::SYNC && f.len == 0 {
+            self.on_sync(out);
+        } else if f.id == cob::SDO_RX + self.node as u16 && f.len == 8 {
+            self.sdo(f, out);
+        } else if let Some((cw, target)) = canopen::parse_rpdo1(self.node, f) {
+            if self.nmt == nmt_state::OPERATIONAL {
+                self.on_controlword(cw);
+                // Cyclic synchronous position: the target is followed from the next SYNC.
+                if self.state == DriveState::OperationEnabled && self.mode == od::MODE_CSP {
+                    self.mech.borrow_mut().command(self.leg, self.axis, target as f64);
+                }
+            }
+        }
+    }
+}

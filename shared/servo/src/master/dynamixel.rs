@@ -1,0 +1,336 @@
+//! The Dynamixel Protocol 2.0 bus master: one instruction and one status packet at a time.
+
+use std::io::{Read, Write};
+use std::time::{Duration, Instant};
+
+use wavecrab_gait::MAX_LEGS;
+
+use super::{bus_err, Axes, BusMaster, DeviceStats, Failure, Slot};
+use crate::dynamixel::{self, addr, Packet, PacketError, Parser, Received};
+use crate::hardware::Bus;
+use crate::kinematics::AXES;
+
+/// A Dynamixel bus.
+pub struct DxlBus {
+    name: String,
+    port: serialport::TTYPort,
+    slots: Vec<Slot>,
+    ids: Vec<u8>,
+    goals: Vec<i32>,
+    got: Vec<bool>,
+    stats: Vec<DeviceStats>,
+    pkt: Packet,
+    parser: Parser,
+    rx: Received,
+    inbuf: [u8; 512],
+    in_pos: usize,
+    in_len: usize,
+    /// The last cycle had failures: answers may still be on their way.
+    unsettled: bool,
+    /// What the serial port reported when it failed.
+    link_error: Option<String>,
+    timeout: Duration,
+    max_failures: u32,
+}
+
+impl DxlBus {
+    /// A master for the servos in `slots` on `port`, answering within `timeout`.
+    pub fn open(b: &Bus, slots: Vec<Slot>, port: serialport::TTYPort, timeout: Duration) -> Self {
+        let n = slots.len();
+        Self {
+            name: b.name.clone(),
+            port,
+            ids: slots.iter().map(|s| s.id).collect(),
+            goals: vec![0; n],
+            got: vec![false; n],
+            stats: vec![DeviceStats::default(); n],
+            slots,
+            pkt: Packet::default(),
+            parser: Parser::default(),
+            rx: Received::default(),
+            inbuf: [0; 512],
+            in_pos: 0,
+            in_len: 0,
+            unsettled: false,
+            link_error: None,
+            timeout,
+            max_failures: b.max_failures,
+        }
+    }
+
+    fn send(&mut self) -> std::io::Result<()> {
+        self.port.write_all(self.pkt.bytes())
+    }
+
+    /// Waits until bytes can be read or `deadline` passes (a timed-out read of the serial
+    /// port would build an error message: allocate).
+    fn readable_before(&self, deadline: Instant) -> bool {
+        use std::os::fd::AsRawFd;
+        let left = deadline.saturating_duration_since(Instant::now());
+        let mut fd = libc::pollfd {
+            fd: self.port.as_raw_fd(),
+            events: libc::POLLIN,
+            revents: 0,
+        };
+        let ms = left.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
+        // SAFETY: one valid pollfd for the port's open descriptor, for the call only.
+        let n = unsafe { libc::poll(&mut fd, 1, ms) };
+        n > 0 && fd.revents & libc::POLLIN != 0
+    }
+
+    /// The next byte from the port, waiting until `deadline` for one. Bytes read past a
+    /// packet stay for the next reader (a late answer is counted, never dropped unseen).
+    fn next_byte(&mut self, deadline: Instant) -> Option<u8> {
+        if self.in_pos == self.in_len {
+            if !self.readable_before(deadline) {
+                return None;
+            }
+            match self.port.read(&mut self.inbuf) {
+                Ok(n) if n > 0 => {
+                    self.in_len = n;
+                    self.in_pos = 0;
+                }
+                _ => return None,
+            }
+        }
+        let b = self.inbuf[self.in_pos];
+        self.in_pos += 1;
+        Some(b)
+    }
+
+    /// Counts a status packet no one waits for (a late answer).
+    fn count_late(&mut self) {
+        if let Some(k) = self.ids.iter().position(|&i| i == self.rx.id) {
+            self.stats[k].late += 1;
+        }
+    }
+
+    /// One instruction to one servo and its status packet.
+    fn transact(&mut self, id: u8) -> Result<(), String> {
+        self.parser.reset();
+        self.send().map_err(|e| bus_err(&self.name, e))?;
+        let deadline = Instant::now() + self.timeout * 4;
+        while let Some(b) = self.next_byte(deadline) {
+            match self.parser.push(b, &mut self.rx) {
+                Some(Ok(())) if self.rx.id == id => {
+                    return match self.rx.error() & dynamixel::status_error::NUMBER {
+                        0 => Ok(()),
+                        e => Err(bus_err(&self.name, format!("servo {id} answers with error {e}"))),
+                    }
+                }
+                Some(Err(e)) => return Err(bus_err(&self.name, format!("servo {id}: {e}"))),
+                _ => {}
+            }
+        }
+        Err(bus_err(&self.name, format!("servo {id} does not answer")))
+    }
+
+    fn bring_up_servos(&mut self, present: &mut [[f64; AXES]; MAX_LEGS]) -> Result<(), String> {
+        let slots = self.slots.clone();
+        for s in &slots {
+            self.pkt.ping(s.id);
+            self.transact(s.id)?;
+            self.pkt.write(s.id, addr::TORQUE_ENABLE, &[0]).expect("fits");
+            self.transact(s.id)?;
+            self.pkt
+                .write(s.id, addr::OPERATING_MODE, &[addr::MODE_EXTENDED_POSITION])
+                .expect("fits");
+            self.transact(s.id)?;
+            self.pkt.write(s.id, addr::RETURN_DELAY_TIME, &[0]).expect("fits");
+            self.transact(s.id)?;
+            self.pkt.read(s.id, addr::PRESENT_POSITION, 4);
+            self.transact(s.id)?;
+            let d = self.rx.data();
+            if d.len() != 4 {
+                return Err(bus_err(&self.name, format!("servo {}: short present position", s.id)));
+            }
+            let p = i32::from_le_bytes([d[0], d[1], d[2], d[3]]);
+            present[s.leg][s.axis] = p as f64;
+            // Hold where it is, then torque on.
+            self.pkt
+                .write(s.id, addr::GOAL_POSITION, &p.to_le_bytes())
+                .expect("fits");
+            self.transact(s.id)?;
+            self.pkt.write(s.id, addr::TORQUE_ENABLE, &[1]).expect("fits");
+            self.transact(s.id)?;
+        }
+        Ok(())
+    }
+
+    /// Reads any stale bytes (late answers of the last cycle) and counts them. After a
+    /// cycle with failures, answers may still be on their way (a servo that answers late
+    /// delays the ones after it): it waits until the bus has been quiet for a timeout, so
+    /// that a late answer is never taken for this cycle's.
+    fn drain(&mut self) {
+        self.parser.reset();
+        let quiet = if self.unsettled { self.timeout } else { Duration::ZERO };
+        while let Some(b) = self.next_byte(Instant::now() + quiet) {
+            if let Some(Ok(())) = self.parser.push(b, &mut self.rx) {
+                self.count_late();
+            }
+        }
+        self.unsettled = false;
+        self.parser.reset();
+    }
+
+    fn store(&mut self, k: usize, present: &mut [[f64; AXES]; MAX_LEGS], load: &mut [[f64; AXES]; MAX_LEGS]) -> bool {
+        let d = self.rx.data();
+        if self.rx.error() != 0 || d.len() != crate::budget::DYNAMIXEL_READ_LEN {
+            self.stats[k].status_errors += 1;
+            return false;
+        }
+        let s = self.slots[k];
+        load[s.leg][s.axis] = i16::from_le_bytes([d[0], d[1]]) as f64;
+        present[s.leg][s.axis] = i32::from_le_bytes([d[6], d[7], d[8], d[9]]) as f64;
+        true
+    }
+
+    /// One cycle: sync write of the goals, sync read of the present state.
+    fn cycle(
+        &mut self,
+        targets: &[[f64; AXES]; MAX_LEGS],
+        present: &mut [[f64; AXES]; MAX_LEGS],
+        load: &mut [[f64; AXES]; MAX_LEGS],
+    ) -> Result<(), Failure> {
+        self.drain();
+        for (k, s) in self.slots.iter().enumerate() {
+            self.goals[k] = targets[s.leg][s.axis].round() as i32;
+        }
+        self.pkt
+            .sync_write_i32(addr::GOAL_POSITION, &self.ids, &self.goals)
+            .expect("fits");
+        if let Err(e) = self.send() {
+            self.link_error = Some(format!("the serial port refused a write: {e}"));
+            return Err(Failure::Link);
+        }
+        self.pkt
+            .sync_read(
+                addr::PRESENT_CURRENT,
+                crate::budget::DYNAMIXEL_READ_LEN as u16,
+                &self.ids,
+            )
+            .expect("fits");
+        if let Err(e) = self.send() {
+            self.link_error = Some(format!("the serial port refused a write: {e}"));
+            return Err(Failure::Link);
+        }
+        self.got.iter_mut().for_each(|g| *g = false);
+        let mut next = 0;
+        let deadline = Instant::now() + self.timeout;
+        while next < self.ids.len() {
+            let Some(b) = self.next_byte(deadline) else {
+                break;
+            };
+            match self.parser.push(b, &mut self.rx) {
+                None => {}
+                Some(Ok(())) => match self.ids[next..].iter().position(|&i| i == self.rx.id) {
+                    Some(off) => {
+                        // Servos answer in order: the ones skipped did not answer.
+                        for k in next..next + off {
+                            self.stats[k].no_reply += 1;
+                        }
+                        let k = next + off;
+                        self.got[k] = self.store(k, present, load);
+                        next = k + 1;
+                    }
+                    None => self.count_late(),
+                },
+                // A reply that did not check out belongs to the servo next in order.
+                Some(Err(PacketError::BadCrc)) => {
+                    self.stats[next].bad_crc += 1;
+                    next += 1;
+                }
+                Some(Err(_)) => {
+                    self.stats[next].short += 1;
+                    next += 1;
+                }
+            }
+        }
+        if next < self.ids.len() {
+            if self.parser.in_packet() {
+                self.stats[next].short += 1;
+                next += 1;
+            }
+            for k in next..self.ids.len() {
+                self.stats[k].no_reply += 1;
+            }
+        }
+        self.parser.reset();
+        // One retry, by a read of its own, for each servo that failed.
+        for k in 0..self.ids.len() {
+            if self.got[k] {
+                self.stats[k].in_a_row = 0;
+                continue;
+            }
+            self.unsettled = true;
+            let id = self.ids[k];
+            self.pkt
+                .read(id, addr::PRESENT_CURRENT, crate::budget::DYNAMIXEL_READ_LEN as u16);
+            let ok = self.send().is_ok() && self.read_one(id, k, present, load);
+            if ok {
+                self.stats[k].in_a_row = 0;
+            } else {
+                self.stats[k].in_a_row += 1;
+                if self.stats[k].in_a_row >= self.max_failures {
+                    return Err(Failure::InARow(k));
+                }
+            }
+        }
+        Ok(())
+    }
+
+    fn read_one(
+        &mut self,
+        id: u8,
+        k: usize,
+        present: &mut [[f64; AXES]; MAX_LEGS],
+        load: &mut [[f64; AXES]; MAX_LEGS],
+    ) -> bool {
+        let deadline = Instant::now() + self.timeout;
+        self.parser.reset();
+        while let Some(b) = self.next_byte(deadline) {
+            match self.parser.push(b, &mut self.rx) {
+                Some(Ok(())) if self.rx.id == id => {
+                    self.parser.reset();
+                    return self.store(k, present, load);
+                }
+                Some(Ok(())) => self.count_late(),
+                Some(Err(PacketError::BadCrc)) => {
+                    self.stats[k].bad_crc += 1;
+                    self.parser.reset();
+                    return false;
+                }
+                Some(Err(_)) => {
+                    self.stats[k].short += 1;
+                    self.parser.reset();
+                    return false;
+                }
+                None => {}
+            }
+        }
+        self.stats[k].no_reply += 1;
+        self.parser.reset();
+        false
+    }
+}
+
+impl BusMaster for DxlBus {
+    fn name(&self) -> &str {
+        &self.name
+    }
+    fn slots(&self) -> &[Slot] {
+        &self.slots
+    }
+    fn stats(&self) -> &[DeviceStats] {
+        &self.stats
+    }
+    fn link_error(&self) -> Option<&str> {
+        self.link_error.as_deref()
+    }
+    fn bring_up(&mut self, present: &mut Axes) -> Result<(), String> {
+        self.bring_up_servos(present)
+    }
+    fn command(&mut self, targets: &Axes, present: &mut Axes, load: &mut Axes) -> Result<(), Failure> {
+        self.cycle(targets, present, load)
+    }
+}
