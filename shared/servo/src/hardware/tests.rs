@@ -1,0 +1,99 @@
+//! The hardware description reader against good and bad files.
+
+mod unknown_key_tests {
+    use super::super::*;
+
+    #[test]
+    fn every_misspelt_key_is_named_with_its_table() {
+        let src = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/hardware/rimho-dynamixel.toml"),
+        )
+        .unwrap()
+        .replacen("timeout-us", "timeout-usec", 1)
+        .replacen("load-axis", "load-axle", 1);
+        let e = Hardware::from_toml_str(&src, "h.toml", Path::new(".")).unwrap_err();
+        let t = e.to_string();
+        assert_eq!(e.0.len(), 2, "{t}");
+        assert!(t.contains("key `bus.timeout-usec`: unknown key"), "{t}");
+        assert!(t.contains("key `leg.load-axle`: unknown key"), "{t}");
+    }
+}
+
+mod checks {
+    use super::super::*;
+
+    fn load(src: &str) -> Result<Hardware, String> {
+        Hardware::from_toml_str(src, "hw.toml", Path::new("/")).map_err(|e| e.to_string())
+    }
+
+    const CAN12: &str = r#"
+loop-hz = 500
+max-bus-load = 1.0
+[[bus]]
+name = "can0"
+protocol = "canopen"
+interface = "can0"
+bitrate = 1000000
+"#;
+
+    fn legs(n: usize, bus: &str) -> String {
+        let mut s = String::new();
+        for k in 0..n {
+            s += &format!(
+                r#"
+[[leg]]
+bus = "{bus}"
+ids = [{}, {}, {}]
+kinematics = "revolute"
+hip-mm = [0, 0, 0]
+thigh-mm = 300
+shank-mm = 300
+units-per-rad = [1000, 1000, 1000]
+offset-units = [0, 0, 0]
+min-rad = [-1, -1, -1]
+max-rad = [1, 1, 1]
+"#,
+                3 * k + 1,
+                3 * k + 2,
+                3 * k + 3
+            );
+        }
+        s
+    }
+
+    #[test]
+    fn an_over_full_bus_is_refused_with_its_numbers() {
+        let e = load(&format!("{CAN12}{}", legs(4, "can0"))).unwrap_err();
+        // 12 drives: SYNC 55 + 12 * (115 + 135) + heartbeats 12 * 65 / 50 = 3070.6 bits.
+        assert!(
+            e.contains("hw.toml:4:1: key `bus[1]`: 12 drives on can0 need 3.07 ms per cycle at 1 Mbit/s")
+                && e.contains("the 500 Hz loop allows 2.00 ms (100 % of its 2.00 ms period)"),
+            "{e}"
+        );
+        assert!(load(&format!("{CAN12}{}", legs(2, "can0"))).is_ok());
+    }
+
+    #[test]
+    fn mistakes_name_their_line_and_key() {
+        let src = format!("{CAN12}{}", legs(1, "can9"));
+        let e = load(&src).unwrap_err();
+        assert!(
+            e.starts_with("hw.toml:11:7: key `leg[1].bus`: no [[bus]] is named `can9`"),
+            "{e}"
+        );
+        let src = format!("{CAN12}{}", legs(1, "can0")).replace("ids = [1, 2, 3]", "ids = [1, 2, 200]");
+        let e = load(&src).unwrap_err();
+        assert!(
+            e.contains("hw.toml:12:7: key `leg[1].ids`: ID 200 is outside 1 to 127"),
+            "{e}"
+        );
+        let src = format!("{CAN12}{}", legs(1, "can0")).replace("bitrate = 1000000", "bitrate = 5");
+        let e = load(&src).unwrap_err();
+        assert!(
+            e.contains("hw.toml:8:11: key `bus[1].bitrate`: must be from 10000 to 1000000, got 5"),
+            "{e}"
+        );
+        let e = load("loop-hz = 500\nspeed = 3\n").unwrap_err();
+        assert!(e.contains("hw.toml:2") && e.contains("speed"), "{e}");
+    }
+}
