@@ -39,6 +39,7 @@ use crate::mit::Ranges;
 /// Most legs a description may have.
 pub const MAX_LEGS: usize = 8;
 
+/// A validated hardware description.
 #[derive(Debug, Clone)]
 pub struct Hardware {
     /// Name (the file stem when the file gives none).

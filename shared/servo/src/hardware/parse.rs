@@ -122,8 +122,6 @@ struct RawFault {
     emcy_code: Option<Spanned<i64>>,
 }
 
-/// A validated hardware description.
-
 impl Hardware {
     /// Parses and checks a description; relative paths (logs) are taken from `base`.
     pub fn from_toml_str(src: &str, file: &str, base: &Path) -> Result<Self, ConfigErrors> {
