@@ -7,7 +7,6 @@ use clap::Parser;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
-use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{process, reason, state, ContactBatch, Feedback, Health, Setpoints, Topic, VERSION};
 use wavecrab_rt::supervisor::Heartbeat;
 
@@ -40,32 +39,19 @@ static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Cou
 const WARMUP_ITERATIONS: u64 = 100;
 
 fn main() -> ExitCode {
-    let args: Args = match wavecrab_config::parse("contact-monitor") {
-        wavecrab_config::Parsed::Run(a) => a,
-        wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
-    };
-    wavecrab_rt::init_diagnostics("contact-monitor");
-    match run(args) {
-        Ok(c) => c,
-        Err(e) => {
-            tracing::error!("{e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    wavecrab_service::main("contact-monitor", run)
 }
 
 fn run(args: Args) -> anyhow::Result<ExitCode> {
-    if let Err(e) = wavecrab_messages::check_instance(&args.instance) {
-        eprintln!("--instance: {e}");
-        return Ok(ExitCode::from(2));
+    if let Err(code) = wavecrab_service::check_instance(&args.instance) {
+        return Ok(code);
     }
     if !(args.force_threshold_n.is_finite() && args.force_threshold_n > 0.0) || args.debounce == 0 || args.debounce > 50
     {
         eprintln!("--force-threshold-n must be positive and --debounce from 1 to 50");
         return Ok(ExitCode::from(2));
     }
-    let stop = wavecrab_rt::termination_flag()?;
-    let stack = Stack::open(&args.instance, "contact-monitor")?;
+    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.instance, "contact-monitor")?;
     let feedback_sub = stack.subscriber::<Feedback>(Topic::Feedback)?;
     let setpoints_sub = stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?;
     let contacts_pub = stack.publisher::<ContactBatch>(Topic::Contacts)?;

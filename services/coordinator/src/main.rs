@@ -14,7 +14,7 @@ use wavecrab_messages::{
 };
 use wavecrab_rt::supervisor::Heartbeat;
 use wavecrab_rt::{alloc_count, FixedRate, RtRequest};
-use wavecrab_sim::Scenario;
+use wavecrab_scenario::Scenario;
 
 #[global_allocator]
 static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Counting;
@@ -89,27 +89,13 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    let args: Args = match wavecrab_config::parse("coordinator") {
-        wavecrab_config::Parsed::Run(a) => a,
-        wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
-    };
-    wavecrab_rt::init_diagnostics("coordinator");
-    match run(args) {
-        Ok(code) => code,
-        Err(e) => {
-            tracing::error!("{e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    wavecrab_service::main("coordinator", run)
 }
 
 /// Wall-clock allowance for a contact report's way from the bridge through the monitor, s.
 const DELIVERY_S: f64 = 0.02;
 
-fn usage(msg: String) -> anyhow::Result<ExitCode> {
-    eprintln!("{msg}");
-    Ok(ExitCode::from(2))
-}
+use wavecrab_service::usage;
 
 /// A command the loop applies (validated already).
 #[derive(Debug, Clone, Copy)]
@@ -133,8 +119,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             args.time_scale
         ));
     }
-    if let Err(e) = wavecrab_messages::check_instance(&args.instance) {
-        return usage(format!("--instance: {e}"));
+    if let Err(code) = wavecrab_service::check_instance(&args.instance) {
+        return Ok(code);
     }
     let mut params = scenario.params;
     if let Some(t) = args.landing_tolerance_mm {
@@ -153,8 +139,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             ));
         }
     }
-    let stop = wavecrab_rt::termination_flag()?;
-    let stack = Stack::open(&args.instance, "coordinator")?;
+    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.instance, "coordinator")?;
     let setpoints_pub = stack.publisher::<Setpoints>(Topic::Setpoints)?;
     let events_pub = stack.publisher::<GaitEvent>(Topic::GaitEvents)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;

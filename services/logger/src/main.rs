@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use schemars::JsonSchema;
 use serde::Serialize;
-use wavecrab_messages::ipc::{Stack, Sub};
+use wavecrab_messages::ipc::Sub;
 use wavecrab_messages::{
     process, state, wall_ns, ContactBatch, CoordinatorConfig, Feedback, GaitEvent, Health, Payload, Setpoints, Topic,
     VERSION,
@@ -62,18 +62,7 @@ struct Args {
 static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Counting;
 
 fn main() -> ExitCode {
-    let args: Args = match wavecrab_config::parse("logger") {
-        wavecrab_config::Parsed::Run(a) => a,
-        wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
-    };
-    wavecrab_rt::init_diagnostics("logger");
-    match run(args) {
-        Ok(c) => c,
-        Err(e) => {
-            tracing::error!("{e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    wavecrab_service::main("logger", run)
 }
 
 struct Recorder {
@@ -157,14 +146,11 @@ impl Recorder {
     }
 }
 
-fn usage(msg: String) -> anyhow::Result<ExitCode> {
-    eprintln!("{msg}");
-    Ok(ExitCode::from(2))
-}
+use wavecrab_service::usage;
 
 fn run(args: Args) -> anyhow::Result<ExitCode> {
-    if let Err(e) = wavecrab_messages::check_instance(&args.instance) {
-        return usage(format!("--instance: {e}"));
+    if let Err(code) = wavecrab_service::check_instance(&args.instance) {
+        return Ok(code);
     }
     if args.flush_ms == 0 || args.flush_ms > 10_000 {
         return usage(format!("--flush-ms must be from 1 to 10000, got {}", args.flush_ms));
@@ -175,7 +161,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 Ok(t) => t,
                 Err(e) => return usage(format!("{}: cannot read the scenario: {e}", p.display())),
             };
-            match wavecrab_sim::Scenario::from_toml_str(&text, &p.display().to_string()) {
+            match wavecrab_scenario::Scenario::from_toml_str(&text, &p.display().to_string()) {
                 Ok(s) => (text, s.name),
                 Err(e) => return usage(e.to_string()),
             }
@@ -237,8 +223,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             record.display()
         );
     }
-    let stop = wavecrab_rt::termination_flag()?;
-    let stack = Stack::open(&args.instance, "logger")?;
+    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.instance, "logger")?;
     let setpoints = stack.subscriber::<Setpoints>(Topic::Setpoints)?;
     let feedback = stack.polled_subscriber::<Feedback>(Topic::Feedback)?;
     let contacts = stack.polled_subscriber::<ContactBatch>(Topic::Contacts)?;

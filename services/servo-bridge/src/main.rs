@@ -10,7 +10,6 @@ use std::time::{Duration, Instant};
 
 use clap::{Parser, ValueEnum};
 use wavecrab_gait::{Gait, Vec3};
-use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{
     process, reason, state, CoordinatorConfig, Feedback, Health, Setpoints, Topic, MAX_LEGS, VERSION,
 };
@@ -107,18 +106,7 @@ const DEADMAN_MIN: Duration = Duration::from_millis(50);
 const WARMUP_ITERATIONS: u64 = 100;
 
 fn main() -> ExitCode {
-    let args: Args = match wavecrab_config::parse("servo-bridge") {
-        wavecrab_config::Parsed::Run(a) => a,
-        wavecrab_config::Parsed::Exit(code) => return ExitCode::from(code as u8),
-    };
-    wavecrab_rt::init_diagnostics("servo-bridge");
-    match run(args) {
-        Ok(c) => c,
-        Err(e) => {
-            tracing::error!("{e:#}");
-            ExitCode::FAILURE
-        }
-    }
+    wavecrab_service::main("servo-bridge", run)
 }
 
 fn run(args: Args) -> anyhow::Result<ExitCode> {
@@ -129,9 +117,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             return Ok(ExitCode::from(2));
         }
     };
-    if let Err(e) = wavecrab_messages::check_instance(&args.instance) {
-        eprintln!("--instance: {e}");
-        return Ok(ExitCode::from(2));
+    if let Err(code) = wavecrab_service::check_instance(&args.instance) {
+        return Ok(code);
     }
     let gait = Gait::new(scenario.params);
     let mut model = scenario.sensor;
@@ -230,8 +217,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }
     };
-    let stop = wavecrab_rt::termination_flag()?;
-    let stack = Stack::open(&args.instance, "servo-bridge")?;
+    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.instance, "servo-bridge")?;
     let setpoints_sub = if args.busy_poll {
         stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?
     } else {

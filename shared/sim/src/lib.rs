@@ -7,12 +7,10 @@
 #![warn(missing_docs)]
 
 pub mod plant;
+#[cfg(feature = "plot")]
 pub mod plot;
 pub mod runner;
-pub mod scenario;
-pub mod terrain;
 
-pub use plant::{Plant, PlantLimits};
+pub use plant::Plant;
 pub use runner::{run, Report, RunOptions};
-pub use scenario::Scenario;
-pub use terrain::Terrain;
+pub use wavecrab_scenario::{scenario, terrain, PlantLimits, Scenario, Terrain};

@@ -4,18 +4,7 @@
 
 use wavecrab_gait::{ContactReport, Gait, Vec2, Vec3, MAX_LEGS};
 
-use crate::terrain::Terrain;
-
-/// Axis speed limits of the simulated legs.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct PlantLimits {
-    /// Per horizontal axis, mm/s.
-    pub vxy_max_mm_s: f64,
-    /// Vertical axis, mm/s.
-    pub vz_max_mm_s: f64,
-    /// Per-axis acceleration limit, mm/s² (`None`: none, the axis reaches its speed at once).
-    pub accel_max_mm_s2: Option<f64>,
-}
+use wavecrab_scenario::{PlantLimits, Terrain};
 
 /// Contacts found in one plant step.
 #[derive(Debug, Clone, Copy)]

@@ -37,8 +37,8 @@ use toml::Spanned;
 use wavecrab_gait::sensor::RawSensor;
 use wavecrab_gait::{ConfigErrors, GaitParams, RawGait, SensorModel};
 
-use crate::plant::PlantLimits;
 use crate::terrain::{Terrain, MAX_FOOTHOLDS};
+use crate::PlantLimits;
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, rename_all = "kebab-case")]
