@@ -14,10 +14,8 @@ fn scenario(name: &str) -> PathBuf {
         .join(format!("{name}.toml"))
 }
 
-fn temp(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("wavecrab-cli-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    dir.join(name)
+fn temp(dir: &wavecrab_testkit::TempDir, name: &str) -> PathBuf {
+    dir.path().join(name)
 }
 
 #[test]
@@ -65,8 +63,9 @@ fn sim_json_to_stdout_is_the_documented_document() {
 
 #[test]
 fn sim_writes_json_and_plot_files() {
-    let json = temp("flat.json");
-    let svg = temp("flat.svg");
+    let dir = wavecrab_testkit::scratch();
+    let json = temp(&dir, "flat.json");
+    let svg = temp(&dir, "flat.svg");
     let out = wavecrab()
         .args(["sim", "--cycles", "1", "--tick-hz", "500", "--scenario"])
         .arg(scenario("flat"))
@@ -97,9 +96,10 @@ fn sim_writes_json_and_plot_files() {
 
 #[test]
 fn a_bad_scenario_exits_2_naming_file_line_and_key_and_runs_nothing() {
-    let bad = temp("bad.toml");
+    let dir = wavecrab_testkit::scratch();
+    let bad = temp(&dir, "bad.toml");
     std::fs::write(&bad, "name = \"bad\"\n[gait]\nduty-factor = 0.7\nstroke-mm = -5\n").unwrap();
-    let json = temp("bad.json");
+    let json = temp(&dir, "bad.json");
     let out = wavecrab()
         .args(["sim", "--scenario"])
         .arg(&bad)
@@ -118,7 +118,8 @@ fn a_bad_scenario_exits_2_naming_file_line_and_key_and_runs_nothing() {
 
 #[test]
 fn every_misspelt_key_of_a_scenario_is_named_with_its_table() {
-    let bad = temp("typos.toml");
+    let dir = wavecrab_testkit::scratch();
+    let bad = temp(&dir, "typos.toml");
     std::fs::write(
         &bad,
         "name = \"typos\"\n[gait]\nduty-facter = 0.8\nspeed-mm-s = 9.0\n[plant]\nvz-max-mms = 50.0\n",
@@ -142,6 +143,7 @@ fn every_misspelt_key_of_a_scenario_is_named_with_its_table() {
 
 #[test]
 fn negative_numbers_are_values_and_get_the_range_error() {
+    let dir = wavecrab_testkit::scratch();
     for (args, msg) in [
         (
             vec!["run", "--time-scale", "-1"],
@@ -157,7 +159,7 @@ fn negative_numbers_are_values_and_get_the_range_error() {
         ),
     ] {
         let mut c = wavecrab();
-        c.args(&args).current_dir(temp(""));
+        c.args(&args).current_dir(temp(&dir, ""));
         if args[0] == "sim" {
             c.arg(scenario("flat"));
         }
@@ -170,13 +172,14 @@ fn negative_numbers_are_values_and_get_the_range_error() {
 
 #[test]
 fn malformed_truncated_and_wrong_type_files_exit_2() {
+    let dir = wavecrab_testkit::scratch();
     for (name, text, needle) in [
         ("syntax.toml", "[gait\nlegs = 4\n", ":1:"),
         ("type.toml", "[gait]\nlegs = \"four\"\n", ":2:8:"),
         ("unknown.toml", "[gait]\nduty = 0.8\n", "key `gait.duty`: unknown key"),
         ("truncated.toml", "[[terrain.cell]]\nleg = 2\n", "height-mm"),
     ] {
-        let f = temp(name);
+        let f = temp(&dir, name);
         std::fs::write(&f, text).unwrap();
         let out = wavecrab().args(["sim", "--scenario"]).arg(&f).output().unwrap();
         assert_eq!(out.status.code(), Some(2), "{name}");

@@ -427,17 +427,9 @@ fn a_malformed_scenario_exits_2_and_starts_nothing() {
         .arg(&bad)
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains(&format!("{}:2:8: key `gait.legs`", bad.display())),
-        "{err}"
-    );
+    let at = format!("{}:2:8: key `gait.legs`", bad.display());
+    wavecrab_testkit::assert_refused(&out, &at, &inst("t-bad"));
     assert!(!rec.exists(), "the logger was not started");
-    assert!(
-        wavecrab_messages::ipc::nodes_of(&inst("t-bad")).is_empty(),
-        "no process was started"
-    );
 }
 
 #[test]

@@ -8,7 +8,6 @@ use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
 use wavecrab_messages::{process, reason, state, ContactBatch, Feedback, Health, Setpoints, Topic, VERSION};
-use wavecrab_rt::supervisor::Heartbeat;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -17,9 +16,8 @@ use wavecrab_rt::supervisor::Heartbeat;
     about = "Detects foot contacts from servo feedback"
 )]
 struct Args {
-    /// Stack instance.
-    #[arg(long, default_value = "default")]
-    instance: String,
+    #[command(flatten)]
+    common: wavecrab_service::Common,
     /// A foot is loaded above this contact force, N.
     #[arg(long, default_value_t = 20.0)]
     force_threshold_n: f64,
@@ -43,7 +41,7 @@ fn main() -> ExitCode {
 }
 
 fn run(args: Args) -> anyhow::Result<ExitCode> {
-    if let Err(code) = wavecrab_service::check_instance(&args.instance) {
+    if let Err(code) = wavecrab_service::check_instance(&args.common.instance) {
         return Ok(code);
     }
     if !(args.force_threshold_n.is_finite() && args.force_threshold_n > 0.0) || args.debounce == 0 || args.debounce > 50
@@ -51,7 +49,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         eprintln!("--force-threshold-n must be positive and --debounce from 1 to 50");
         return Ok(ExitCode::from(2));
     }
-    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.instance, "contact-monitor")?;
+    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "contact-monitor")?;
     let feedback_sub = stack.subscriber::<Feedback>(Topic::Feedback)?;
     let setpoints_sub = stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?;
     let contacts_pub = stack.publisher::<ContactBatch>(Topic::Contacts)?;
@@ -74,15 +72,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut reconnect_max_ns = 0u64;
     let source_id = wavecrab_messages::wall_ns();
     let mut batch_seq = 0u64;
-    let heartbeat = Heartbeat::new();
-    let supervisor = wavecrab_rt::supervisor::spawn(
-        "contact-monitor",
-        heartbeat.clone(),
-        stop.clone(),
-        reason::name,
-        reason::is_fault,
-    )?;
-    heartbeat.ready();
+    let (heartbeat, supervisor) = wavecrab_service::supervise("contact-monitor", &stop)?;
     while !wavecrab_rt::terminated(&stop) {
         heartbeat.beat();
         if last_health.elapsed() >= Duration::from_millis(100) {

@@ -12,7 +12,6 @@ use wavecrab_messages::{
     command_kind, process, reason, state, Command, CommandReply, ContactBatch, CoordinatorConfig, Feedback, GaitEvent,
     Health, Setpoints, Topic, MAX_LEGS, VERSION,
 };
-use wavecrab_rt::supervisor::Heartbeat;
 use wavecrab_rt::{alloc_count, FixedRate, RtRequest};
 use wavecrab_scenario::Scenario;
 
@@ -29,9 +28,8 @@ struct Args {
     /// Scenario or configuration file with the `[gait]` table.
     #[arg(long)]
     scenario: PathBuf,
-    /// Stack instance: separates the iceoryx2 services of stacks on one machine.
-    #[arg(long, default_value = "default")]
-    instance: String,
+    #[command(flatten)]
+    common: wavecrab_service::Common,
     /// Loop rate, Hz.
     #[arg(long, default_value_t = 500.0)]
     tick_hz: f64,
@@ -119,7 +117,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             args.time_scale
         ));
     }
-    if let Err(code) = wavecrab_service::check_instance(&args.instance) {
+    if let Err(code) = wavecrab_service::check_instance(&args.common.instance) {
         return Ok(code);
     }
     let mut params = scenario.params;
@@ -139,7 +137,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             ));
         }
     }
-    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.instance, "coordinator")?;
+    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "coordinator")?;
     let setpoints_pub = stack.publisher::<Setpoints>(Topic::Setpoints)?;
     let events_pub = stack.publisher::<GaitEvent>(Topic::GaitEvents)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
@@ -153,7 +151,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // each request against the paper's constraints, answers it, and hands valid ones to the
     // loop through a preallocated channel.
     let (cmd_tx, cmd_rx) = crossbeam_channel::bounded::<Apply>(16);
-    let instance = args.instance.clone();
+    let instance = args.common.instance.clone();
     let stop_cmd = stop.clone();
     let commands = std::thread::Builder::new().name("commands".into()).spawn(move || {
         if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd) {
@@ -176,7 +174,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             anyhow::bail!(
                 "no health from the {} after 30 s on instance `{}`: start it first (or use `wavecrab run`)",
                 if bridge { "contact monitor" } else { "servo bridge" },
-                args.instance
+                args.common.instance
             );
         }
         health_sub.wait(Duration::from_millis(100))?;
@@ -292,15 +290,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         publish_ns: 0,
     };
     config_pub.send(&config)?;
-    let heartbeat = Heartbeat::new();
-    let supervisor = wavecrab_rt::supervisor::spawn(
-        "coordinator",
-        heartbeat.clone(),
-        stop.clone(),
-        reason::name,
-        reason::is_fault,
-    )?;
-    heartbeat.ready();
+    let (heartbeat, supervisor) = wavecrab_service::supervise("coordinator", &stop)?;
     let config_every = (args.tick_hz.round() as u64).max(1);
     let mut event_seq: u64 = 0;
     let mut rate = FixedRate::new(args.tick_hz * args.time_scale);
@@ -406,7 +396,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             if tick > 0 && last_batch < tick {
                 break Err(anyhow::anyhow!(
                     "lockstep: no contact batch for tick {tick} within 30 s: is the contact monitor running on instance `{}`?",
-                    args.instance
+                    args.common.instance
                 ));
             }
         } else {
@@ -619,7 +609,7 @@ fn measured_pose(
             anyhow::bail!(
                 "no feedback from the servo bridge within {} ms on instance `{}`: the coordinator does not move legs it cannot see",
                 args.start_timeout_ms,
-                args.instance
+                args.common.instance
             );
         }
         sub.wait(Duration::from_millis(20))?;
@@ -630,7 +620,7 @@ fn measured_pose(
             if fb.holding == 0 {
                 anyhow::bail!(
                     "the servo bridge on instance `{}` is following another coordinator's setpoints (run {}): stop that coordinator first",
-                    args.instance,
+                    args.common.instance,
                     fb.run_id
                 );
             }

@@ -4,25 +4,15 @@ use std::process::Command;
 
 #[test]
 fn a_malformed_scenario_exits_2_naming_file_line_and_key() {
-    let dir = std::env::temp_dir().join(format!("wavecrab-coord-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let bad = dir.join("bad.toml");
-    std::fs::write(&bad, "[gait]\nspeed-mm-s = -3\n").unwrap();
+    let dir = wavecrab_testkit::scratch();
+    let bad = wavecrab_testkit::write(dir.path(), "bad.toml", "[gait]\nspeed-mm-s = -3\n");
     let out = Command::new(env!("CARGO_BIN_EXE_wavecrab-coordinator"))
         .args(["--instance", "coord-input-test", "--scenario"])
         .arg(&bad)
         .output()
         .unwrap();
-    assert_eq!(out.status.code(), Some(2));
-    let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains(&format!("{}:2:14: key `gait.speed-mm-s`", bad.display())),
-        "{err}"
-    );
-    assert!(
-        wavecrab_messages::ipc::nodes_of("coord-input-test").is_empty(),
-        "nothing was opened"
-    );
+    let at = format!("{}:2:14: key `gait.speed-mm-s`", bad.display());
+    wavecrab_testkit::assert_refused(&out, &at, "coord-input-test");
 }
 
 #[test]

@@ -28,9 +28,8 @@ use wavecrab_recording::{Drops, Header, Rotation, Writer, DROPS_TOPIC};
     about = "Records every topic of a wavecrab stack to MCAP"
 )]
 struct Args {
-    /// Stack instance.
-    #[arg(long, default_value = "default")]
-    instance: String,
+    #[command(flatten)]
+    common: wavecrab_service::Common,
     /// Recording to write (MCAP). Rotated parts are written beside it as <stem>.<n>.mcap.
     #[arg(long)]
     record: PathBuf,
@@ -149,7 +148,7 @@ impl Recorder {
 use wavecrab_service::usage;
 
 fn run(args: Args) -> anyhow::Result<ExitCode> {
-    if let Err(code) = wavecrab_service::check_instance(&args.instance) {
+    if let Err(code) = wavecrab_service::check_instance(&args.common.instance) {
         return Ok(code);
     }
     if args.flush_ms == 0 || args.flush_ms > 10_000 {
@@ -196,7 +195,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         format_version: wavecrab_recording::FORMAT_VERSION,
         software_version: env!("CARGO_PKG_VERSION").into(),
         protocol_version: VERSION,
-        instance: args.instance.clone(),
+        instance: args.common.instance.clone(),
         scenario_name,
         scenario_file: args
             .scenario
@@ -223,7 +222,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             record.display()
         );
     }
-    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.instance, "logger")?;
+    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "logger")?;
     let setpoints = stack.subscriber::<Setpoints>(Topic::Setpoints)?;
     let feedback = stack.polled_subscriber::<Feedback>(Topic::Feedback)?;
     let contacts = stack.polled_subscriber::<ContactBatch>(Topic::Contacts)?;

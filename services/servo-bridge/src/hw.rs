@@ -503,12 +503,8 @@ mod tests {
         hw
     }
 
-    fn tmp(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("wavecrab-hw-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
-        let p = d.join(name);
-        let _ = std::fs::remove_file(&p);
-        p
+    fn tmp(dir: &wavecrab_testkit::TempDir, name: &str) -> PathBuf {
+        dir.path().join(name)
     }
 
     fn open(hw: Hardware) -> Result<HardwareBackend, String> {
@@ -642,8 +638,9 @@ mod tests {
 
     #[test]
     fn a_drive_fault_is_reset_and_the_drive_enabled_again_from_switch_on_disabled() {
+        let dir = wavecrab_testkit::scratch();
         let mut hw = hardware("revolute-canopen");
-        let log = tmp("can0.log");
+        let log = tmp(&dir, "can0.log");
         let Link::Canopen { can, .. } = &mut hw.buses[0].link else {
             panic!()
         };
@@ -721,8 +718,9 @@ mod tests {
 
     #[test]
     fn a_candump_log_replays_to_the_same_feedback() {
+        let dir = wavecrab_testkit::scratch();
         let mut hw = hardware("revolute-mit");
-        let logs = [tmp("mit0.log"), tmp("mit1.log")];
+        let logs = [tmp(&dir, "mit0.log"), tmp(&dir, "mit1.log")];
         for (b, l) in hw.buses.iter_mut().zip(&logs) {
             let Link::Mit { can, .. } = &mut b.link else { panic!() };
             can.log = Some(l.clone());

@@ -13,7 +13,6 @@ use wavecrab_gait::{Gait, Vec3};
 use wavecrab_messages::{
     process, reason, state, CoordinatorConfig, Feedback, Health, Setpoints, Topic, MAX_LEGS, VERSION,
 };
-use wavecrab_rt::supervisor::Heartbeat;
 use wavecrab_sim::Scenario;
 
 use backend::{Backend, Fake, FakeSensor};
@@ -36,9 +35,8 @@ struct Args {
     /// Scenario file: gait geometry (working volumes) and, for the fake backend, the terrain.
     #[arg(long)]
     scenario: PathBuf,
-    /// Stack instance.
-    #[arg(long, default_value = "default")]
-    instance: String,
+    #[command(flatten)]
+    common: wavecrab_service::Common,
     /// Backend (default: `hardware` with --hardware, else `fake`).
     #[arg(long, value_enum)]
     backend: Option<BackendKind>,
@@ -117,7 +115,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             return Ok(ExitCode::from(2));
         }
     };
-    if let Err(code) = wavecrab_service::check_instance(&args.instance) {
+    if let Err(code) = wavecrab_service::check_instance(&args.common.instance) {
         return Ok(code);
     }
     let gait = Gait::new(scenario.params);
@@ -217,7 +215,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }
     };
-    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.instance, "servo-bridge")?;
+    let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "servo-bridge")?;
     let setpoints_sub = if args.busy_poll {
         stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?
     } else {
@@ -239,16 +237,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // normal end, not a lost coordinator).
     let health_sub = stack.polled_subscriber::<Health>(Topic::Health)?;
     let mut coordinator_stopped = false;
-    tracing::info!("backend {} on instance `{}`", backend.name(), args.instance);
-    let heartbeat = Heartbeat::new();
-    let supervisor = wavecrab_rt::supervisor::spawn(
-        "servo-bridge",
-        heartbeat.clone(),
-        stop.clone(),
-        reason::name,
-        reason::is_fault,
-    )?;
-    heartbeat.ready();
+    tracing::info!("backend {} on instance `{}`", backend.name(), args.common.instance);
+    let (heartbeat, supervisor) = wavecrab_service::supervise("servo-bridge", &stop)?;
 
     let legs = gait.legs;
     // What the coordinator sizes its contact latency window and landing tolerance from.

@@ -316,12 +316,8 @@ mod tests {
         lockstep: bool,
     }
 
-    fn write(name: &str, text: &str) -> PathBuf {
-        let dir = std::env::temp_dir().join(format!("wavecrab-config-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join(name);
-        std::fs::write(&p, text).unwrap();
-        p
+    fn write(dir: &wavecrab_testkit::TempDir, name: &str, text: &str) -> PathBuf {
+        wavecrab_testkit::write(dir.path(), name, text)
     }
 
     fn run(file: &Path, extra: &[&str]) -> Result<Svc, Failure> {
@@ -339,7 +335,9 @@ mod tests {
 
     #[test]
     fn the_file_fills_the_options_and_the_command_line_wins() {
+        let dir = wavecrab_testkit::scratch();
         let f = write(
+            &dir,
             "good.toml",
             "[stack]\ninstance = \"robot\"\nscenario = \"/etc/wavecrab/terrain.toml\"\n\n[coordinator]\ntick-hz = 1_000\npriority = 90\nlockstep = false\n\n[servo-bridge]\nbusy-poll = true\n",
         );
@@ -356,8 +354,10 @@ mod tests {
 
     #[test]
     fn mistakes_name_file_line_and_key() {
+        let dir = wavecrab_testkit::scratch();
         let e = config_error(run(
             &write(
+                &dir,
                 "k.toml",
                 "[stack]\nscenario = \"s.toml\"\n[coordinator]\ntick-hz = 500\ntick_hz = 5\n",
             ),
@@ -368,10 +368,11 @@ mod tests {
             e.message.contains("unknown key") && e.message.contains("tick-hz"),
             "{e}"
         );
-        let e = config_error(run(&write("t.toml", "[coordinater]\ntick-hz = 500\n"), &[]));
+        let e = config_error(run(&write(&dir, "t.toml", "[coordinater]\ntick-hz = 500\n"), &[]));
         assert_eq!((e.line, e.key.as_str()), (1, "coordinater"));
         let e = config_error(run(
             &write(
+                &dir,
                 "v.toml",
                 "[stack]\nscenario = \"s\"\n[coordinator]\npriority = \"high\"\n",
             ),
@@ -380,13 +381,17 @@ mod tests {
         assert_eq!((e.line, e.key.as_str()), (4, "coordinator.priority"));
         assert!(e.message.contains("invalid value"), "{e}");
         let e = config_error(run(
-            &write("b.toml", "[stack]\nscenario = \"s\"\n[coordinator]\nlockstep = 1\n"),
+            &write(
+                &dir,
+                "b.toml",
+                "[stack]\nscenario = \"s\"\n[coordinator]\nlockstep = 1\n",
+            ),
             &[],
         ));
         assert_eq!((e.line, e.key.as_str()), (4, "coordinator.lockstep"));
-        let e = config_error(run(&write("a.toml", "[stack]\nscenario = [1, 2]\n"), &[]));
+        let e = config_error(run(&write(&dir, "a.toml", "[stack]\nscenario = [1, 2]\n"), &[]));
         assert_eq!((e.line, e.key.as_str()), (2, "stack.scenario"));
-        let e = config_error(run(&write("s.toml", "[coordinator]\ntick-hz = = 5\n"), &[]));
+        let e = config_error(run(&write(&dir, "s.toml", "[coordinator]\ntick-hz = = 5\n"), &[]));
         assert_eq!((e.line, e.key.as_str()), (2, "syntax"));
         let e = config_error(run(Path::new("/nonexistent/wavecrab.toml"), &[]));
         assert_eq!(e.key, "file");

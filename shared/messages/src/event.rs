@@ -75,22 +75,20 @@ pub enum EventCode {
 impl EventCode {
     /// The kind of wire code `c`; `None` for an unknown one (a newer peer).
     pub fn from_code(c: u8) -> Option<Self> {
-        use EventCode::*;
-        [
-            LiftOff,
-            TouchDown,
-            NoContact,
-            Contact,
-            ExtraTransferEnd,
-            HollowStep,
-            HollowControl,
-            ProtrusionControl,
-            VelocityControl,
-            Stop,
-            Resume,
-        ]
-        .into_iter()
-        .find(|k| *k as u8 == c)
+        Some(match c {
+            1 => Self::LiftOff,
+            2 => Self::TouchDown,
+            3 => Self::NoContact,
+            4 => Self::Contact,
+            5 => Self::ExtraTransferEnd,
+            6 => Self::HollowStep,
+            7 => Self::HollowControl,
+            8 => Self::ProtrusionControl,
+            9 => Self::VelocityControl,
+            10 => Self::Stop,
+            11 => Self::Resume,
+            _ => return None,
+        })
     }
 }
 

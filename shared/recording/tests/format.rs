@@ -6,10 +6,8 @@ use std::time::Duration;
 use wavecrab_messages::Setpoints;
 use wavecrab_recording::{part_path, read, Header, Rotation, Writer, HEADER_TOPIC};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("wavecrab-recording-{}", std::process::id()));
-    std::fs::create_dir_all(&d).unwrap();
-    d.join(name)
+fn tmp(dir: &wavecrab_testkit::TempDir, name: &str) -> PathBuf {
+    dir.path().join(name)
 }
 
 fn header() -> Header {
@@ -40,7 +38,8 @@ fn setpoints(tick: u64) -> Setpoints {
 
 #[test]
 fn messages_round_trip_exactly_with_header_and_schema() {
-    let p = tmp("round.mcap");
+    let dir = wavecrab_testkit::scratch();
+    let p = tmp(&dir, "round.mcap");
     let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
     for t in 1..=100 {
         w.write("setpoints", Some(t), 1000 + t, 900 + t, &setpoints(t)).unwrap();
@@ -74,7 +73,8 @@ fn messages_round_trip_exactly_with_header_and_schema() {
 
 #[test]
 fn a_truncated_file_gives_back_every_flushed_chunk() {
-    let p = tmp("cut.mcap");
+    let dir = wavecrab_testkit::scratch();
+    let p = tmp(&dir, "cut.mcap");
     let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
     for t in 1..=50 {
         w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
@@ -88,7 +88,7 @@ fn a_truncated_file_gives_back_every_flushed_chunk() {
     // A crash part-way through the second chunk: the file ends inside it.
     std::mem::forget(w);
     let full = std::fs::read(&p).unwrap();
-    let cut = tmp("cut2.mcap");
+    let cut = tmp(&dir, "cut2.mcap");
     std::fs::write(&cut, &full[..(flushed as usize + 40)]).unwrap();
     let r = read(&cut).unwrap();
     let t = r.truncated.as_ref().expect("reported as truncated");
@@ -103,7 +103,8 @@ fn a_truncated_file_gives_back_every_flushed_chunk() {
 
 #[test]
 fn rotation_starts_self_contained_parts() {
-    let p = tmp("rot.mcap");
+    let dir = wavecrab_testkit::scratch();
+    let p = tmp(&dir, "rot.mcap");
     let mut w = Writer::create(
         &p,
         header(),
@@ -134,7 +135,8 @@ fn rotation_starts_self_contained_parts() {
 
 #[test]
 fn not_an_mcap_file_is_named() {
-    let p = tmp("bad.mcap");
+    let dir = wavecrab_testkit::scratch();
+    let p = tmp(&dir, "bad.mcap");
     std::fs::write(&p, b"{\"format\": \"wavecrab-jsonl\"}\n").unwrap();
     let e = read(&p).unwrap_err().to_string();
     assert!(e.contains("bad.mcap") && e.contains("not an MCAP file"), "{e}");

@@ -13,6 +13,7 @@ use std::sync::Arc;
 
 use clap::{CommandFactory, FromArgMatches};
 use wavecrab_messages::ipc::Stack;
+use wavecrab_rt::supervisor::Heartbeat;
 
 /// Runs service `name`: parses its arguments, sets up its diagnostics and calls `run`.
 pub fn main<A: CommandFactory + FromArgMatches>(
@@ -60,4 +61,31 @@ pub fn open(instance: &str, name: &str) -> anyhow::Result<Started> {
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(instance, name)?;
     Ok(Started { stop, stack })
+}
+
+/// Starts the supervisor thread of control process `name` (systemd readiness, watchdog and
+/// status from the loop's heartbeat, health reasons named by [`wavecrab_messages::reason`])
+/// and declares the process ready.
+pub fn supervise(
+    name: &'static str,
+    stop: &Arc<AtomicBool>,
+) -> anyhow::Result<(Arc<Heartbeat>, std::thread::JoinHandle<()>)> {
+    let heartbeat = Heartbeat::new();
+    let supervisor = wavecrab_rt::supervisor::spawn(
+        name,
+        heartbeat.clone(),
+        stop.clone(),
+        wavecrab_messages::reason::name,
+        wavecrab_messages::reason::is_fault,
+    )?;
+    heartbeat.ready();
+    Ok((heartbeat, supervisor))
+}
+
+/// The options every service takes.
+#[derive(clap::Args, Debug, Clone)]
+pub struct Common {
+    /// Stack instance: separates the iceoryx2 services of stacks on one machine.
+    #[arg(long, default_value = "default")]
+    pub instance: String,
 }

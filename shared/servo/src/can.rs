@@ -520,10 +520,8 @@ mod tests {
 
     #[test]
     fn a_log_replays_and_a_divergence_names_its_line() {
-        let dir = std::env::temp_dir().join(format!("wavecrab-servo-can-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("bus.log");
-        let _ = std::fs::remove_file(&path);
+        let dir = wavecrab_testkit::scratch();
+        let path = dir.path().join("bus.log");
         let mut got = Vec::new();
         {
             let mut bus = MemoryBus::new("can0");

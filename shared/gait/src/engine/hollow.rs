@@ -5,7 +5,7 @@
 use super::core::{Core, Hollow, Leg, Mode};
 use super::event::{ContactReport, EarlyBranch, EventBuf, EventKind, StopReason};
 use crate::geometry::Vec3;
-use crate::{control, hollow, protrusion};
+use crate::{control, hollow};
 
 impl Core {
     /// A contact report for leg `i` in its extra transfer (hollow control): the leg found
@@ -32,18 +32,7 @@ impl Core {
         self.mode = Mode::Hollow(h);
         if running {
             if t_m > self.g.on_time_s {
-                let stroke = protrusion::protrusion_stroke(p.stroke_mm, t_m, p.speed_mm_s);
-                events.push(self.event(
-                    t,
-                    i + 1,
-                    EventKind::ProtrusionControl {
-                        stroke_mm: stroke,
-                        t_m_s: t_m,
-                        branch: EarlyBranch::HollowStep,
-                    },
-                    after,
-                    after,
-                ));
+                self.record_protrusion(t, i, t_m, EarlyBranch::HollowStep, after, events);
             }
         } else {
             self.finish_hollow(t, events);

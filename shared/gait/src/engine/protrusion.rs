@@ -57,17 +57,26 @@ impl Core {
         let after = self.lsm_at(t);
         let kind = EventKind::TouchDown { early: true, early_mm };
         events.push(self.event(t, i + 1, kind, before, after));
-        let stroke = protrusion::protrusion_stroke(p.stroke_mm, t_m, p.speed_mm_s);
-        events.push(self.event(
-            t,
-            i + 1,
-            EventKind::ProtrusionControl {
-                stroke_mm: stroke,
-                t_m_s: t_m,
-                branch,
-            },
-            after,
-            after,
-        ));
+        self.record_protrusion(t, i, t_m, branch, after, events);
+    }
+
+    /// The record of a protrusion control on leg `i` (0-based): its new stroke, eq (24),
+    /// for early-contact time `t_m`.
+    pub(crate) fn record_protrusion(
+        &self,
+        t: f64,
+        i: usize,
+        t_m: f64,
+        branch: EarlyBranch,
+        lsm: f64,
+        events: &mut EventBuf,
+    ) {
+        let p = self.g.p;
+        let kind = EventKind::ProtrusionControl {
+            stroke_mm: protrusion::protrusion_stroke(p.stroke_mm, t_m, p.speed_mm_s),
+            t_m_s: t_m,
+            branch,
+        };
+        events.push(self.event(t, i + 1, kind, lsm, lsm));
     }
 }

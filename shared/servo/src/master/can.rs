@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use wavecrab_gait::MAX_LEGS;
 
-use super::{bus_err, Axes, BusMaster, DeviceStats, Failure, Slot};
+use super::{bus_err, Axes, BusMaster, BusState, Failure, Slot};
 use crate::can::{CanTransport, Frame};
 use crate::canopen::{self, DriveState, SdoReply};
 use crate::hardware::{Bus, Link};
@@ -13,16 +13,12 @@ use crate::mit;
 
 /// A CAN bus (CiA 402 drives or MIT motors).
 pub struct CanBus {
-    name: String,
+    bus: BusState,
     t: Box<dyn CanTransport>,
-    slots: Vec<Slot>,
-    stats: Vec<DeviceStats>,
     kind: CanKind,
     timeout: Duration,
     max_failures: u32,
     got: Vec<bool>,
-    /// What the interface reported when it failed.
-    link_error: Option<String>,
 }
 
 enum CanKind {
@@ -74,36 +70,33 @@ impl CanBus {
             Link::Dynamixel { .. } => unreachable!(),
         };
         Ok(Self {
-            name: b.name.clone(),
+            bus: BusState::new(&b.name, slots.clone()),
             t,
-            stats: vec![DeviceStats::default(); n],
             got: vec![false; n],
-            slots,
             kind,
             timeout: Duration::from_secs_f64(b.timeout_s),
             max_failures: b.max_failures,
-            link_error: None,
         })
     }
 
     /// Keeps the transport's error for the safe-hold message (allocates once, on the
     /// failure that ends the walk).
     fn link_failed(&mut self, e: crate::can::TransportError) -> Failure {
-        if self.link_error.is_none() {
-            self.link_error = Some(format!("the CAN interface failed: {e}"));
+        if self.bus.link_error.is_none() {
+            self.bus.link_error = Some(format!("the CAN interface failed: {e}"));
         }
         Failure::Link
     }
 
     fn sdo(&mut self, node: u8, f: Frame) -> Result<SdoReply, String> {
-        self.t.send(&f).map_err(|e| bus_err(&self.name, e))?;
+        self.t.send(&f).map_err(|e| bus_err(&self.bus.name, e))?;
         let deadline = Instant::now() + self.timeout * 10;
         while Instant::now() < deadline {
-            if let Some(g) = self.t.recv(self.timeout).map_err(|e| bus_err(&self.name, e))? {
+            if let Some(g) = self.t.recv(self.timeout).map_err(|e| bus_err(&self.bus.name, e))? {
                 if let Some(r) = canopen::parse_sdo(node, &g) {
                     return match r {
                         SdoReply::Abort { index, sub, code } => Err(bus_err(
-                            &self.name,
+                            &self.bus.name,
                             format!("drive {node} refused SDO {index:#06x}:{sub}: abort code {code:#010x}"),
                         )),
                         r => Ok(r),
@@ -111,11 +104,11 @@ impl CanBus {
                 }
             }
         }
-        Err(bus_err(&self.name, format!("drive {node} does not answer SDO")))
+        Err(bus_err(&self.bus.name, format!("drive {node} does not answer SDO")))
     }
 
     fn bring_up_drives(&mut self, present: &mut [[f64; AXES]; MAX_LEGS]) -> Result<(), String> {
-        let slots = self.slots.clone();
+        let slots = self.bus.slots.clone();
         match &self.kind {
             CanKind::Canopen { .. } => {
                 let CanKind::Canopen { heartbeat_ms: hb, .. } = self.kind else {
@@ -123,20 +116,20 @@ impl CanBus {
                 };
                 self.t
                     .send(&canopen::nmt(canopen::nmt::PRE_OPERATIONAL, 0))
-                    .map_err(|e| bus_err(&self.name, e))?;
+                    .map_err(|e| bus_err(&self.bus.name, e))?;
                 for s in &slots {
                     for (i, sub, v, n) in canopen::bring_up_writes(s.id, hb) {
                         self.sdo(s.id, canopen::sdo_write(s.id, i, sub, v, n))?;
                     }
                     match self.sdo(s.id, canopen::sdo_read(s.id, canopen::od::POSITION_ACTUAL, 0))? {
                         SdoReply::Read { value, .. } => present[s.leg][s.axis] = value as i32 as f64,
-                        _ => return Err(bus_err(&self.name, format!("drive {}: no position", s.id))),
+                        _ => return Err(bus_err(&self.bus.name, format!("drive {}: no position", s.id))),
                     }
                 }
                 for s in &slots {
                     self.t
                         .send(&canopen::nmt(canopen::nmt::START, s.id))
-                        .map_err(|e| bus_err(&self.name, e))?;
+                        .map_err(|e| bus_err(&self.bus.name, e))?;
                 }
             }
             CanKind::Mit { master, ranges, .. } => {
@@ -144,11 +137,11 @@ impl CanBus {
                 for s in &slots {
                     self.t
                         .send(&mit::enter_motor_mode(s.id))
-                        .map_err(|e| bus_err(&self.name, e))?;
+                        .map_err(|e| bus_err(&self.bus.name, e))?;
                     let deadline = Instant::now() + self.timeout * 10;
                     let mut found = false;
                     while !found && Instant::now() < deadline {
-                        match self.t.recv(self.timeout).map_err(|e| bus_err(&self.name, e))? {
+                        match self.t.recv(self.timeout).map_err(|e| bus_err(&self.bus.name, e))? {
                             Some(f) => {
                                 if let Some(r) = mit::parse_reply(master, &f, &ranges) {
                                     if r.motor == s.id {
@@ -161,7 +154,7 @@ impl CanBus {
                         }
                     }
                     if !found {
-                        return Err(bus_err(&self.name, format!("motor {} does not answer", s.id)));
+                        return Err(bus_err(&self.bus.name, format!("motor {} does not answer", s.id)));
                     }
                 }
             }
@@ -175,17 +168,17 @@ impl CanBus {
             return;
         };
         if (0x701..=0x77F).contains(&f.id) {
-            if let Some(k) = self.slots.iter().position(|s| s.id as u16 == f.id - 0x700) {
+            if let Some(k) = self.bus.slots.iter().position(|s| s.id as u16 == f.id - 0x700) {
                 since_heartbeat[k] = 0;
             }
         } else if let Some(e) = canopen::parse_emcy(f) {
-            if let Some(k) = self.slots.iter().position(|s| s.id == e.node) {
-                self.stats[k].emcy += 1;
-                self.stats[k].last_emcy = e.code;
+            if let Some(k) = self.bus.slots.iter().position(|s| s.id == e.node) {
+                self.bus.stats[k].emcy += 1;
+                self.bus.stats[k].last_emcy = e.code;
             }
         } else if (0x181..=0x1FF).contains(&f.id) {
-            if let Some(k) = self.slots.iter().position(|s| s.id as u16 == f.id - 0x180) {
-                self.stats[k].late += 1;
+            if let Some(k) = self.bus.slots.iter().position(|s| s.id as u16 == f.id - 0x180) {
+                self.bus.stats[k].late += 1;
             }
         }
     }
@@ -201,8 +194,8 @@ impl CanBus {
         while let Some(f) = self.t.recv(Duration::ZERO).map_err(|e| self.link_failed(e))? {
             if let CanKind::Mit { master, ranges, .. } = &self.kind {
                 if let Some(r) = mit::parse_reply(*master, &f, ranges) {
-                    if let Some(k) = self.slots.iter().position(|s| s.id == r.motor) {
-                        self.stats[k].late += 1;
+                    if let Some(k) = self.bus.slots.iter().position(|s| s.id == r.motor) {
+                        self.bus.stats[k].late += 1;
                     }
                     continue;
                 }
@@ -213,7 +206,7 @@ impl CanBus {
         match &self.kind {
             CanKind::Canopen { state, .. } => {
                 let mut failed = None;
-                for (k, s) in self.slots.iter().enumerate() {
+                for (k, s) in self.bus.slots.iter().enumerate() {
                     let (cw, target) = if state[k] == DriveState::OperationEnabled {
                         (canopen::controlword::ENABLE_OPERATION, targets[s.leg][s.axis])
                     } else {
@@ -232,8 +225,8 @@ impl CanBus {
             }
             CanKind::Mit { master, ranges, kp, kd } => {
                 let (master, ranges, kp, kd) = (*master, *ranges, *kp, *kd);
-                for k in 0..self.slots.len() {
-                    let s = self.slots[k];
+                for k in 0..self.bus.slots.len() {
+                    let s = self.bus.slots[k];
                     let c = mit::Command {
                         p_rad: targets[s.leg][s.axis],
                         v_rad_s: 0.0,
@@ -246,16 +239,16 @@ impl CanBus {
                         .map_err(|e| self.link_failed(e))?;
                 }
                 let deadline = Instant::now() + self.timeout;
-                let mut left = self.slots.len();
+                let mut left = self.bus.slots.len();
                 while left > 0 {
                     let wait = deadline.saturating_duration_since(Instant::now());
                     let Some(f) = self.t.recv(wait).map_err(|e| self.link_failed(e))? else {
                         break;
                     };
                     if let Some(r) = mit::parse_reply(master, &f, &ranges) {
-                        if let Some(k) = self.slots.iter().position(|s| s.id == r.motor) {
+                        if let Some(k) = self.bus.slots.iter().position(|s| s.id == r.motor) {
                             if !self.got[k] {
-                                let s = self.slots[k];
+                                let s = self.bus.slots[k];
                                 present[s.leg][s.axis] = r.p_rad;
                                 load[s.leg][s.axis] = r.current;
                                 self.got[k] = true;
@@ -279,7 +272,7 @@ impl CanBus {
         if let CanKind::Canopen { .. } = self.kind {
             self.t.send(&canopen::sync()).map_err(|e| self.link_failed(e))?;
             let deadline = Instant::now() + self.timeout;
-            let mut left = self.slots.len();
+            let mut left = self.bus.slots.len();
             while left > 0 {
                 let wait = deadline.saturating_duration_since(Instant::now());
                 let f = match self.t.recv(wait) {
@@ -288,13 +281,13 @@ impl CanBus {
                     Err(e) => return Err(self.link_failed(e)),
                 };
                 let k = if (0x181..=0x1FF).contains(&f.id) {
-                    self.slots.iter().position(|s| s.id as u16 == f.id - 0x180)
+                    self.bus.slots.iter().position(|s| s.id as u16 == f.id - 0x180)
                 } else {
                     None
                 };
-                match k.and_then(|k| canopen::parse_tpdo1(self.slots[k].id, &f).map(|t| (k, t))) {
+                match k.and_then(|k| canopen::parse_tpdo1(self.bus.slots[k].id, &f).map(|t| (k, t))) {
                     Some((k, t)) if !self.got[k] => {
-                        let s = self.slots[k];
+                        let s = self.bus.slots[k];
                         present[s.leg][s.axis] = t.position as f64;
                         load[s.leg][s.axis] = t.torque as f64;
                         if let CanKind::Canopen { state, .. } = &mut self.kind {
@@ -307,11 +300,11 @@ impl CanBus {
                 }
             }
         }
-        for k in 0..self.slots.len() {
-            let s = self.slots[k];
+        for k in 0..self.bus.slots.len() {
+            let s = self.bus.slots[k];
             let mut failed = !self.got[k];
             if failed {
-                self.stats[k].no_reply += 1;
+                self.bus.stats[k].no_reply += 1;
             }
             if let CanKind::Canopen {
                 state,
@@ -330,7 +323,7 @@ impl CanBus {
                     fault[s.leg] &= !(1 << s.axis);
                 } else {
                     if matches!(state[k], DriveState::Fault | DriveState::FaultReactionActive) && not_enabled[k] == 0 {
-                        self.stats[k].status_errors += 1;
+                        self.bus.stats[k].status_errors += 1;
                     }
                     not_enabled[k] += 1;
                     fault[s.leg] |= 1 << s.axis;
@@ -339,12 +332,12 @@ impl CanBus {
                 }
             }
             if failed {
-                self.stats[k].in_a_row += 1;
-                if self.stats[k].in_a_row >= self.max_failures {
+                self.bus.stats[k].in_a_row += 1;
+                if self.bus.stats[k].in_a_row >= self.max_failures {
                     return Err(Failure::InARow(k));
                 }
             } else {
-                self.stats[k].in_a_row = 0;
+                self.bus.stats[k].in_a_row = 0;
             }
         }
         Ok(())
@@ -352,17 +345,8 @@ impl CanBus {
 }
 
 impl BusMaster for CanBus {
-    fn name(&self) -> &str {
-        &self.name
-    }
-    fn slots(&self) -> &[Slot] {
-        &self.slots
-    }
-    fn stats(&self) -> &[DeviceStats] {
-        &self.stats
-    }
-    fn link_error(&self) -> Option<&str> {
-        self.link_error.as_deref()
+    fn state(&self) -> &BusState {
+        &self.bus
     }
     fn bring_up(&mut self, present: &mut Axes) -> Result<(), String> {
         self.bring_up_drives(present)

@@ -5,20 +5,18 @@ use std::time::{Duration, Instant};
 
 use wavecrab_gait::MAX_LEGS;
 
-use super::{bus_err, Axes, BusMaster, DeviceStats, Failure, Slot};
+use super::{bus_err, Axes, BusMaster, BusState, Failure, Slot};
 use crate::dynamixel::{self, addr, Packet, PacketError, Parser, Received};
 use crate::hardware::Bus;
 use crate::kinematics::AXES;
 
 /// A Dynamixel bus.
 pub struct DxlBus {
-    name: String,
+    bus: BusState,
     port: serialport::TTYPort,
-    slots: Vec<Slot>,
     ids: Vec<u8>,
     goals: Vec<i32>,
     got: Vec<bool>,
-    stats: Vec<DeviceStats>,
     pkt: Packet,
     parser: Parser,
     rx: Received,
@@ -27,8 +25,6 @@ pub struct DxlBus {
     in_len: usize,
     /// The last cycle had failures: answers may still be on their way.
     unsettled: bool,
-    /// What the serial port reported when it failed.
-    link_error: Option<String>,
     timeout: Duration,
     max_failures: u32,
 }
@@ -38,13 +34,11 @@ impl DxlBus {
     pub fn open(b: &Bus, slots: Vec<Slot>, port: serialport::TTYPort, timeout: Duration) -> Self {
         let n = slots.len();
         Self {
-            name: b.name.clone(),
+            bus: BusState::new(&b.name, slots.clone()),
             port,
             ids: slots.iter().map(|s| s.id).collect(),
             goals: vec![0; n],
             got: vec![false; n],
-            stats: vec![DeviceStats::default(); n],
-            slots,
             pkt: Packet::default(),
             parser: Parser::default(),
             rx: Received::default(),
@@ -52,7 +46,6 @@ impl DxlBus {
             in_pos: 0,
             in_len: 0,
             unsettled: false,
-            link_error: None,
             timeout,
             max_failures: b.max_failures,
         }
@@ -101,32 +94,32 @@ impl DxlBus {
     /// Counts a status packet no one waits for (a late answer).
     fn count_late(&mut self) {
         if let Some(k) = self.ids.iter().position(|&i| i == self.rx.id) {
-            self.stats[k].late += 1;
+            self.bus.stats[k].late += 1;
         }
     }
 
     /// One instruction to one servo and its status packet.
     fn transact(&mut self, id: u8) -> Result<(), String> {
         self.parser.reset();
-        self.send().map_err(|e| bus_err(&self.name, e))?;
+        self.send().map_err(|e| bus_err(&self.bus.name, e))?;
         let deadline = Instant::now() + self.timeout * 4;
         while let Some(b) = self.next_byte(deadline) {
             match self.parser.push(b, &mut self.rx) {
                 Some(Ok(())) if self.rx.id == id => {
                     return match self.rx.error() & dynamixel::status_error::NUMBER {
                         0 => Ok(()),
-                        e => Err(bus_err(&self.name, format!("servo {id} answers with error {e}"))),
+                        e => Err(bus_err(&self.bus.name, format!("servo {id} answers with error {e}"))),
                     }
                 }
-                Some(Err(e)) => return Err(bus_err(&self.name, format!("servo {id}: {e}"))),
+                Some(Err(e)) => return Err(bus_err(&self.bus.name, format!("servo {id}: {e}"))),
                 _ => {}
             }
         }
-        Err(bus_err(&self.name, format!("servo {id} does not answer")))
+        Err(bus_err(&self.bus.name, format!("servo {id} does not answer")))
     }
 
     fn bring_up_servos(&mut self, present: &mut [[f64; AXES]; MAX_LEGS]) -> Result<(), String> {
-        let slots = self.slots.clone();
+        let slots = self.bus.slots.clone();
         for s in &slots {
             self.pkt.ping(s.id);
             self.transact(s.id)?;
@@ -142,7 +135,10 @@ impl DxlBus {
             self.transact(s.id)?;
             let d = self.rx.data();
             if d.len() != 4 {
-                return Err(bus_err(&self.name, format!("servo {}: short present position", s.id)));
+                return Err(bus_err(
+                    &self.bus.name,
+                    format!("servo {}: short present position", s.id),
+                ));
             }
             let p = i32::from_le_bytes([d[0], d[1], d[2], d[3]]);
             present[s.leg][s.axis] = p as f64;
@@ -176,10 +172,10 @@ impl DxlBus {
     fn store(&mut self, k: usize, present: &mut [[f64; AXES]; MAX_LEGS], load: &mut [[f64; AXES]; MAX_LEGS]) -> bool {
         let d = self.rx.data();
         if self.rx.error() != 0 || d.len() != crate::budget::DYNAMIXEL_READ_LEN {
-            self.stats[k].status_errors += 1;
+            self.bus.stats[k].status_errors += 1;
             return false;
         }
-        let s = self.slots[k];
+        let s = self.bus.slots[k];
         load[s.leg][s.axis] = i16::from_le_bytes([d[0], d[1]]) as f64;
         present[s.leg][s.axis] = i32::from_le_bytes([d[6], d[7], d[8], d[9]]) as f64;
         true
@@ -193,14 +189,14 @@ impl DxlBus {
         load: &mut [[f64; AXES]; MAX_LEGS],
     ) -> Result<(), Failure> {
         self.drain();
-        for (k, s) in self.slots.iter().enumerate() {
+        for (k, s) in self.bus.slots.iter().enumerate() {
             self.goals[k] = targets[s.leg][s.axis].round() as i32;
         }
         self.pkt
             .sync_write_i32(addr::GOAL_POSITION, &self.ids, &self.goals)
             .expect("fits");
         if let Err(e) = self.send() {
-            self.link_error = Some(format!("the serial port refused a write: {e}"));
+            self.bus.link_error = Some(format!("the serial port refused a write: {e}"));
             return Err(Failure::Link);
         }
         self.pkt
@@ -211,7 +207,7 @@ impl DxlBus {
             )
             .expect("fits");
         if let Err(e) = self.send() {
-            self.link_error = Some(format!("the serial port refused a write: {e}"));
+            self.bus.link_error = Some(format!("the serial port refused a write: {e}"));
             return Err(Failure::Link);
         }
         self.got.iter_mut().for_each(|g| *g = false);
@@ -227,7 +223,7 @@ impl DxlBus {
                     Some(off) => {
                         // Servos answer in order: the ones skipped did not answer.
                         for k in next..next + off {
-                            self.stats[k].no_reply += 1;
+                            self.bus.stats[k].no_reply += 1;
                         }
                         let k = next + off;
                         self.got[k] = self.store(k, present, load);
@@ -237,29 +233,29 @@ impl DxlBus {
                 },
                 // A reply that did not check out belongs to the servo next in order.
                 Some(Err(PacketError::BadCrc)) => {
-                    self.stats[next].bad_crc += 1;
+                    self.bus.stats[next].bad_crc += 1;
                     next += 1;
                 }
                 Some(Err(_)) => {
-                    self.stats[next].short += 1;
+                    self.bus.stats[next].short += 1;
                     next += 1;
                 }
             }
         }
         if next < self.ids.len() {
             if self.parser.in_packet() {
-                self.stats[next].short += 1;
+                self.bus.stats[next].short += 1;
                 next += 1;
             }
             for k in next..self.ids.len() {
-                self.stats[k].no_reply += 1;
+                self.bus.stats[k].no_reply += 1;
             }
         }
         self.parser.reset();
         // One retry, by a read of its own, for each servo that failed.
         for k in 0..self.ids.len() {
             if self.got[k] {
-                self.stats[k].in_a_row = 0;
+                self.bus.stats[k].in_a_row = 0;
                 continue;
             }
             self.unsettled = true;
@@ -268,10 +264,10 @@ impl DxlBus {
                 .read(id, addr::PRESENT_CURRENT, crate::budget::DYNAMIXEL_READ_LEN as u16);
             let ok = self.send().is_ok() && self.read_one(id, k, present, load);
             if ok {
-                self.stats[k].in_a_row = 0;
+                self.bus.stats[k].in_a_row = 0;
             } else {
-                self.stats[k].in_a_row += 1;
-                if self.stats[k].in_a_row >= self.max_failures {
+                self.bus.stats[k].in_a_row += 1;
+                if self.bus.stats[k].in_a_row >= self.max_failures {
                     return Err(Failure::InARow(k));
                 }
             }
@@ -296,36 +292,27 @@ impl DxlBus {
                 }
                 Some(Ok(())) => self.count_late(),
                 Some(Err(PacketError::BadCrc)) => {
-                    self.stats[k].bad_crc += 1;
+                    self.bus.stats[k].bad_crc += 1;
                     self.parser.reset();
                     return false;
                 }
                 Some(Err(_)) => {
-                    self.stats[k].short += 1;
+                    self.bus.stats[k].short += 1;
                     self.parser.reset();
                     return false;
                 }
                 None => {}
             }
         }
-        self.stats[k].no_reply += 1;
+        self.bus.stats[k].no_reply += 1;
         self.parser.reset();
         false
     }
 }
 
 impl BusMaster for DxlBus {
-    fn name(&self) -> &str {
-        &self.name
-    }
-    fn slots(&self) -> &[Slot] {
-        &self.slots
-    }
-    fn stats(&self) -> &[DeviceStats] {
-        &self.stats
-    }
-    fn link_error(&self) -> Option<&str> {
-        self.link_error.as_deref()
+    fn state(&self) -> &BusState {
+        &self.bus
     }
     fn bring_up(&mut self, present: &mut Axes) -> Result<(), String> {
         self.bring_up_servos(present)

@@ -64,16 +64,52 @@ pub enum Failure {
     Link,
 }
 
+/// What every bus master keeps of its bus: name, devices, their counters, the link's error.
+#[derive(Debug, Clone)]
+pub struct BusState {
+    /// The bus's name in the hardware description.
+    pub name: String,
+    /// Its devices.
+    pub slots: Vec<Slot>,
+    /// Their counters, one per slot.
+    pub stats: Vec<DeviceStats>,
+    /// What the port or interface reported when it failed.
+    pub link_error: Option<String>,
+}
+
+impl BusState {
+    /// Bus `name` with the devices in `slots`, no errors yet.
+    pub fn new(name: &str, slots: Vec<Slot>) -> Self {
+        let n = slots.len();
+        Self {
+            name: name.to_owned(),
+            slots,
+            stats: vec![DeviceStats::default(); n],
+            link_error: None,
+        }
+    }
+}
+
 /// A master of one bus.
 pub trait BusMaster {
+    /// The bus's name, devices, counters and link error.
+    fn state(&self) -> &BusState;
     /// The bus's name in the hardware description.
-    fn name(&self) -> &str;
+    fn name(&self) -> &str {
+        &self.state().name
+    }
     /// Its devices.
-    fn slots(&self) -> &[Slot];
+    fn slots(&self) -> &[Slot] {
+        &self.state().slots
+    }
     /// Their counters, one per slot.
-    fn stats(&self) -> &[DeviceStats];
+    fn stats(&self) -> &[DeviceStats] {
+        &self.state().stats
+    }
     /// What the port or interface reported when it failed.
-    fn link_error(&self) -> Option<&str>;
+    fn link_error(&self) -> Option<&str> {
+        self.state().link_error.as_deref()
+    }
     /// Brings every device up where it stands; its positions go into `present`.
     fn bring_up(&mut self, present: &mut Axes) -> Result<(), String>;
     /// Sends the cycle's `targets`. A serial bus also reads its answers here.
