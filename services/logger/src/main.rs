@@ -47,6 +47,11 @@ struct Args {
     /// Data at risk on a crash: the recording is flushed this often, ms.
     #[arg(long, default_value_t = 100)]
     flush_ms: u64,
+    /// fsync the recording at every flush, so that a power loss loses at most one flush
+    /// interval (default: a flush hands the data to the kernel; a crash of the logger or of
+    /// the stack loses nothing flushed, a power loss may lose the kernel's unwritten pages).
+    #[arg(long)]
+    fsync: bool,
     /// Start a new part at this size, MiB (0: never).
     #[arg(long, default_value_t = 1024)]
     rotate_mib: u64,
@@ -237,6 +242,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         last_seq: BTreeMap::new(),
         last_tick: 0,
     };
+    rec.out.fsync_every_flush(args.fsync)?;
     let mut health = Health {
         version: VERSION,
         process: process::LOGGER,

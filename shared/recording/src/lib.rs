@@ -176,6 +176,10 @@ pub struct Writer {
     buf: Vec<u8>,
     files: Vec<PathBuf>,
     written: Arc<AtomicU64>,
+    /// A second handle of the current part's file, to fsync it.
+    sync_file: Option<File>,
+    /// fsync after every flush (off: a flush hands the data to the kernel only).
+    fsync: bool,
 }
 
 /// Counts the bytes written through it (for rotation by size).
@@ -218,6 +222,8 @@ impl Writer {
             buf: Vec::with_capacity(4096),
             files: Vec::new(),
             written: Arc::new(AtomicU64::new(0)),
+            sync_file: None,
+            fsync: false,
         };
         w.open_part()?;
         Ok(w)
@@ -230,6 +236,7 @@ impl Writer {
     fn open_part(&mut self) -> Result<(), Error> {
         let path = self.current();
         let file = File::create(&path).map_err(|e| error(&path, format!("cannot create: {e}")))?;
+        self.sync_file = Some(file.try_clone().map_err(|e| error(&path, e))?);
         self.written = Arc::new(AtomicU64::new(0));
         let out = Counting {
             inner: BufWriter::with_capacity(1 << 20, file),
@@ -297,14 +304,16 @@ impl Writer {
         Ok(())
     }
 
-    /// Ends the current chunk and hands everything to the operating system: after this, a
-    /// crash loses nothing written so far. Starts a new part when the rotation limits say so.
+    /// Ends the current chunk and hands everything to the operating system (and to the disk,
+    /// with [`Writer::fsync_every_flush`]): after this, a crash of the writer loses nothing
+    /// written so far. Starts a new part when the rotation limits say so.
     pub fn flush(&mut self) -> Result<(), Error> {
         let path = self.current();
         let Some(mcap) = self.mcap.as_mut() else {
             return Ok(());
         };
         mcap.flush().map_err(|e| error(&path, e))?;
+        self.sync()?;
         let full = self.rotation.max_bytes > 0 && self.bytes() >= self.rotation.max_bytes;
         let old = self
             .rotation
@@ -329,8 +338,25 @@ impl Writer {
             m.finish().map_err(|e| error(&path, e))?;
             let mut out = m.into_inner();
             out.flush().map_err(|e| error(&path, e))?;
+            self.sync()?;
         }
         Ok(())
+    }
+
+    /// With `on`, every flush also waits until the file's data is on the disk (fsync): a
+    /// power loss then loses at most what came after the last flush. Off (the default), a
+    /// flush hands the data to the kernel: a crash of the logger loses nothing flushed, a
+    /// power loss may lose what the kernel had not written yet.
+    pub fn fsync_every_flush(&mut self, on: bool) -> Result<(), Error> {
+        self.fsync = on;
+        self.sync()
+    }
+
+    fn sync(&self) -> Result<(), Error> {
+        match &self.sync_file {
+            Some(f) if self.fsync => f.sync_data().map_err(|e| error(&self.current(), format!("fsync: {e}"))),
+            _ => Ok(()),
+        }
     }
 
     /// Writes the summary and closes the file; returns every part written.

@@ -102,6 +102,24 @@ fn a_truncated_file_gives_back_every_flushed_chunk() {
 }
 
 #[test]
+fn with_fsync_every_flushed_message_is_in_the_file_while_the_writer_lives() {
+    let dir = wavecrab_testkit::scratch();
+    let p = tmp(&dir, "synced.mcap");
+    let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
+    w.fsync_every_flush(true).unwrap();
+    for t in 1..=30 {
+        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
+    }
+    w.flush().unwrap();
+    // Read while the writer is still open (as after a power loss, nothing was finished).
+    let r = read(&p).unwrap();
+    assert!(r.truncated.is_some());
+    assert_eq!(r.of("setpoints").count(), 30);
+    w.finish().unwrap();
+    assert!(read(&p).unwrap().truncated.is_none());
+}
+
+#[test]
 fn rotation_starts_self_contained_parts() {
     let dir = wavecrab_testkit::scratch();
     let p = tmp(&dir, "rot.mcap");
