@@ -347,7 +347,21 @@ pub fn against_fake(rec: &Recording, run: u64) -> Outcome {
         } else if name == "servo-bridge" {
             a.extend(["--scenario".to_owned(), scen_s.clone()]);
         }
-        a
+        // Replay steps tick by tick, with no deadline: no real-time scheduling, pinning or
+        // locked memory, whatever the recorded run asked for.
+        let mut kept = Vec::with_capacity(a.len() + 3);
+        let mut it = a.into_iter();
+        while let Some(x) = it.next() {
+            match x.as_str() {
+                "--priority" | "--cpu" => {
+                    it.next();
+                }
+                "--no-mlock" | "--require-rt" => {}
+                _ => kept.push(x),
+            }
+        }
+        kept.extend(["--priority".to_owned(), "0".to_owned(), "--no-mlock".to_owned()]);
+        kept
     };
     let stack = Stack::open(&instance, "replay")?;
     let setpoints_pub = stack.publisher::<Setpoints>(Topic::Setpoints)?;

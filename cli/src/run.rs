@@ -347,6 +347,12 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     if let Some(d) = &debounce_s {
         monitor.extend(["--debounce", d]);
     }
+    // The bridge and the monitor are on the control path: real time like the coordinator,
+    // except in lockstep (ticks have no deadline) or with --no-rt.
+    if args.lockstep || args.no_rt {
+        bridge.extend(["--priority", "0", "--no-mlock"]);
+        monitor.extend(["--priority", "0", "--no-mlock"]);
+    }
     // Each process's settings go into the recording's header (replay starts the same).
     let settings_path = std::env::temp_dir().join(format!("wavecrab-{instance}-settings.json"));
     let settings = serde_json::json!({

@@ -18,6 +18,8 @@ use wavecrab_messages::{process, reason, state, ContactBatch, Feedback, Health, 
 struct Args {
     #[command(flatten)]
     common: wavecrab_service::Common,
+    #[command(flatten)]
+    rt: wavecrab_service::RtArgs,
     /// A foot is loaded above this contact force, N.
     #[arg(long, default_value_t = 20.0)]
     force_threshold_n: f64,
@@ -72,6 +74,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut reconnect_max_ns = 0u64;
     let source_id = wavecrab_messages::wall_ns();
     let mut batch_seq = 0u64;
+    if let Err(code) = wavecrab_service::preflight(&args.rt) {
+        return Ok(code);
+    }
     let (heartbeat, supervisor) = wavecrab_service::supervise("contact-monitor", &stop)?;
     while !wavecrab_rt::terminated(&stop) {
         heartbeat.beat();

@@ -12,7 +12,7 @@ use wavecrab_messages::{
     command_kind, process, reason, state, Command, CommandReply, ContactBatch, CoordinatorConfig, Feedback, GaitEvent,
     Health, Setpoints, Topic, MAX_LEGS, VERSION,
 };
-use wavecrab_rt::{alloc_count, FixedRate, RtRequest};
+use wavecrab_rt::{alloc_count, FixedRate};
 use wavecrab_scenario::Scenario;
 
 #[global_allocator]
@@ -61,18 +61,8 @@ struct Args {
     /// Stop after this many ticks (0: run until terminated).
     #[arg(long, default_value_t = 0)]
     max_ticks: u64,
-    /// SCHED_FIFO priority of the loop (0: do not ask).
-    #[arg(long, default_value_t = 80)]
-    priority: i32,
-    /// CPU to pin the loop to.
-    #[arg(long)]
-    cpu: Option<usize>,
-    /// Do not lock memory.
-    #[arg(long)]
-    no_mlock: bool,
-    /// Refuse to start unless every real-time request was granted.
-    #[arg(long)]
-    require_rt: bool,
+    #[command(flatten)]
+    rt: wavecrab_service::RtArgs,
     /// With no feedback answered by the contact monitor for this many periods, stop the
     /// gait at the next four-leg stance and hold; walk on when it returns (0: off; lockstep
     /// runs wait instead). Never shorter than 100 ms of wall clock.
@@ -154,6 +144,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let instance = args.common.instance.clone();
     let stop_cmd = stop.clone();
     let commands = std::thread::Builder::new().name("commands".into()).spawn(move || {
+        if let Err(e) = wavecrab_rt::housekeeping_thread() {
+            tracing::warn!("command thread: {e}");
+        }
         if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd) {
             tracing::error!("command service stopped: {e}");
         }
@@ -201,17 +194,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         .unwrap_or(params.touchdown_tolerance_mm.max(bridge_tolerance_mm));
 
     drop(health_sub);
-    let rt = wavecrab_rt::preflight(&RtRequest {
-        fifo_priority: (args.priority > 0).then_some(args.priority),
-        cpu: args.cpu,
-        lock_memory: !args.no_mlock,
-        prefault_stack_bytes: 256 * 1024,
-    });
-    tracing::info!("real time: {rt}");
-    if args.require_rt && !rt.all_granted() {
-        tracing::error!("--require-rt: {}", rt.refused().join("; "));
-        return Ok(ExitCode::from(2));
-    }
+    let rt = match wavecrab_service::preflight(&args.rt) {
+        Ok(r) => r,
+        Err(code) => return Ok(code),
+    };
 
     // 20 ms of wall clock for the delivery from the bridge through the monitor: a
     // normal-priority process on a loaded machine can wait that long to run. The window only

@@ -73,9 +73,8 @@ struct Args {
     /// bridge a core of its own with --cpu).
     #[arg(long)]
     busy_poll: bool,
-    /// CPU to pin the bridge to.
-    #[arg(long)]
-    cpu: Option<usize>,
+    #[command(flatten)]
+    rt: wavecrab_service::RtArgs,
     /// Dead-man switch: with no fresh setpoints for this many of the coordinator's periods
     /// (wall clock; in lockstep, where ticks have no period, after one second), hold the
     /// legs (0: off). Never shorter than 50 ms.
@@ -221,14 +220,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     } else {
         stack.subscriber::<Setpoints>(Topic::Setpoints)?
     };
-    if let Some(cpu) = args.cpu {
-        let rt = wavecrab_rt::preflight(&wavecrab_rt::RtRequest {
-            fifo_priority: None,
-            cpu: Some(cpu),
-            lock_memory: false,
-            prefault_stack_bytes: 0,
-        });
-        tracing::info!("real time: {rt}");
+    if let Err(code) = wavecrab_service::preflight(&args.rt) {
+        return Ok(code);
     }
     let feedback_pub = stack.publisher::<Feedback>(Topic::Feedback)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;

@@ -151,6 +151,52 @@ fn set_fifo(priority: i32) -> Result<(), String> {
     }
 }
 
+/// Makes the calling thread a normal one beside a real-time loop: SCHED_OTHER, and off the
+/// loop's CPU when it inherited a pinning to a single CPU and the machine has others. For a
+/// process's supervisor and command threads, which must never delay the loop (threads
+/// inherit the policy and the CPU of the thread that spawns them).
+pub fn housekeeping_thread() -> Result<(), String> {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: `param` is a valid, initialised sched_param that outlives the call;
+    // pthread_self() is always a valid thread handle for the calling thread.
+    let rc = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_OTHER, &param) };
+    if rc != 0 {
+        return Err(format!("SCHED_OTHER: {}", std::io::Error::from_raw_os_error(rc)));
+    }
+    // SAFETY: an all-zero cpu_set_t is a valid empty set.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    let size = std::mem::size_of::<libc::cpu_set_t>();
+    // SAFETY: `set` is a valid, writable cpu_set_t of `size` bytes; 0 names this thread.
+    if unsafe { libc::sched_getaffinity(0, size, &mut set) } != 0 {
+        return Err(format!("sched_getaffinity: {}", std::io::Error::last_os_error()));
+    }
+    // SAFETY: CPU_COUNT reads the set only.
+    let pinned = unsafe { libc::CPU_COUNT(&set) } == 1;
+    // The machine's CPUs, not this thread's (an affinity mask of one CPU says nothing of
+    // the others): the kernel keeps only the online ones allowed to the process.
+    // SAFETY: sysconf has no preconditions.
+    let configured =
+        unsafe { libc::sysconf(libc::_SC_NPROCESSORS_CONF) }.clamp(1, libc::CPU_SETSIZE as libc::c_long) as usize;
+    if pinned && configured > 1 {
+        // SAFETY: an all-zero cpu_set_t is a valid empty set.
+        let mut others: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+        for cpu in 0..configured {
+            // SAFETY: CPU_ISSET and CPU_SET read and write a valid set at an index below
+            // CPU_SETSIZE.
+            unsafe {
+                if !libc::CPU_ISSET(cpu, &set) {
+                    libc::CPU_SET(cpu, &mut others);
+                }
+            }
+        }
+        // SAFETY: `others` is a valid cpu_set_t of `size` bytes; 0 names this thread.
+        if unsafe { libc::sched_setaffinity(0, size, &others) } != 0 {
+            return Err(format!("sched_setaffinity: {}", std::io::Error::last_os_error()));
+        }
+    }
+    Ok(())
+}
+
 #[inline(never)]
 fn prefault_stack(bytes: usize) {
     const CHUNK: usize = 16 * 1024;

@@ -59,52 +59,53 @@ pub fn spawn(
     is_fault: fn(u8) -> bool,
 ) -> std::io::Result<JoinHandle<()>> {
     let watchdog = sd_notify::watchdog_enabled();
-    std::thread::Builder::new()
-        .name(format!("{service}-supervisor"))
-        .spawn(move || {
-            let every = watchdog
-                .map(|w| w / 2)
-                .unwrap_or(Duration::from_millis(100))
-                .min(Duration::from_millis(100));
-            let mut told_ready = false;
-            let mut last_beats = 0u64;
-            let mut since_ping = Duration::ZERO;
-            let ping_every = watchdog.map(|w| w / 2);
-            let mut reason = 0u8;
-            while !stop.load(Ordering::Relaxed) {
-                std::thread::sleep(every);
-                if !told_ready && heartbeat.ready.load(Ordering::Acquire) {
-                    told_ready = true;
-                    if let Err(e) = sd_notify::notify(&[sd_notify::NotifyState::Ready]) {
-                        tracing::warn!("sd_notify READY: {e}");
-                    }
-                }
-                let r = heartbeat.reason.load(Ordering::Relaxed);
-                if r != reason {
-                    if r == 0 {
-                        tracing::info!("{} cleared", describe(reason));
-                    } else if is_fault(r) {
-                        tracing::warn!("{}", describe(r));
-                    } else {
-                        tracing::info!("{}", describe(r));
-                    }
-                    let status = if r == 0 { "running" } else { describe(r) };
-                    let _ = sd_notify::notify(&[sd_notify::NotifyState::Status(status)]);
-                    reason = r;
-                }
-                since_ping += every;
-                if let Some(p) = ping_every {
-                    if since_ping >= p {
-                        since_ping = Duration::ZERO;
-                        let beats = heartbeat.beats();
-                        // Only a loop that moved since the last ping counts as alive.
-                        if told_ready && beats != last_beats {
-                            let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
-                        }
-                        last_beats = beats;
-                    }
+    std::thread::Builder::new().name("supervisor".into()).spawn(move || {
+        if let Err(e) = crate::housekeeping_thread() {
+            tracing::warn!("{service}: supervisor thread: {e}");
+        }
+        let every = watchdog
+            .map(|w| w / 2)
+            .unwrap_or(Duration::from_millis(100))
+            .min(Duration::from_millis(100));
+        let mut told_ready = false;
+        let mut last_beats = 0u64;
+        let mut since_ping = Duration::ZERO;
+        let ping_every = watchdog.map(|w| w / 2);
+        let mut reason = 0u8;
+        while !stop.load(Ordering::Relaxed) {
+            std::thread::sleep(every);
+            if !told_ready && heartbeat.ready.load(Ordering::Acquire) {
+                told_ready = true;
+                if let Err(e) = sd_notify::notify(&[sd_notify::NotifyState::Ready]) {
+                    tracing::warn!("sd_notify READY: {e}");
                 }
             }
-            let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
-        })
+            let r = heartbeat.reason.load(Ordering::Relaxed);
+            if r != reason {
+                if r == 0 {
+                    tracing::info!("{} cleared", describe(reason));
+                } else if is_fault(r) {
+                    tracing::warn!("{}", describe(r));
+                } else {
+                    tracing::info!("{}", describe(r));
+                }
+                let status = if r == 0 { "running" } else { describe(r) };
+                let _ = sd_notify::notify(&[sd_notify::NotifyState::Status(status)]);
+                reason = r;
+            }
+            since_ping += every;
+            if let Some(p) = ping_every {
+                if since_ping >= p {
+                    since_ping = Duration::ZERO;
+                    let beats = heartbeat.beats();
+                    // Only a loop that moved since the last ping counts as alive.
+                    if told_ready && beats != last_beats {
+                        let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+                    }
+                    last_beats = beats;
+                }
+            }
+        }
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+    })
 }

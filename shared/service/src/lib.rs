@@ -89,3 +89,42 @@ pub struct Common {
     #[arg(long, default_value = "default")]
     pub instance: String,
 }
+
+/// The real-time options of a control process (coordinator, servo bridge, contact monitor).
+#[derive(clap::Args, Debug, Clone)]
+pub struct RtArgs {
+    /// SCHED_FIFO priority of the loop (0: do not ask).
+    #[arg(long, default_value_t = 80)]
+    pub priority: i32,
+    /// CPU to pin the loop to.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+    /// Do not lock memory.
+    #[arg(long)]
+    pub no_mlock: bool,
+    /// Refuse to start unless every real-time request was granted.
+    #[arg(long)]
+    pub require_rt: bool,
+}
+
+/// The real-time preflight of the calling (loop) thread: SCHED_FIFO, pinning, mlockall and
+/// a prefaulted stack, as `rt` asks. What was granted is logged; with `--require-rt`, a
+/// refusal is an error (`Err`: exit status 2), logged with what was refused.
+pub fn preflight(rt: &RtArgs) -> Result<wavecrab_rt::RtReport, ExitCode> {
+    if !(0..=99).contains(&rt.priority) {
+        eprintln!("--priority must be from 0 to 99, got {}", rt.priority);
+        return Err(ExitCode::from(2));
+    }
+    let report = wavecrab_rt::preflight(&wavecrab_rt::RtRequest {
+        fifo_priority: (rt.priority > 0).then_some(rt.priority),
+        cpu: rt.cpu,
+        lock_memory: !rt.no_mlock,
+        prefault_stack_bytes: 256 * 1024,
+    });
+    tracing::info!("real time: {report}");
+    if rt.require_rt && !report.all_granted() {
+        tracing::error!("--require-rt: {}", report.refused().join("; "));
+        return Err(ExitCode::from(2));
+    }
+    Ok(report)
+}

@@ -1,0 +1,149 @@
+//! The whole control path is real time: the coordinator, the servo bridge and the contact
+//! monitor each run their loop under SCHED_FIFO at the configured priority, pinned to the
+//! configured CPU, while their supervisor threads run under SCHED_OTHER off that CPU. Checked
+//! with `chrt -p` and `taskset -p`, as an engineer checks a deployed robot.
+
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+mod common;
+use common::{inst, scenario, service_exe};
+
+/// `chrt -p ID` and `taskset -p ID`: (policy line, priority, affinity mask).
+fn sched_of(id: i32) -> (String, i32, u64) {
+    let chrt = Command::new("chrt").args(["-p", &id.to_string()]).output().unwrap();
+    let text = String::from_utf8_lossy(&chrt.stdout).into_owned();
+    let policy = text
+        .lines()
+        .find(|l| l.contains("scheduling policy"))
+        .unwrap_or_else(|| panic!("chrt -p {id}: {text}"))
+        .to_owned();
+    let prio = text
+        .lines()
+        .find(|l| l.contains("scheduling priority"))
+        .and_then(|l| l.rsplit(':').next())
+        .and_then(|p| p.trim().parse().ok())
+        .unwrap_or_else(|| panic!("chrt -p {id}: {text}"));
+    let ts = Command::new("taskset").args(["-p", &id.to_string()]).output().unwrap();
+    let t = String::from_utf8_lossy(&ts.stdout).into_owned();
+    let mask = t
+        .rsplit(':')
+        .next()
+        .and_then(|m| u64::from_str_radix(m.trim(), 16).ok())
+        .unwrap_or_else(|| panic!("taskset -p {id}: {t}"));
+    (policy, prio, mask)
+}
+
+/// The thread of process `pid` called `name`.
+fn thread_named(pid: i32, name: &str) -> Option<i32> {
+    std::fs::read_dir(format!("/proc/{pid}/task")).ok()?.find_map(|e| {
+        let tid: i32 = e.ok()?.file_name().to_str()?.parse().ok()?;
+        let comm = std::fs::read_to_string(format!("/proc/{pid}/task/{tid}/comm")).ok()?;
+        (comm.trim() == name).then_some(tid)
+    })
+}
+
+struct Stop(Vec<Child>);
+
+impl Drop for Stop {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            // SAFETY: kill() with a child's own pid and SIGTERM has no memory effects.
+            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
+        }
+        for c in &mut self.0 {
+            let _ = c.wait();
+        }
+    }
+}
+
+fn control_path_is_real_time() {
+    let instance = inst("rt-path");
+    let scen = scenario("flat").display().to_string();
+    // (service, priority, cpu): distinct priorities, so each shows its own configuration.
+    let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let last = cpus - 1;
+    let plan = [
+        ("servo-bridge", 71, 0),
+        ("contact-monitor", 72, 0),
+        ("coordinator", 73, last),
+    ];
+    let mut procs = Stop(Vec::new());
+    for (service, prio, cpu) in plan {
+        let mut cmd = Command::new(service_exe(service));
+        cmd.args([
+            "--instance",
+            &instance,
+            "--priority",
+            &prio.to_string(),
+            "--cpu",
+            &cpu.to_string(),
+        ])
+        .arg("--require-rt")
+        .stdin(Stdio::null())
+        .stdout(Stdio::null());
+        if service != "contact-monitor" {
+            cmd.args(["--scenario", &scen]);
+        }
+        if service == "coordinator" {
+            cmd.args(["--time-scale", "20"]);
+        }
+        procs.0.push(cmd.spawn().unwrap());
+    }
+    // Every process up, with its loop running (the coordinator last, once the others report).
+    let start = Instant::now();
+    let pids: Vec<i32> = procs.0.iter().map(|c| c.id() as i32).collect();
+    loop {
+        let supervisors = pids
+            .iter()
+            .filter(|p| thread_named(**p, "supervisor").is_some())
+            .count();
+        if supervisors == pids.len() {
+            break;
+        }
+        for c in &mut procs.0 {
+            if let Some(st) = c.try_wait().unwrap() {
+                panic!("a control process exited during start-up: {st}");
+            }
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "the stack did not start");
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    for ((service, prio, cpu), pid) in plan.iter().zip(&pids) {
+        let (policy, p, mask) = sched_of(*pid);
+        assert!(policy.contains("SCHED_FIFO"), "{service}: {policy}");
+        assert_eq!(p, *prio, "{service}: priority");
+        assert_eq!(mask, 1 << cpu, "{service}: pinned to CPU {cpu}");
+        let tid = thread_named(*pid, "supervisor").expect("a supervisor thread");
+        let (policy, p, mask) = sched_of(tid);
+        assert!(policy.contains("SCHED_OTHER"), "{service} supervisor: {policy}");
+        assert_eq!(p, 0, "{service} supervisor: priority");
+        if cpus > 1 {
+            assert_eq!(mask & (1 << cpu), 0, "{service} supervisor: off the loop's CPU {cpu}");
+            assert_ne!(mask, 0);
+        }
+    }
+    drop(procs);
+}
+
+/// Runs the test, or lists it as ignored with the reason where it cannot run (not root: no
+/// SCHED_FIFO). Under CI (`CI` set) that is a failure: CI runs as root.
+fn main() {
+    let args = libtest_mimic::Arguments::from_args();
+    const NAME: &str = "the_control_path_runs_fifo_on_its_cores_and_supervisors_do_not";
+    // SAFETY: geteuid() has no preconditions.
+    let root = unsafe { libc::geteuid() } == 0;
+    let trial = if root {
+        libtest_mimic::Trial::test(NAME, || {
+            control_path_is_real_time();
+            Ok(())
+        })
+    } else if std::env::var_os("CI").is_some() {
+        libtest_mimic::Trial::test(NAME, || Err("CI must run this test as root (SCHED_FIFO)".into()))
+    } else {
+        libtest_mimic::Trial::test(format!("{NAME} -- NOT RUN: SCHED_FIFO needs root"), || Ok(()))
+            .with_ignored_flag(true)
+    };
+    libtest_mimic::run(&args, vec![trial]).exit();
+}
