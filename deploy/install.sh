@@ -51,8 +51,33 @@ for s in $services; do
         exit 2
     fi
 done
-# The configuration must be valid before anything is installed or started.
+# The configuration must be valid before anything is installed or started: each service
+# runs every check of its start (keys, ranges, scenario, hardware and bus budgets) with
+# --check-config, from the binaries about to be installed, on the installed configuration
+# (or, on a first install, the one about to be installed). A bad value stops the install
+# here, with its file, line and key, and nothing is installed.
 conf="$root/etc/wavecrab/wavecrab.toml"
+check_conf="$conf"
+[ -e "$check_conf" ] || check_conf="$here/etc/wavecrab.toml"
+# The scenario the configuration names, as it will be under --root (the default one is
+# installed below from scenarios/o-type.toml).
+scen=$(sed -n 's/^[[:space:]]*scenario[[:space:]]*=[[:space:]]*"\(.*\)".*/\1/p' "$check_conf" | head -n 1)
+scen_arg=""
+if [ -n "$scen" ]; then
+    if [ -e "$root$scen" ]; then
+        scen_arg="$root$scen"
+    elif [ "$scen" = /etc/wavecrab/scenario.toml ]; then
+        scen_arg="$here/../scenarios/o-type.toml"
+    fi
+fi
+for s in $services; do
+    set -- --config "$check_conf" --check-config
+    if [ -n "$scen_arg" ] && [ "$s" != contact-monitor ]; then set -- "$@" --scenario "$scen_arg"; fi
+    if ! "$bin/wavecrab-$s" "$@"; then
+        echo "install.sh: $check_conf: fix the error above, then run install.sh again (nothing was installed)" >&2
+        exit 2
+    fi
+done
 
 install -d "$root/usr/local/bin" "$units" "$root/usr/lib/tmpfiles.d" "$root/etc/wavecrab" \
     "$root/etc/iceoryx2" "$root/usr/local/share/doc/wavecrab" "$root/var/lib/wavecrab"
@@ -81,13 +106,6 @@ if [ -z "$root" ]; then
     chown -R wavecrab:wavecrab /var/lib/wavecrab
     chgrp wavecrab /etc/wavecrab/wavecrab.toml /etc/wavecrab/scenario.toml
 fi
-# Every service checks its table now: a bad key stops the install, not the robot.
-for s in $services; do
-    if ! "$root/usr/local/bin/wavecrab-$s" --config "$conf" --check-config; then
-        echo "install.sh: $conf: fix the error above, then run install.sh again" >&2
-        exit 2
-    fi
-done
 if [ "$has_systemd" = 1 ]; then
     systemd-tmpfiles --create /usr/lib/tmpfiles.d/wavecrab.conf
     systemctl daemon-reload

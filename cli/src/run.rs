@@ -33,12 +33,14 @@ pub struct RunArgs {
     /// real time.
     #[arg(long)]
     pub lockstep: bool,
-    /// In real time: run gait and plant this many times faster than the wall clock.
-    #[arg(long, default_value_t = 4.0)]
-    pub time_scale: f64,
-    /// Coordinator loop rate, Hz.
-    #[arg(long, default_value_t = 500.0)]
-    pub tick_hz: f64,
+    /// In real time: run gait and plant this many times faster than the wall clock (default
+    /// 4; with --hardware 1: real buses refuse any other).
+    #[arg(long)]
+    pub time_scale: Option<f64>,
+    /// Coordinator loop rate, Hz (default 500; with --hardware the description's loop-hz:
+    /// real buses refuse any other).
+    #[arg(long)]
+    pub tick_hz: Option<f64>,
     /// Write the summary as JSON to PATH, or to standard output with `-`.
     #[arg(long, value_name = "PATH|-")]
     pub json: Option<String>,
@@ -236,14 +238,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             (p, s)
         }
     };
-    if !(args.tick_hz.is_finite() && (10.0..=20_000.0).contains(&args.tick_hz)) {
-        eprintln!("--tick-hz must be from 10 to 20000, got {}", args.tick_hz);
-        return Ok(ExitCode::from(2));
-    }
-    if !(args.time_scale.is_finite() && args.time_scale > 0.0 && args.time_scale <= 1000.0) {
-        eprintln!("--time-scale must be above 0 and at most 1000, got {}", args.time_scale);
-        return Ok(ExitCode::from(2));
-    }
     let cycles = args.cycles.unwrap_or(scenario.cycles);
     if cycles == 0 || cycles > 250 {
         eprintln!("--cycles must be from 1 to 250, got {cycles}");
@@ -262,9 +256,45 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         }
     }
     // A bad hardware description is refused before anything starts (no recording is made).
-    if let Some(h) = &args.hardware {
-        if let Err(e) = wavecrab_servo::hardware::Hardware::load(h) {
-            eprintln!("{e}");
+    let hw = match &args.hardware {
+        Some(h) => match wavecrab_servo::hardware::Hardware::load(h) {
+            Ok(hw) => Some(hw),
+            Err(e) => {
+                eprintln!("{e}");
+                return Ok(ExitCode::from(2));
+            }
+        },
+        None => None,
+    };
+    // Real buses run at the description's loop rate in real time; emulated ones can carry
+    // no more cycles per second than it either (the bridge would hold, over budget).
+    let (tick_hz, time_scale) = match &hw {
+        Some(h) => (args.tick_hz.unwrap_or(h.loop_hz), args.time_scale.unwrap_or(1.0)),
+        None => (args.tick_hz.unwrap_or(500.0), args.time_scale.unwrap_or(4.0)),
+    };
+    if !(tick_hz.is_finite() && (10.0..=20_000.0).contains(&tick_hz)) {
+        eprintln!("--tick-hz must be from 10 to 20000, got {tick_hz}");
+        return Ok(ExitCode::from(2));
+    }
+    if !(time_scale.is_finite() && time_scale > 0.0 && time_scale <= 1000.0) {
+        eprintln!("--time-scale must be above 0 and at most 1000, got {time_scale}");
+        return Ok(ExitCode::from(2));
+    }
+    if let (Some(h), false) = (&hw, args.lockstep) {
+        if !args.emulate && (time_scale != 1.0 || tick_hz != h.loop_hz) {
+            eprintln!(
+                "--hardware {}: real buses run in real time at the description's loop-hz: --time-scale must be 1 and --tick-hz {} (got {time_scale} and {tick_hz})",
+                h.file, h.loop_hz
+            );
+            return Ok(ExitCode::from(2));
+        }
+        if args.emulate && tick_hz * time_scale > h.loop_hz * (1.0 + 1e-9) {
+            eprintln!(
+                "--hardware {} --emulate: the buses carry {} cycles/s; --tick-hz {tick_hz} at --time-scale {time_scale} asks for {} (the bridge would hold the legs)",
+                h.file,
+                h.loop_hz,
+                tick_hz * time_scale
+            );
             return Ok(ExitCode::from(2));
         }
     }
@@ -308,8 +338,8 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             .with_context(|| format!("starting {}", bin.display()))
     };
     let record_s = record.display().to_string();
-    let tick_hz = args.tick_hz.to_string();
-    let scale = args.time_scale.to_string();
+    let tick_hz_s = tick_hz.to_string();
+    let scale = time_scale.to_string();
     // The coordinator ends the walk itself (at the same tick in every lockstep run).
     let end_s = match args.duration {
         Some(d) => d.to_string(),
@@ -320,7 +350,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     } else {
         "--end-cycles"
     };
-    let mut coord: Vec<&str> = vec!["--scenario", &scen, "--tick-hz", &tick_hz, end_flag, &end_s];
+    let mut coord: Vec<&str> = vec!["--scenario", &scen, "--tick-hz", &tick_hz_s, end_flag, &end_s];
     if args.lockstep {
         coord.extend(["--lockstep", "--priority", "0", "--no-mlock"]);
     } else {
@@ -368,22 +398,43 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     } else {
         scenario.name.as_str()
     };
-    children.list.push((
-        "logger",
-        spawn(
-            &bins[0],
-            &[
-                "--record",
-                &record_s,
-                "--scenario",
-                &scen,
-                "--scenario-name",
-                name_arg,
-                "--settings",
-                &settings_s,
-            ],
-        )?,
-    ));
+    let logger: [&str; 8] = [
+        "--record",
+        &record_s,
+        "--scenario",
+        &scen,
+        "--scenario-name",
+        name_arg,
+        "--settings",
+        &settings_s,
+    ];
+    // One validation path: each service runs the checks of its start (ranges, scenario,
+    // hardware against the gait, bus budgets) with the arguments it is about to be started
+    // with. A refusal starts nothing and leaves nothing behind.
+    for (bin, a) in [
+        (&bins[0], &logger[..]),
+        (&bins[1], &bridge),
+        (&bins[2], &monitor),
+        (&bins[3], &coord),
+    ] {
+        let out = Command::new(bin)
+            .args(["--instance", inst])
+            .args(a)
+            .arg("--check-config")
+            .stdin(Stdio::null())
+            .output()
+            .with_context(|| format!("checking {}", bin.display()))?;
+        if !out.status.success() {
+            let _ = std::fs::remove_file(&settings_path);
+            if args.scenario.is_none() {
+                let _ = std::fs::remove_file(&scenario_path);
+            }
+            eprint!("{}", String::from_utf8_lossy(&out.stderr));
+            eprintln!("nothing was started");
+            return Ok(ExitCode::from(2));
+        }
+    }
+    children.list.push(("logger", spawn(&bins[0], &logger)?));
     children.list.push(("servo-bridge", spawn(&bins[1], &bridge)?));
     children.list.push(("contact-monitor", spawn(&bins[2], &monitor)?));
     // The coordinator starts once the others report healthy.
@@ -505,10 +556,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     };
     let report = build_report(
         &scenario,
-        RunOptions {
-            tick_hz: args.tick_hz,
-            cycles,
-        },
+        RunOptions { tick_hz, cycles },
         events,
         Vec::new(),
         end,

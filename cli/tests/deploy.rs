@@ -112,6 +112,63 @@ fn an_install_with_a_bad_config_stops_and_names_file_line_and_key() {
     );
 }
 
+/// Every file under `root`, relative to it.
+fn files_under(root: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut dirs = vec![root.to_owned()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                dirs.push(p);
+            } else {
+                out.push(p.strip_prefix(root).unwrap().to_owned());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn an_install_with_an_out_of_range_value_exits_2_naming_it_and_installs_nothing() {
+    // Each service's own range check, as a start runs it (not only the file's keys).
+    for (table, key, value, line) in [
+        ("coordinator", "tick-hz", "0", 5),
+        ("servo-bridge", "resume-tolerance-mm", "-1.0", 5),
+        ("contact-monitor", "debounce", "0", 5),
+        ("logger", "flush-ms", "0", 5),
+    ] {
+        let root = tmp(&format!("stage-range-{table}"));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(root.join("etc/wavecrab")).unwrap();
+        let conf = root.join("etc/wavecrab/wavecrab.toml");
+        let text = format!(
+            "[stack]\ninstance = \"robot\"\nscenario = \"/etc/wavecrab/scenario.toml\"\n[{table}]\n{key} = {value}\n[logger]\nrecord = \"/var/lib/wavecrab/recordings/stack.mcap\"\n"
+        );
+        let text = if table == "logger" {
+            format!("[stack]\ninstance = \"robot\"\nscenario = \"/etc/wavecrab/scenario.toml\"\n[logger]\n{key} = {value}\nrecord = \"/var/lib/wavecrab/recordings/stack.mcap\"\n")
+        } else {
+            text
+        };
+        std::fs::write(&conf, &text).unwrap();
+        let out = install(&root, &[]);
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{table}.{key} = {value}: {err}");
+        let at = format!("{}:{line}: {table}.{key}: --{key}", conf.display());
+        assert!(
+            err.contains(&at),
+            "{table}.{key} = {value}: the error names {at}: {err}"
+        );
+        assert!(err.contains("nothing was installed"), "{err}");
+        assert_eq!(
+            files_under(&root),
+            vec![PathBuf::from("etc/wavecrab/wavecrab.toml")],
+            "{table}.{key} = {value}: nothing installed"
+        );
+    }
+}
+
 /// systemd-analyze, run on the staged units against the staged root (which needs the
 /// system's own units beside them, as an image has).
 fn analyze(root: &Path, args: &[&str]) -> std::process::Output {

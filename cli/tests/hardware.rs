@@ -249,3 +249,85 @@ fn a_bad_hardware_description_exits_2_naming_file_line_and_key_and_starts_nothin
         "{e}"
     );
 }
+
+/// Every file below `dir`, relative to it.
+fn files_in(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut dirs = vec![dir.to_owned()];
+    while let Some(d) = dirs.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                out.push(p.strip_prefix(dir).unwrap().to_owned());
+                dirs.push(p);
+            } else {
+                out.push(p.strip_prefix(dir).unwrap().to_owned());
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+#[test]
+fn a_refused_run_exits_2_starts_nothing_and_leaves_no_file_behind() {
+    // In a working folder of its own: whatever a run writes by default (recordings/) would
+    // show up there.
+    let dir = wavecrab_testkit::scratch();
+    let bad_hw = wavecrab_testkit::write(
+        dir.path(),
+        "bad-hw.toml",
+        &std::fs::read_to_string(hardware("rimho-dynamixel"))
+            .unwrap()
+            .replacen("timeout-us", "timeout-usec", 1),
+    );
+    // A valid description that does not fit the scenario: 4 legs under a hexapod gait. Only
+    // the servo bridge's own check finds that: `run` must ask it before starting anything.
+    let hexapod = wavecrab_testkit::write(
+        dir.path(),
+        "hexapod.toml",
+        "[gait]\nlegs = 6\nduty-factor = 0.6\nspeed-mm-s = 15.0\npitch-mm = [500.0, 300.0]\n",
+    );
+    let bad_scenario = wavecrab_testkit::write(dir.path(), "bad-scenario.toml", "[gait]\nlegs = 5\n");
+    let written = files_in(dir.path());
+    let cases: [(&str, Vec<String>, String); 3] = [
+        (
+            "bad hardware",
+            vec!["--hardware".into(), bad_hw.display().to_string(), "--emulate".into()],
+            format!("{}:", bad_hw.display()),
+        ),
+        (
+            "hardware that does not fit the gait",
+            vec![
+                "--scenario".into(),
+                hexapod.display().to_string(),
+                "--hardware".into(),
+                hardware("rimho-dynamixel").display().to_string(),
+                "--emulate".into(),
+            ],
+            "describes 4 legs; the scenario's gait has 6".into(),
+        ),
+        (
+            "bad scenario",
+            vec!["--scenario".into(), bad_scenario.display().to_string()],
+            format!("{}:2:8: key `gait.legs`", bad_scenario.display()),
+        ),
+    ];
+    for (what, args, says) in cases {
+        let instance = inst(&format!("refused-{}", what.len()));
+        let out = wavecrab()
+            .current_dir(dir.path())
+            .args(["run", "--instance", &instance])
+            .args(&args)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{what}: {err}");
+        assert!(err.contains(&says), "{what}: the error says `{says}`: {err}");
+        assert_eq!(files_in(dir.path()), written, "{what}: no file left behind");
+        assert!(
+            wavecrab_messages::ipc::nodes_of(&instance).is_empty(),
+            "{what}: no process left running"
+        );
+    }
+}

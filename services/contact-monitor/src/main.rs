@@ -46,10 +46,23 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     if let Err(code) = wavecrab_service::check_instance(&args.common.instance) {
         return Ok(code);
     }
-    if !(args.force_threshold_n.is_finite() && args.force_threshold_n > 0.0) || args.debounce == 0 || args.debounce > 50
-    {
-        eprintln!("--force-threshold-n must be positive and --debounce from 1 to 50");
-        return Ok(ExitCode::from(2));
+    if !(args.force_threshold_n.is_finite() && args.force_threshold_n > 0.0) {
+        return wavecrab_service::usage(format!(
+            "--force-threshold-n must be positive, got {}",
+            args.force_threshold_n
+        ));
+    }
+    if args.debounce == 0 || args.debounce > 50 {
+        return wavecrab_service::usage(format!("--debounce must be from 1 to 50, got {}", args.debounce));
+    }
+    if !(args.tracking_mm.is_finite() && args.tracking_mm >= 0.0) {
+        return wavecrab_service::usage(format!(
+            "--tracking-mm must be 0 (off) or positive, got {}",
+            args.tracking_mm
+        ));
+    }
+    if let Some(code) = wavecrab_service::validated("contact-monitor") {
+        return Ok(code);
     }
     let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "contact-monitor")?;
     let feedback_sub = stack.subscriber::<Feedback>(Topic::Feedback)?;

@@ -227,6 +227,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             record.display()
         );
     }
+    if let Some(code) = wavecrab_service::validated("logger") {
+        return Ok(code);
+    }
     let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "logger")?;
     let setpoints = stack.subscriber::<Setpoints>(Topic::Setpoints)?;
     let feedback = stack.polled_subscriber::<Feedback>(Topic::Feedback)?;

@@ -121,13 +121,52 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut model = scenario.sensor;
     if let Some(n) = args.contact_noise_n {
         if !(n.is_finite() && (0.0..=wavecrab_gait::sensor::bounds::LOAD_NOISE_N).contains(&n)) {
-            eprintln!(
+            return wavecrab_service::usage(format!(
                 "--contact-noise-n must be from 0 to {} N, got {n}",
                 wavecrab_gait::sensor::bounds::LOAD_NOISE_N
-            );
-            return Ok(ExitCode::from(2));
+            ));
         }
         model.load_noise_n = n;
+    }
+    let in_range = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
+    for (flag, v, lo, hi, unit) in [
+        (
+            "--contact-force-n",
+            args.contact_force_n,
+            f64::MIN_POSITIVE,
+            100_000.0,
+            "N",
+        ),
+        (
+            "--resume-tolerance-mm",
+            args.resume_tolerance_mm,
+            f64::MIN_POSITIVE,
+            1000.0,
+            "mm",
+        ),
+        ("--settle-mm-s", args.settle_mm_s, 0.0, 1000.0, "mm/s"),
+        (
+            "--force-threshold-n",
+            args.force_threshold_n,
+            f64::MIN_POSITIVE,
+            100_000.0,
+            "N",
+        ),
+    ] {
+        if !in_range(v, lo, hi) {
+            let lo = if lo > 0.0 {
+                "above 0".to_owned()
+            } else {
+                format!("from {lo}")
+            };
+            return wavecrab_service::usage(format!("{flag} must be {lo} and at most {hi} {unit}, got {v}"));
+        }
+    }
+    if args.deadman_periods > 1_000_000 {
+        return wavecrab_service::usage(format!(
+            "--deadman-periods must be at most 1000000, got {}",
+            args.deadman_periods
+        ));
     }
     let sensor = FakeSensor {
         model,
@@ -189,6 +228,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 println!("{}: fits the scenario's gait", path.display());
                 return Ok(ExitCode::SUCCESS);
             }
+            // Every check of a start has run: --check-config ends here, before any bus opens.
+            if let Some(code) = wavecrab_service::validated("servo-bridge") {
+                return Ok(code);
+            }
             if args.emulate {
                 for b in &mut hw.buses {
                     b.emulate = true;
@@ -214,6 +257,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }
     };
+    if let Some(code) = wavecrab_service::validated("servo-bridge") {
+        return Ok(code);
+    }
     let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "servo-bridge")?;
     let setpoints_sub = if args.busy_poll {
         stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?

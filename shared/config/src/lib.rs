@@ -139,11 +139,13 @@ fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result
                     }
                 }
                 _ if is_flag => return Err(err(line, &name, "must be true or false".into())),
-                toml::de::DeValue::String(s) => vec![flag, s.to_string()],
+                // `--key=value`, one argument: a value that starts with `-` (a negative
+                // number) is never taken for an option.
+                toml::de::DeValue::String(s) => vec![format!("{flag}={s}")],
                 toml::de::DeValue::Integer(i) => {
                     let n = i64::from_str_radix(&i.as_str().replace('_', ""), i.radix())
                         .map_err(|e| err(line, &name, format!("not an integer: {e}")))?;
-                    vec![flag, n.to_string()]
+                    vec![format!("{flag}={n}")]
                 }
                 toml::de::DeValue::Float(x) => {
                     let f: f64 = x
@@ -151,7 +153,7 @@ fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result
                         .replace('_', "")
                         .parse()
                         .map_err(|e| err(line, &name, format!("not a number: {e}")))?;
-                    vec![flag, f.to_string()]
+                    vec![format!("{flag}={f}")]
                 }
                 other => {
                     return Err(err(
@@ -172,6 +174,25 @@ fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result
     Ok(out)
 }
 
+/// Where each option taken from the configuration file came from: (`--flag`, `FILE:LINE:
+/// table.key`), set by [`parse`]. Options given on the command line are not in it.
+static ORIGINS: std::sync::OnceLock<Vec<(String, String)>> = std::sync::OnceLock::new();
+
+/// Whether this run only checks its configuration (`--check-config`), set by [`parse`].
+static CHECK_ONLY: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Where the value of option `flag` (`--tick-hz`) came from, when it came from the
+/// configuration file: `FILE:LINE: table.key`.
+pub fn origin(flag: &str) -> Option<&'static str> {
+    ORIGINS.get()?.iter().find(|(f, _)| f == flag).map(|(_, o)| o.as_str())
+}
+
+/// Whether the process was started with `--check-config`: it must run every check a start
+/// runs, then exit 0 before it opens anything.
+pub fn check_only() -> bool {
+    CHECK_ONLY.load(std::sync::atomic::Ordering::Relaxed)
+}
+
 /// What a service should do with its command line.
 #[derive(Debug)]
 pub enum Parsed<A> {
@@ -184,17 +205,19 @@ pub enum Parsed<A> {
 /// Parses the command line of `service` (a table name of [`TABLES`]), merged with the file
 /// named by `--config FILE` when there is one. A configuration error is printed as
 /// `FILE:LINE: table.key: what` and ends with exit status 2; nothing is started.
-/// `--check-config` checks the command line and the file, says so and exits (0 when valid).
+/// With `--check-config` the arguments are returned too, and [`check_only`] says so: the
+/// service runs the checks of a start (ranges, scenario, hardware) and exits before it
+/// opens anything.
 pub fn parse<A: CommandFactory + FromArgMatches>(service: &str) -> Parsed<A> {
     let argv: Vec<OsString> = std::env::args_os().collect();
     let check = argv.iter().any(|a| a == "--check-config");
-    let argv = argv.into_iter().filter(|a| a != "--check-config");
-    match parse_from::<A>(service, argv) {
-        Ok(_) if check => {
-            println!("{service}: configuration ok");
-            Parsed::Exit(0)
+    let argv: Vec<OsString> = argv.into_iter().filter(|a| a != "--check-config").collect();
+    CHECK_ONLY.store(check, std::sync::atomic::Ordering::Relaxed);
+    match parse_with_origins::<A>(service, argv) {
+        Ok((a, origins)) => {
+            let _ = ORIGINS.set(origins);
+            Parsed::Run(a)
         }
-        Ok(a) => Parsed::Run(a),
         Err(Failure::Config(e)) => {
             eprintln!("{e}");
             Parsed::Exit(2)
@@ -220,6 +243,15 @@ pub fn parse_from<A: CommandFactory + FromArgMatches>(
     service: &str,
     argv: impl IntoIterator<Item = impl Into<OsString>>,
 ) -> Result<A, Failure> {
+    parse_with_origins(service, argv).map(|(a, _)| a)
+}
+
+/// [`parse_from`], with where each option taken from the file came from.
+#[allow(clippy::type_complexity)]
+fn parse_with_origins<A: CommandFactory + FromArgMatches>(
+    service: &str,
+    argv: impl IntoIterator<Item = impl Into<OsString>>,
+) -> Result<(A, Vec<(String, String)>), Failure> {
     let argv: Vec<OsString> = argv.into_iter().map(Into::into).collect();
     let cmd = A::command()
         .args_override_self(true)
@@ -250,7 +282,7 @@ pub fn parse_from<A: CommandFactory + FromArgMatches>(
     }
     let Some(file) = file else {
         let m = cmd.try_get_matches_from(&argv).map_err(Failure::Cli)?;
-        return A::from_arg_matches(&m).map_err(Failure::Cli);
+        return Ok((A::from_arg_matches(&m).map_err(Failure::Cli)?, Vec::new()));
     };
     let src = std::fs::read_to_string(&file).map_err(|e| {
         Failure::Config(ConfigError {
@@ -294,7 +326,24 @@ pub fn parse_from<A: CommandFactory + FromArgMatches>(
             _ => Failure::Cli(e),
         }
     })?;
-    A::from_arg_matches(&matches).map_err(Failure::Cli)
+    // The command line wins over the file: an option given on it did not come from the file.
+    let given = |flag: &str| {
+        argv.iter().skip(1).any(|a| {
+            let a = a.to_string_lossy();
+            a == flag || a.starts_with(&format!("{flag}="))
+        })
+    };
+    let origins = entries
+        .iter()
+        .filter(|e| !given(&format!("--{}", e.key)))
+        .map(|e| {
+            (
+                format!("--{}", e.key),
+                format!("{}:{}: {}.{}", file.display(), e.line, e.table, e.key),
+            )
+        })
+        .collect();
+    Ok((A::from_arg_matches(&matches).map_err(Failure::Cli)?, origins))
 }
 
 #[cfg(test)]
@@ -350,6 +399,20 @@ mod tests {
         let a = run(&f, &["--tick-hz", "250", "--lockstep"]).unwrap();
         assert_eq!(a.tick_hz, 250.0);
         assert!(a.lockstep);
+    }
+
+    #[test]
+    fn a_negative_number_in_the_file_is_a_value_for_the_service_to_judge() {
+        // Not taken for an option: the service's own range check names it (file, line, key).
+        let dir = wavecrab_testkit::scratch();
+        let f = write(
+            &dir,
+            "neg.toml",
+            "[stack]\nscenario = \"s.toml\"\n[coordinator]\ntick-hz = -5.5\npriority = -1\n",
+        );
+        let a = run(&f, &[]).unwrap();
+        assert_eq!(a.tick_hz, -5.5);
+        assert_eq!(a.priority, -1);
     }
 
     #[test]

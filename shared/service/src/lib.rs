@@ -34,10 +34,30 @@ pub fn main<A: CommandFactory + FromArgMatches>(
     }
 }
 
-/// A usage error: the message on stderr, exit status 2.
+/// A usage error: the message on stderr, exit status 2. A message about an option
+/// (`--tick-hz must be ...`) whose value came from the configuration file starts with where
+/// it stands there: `FILE:LINE: table.key: --tick-hz must be ...`.
 pub fn usage(msg: impl Display) -> anyhow::Result<ExitCode> {
-    eprintln!("{msg}");
+    let msg = msg.to_string();
+    let flag = msg
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '-'))
+        .next()
+        .filter(|f| f.starts_with("--"));
+    match flag.and_then(wavecrab_config::origin) {
+        Some(at) => eprintln!("{at}: {msg}"),
+        None => eprintln!("{msg}"),
+    }
     Ok(ExitCode::from(2))
+}
+
+/// Call once every check a start runs has passed, before the process opens anything (a
+/// port, a bus, an IPC node, a file): under `--check-config` it says the configuration is
+/// valid and the process exits 0 here (`Some`).
+pub fn validated(name: &str) -> Option<ExitCode> {
+    wavecrab_config::check_only().then(|| {
+        println!("{name}: configuration ok");
+        ExitCode::SUCCESS
+    })
 }
 
 /// `--instance` checked: `Err` is the usage error's exit status.
@@ -56,8 +76,13 @@ pub struct Started {
     pub stack: Stack,
 }
 
-/// Sets up the termination flag and opens process `name`'s IPC node of `instance`.
+/// Sets up the termination flag and opens process `name`'s IPC node of `instance`. Under
+/// `--check-config` this is never reached: a service calls [`validated`] first (and the
+/// process exits here if it did not, before anything is opened).
 pub fn open(instance: &str, name: &str) -> anyhow::Result<Started> {
+    if let Some(code) = validated(name) {
+        std::process::exit(if code == ExitCode::SUCCESS { 0 } else { 1 });
+    }
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(instance, name)?;
     Ok(Started { stop, stack })

@@ -55,7 +55,7 @@ impl DxlBus {
         self.port.write_all(self.pkt.bytes())
     }
 
-    /// Waits until bytes can be read or `deadline` passes (a timed-out read of the serial
+    /// Waits until bytes can be read or `deadline` passes, to the microsecond (a timed-out read of the serial
     /// port would build an error message: allocate).
     fn readable_before(&self, deadline: Instant) -> bool {
         use std::os::fd::AsRawFd;
@@ -65,9 +65,15 @@ impl DxlBus {
             events: libc::POLLIN,
             revents: 0,
         };
-        let ms = left.as_micros().div_ceil(1000).min(i32::MAX as u128) as i32;
-        // SAFETY: one valid pollfd for the port's open descriptor, for the call only.
-        let n = unsafe { libc::poll(&mut fd, 1, ms) };
+        // ppoll, not poll: a timeout of microseconds (poll rounds up to whole milliseconds,
+        // which at 500 Hz is half a period).
+        let ts = libc::timespec {
+            tv_sec: left.as_secs().min(i32::MAX as u64) as libc::time_t,
+            tv_nsec: left.subsec_nanos() as libc::c_long,
+        };
+        // SAFETY: one valid pollfd for the port's open descriptor and a valid timespec, both
+        // for the call only; no signal mask is passed.
+        let n = unsafe { libc::ppoll(&mut fd, 1, &ts, std::ptr::null()) };
         n > 0 && fd.revents & libc::POLLIN != 0
     }
 
