@@ -400,18 +400,23 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
         Container::walking,
     );
     // With every peer back, the coordinator's ticks allocate nothing (reconnections are
-    // housekeeping, counted apart): its count stands still over two seconds of walking.
-    let allocs = |c: &Container| -> Option<u64> {
-        let (top, _) = c.sh("runuser -u wavecrab -- /usr/local/bin/wavecrab top --instance robot --frames 1");
-        top.lines()
-            .find(|l| l.starts_with("coordinator"))
-            .and_then(|l| l.split_whitespace().nth(9))
-            .and_then(|a| a.parse().ok())
-    };
-    let before = allocs(&c);
-    std::thread::sleep(Duration::from_secs(2));
-    assert!(before.is_some());
-    assert_eq!(allocs(&c), before, "no allocation in the coordinator's ticks");
+    // housekeeping, counted apart): its count stands still over two seconds of walking. One
+    // `top` reads it at the start and the end of the window: a reader that joins while a tick
+    // sends is connected by that send (iceoryx2 maps its memory there, and that allocates),
+    // so a second reader started for the second reading would be measuring itself.
+    let (top, _) =
+        c.sh("runuser -u wavecrab -- /usr/local/bin/wavecrab top --instance robot --frames 6 --interval-ms 500");
+    let counts: Vec<u64> = top
+        .lines()
+        .filter(|l| l.starts_with("coordinator"))
+        .filter_map(|l| l.split_whitespace().nth(9).and_then(|a| a.parse().ok()))
+        .collect();
+    assert!(counts.len() >= 5, "{top}");
+    // The first frame may predate the join of this very reader; from the second on, nothing.
+    assert!(
+        counts[1..].iter().all(|n| *n == counts[1]),
+        "no allocation in the coordinator's ticks: {counts:?}"
+    );
     drop(c);
     assert!(
         nspawn_cgroups().is_empty(),
