@@ -331,3 +331,93 @@ fn a_refused_run_exits_2_starts_nothing_and_leaves_no_file_behind() {
         );
     }
 }
+
+/// A pty master (non-blocking) and the path of its slave.
+fn pty() -> (std::fs::File, String) {
+    use std::os::fd::AsRawFd;
+    use std::os::unix::fs::OpenOptionsExt;
+    let open = |p: &str| {
+        std::fs::OpenOptions::new()
+            .read(true)
+            .write(true)
+            .custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK)
+            .open(p)
+    };
+    let f = open("/dev/pts/ptmx").or_else(|_| open("/dev/ptmx")).expect("a pty");
+    let (mut unlock, mut n): (libc::c_int, libc::c_int) = (0, 0);
+    // SAFETY: two ioctls on the open ptmx descriptor, each with a valid int pointer for the
+    // call only.
+    unsafe {
+        assert_eq!(libc::ioctl(f.as_raw_fd(), libc::TIOCSPTLCK, &mut unlock), 0);
+        assert_eq!(libc::ioctl(f.as_raw_fd(), libc::TIOCGPTN, &mut n), 0);
+    }
+    (f, format!("/dev/pts/{n}"))
+}
+
+#[test]
+fn dynamixel_servos_stop_by_their_bus_watchdog_when_the_bridge_is_killed() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use std::time::{Duration, Instant};
+    use wavecrab_emulator::{DynamixelBus, EmuServo, Ideal};
+    // The servos live outside the bridge (a pty, as a USB-RS485 adapter is a tty), so that
+    // killing the bridge leaves them running, as on the robot. The pty comes from the ptmx of
+    // the mounted /dev/pts, so that its slave is there by path for the bridge to open.
+    let (master, port) = pty();
+    let servos = (0..4)
+        .flat_map(|leg| (0..3).map(move |axis| EmuServo::new((leg * 3 + axis + 1) as u8, leg, axis)))
+        .collect();
+    let bus = DynamixelBus::new(servos, Box::new(Ideal::new(&[[0.0; 3]; 4])), Vec::new());
+    let stop = Arc::new(AtomicBool::new(false));
+    let st = stop.clone();
+    let emulator = std::thread::spawn(move || bus.serve(master, st));
+    // The shipped description on that port, with room for a loaded machine's replies.
+    let dir = wavecrab_testkit::scratch();
+    let text = std::fs::read_to_string(hardware("rimho-dynamixel"))
+        .unwrap()
+        .replacen("port = \"/dev/ttyUSB0\"", &format!("port = \"{port}\""), 1)
+        .replacen("timeout-us = 1500", "timeout-us = 50000", 1);
+    let hw = wavecrab_testkit::write(dir.path(), "pty.toml", &text);
+    let instance = inst("watchdog");
+    let mut bridge = std::process::Command::new(service_exe("servo-bridge"))
+        .args(["--instance", &instance, "--priority", "0", "--no-mlock", "--scenario"])
+        .arg(scenario("o-type"))
+        .arg("--hardware")
+        .arg(&hw)
+        .stdin(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Brought up (torque on, watchdog set) once its IPC node is open; then it holds,
+    // cycling the bus every 20 ms.
+    let t0 = Instant::now();
+    while wavecrab_messages::ipc::nodes_of(&instance).is_empty() {
+        assert!(
+            bridge.try_wait().unwrap().is_none(),
+            "the bridge exited during bring-up"
+        );
+        assert!(t0.elapsed() < Duration::from_secs(30), "the bridge did not come up");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    let killed = Instant::now();
+    bridge.kill().unwrap();
+    let _ = bridge.wait();
+    std::thread::sleep(Duration::from_millis(500));
+    stop.store(true, Ordering::Relaxed);
+    let bus = emulator.join().unwrap();
+    for s in bus.servos() {
+        // 100 ms (watchdog-ms, the description's default) after the last instruction, checked
+        // at every read of the port (a millisecond here); the bridge's last cycle came at most
+        // 20 ms before the kill.
+        assert_eq!(s.bus_watchdog(), -1, "servo {} stopped by its watchdog", s.id);
+        let at = s.watchdog_tripped_at().unwrap();
+        assert!(at > killed, "servo {}: tripped while the bridge was alive", s.id);
+        let after = at.duration_since(killed);
+        assert!(
+            after <= Duration::from_millis(100 + 100),
+            "servo {}: tripped {after:?} after the kill",
+            s.id
+        );
+        assert!(s.torque_on(), "stopped with torque on: it holds where it is");
+    }
+}

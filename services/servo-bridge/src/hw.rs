@@ -326,7 +326,9 @@ fn spawn_dxl_emulator(
         .map_err(|e| bus_err(&b.name, e))?;
     let h = std::thread::Builder::new()
         .name("dxl-emulator".into())
-        .spawn(move || bus.serve(master, st))
+        .spawn(move || {
+            bus.serve(master, st);
+        })
         .map_err(|e| bus_err(&b.name, e))?;
     Ok((slave, (stop, h)))
 }

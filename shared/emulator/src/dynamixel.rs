@@ -4,7 +4,7 @@
 use std::io::{Read, Write};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use wavecrab_servo::dynamixel::{self, addr, inst, Packet, Parser, Received};
 
@@ -21,6 +21,10 @@ pub struct EmuServo {
     pub axis: usize,
     table: [u8; 256],
     answers: u64,
+    /// When the servo last received an instruction packet (for its Bus Watchdog).
+    last_instruction: Option<Instant>,
+    /// When its Bus Watchdog tripped.
+    tripped_at: Option<Instant>,
 }
 
 impl EmuServo {
@@ -36,7 +40,26 @@ impl EmuServo {
             axis,
             table,
             answers: 0,
+            last_instruction: None,
+            tripped_at: None,
         }
+    }
+
+    /// The Bus Watchdog register (address 98): 0 off, 1-127 on (units of 20 ms), -1 tripped.
+    pub fn bus_watchdog(&self) -> i8 {
+        self.table[addr::BUS_WATCHDOG as usize] as i8
+    }
+
+    /// When the Bus Watchdog tripped (the servo stopped because the master went silent).
+    pub fn watchdog_tripped_at(&self) -> Option<Instant> {
+        self.tripped_at
+    }
+
+    /// Whether a write of `len` bytes at `a` touches a goal value, read-only while the Bus
+    /// Watchdog is tripped.
+    fn goal_locked(&self, a: u16, len: usize) -> bool {
+        let goals = addr::GOAL_PWM..addr::GOAL_POSITION + 4;
+        self.bus_watchdog() == -1 && (a < goals.end && a as usize + len > goals.start as usize)
     }
 
     fn read(&self, a: u16, len: u16) -> Option<&[u8]> {
@@ -171,6 +194,13 @@ impl DynamixelBus {
     }
 
     fn handle(&mut self, rx: &Received, out: &mut Vec<u8>, delays: &mut Vec<(usize, u32)>) {
+        // Every instruction packet a servo receives feeds its Bus Watchdog.
+        let now = Instant::now();
+        for s in &mut self.servos {
+            if rx.id == dynamixel::BROADCAST_ID || rx.id == s.id {
+                s.last_instruction = Some(now);
+            }
+        }
         let p = rx.params();
         let u16_at = |i: usize| u16::from_le_bytes([p[i], p[i + 1]]);
         match rx.inst {
@@ -187,7 +217,11 @@ impl DynamixelBus {
             }
             inst::WRITE if p.len() >= 2 => {
                 if let Some(k) = self.index(rx.id) {
-                    let ok = self.servos[k].write(u16_at(0), &p[2..]);
+                    let ok =
+                        !self.servos[k].goal_locked(u16_at(0), p.len() - 2) && self.servos[k].write(u16_at(0), &p[2..]);
+                    if ok && u16_at(0) == addr::BUS_WATCHDOG && p[2] == 0 {
+                        self.servos[k].tripped_at = None;
+                    }
                     self.after_write(&[k], false);
                     self.answer(k, if ok { 0 } else { 4 }, None, out, delays);
                 }
@@ -198,6 +232,9 @@ impl DynamixelBus {
                 let mut n = 0;
                 for chunk in p[4..].chunks_exact(1 + l) {
                     if let Some(k) = self.index(chunk[0]) {
+                        if self.servos[k].goal_locked(a, l) {
+                            continue;
+                        }
                         self.servos[k].write(a, &chunk[1..]);
                         if n < touched.len() {
                             touched[n] = k;
@@ -249,12 +286,41 @@ impl DynamixelBus {
         self.sense();
     }
 
-    /// Serves the bus on `port` (the far end of the host's serial port) until `stop`.
-    pub fn serve<P: Read + Write>(mut self, mut port: P, stop: Arc<AtomicBool>) {
+    /// Trips the Bus Watchdog of every servo with torque on whose master has been silent
+    /// for longer than its watchdog time: the servo stops where it is (its goal becomes its
+    /// present position) and the register reads -1 until the master writes 0.
+    pub fn check_watchdogs(&mut self, now: Instant) {
+        for k in 0..self.servos.len() {
+            let s = &self.servos[k];
+            let units = s.bus_watchdog();
+            let Some(last) = s.last_instruction else { continue };
+            if units <= 0 || !s.torque_on() || now.duration_since(last) <= Duration::from_millis(20 * units as u64) {
+                continue;
+            }
+            let (leg, axis) = (s.leg, s.axis);
+            let here = self.mech.actual(leg, axis).round() as i32;
+            let s = &mut self.servos[k];
+            s.table[addr::BUS_WATCHDOG as usize] = 0xFF;
+            s.tripped_at = Some(now);
+            s.write(addr::GOAL_POSITION, &here.to_le_bytes());
+            self.mech.command(leg, axis, here as f64);
+        }
+    }
+
+    /// The servos, with their control tables.
+    pub fn servos(&self) -> &[EmuServo] {
+        &self.servos
+    }
+
+    /// Serves the bus on `port` (the far end of the host's serial port) until `stop`, and
+    /// gives the bus back (its servos' state as it ended). The Bus Watchdog is checked at
+    /// every read of the port (the port's read timeout is its resolution).
+    pub fn serve<P: Read + Write>(mut self, mut port: P, stop: Arc<AtomicBool>) -> Self {
         let mut buf = [0u8; 4096];
         let mut out = Vec::with_capacity(8192);
         let mut delays = Vec::with_capacity(64);
         while !stop.load(Ordering::Relaxed) {
+            self.check_watchdogs(Instant::now());
             match port.read(&mut buf) {
                 Ok(0) => break,
                 Ok(n) => {
@@ -267,15 +333,21 @@ impl DynamixelBus {
                             std::thread::sleep(Duration::from_micros(delay_us as u64));
                         }
                         if port.write_all(&out[from..end]).is_err() {
-                            return;
+                            return self;
                         }
                         from = end;
                     }
                     let _ = port.flush();
                 }
                 Err(e) if e.kind() == std::io::ErrorKind::TimedOut || e.kind() == std::io::ErrorKind::Interrupted => {}
+                // A non-blocking port with nothing to read.
+                Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(1)),
+                // A pty with no master at its other end (it has not opened the port yet, or
+                // it died): the servos stay powered and wait, as on a real bus.
+                Err(e) if e.raw_os_error() == Some(libc::EIO) => std::thread::sleep(Duration::from_millis(5)),
                 Err(_) => break,
             }
         }
+        self
     }
 }

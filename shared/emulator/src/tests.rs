@@ -7,6 +7,8 @@ use wavecrab_servo::can::{CanDevice, Frame, Outbox};
 use wavecrab_servo::canopen::{self, nmt, DriveState, SdoReply};
 use wavecrab_servo::dynamixel::{addr, Packet, Parser, Received};
 
+use std::time::{Duration, Instant};
+
 use super::*;
 
 #[test]
@@ -153,4 +155,71 @@ fn a_cia_402_drive_comes_up_follows_sync_and_recovers_from_a_fault() {
     }
     assert_eq!(emcy.map(|e| e.code), Some(0x8611));
     assert_eq!(mech.borrow().actual(0, 2), 1234.0);
+}
+
+/// The status packets in `out`, as (id, error).
+fn statuses(out: &[u8]) -> Vec<(u8, u8)> {
+    let (mut parser, mut rx, mut v) = (Parser::default(), Received::default(), Vec::new());
+    for &b in out {
+        if let Some(Ok(())) = parser.push(b, &mut rx) {
+            v.push((rx.id, rx.error()));
+        }
+    }
+    v
+}
+
+#[test]
+fn the_bus_watchdog_stops_a_servo_whose_master_went_silent_as_the_x_series_manual_says() {
+    let start = [[100.0, 0.0, 0.0]];
+    let mut bus = DynamixelBus::new(vec![EmuServo::new(1, 0, 0)], Box::new(Ideal::new(&start)), Vec::new());
+    let mut p = Packet::default();
+    let (mut out, mut delays) = (Vec::new(), Vec::new());
+    for (a, v) in [(addr::TORQUE_ENABLE, 1u8), (addr::BUS_WATCHDOG, 5)] {
+        bus.feed(p.write(1, a, &[v]).unwrap().bytes(), &mut out, &mut delays);
+    }
+    bus.feed(
+        p.sync_write_i32(addr::GOAL_POSITION, &[1], &[4000]).unwrap().bytes(),
+        &mut out,
+        &mut delays,
+    );
+    let fed = Instant::now();
+    // Within 5 x 20 ms of the last instruction nothing happens.
+    bus.check_watchdogs(fed + Duration::from_millis(90));
+    assert_eq!(bus.servos()[0].bus_watchdog(), 5);
+    // Silent for longer: stopped where it is, the register reads -1.
+    bus.check_watchdogs(fed + Duration::from_millis(120));
+    let s = &bus.servos()[0];
+    assert_eq!(s.bus_watchdog(), -1);
+    assert!(s.watchdog_tripped_at().is_some());
+    assert_eq!(s.goal(), 4000, "the Ideal mechanism was at its goal: it stays there");
+    // Goal values are read-only now: a write gets the data range error, a sync write is
+    // ignored.
+    out.clear();
+    bus.feed(
+        p.write(1, addr::GOAL_POSITION, &10i32.to_le_bytes()).unwrap().bytes(),
+        &mut out,
+        &mut delays,
+    );
+    assert_eq!(statuses(&out), vec![(1, 4)]);
+    bus.feed(
+        p.sync_write_i32(addr::GOAL_POSITION, &[1], &[20]).unwrap().bytes(),
+        &mut out,
+        &mut delays,
+    );
+    assert_eq!(bus.servos()[0].goal(), 4000);
+    // Writing 0 clears the error; goals are accepted again.
+    out.clear();
+    bus.feed(
+        p.write(1, addr::BUS_WATCHDOG, &[0]).unwrap().bytes(),
+        &mut out,
+        &mut delays,
+    );
+    bus.feed(
+        p.write(1, addr::GOAL_POSITION, &30i32.to_le_bytes()).unwrap().bytes(),
+        &mut out,
+        &mut delays,
+    );
+    assert_eq!(statuses(&out), vec![(1, 0), (1, 0)]);
+    assert_eq!(bus.servos()[0].goal(), 30);
+    assert_eq!(bus.servos()[0].bus_watchdog(), 0);
 }

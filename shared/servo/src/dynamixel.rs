@@ -44,6 +44,11 @@ pub mod addr {
     pub const OPERATING_MODE: u16 = 11;
     /// Torque enable, 1 byte.
     pub const TORQUE_ENABLE: u16 = 64;
+    /// Bus Watchdog, 1 byte signed: 0 off (and clears its error), 1-127 on in units of
+    /// 20 ms, -1 tripped (the servo stopped; goal values are read-only until 0 is written).
+    pub const BUS_WATCHDOG: u16 = 98;
+    /// Goal PWM, the first goal value (Goal PWM, Current, Velocity, Position: 100-119).
+    pub const GOAL_PWM: u16 = 100;
     /// Hardware error status, 1 byte.
     pub const HARDWARE_ERROR_STATUS: u16 = 70;
     /// Goal position, 4 bytes, signed counts.

@@ -90,6 +90,9 @@ pub enum Link {
         parity: bool,
         /// Stop bits per byte.
         stop_bits: u32,
+        /// The servos' Bus Watchdog (control table address 98, units of 20 ms), set at
+        /// bring-up: a servo that receives no instruction packet for this long stops, ms.
+        watchdog_ms: u32,
         /// The servos' return delay time, us (written at bring-up).
         return_delay_us: u32,
     },

@@ -60,6 +60,7 @@ struct RawBus {
     // Both.
     timeout_us: Option<Spanned<i64>>,
     max_failures: Option<Spanned<i64>>,
+    watchdog_ms: Option<Spanned<i64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -316,12 +317,28 @@ fn validate_bus(
             let baud = v.int(&b.baud, &key("baud"), 9600, 10_500_000).unwrap_or(1_000_000) as u32;
             let stop_bits = v.int(&b.stop_bits, &key("stop-bits"), 1, 2).unwrap_or(1) as u32;
             let return_delay_us = v.int(&b.return_delay_us, &key("return-delay-us"), 0, 508).unwrap_or(0) as u32;
+            // The Bus Watchdog counts in 20 ms from 1 to 127.
+            let watchdog_ms = match &b.watchdog_ms {
+                Some(w) if *w.get_ref() % 20 != 0 => {
+                    v.err(
+                        w.span(),
+                        &key("watchdog-ms"),
+                        format!(
+                            "must be a multiple of 20 ms (the Bus Watchdog's unit), got {}",
+                            w.get_ref()
+                        ),
+                    );
+                    100
+                }
+                _ => v.int(&b.watchdog_ms, &key("watchdog-ms"), 20, 2540).unwrap_or(100) as u32,
+            };
             Link::Dynamixel {
                 port,
                 baud,
                 parity: b.parity,
                 stop_bits,
                 return_delay_us,
+                watchdog_ms,
             }
         }
         "canopen" => {

@@ -27,11 +27,18 @@ pub struct DxlBus {
     unsettled: bool,
     timeout: Duration,
     max_failures: u32,
+    /// Bus Watchdog, units of 20 ms, and whether it is set (at the first cycle).
+    watchdog_units: u8,
+    armed: bool,
 }
 
 impl DxlBus {
     /// A master for the servos in `slots` on `port`, answering within `timeout`.
     pub fn open(b: &Bus, slots: Vec<Slot>, port: serialport::TTYPort, timeout: Duration) -> Self {
+        let watchdog_ms = match b.link {
+            crate::hardware::Link::Dynamixel { watchdog_ms, .. } => watchdog_ms,
+            _ => 100,
+        };
         let n = slots.len();
         Self {
             bus: BusState::new(&b.name, slots.clone()),
@@ -48,6 +55,10 @@ impl DxlBus {
             unsettled: false,
             timeout,
             max_failures: b.max_failures,
+            watchdog_units: (watchdog_ms / 20).clamp(1, 127) as u8,
+            // An emulated bus lives and dies with the bridge (and in lockstep its cycles
+            // follow simulated time, not the wall clock): its servos are not told to watch.
+            armed: b.emulate,
         }
     }
 
@@ -129,6 +140,12 @@ impl DxlBus {
         for s in &slots {
             self.pkt.ping(s.id);
             self.transact(s.id)?;
+            // A watchdog tripped by an earlier master (it died) makes the goals read-only:
+            // clear it before anything else (buses whose servos watch the master).
+            if !self.armed {
+                self.pkt.write(s.id, addr::BUS_WATCHDOG, &[0]).expect("fits");
+                self.transact(s.id)?;
+            }
             self.pkt.write(s.id, addr::TORQUE_ENABLE, &[0]).expect("fits");
             self.transact(s.id)?;
             self.pkt
@@ -195,6 +212,23 @@ impl DxlBus {
         load: &mut [[f64; AXES]; MAX_LEGS],
     ) -> Result<(), Failure> {
         self.drain();
+        if !self.armed {
+            // From the first cycle on, the servos watch the master: without an instruction
+            // packet for the watchdog time each stops where it is (the master died, the
+            // cable broke). Armed here, not at bring-up, so that the process's start-up
+            // between the two never trips it.
+            for k in 0..self.ids.len() {
+                let id = self.ids[k];
+                self.pkt
+                    .write(id, addr::BUS_WATCHDOG, &[self.watchdog_units])
+                    .expect("fits");
+                if let Err(e) = self.transact(id) {
+                    self.bus.link_error = Some(format!("cannot set the Bus Watchdog: {e}"));
+                    return Err(Failure::Link);
+                }
+            }
+            self.armed = true;
+        }
         for (k, s) in self.bus.slots.iter().enumerate() {
             self.goals[k] = targets[s.leg][s.axis].round() as i32;
         }
