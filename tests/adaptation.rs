@@ -7,13 +7,7 @@ use wavecrab_sim::{run, RunOptions, Scenario};
 fn sim(src: &str) -> wavecrab_sim::Report {
     let s = Scenario::from_toml_str(src, "inline.toml").unwrap_or_else(|e| panic!("{e}"));
     let cycles = s.cycles;
-    run(
-        &s,
-        RunOptions {
-            tick_hz: 1000.0,
-            cycles,
-        },
-    )
+    run(&s, RunOptions { tick_hz: 1000.0, cycles })
 }
 
 #[test]
@@ -21,11 +15,7 @@ fn a_protrusion_above_the_clearance_is_met_in_transfer_forward_eq26() {
     // 60 mm > h = 50 mm: the foot, moving forward 50 mm above the base plane, meets the side
     // of the cell, half a cell (60 mm) short of FLP.
     let r = sim("[sim]\ncycles = 2\n[[terrain.cell]]\nleg = 4\nheight-mm = 60.0\ncycles = [1]\n");
-    let p = r
-        .controls
-        .iter()
-        .find(|c| c.kind == "protrusion" && c.leg == 4)
-        .expect("protrusion control on leg 4");
+    let p = r.controls.iter().find(|c| c.kind == "protrusion" && c.leg == 4).expect("protrusion control on leg 4");
     // Eq 26: the rest of the vertical move (50 mm at 35 mm/s) plus the 60 mm still to go at
     // the transfer-forward speed of eq 9 (500 mm in (1 - beta) T0 - 100/35 s).
     let t0 = 500.0 / (0.77 * 9.0);
@@ -40,22 +30,14 @@ fn a_protrusion_above_the_clearance_is_met_in_transfer_forward_eq26() {
     let stop = r.events.iter().find(|e| e.kind == "stop").expect("the robot stops");
     assert_eq!(stop.reason, Some(wavecrab_gait::StopReason::Stability));
     assert!(stop.lsm_before_mm >= -1e-9);
-    assert!(r
-        .events
-        .iter()
-        .filter(|e| e.t_s < stop.t_s)
-        .all(|e| e.lsm_before_mm > 0.0 && e.lsm_after_mm > 0.0));
+    assert!(r.events.iter().filter(|e| e.t_s < stop.t_s).all(|e| e.lsm_before_mm > 0.0 && e.lsm_after_mm > 0.0));
 }
 
 #[test]
 fn a_wider_margin_carries_the_same_protrusion() {
     // At beta = 0.9 the gait has margin to spare, and the same 60 mm block is walked over.
     let r = sim("[gait]\nduty-factor = 0.9\nspeed-mm-s = 7.5\n[sim]\ncycles = 2\n[[terrain.cell]]\nleg = 4\nheight-mm = 60.0\ncycles = [1]\n");
-    let p = r
-        .controls
-        .iter()
-        .find(|c| c.kind == "protrusion" && c.leg == 4)
-        .expect("protrusion control on leg 4");
+    let p = r.controls.iter().find(|c| c.kind == "protrusion" && c.leg == 4).expect("protrusion control on leg 4");
     assert!(p.t_m_s.unwrap() > 50.0 / 35.0, "contact in transfer-forward: {p:?}");
     assert!(r.summary.completed, "{:?}", r.summary);
     assert!(r.cycles.iter().all(|c| c.min_lsm_mm > 0.0));
@@ -69,11 +51,7 @@ fn velocity_control_slows_the_gait_when_a_transfer_is_too_fast() {
     let r = sim("[gait]\nvxy-max-mm-s = 37.0\n[[terrain.cell]]\nleg = 1\nheight-mm = -30.0\n[[terrain.cell]]\nleg = 2\nheight-mm = -20.0\n");
     let vc: Vec<_> = r.events.iter().filter(|e| e.kind == "velocity_control").collect();
     assert!(vc.len() >= 2, "velocity control applied and lifted: {vc:?}");
-    assert!(
-        r.summary.mean_speed_mm_s < 9.0 - 1e-3,
-        "the body slowed: {}",
-        r.summary.mean_speed_mm_s
-    );
+    assert!(r.summary.mean_speed_mm_s < 9.0 - 1e-3, "the body slowed: {}", r.summary.mean_speed_mm_s);
     // Eqs 14 and 16: T = mu T0 and v = v0 / mu, so one cycle still covers beta T0 v0.
     for e in &vc {
         let (mu, period, speed) = (e.mu.unwrap(), e.period_s.unwrap(), e.speed_mm_s.unwrap());
@@ -95,11 +73,7 @@ fn hollow_control_stops_at_the_stroke_limit_of_eq12() {
     let stop = r.events.iter().find(|e| e.kind == "stop").expect("the robot stops");
     assert_eq!(stop.reason, Some(wavecrab_gait::StopReason::StrokeLimit), "{stop:?}");
     assert_eq!(stop.leg, 4);
-    let h = r
-        .controls
-        .iter()
-        .find(|c| c.kind == "hollow" && c.leg == 4)
-        .expect("hollow control on leg 4");
+    let h = r.controls.iter().find(|c| c.kind == "hollow" && c.leg == 4).expect("hollow control on leg 4");
     assert_eq!(h.steps, Some(5), "{h:?}");
     assert!((h.stroke_mm - 520.0).abs() < 1e-9, "{h:?}");
     assert!(r.summary.completed, "{:?}", r.summary);

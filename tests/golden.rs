@@ -40,9 +40,7 @@ fn compare(path: &str, a: &Value, b: &Value, diffs: &mut Vec<String>) {
 
 fn check(name: &str) {
     let report = serde_json::to_value(simulate(name, 1000.0)).unwrap();
-    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("golden")
-        .join(format!("{name}.json"));
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("golden").join(format!("{name}.json"));
     if std::env::var_os("WAVECRAB_BLESS").is_some() {
         std::fs::write(&path, serde_json::to_string_pretty(&report).unwrap() + "\n").unwrap();
         return;
@@ -50,12 +48,7 @@ fn check(name: &str) {
     let golden: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
     let mut diffs = Vec::new();
     compare("$", &report, &golden, &mut diffs);
-    assert!(
-        diffs.is_empty(),
-        "{name} differs from {}:\n{}",
-        path.display(),
-        diffs.join("\n")
-    );
+    assert!(diffs.is_empty(), "{name} differs from {}:\n{}", path.display(), diffs.join("\n"));
 }
 
 #[test]

@@ -6,10 +6,7 @@ use wavecrab_sim::{run, Report, RunOptions, Scenario};
 
 /// Path of a file under the repository's `scenarios/` folder.
 pub fn scenario_path(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("..")
-        .join("scenarios")
-        .join(format!("{name}.toml"))
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("scenarios").join(format!("{name}.toml"))
 }
 
 /// Loads a scenario shipped in `scenarios/`.

@@ -50,11 +50,7 @@ fn fig16_flat_terrain_min_lsm() {
     // The other minima the paper lists occur at the same value.
     for label in [("lift_off", 3), ("touch_down", 2), ("touch_down", 1)] {
         let e = r.events.iter().find(|e| e.kind == label.0 && e.leg == label.1).unwrap();
-        near(
-            e.lsm_before_mm.min(e.lsm_after_mm),
-            flat_min_lsm(),
-            "flat minimum event",
-        );
+        near(e.lsm_before_mm.min(e.lsm_after_mm), flat_min_lsm(), "flat minimum event");
     }
 }
 
@@ -87,27 +83,15 @@ fn fig17_hollow_control_over_the_front_legs() {
     near(h2[2].stroke_mm, 528.0, "leg 2 in cycle 3");
     // Leg 4's stroke at fs4: R0 in cycle 1; in cycle 2 it carries both shifts,
     // 6 mm (leg 2's control) + 8 mm (leg 1's): R0 + 28 mm.
-    let fs4: Vec<f64> = r
-        .events
-        .iter()
-        .filter(|e| e.kind == "lift_off" && e.leg == 4)
-        .map(|e| e.stroke_mm.unwrap())
-        .collect();
+    let fs4: Vec<f64> =
+        r.events.iter().filter(|e| e.kind == "lift_off" && e.leg == 4).map(|e| e.stroke_mm.unwrap()).collect();
     near(fs4[0], R0, "stroke at fs4, cycle 1");
     near(fs4[1] - fs4[0], 28.0, "stroke difference at fs4");
     // The LSM at fs4 rises by leg 2's and 3's 8 mm shift plus half leg 2's protrusion extension.
-    let lsm_fs4: Vec<f64> = r
-        .events
-        .iter()
-        .filter(|e| e.kind == "lift_off" && e.leg == 4)
-        .map(|e| e.lsm_after_mm)
-        .collect();
+    let lsm_fs4: Vec<f64> =
+        r.events.iter().filter(|e| e.kind == "lift_off" && e.leg == 4).map(|e| e.lsm_after_mm).collect();
     near(lsm_fs4[0], flat_min_lsm(), "LSM at fs4, cycle 1");
-    near(
-        lsm_fs4[1],
-        flat_min_lsm() + 8.0 + t_m2 * V0 / 2.0,
-        "LSM at fs4, cycle 2",
-    );
+    near(lsm_fs4[1], flat_min_lsm() + 8.0 + t_m2 * V0 / 2.0, "LSM at fs4, cycle 2");
     // Minimum LSM: just before c1, the front edge (legs 2-3) has lost half of leg 2's
     // protrusion extension and the body travel of 3 steps plus the part of step 4 before
     // the foot reaches 30 mm.
@@ -150,10 +134,7 @@ fn fig18_o_type_terrain() {
     }
     // Controls come in the paper's order: hollow over 4 (then its protrusion), 2, 3.
     let order: Vec<(&str, u8)> = r.controls.iter().take(4).map(|c| (c.kind, c.leg)).collect();
-    assert_eq!(
-        order,
-        vec![("hollow", 4), ("protrusion", 4), ("protrusion", 2), ("protrusion", 3)]
-    );
+    assert_eq!(order, vec![("hollow", 4), ("protrusion", 4), ("protrusion", 2), ("protrusion", 3)]);
     // The gait margin falls below the flat one: just before leg 1 lands, legs 2 and 3 both
     // stand t_m v0 further back, moving the front edge back by that much.
     for c in &r.cycles {

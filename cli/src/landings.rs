@@ -47,19 +47,10 @@ fn line(l: &LandingHistogram, tol: f64, ms: &dyn Fn(f64) -> f64) -> String {
         ));
     }
     if l.late_max_mm.is_finite() {
-        s.push_str(&format!(
-            "; latest {:.4} mm ({:.1} ms) after the planned end",
-            l.late_max_mm,
-            ms(l.late_max_mm)
-        ));
+        s.push_str(&format!("; latest {:.4} mm ({:.1} ms) after the planned end", l.late_max_mm, ms(l.late_max_mm)));
     }
-    let bins: Vec<String> = l
-        .counts
-        .iter()
-        .enumerate()
-        .filter(|(_, c)| **c > 0)
-        .map(|(k, c)| format!("{}: {c}", bin_label(k)))
-        .collect();
+    let bins: Vec<String> =
+        l.counts.iter().enumerate().filter(|(_, c)| **c > 0).map(|(k, c)| format!("{}: {c}", bin_label(k))).collect();
     s.push_str(&format!("; mm early [{}]", bins.join(", ")));
     s
 }

@@ -86,11 +86,7 @@ pub fn info(rec: &Recording) -> Info {
     let last = rec.messages.iter().map(|m| m.log_ns).max().unwrap_or(0);
     let duration_s = last.saturating_sub(first) as f64 * 1e-9;
     for t in topics.values_mut() {
-        t.rate_hz = if duration_s > 0.0 {
-            t.messages as f64 / duration_s
-        } else {
-            0.0
-        };
+        t.rate_hz = if duration_s > 0.0 { t.messages as f64 / duration_s } else { 0.0 };
     }
     Info {
         file: rec.path.display().to_string(),
@@ -340,21 +336,14 @@ pub fn export_command(file: &Path, topic: &str, format: Format, out: Option<&Pat
                 let cols = columns.as_ref().expect("set above");
                 let by_key: BTreeMap<&str, &str> = fields.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
                 let mut row = vec![m.log_ns.to_string(), m.publish_ns.to_string(), m.sequence.to_string()];
-                row.extend(
-                    cols.iter()
-                        .map(|c| by_key.get(c.as_str()).copied().unwrap_or("").to_owned()),
-                );
+                row.extend(cols.iter().map(|c| by_key.get(c.as_str()).copied().unwrap_or("").to_owned()));
                 w.write_record(&row)?;
             }
             w.flush()?;
         }
     }
     if let Some(t) = &rec.truncated {
-        eprintln!(
-            "{}: the file is truncated ({}): exported what it holds",
-            file.display(),
-            t.reason
-        );
+        eprintln!("{}: the file is truncated ({}): exported what it holds", file.display(), t.reason);
     }
     Ok(true)
 }

@@ -17,11 +17,7 @@ mod run;
 mod top;
 
 #[derive(Parser)]
-#[command(
-    name = "wavecrab",
-    version,
-    about = "Terrain-adaptive wave-crab gait for walking robots"
-)]
+#[command(name = "wavecrab", version, about = "Terrain-adaptive wave-crab gait for walking robots")]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -188,20 +184,15 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
-        Command::BenchPeer {
-            transport,
-            mode,
-            instance,
-            samples,
-            cpu,
-            priority,
-        } => match bench::peer::run(&transport, &mode, &instance, samples, cpu, priority) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("wavecrab bench-peer: {e:#}");
-                ExitCode::FAILURE
+        Command::BenchPeer { transport, mode, instance, samples, cpu, priority } => {
+            match bench::peer::run(&transport, &mode, &instance, samples, cpu, priority) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("wavecrab bench-peer: {e:#}");
+                    ExitCode::FAILURE
+                }
             }
-        },
+        }
         Command::Top(args) => match top::run(&args) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {
@@ -212,12 +203,7 @@ fn main() -> ExitCode {
         Command::Log { what } => {
             let r = match what {
                 Log::Info { file, json } => log::info_command(&file, json).map(|_| true),
-                Log::Export {
-                    file,
-                    topic,
-                    format,
-                    out,
-                } => log::export_command(&file, &topic, format, out.as_deref()),
+                Log::Export { file, topic, format, out } => log::export_command(&file, &topic, format, out.as_deref()),
             };
             match r {
                 Ok(true) => ExitCode::SUCCESS,
@@ -266,11 +252,7 @@ fn main() -> ExitCode {
             };
             match wavecrab_messages::ipc::command(
                 &instance,
-                Cmd {
-                    version: VERSION,
-                    kind,
-                    value,
-                },
+                Cmd { version: VERSION, kind, value },
                 std::time::Duration::from_secs(3),
             ) {
                 Ok(r) if r.accepted != 0 => {
@@ -287,13 +269,7 @@ fn main() -> ExitCode {
                 }
             }
         }
-        Command::Sim {
-            scenario,
-            tick_hz,
-            cycles,
-            json,
-            plot,
-        } => match sim(&scenario, tick_hz, cycles, json, plot) {
+        Command::Sim { scenario, tick_hz, cycles, json, plot } => match sim(&scenario, tick_hz, cycles, json, plot) {
             Ok(()) => ExitCode::SUCCESS,
             Err(SimError::Input(msg)) => {
                 eprintln!("{msg}");
@@ -321,8 +297,7 @@ pub(crate) fn write_json(dest: &str, value: &impl serde::Serialize) -> anyhow::R
 
 fn broken_pipe(e: &anyhow::Error) -> bool {
     e.chain().any(|c| {
-        c.downcast_ref::<std::io::Error>()
-            .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
+        c.downcast_ref::<std::io::Error>().is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe)
             || c.downcast_ref::<csv::Error>().is_some_and(
                 |x| matches!(x.kind(), csv::ErrorKind::Io(io) if io.kind() == std::io::ErrorKind::BrokenPipe),
             )
@@ -357,9 +332,7 @@ fn sim(
     let scenario = load_scenario(path)?;
     let tick_hz = tick_hz.unwrap_or(scenario.tick_hz);
     if !(tick_hz.is_finite() && (10.0..=100_000.0).contains(&tick_hz)) {
-        return Err(SimError::Input(format!(
-            "--tick-hz must be from 10 to 100000, got {tick_hz}"
-        )));
+        return Err(SimError::Input(format!("--tick-hz must be from 10 to 100000, got {tick_hz}")));
     }
     let cycles = cycles.unwrap_or(scenario.cycles);
     if cycles == 0 || cycles > 250 {
@@ -405,11 +378,7 @@ pub(crate) fn human_summary(r: &Report) -> String {
         r.scenario, p.legs, p.duty_factor, p.speed_mm_s, p.stroke_mm, p.period_s, r.tick_hz
     );
     for c in &r.cycles {
-        let _ = writeln!(
-            s,
-            "  cycle {}: min LSM {:.3} mm at {}",
-            c.index, c.min_lsm_mm, c.min_lsm_event
-        );
+        let _ = writeln!(s, "  cycle {}: min LSM {:.3} mm at {}", c.index, c.min_lsm_mm, c.min_lsm_event);
     }
     for c in &r.controls {
         match c.kind {

@@ -50,9 +50,8 @@ fn thin<T>(v: &[T]) -> impl Iterator<Item = &T> {
 }
 
 fn range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
-    let (lo, hi) = vals
-        .filter(|v| v.is_finite())
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    let (lo, hi) =
+        vals.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
     if !lo.is_finite() {
         return (0.0, 1.0);
     }
@@ -92,8 +91,7 @@ fn lsm<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &D
         let Some((name, color)) = adaptation(e) else { continue };
         let s = c.draw_series(LineSeries::new([(e.t_s, lo.min(0.0)), (e.t_s, hi)], color.mix(0.6)))?;
         if labelled.insert(name) {
-            s.label(format!("{name} control"))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            s.label(format!("{name} control")).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
         }
         c.draw_series([Text::new(
             format!("{name} leg {}", e.leg),
@@ -101,10 +99,7 @@ fn lsm<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &D
             ("sans-serif", 11),
         )])?;
     }
-    c.configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .draw()?;
+    c.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
     Ok(())
 }
 
@@ -114,10 +109,7 @@ fn gait<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
     let legs = d.legs;
     let mut c = ChartBuilder::on(root)
         .caption(
-            format!(
-                "{}: gait diagram (thick: support; thin: transfer; red: extra-transfer)",
-                d.name
-            ),
+            format!("{}: gait diagram (thick: support; thin: transfer; red: extra-transfer)", d.name),
             ("sans-serif", 18),
         )
         .margin(10)
@@ -162,21 +154,15 @@ fn gait<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
 fn feet<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
     root.fill(&WHITE)?;
     let root = root.titled(
-        &format!(
-            "{}: foot trajectories, body frame (line: commanded; dots: measured)",
-            d.name
-        ),
+        &format!("{}: foot trajectories, body frame (line: commanded; dots: measured)", d.name),
         ("sans-serif", 18),
     )?;
     let (side, top) = root.split_horizontally(W / 2);
     let all = || d.setpoints.iter().flat_map(|s| s.foot_mm[..d.legs].iter().copied());
     let (x0, x1) = range(all().map(|p| p.x));
     let (y0, y1) = range(all().map(|p| p.y));
-    let (z0, z1) = range(
-        all()
-            .map(|p| p.z)
-            .chain(d.feedback.iter().flat_map(|f| f.foot_mm[..d.legs].iter().map(|p| p.z))),
-    );
+    let (z0, z1) =
+        range(all().map(|p| p.z).chain(d.feedback.iter().flat_map(|f| f.foot_mm[..d.legs].iter().map(|p| p.z))));
     for (area, title, vertical) in [(&side, "side view (x, z)", true), (&top, "top view (x, y)", false)] {
         let (v0, v1) = if vertical { (z0, z1) } else { (y0, y1) };
         let mut c = ChartBuilder::on(area)
@@ -185,10 +171,7 @@ fn feet<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
             .x_label_area_size(35)
             .y_label_area_size(55)
             .build_cartesian_2d(x0..x1, v0..v1)?;
-        c.configure_mesh()
-            .x_desc("x (mm)")
-            .y_desc(if vertical { "z (mm)" } else { "y (mm)" })
-            .draw()?;
+        c.configure_mesh().x_desc("x (mm)").y_desc(if vertical { "z (mm)" } else { "y (mm)" }).draw()?;
         for leg in 0..d.legs {
             let color = LEG_COLORS[leg % LEG_COLORS.len()];
             let pick = |p: wavecrab_messages::PointMm| (p.x, if vertical { p.z } else { p.y });
@@ -203,10 +186,7 @@ fn feet<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
                     .map(|p| Circle::new(p, 1, color.mix(0.5).filled())),
             )?;
         }
-        c.configure_series_labels()
-            .border_style(BLACK)
-            .background_style(WHITE.mix(0.8))
-            .draw()?;
+        c.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
     }
     Ok(())
 }
@@ -255,10 +235,7 @@ struct Foothold {
 fn footholds(d: &Data) -> Vec<Foothold> {
     let travel_at = |tick: u64| -> f64 {
         let i = d.setpoints.partition_point(|s| s.tick < tick);
-        d.setpoints
-            .get(i.min(d.setpoints.len().saturating_sub(1)))
-            .map(|s| s.travel_mm)
-            .unwrap_or(0.0)
+        d.setpoints.get(i.min(d.setpoints.len().saturating_sub(1))).map(|s| s.travel_mm).unwrap_or(0.0)
     };
     let (cos, sin) = (d.crab_angle_rad.cos(), d.crab_angle_rad.sin());
     let mut out = Vec::new();
@@ -301,32 +278,19 @@ fn terrain<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d
         let u = ((z - z0) / (z1 - z0).max(1e-9)).clamp(0.0, 1.0);
         RGBColor((40.0 + 200.0 * u) as u8, 80, (240.0 - 200.0 * u) as u8)
     };
+    c.draw_series(f.iter().filter(|p| !p.hole).map(|p| Circle::new((p.x_mm, p.y_mm), 6, shade(p.z_mm).filled())))?
+        .label("foothold")
+        .legend(|(x, y)| Circle::new((x + 10, y), 5, BLUE.filled()));
     c.draw_series(
-        f.iter()
-            .filter(|p| !p.hole)
-            .map(|p| Circle::new((p.x_mm, p.y_mm), 6, shade(p.z_mm).filled())),
-    )?
-    .label("foothold")
-    .legend(|(x, y)| Circle::new((x + 10, y), 5, BLUE.filled()));
-    c.draw_series(
-        f.iter()
-            .filter(|p| p.hole)
-            .map(|p| Cross::new((p.x_mm, p.y_mm), 7, ShapeStyle::from(&BLACK).stroke_width(2))),
+        f.iter().filter(|p| p.hole).map(|p| Cross::new((p.x_mm, p.y_mm), 7, ShapeStyle::from(&BLACK).stroke_width(2))),
     )?
     .label("hole (no contact)")
     .legend(|(x, y)| Cross::new((x + 10, y), 5, BLACK));
     for p in &f {
-        let label = if p.hole {
-            format!("{} hole", p.leg)
-        } else {
-            format!("{} {:+.0}", p.leg, p.z_mm)
-        };
+        let label = if p.hole { format!("{} hole", p.leg) } else { format!("{} {:+.0}", p.leg, p.z_mm) };
         c.draw_series([Text::new(label, (p.x_mm, p.y_mm), ("sans-serif", 10))])?;
     }
-    c.configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .draw()?;
+    c.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
     Ok(())
 }
 
@@ -350,32 +314,22 @@ fn render(which: &str, d: &Data) -> anyhow::Result<String> {
 }
 
 fn data(rec: &Recording) -> anyhow::Result<Data> {
-    let h = rec
-        .header
-        .as_ref()
-        .with_context(|| format!("{}: no header: not a wavecrab recording", rec.path.display()))?;
+    let h =
+        rec.header.as_ref().with_context(|| format!("{}: no header: not a wavecrab recording", rec.path.display()))?;
     let params = if h.scenario_toml.is_empty() {
         None
     } else {
-        Scenario::from_toml_str(&h.scenario_toml, "header scenario")
-            .ok()
-            .map(|s| s.params)
+        Scenario::from_toml_str(&h.scenario_toml, "header scenario").ok().map(|s| s.params)
     };
     let crab_angle_rad = params.map_or(0.0, |p| p.crab_angle_rad);
-    let base_height_mm = params.map_or(wavecrab_gait::GaitParams::section7().base_height_mm, |p| {
-        p.base_height_mm
-    });
+    let base_height_mm = params.map_or(wavecrab_gait::GaitParams::section7().base_height_mm, |p| p.base_height_mm);
     // The first coordinator run (a restart begins another, with its own ticks).
     let runs = crate::replay::runs(rec)?;
     let Some(&run) = runs.first() else {
         anyhow::bail!("{}: no setpoints recorded", rec.path.display());
     };
     if runs.len() > 1 {
-        eprintln!(
-            "{}: {} coordinator runs recorded; plotting the first",
-            rec.path.display(),
-            runs.len()
-        );
+        eprintln!("{}: {} coordinator runs recorded; plotting the first", rec.path.display(), runs.len());
     }
     let setpoints = crate::replay::recorded_setpoints(rec, run)?;
     anyhow::ensure!(!setpoints.is_empty(), "{}: no setpoints recorded", rec.path.display());
@@ -397,20 +351,13 @@ fn data(rec: &Recording) -> anyhow::Result<Data> {
 pub fn command(file: &Path, out: Option<&Path>) -> anyhow::Result<Vec<PathBuf>> {
     let rec = read(file)?;
     if let Some(t) = &rec.truncated {
-        eprintln!(
-            "{}: the file is truncated ({}): plotting what it holds",
-            file.display(),
-            t.reason
-        );
+        eprintln!("{}: the file is truncated ({}): plotting what it holds", file.display(), t.reason);
     }
     let d = data(&rec)?;
     let dir = match out {
         Some(o) => o.to_owned(),
         None => {
-            let stem = file
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default();
+            let stem = file.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
             file.with_file_name(format!("{stem}-plots"))
         }
     };

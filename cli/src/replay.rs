@@ -31,10 +31,8 @@ pub enum Against {
 pub type Outcome = anyhow::Result<Option<String>>;
 
 fn scenario_of(rec: &Recording) -> anyhow::Result<Scenario> {
-    let h = rec
-        .header
-        .as_ref()
-        .with_context(|| format!("{}: no header: not a wavecrab recording", rec.path.display()))?;
+    let h =
+        rec.header.as_ref().with_context(|| format!("{}: no header: not a wavecrab recording", rec.path.display()))?;
     if h.scenario_toml.is_empty() {
         bail!(
             "{}: the header holds no scenario (recorded without --scenario): nothing to replay against",
@@ -59,19 +57,11 @@ fn diff(recorded: &Setpoints, replayed: &Setpoints) -> Option<String> {
     ];
     for i in 0..(recorded.legs as usize).min(MAX_LEGS) {
         let (a, b) = (recorded.foot_mm[i], replayed.foot_mm[i]);
-        f.push((
-            format!("leg_state[{i}]"),
-            recorded.leg_state[i] as f64,
-            replayed.leg_state[i] as f64,
-        ));
+        f.push((format!("leg_state[{i}]"), recorded.leg_state[i] as f64, replayed.leg_state[i] as f64));
         f.push((format!("foot_mm[{i}].x"), a.x, b.x));
         f.push((format!("foot_mm[{i}].y"), a.y, b.y));
         f.push((format!("foot_mm[{i}].z"), a.z, b.z));
-        f.push((
-            format!("local_phase[{i}]"),
-            recorded.local_phase[i],
-            replayed.local_phase[i],
-        ));
+        f.push((format!("local_phase[{i}]"), recorded.local_phase[i], replayed.local_phase[i]));
     }
     f.extend([
         ("stroke_mm".into(), recorded.stroke_mm, replayed.stroke_mm),
@@ -112,10 +102,7 @@ pub(crate) fn recorded_setpoints(rec: &Recording, run: u64) -> anyhow::Result<Ve
         }
         if let Some(last) = out.last() {
             if sp.tick == last.tick {
-                let same = Setpoints {
-                    publish_ns: last.publish_ns,
-                    ..sp
-                };
+                let same = Setpoints { publish_mono_ns: last.publish_mono_ns, ..sp };
                 // NaN-free comparison of the recorded values: the JSON text is the sample.
                 if serde_json::to_value(same).ok() != serde_json::to_value(last).ok() {
                     bail!(
@@ -161,12 +148,8 @@ pub fn check(rec: &Recording, run: u64) -> Outcome {
             break;
         }
     }
-    let config = config.with_context(|| {
-        format!(
-            "{}: no coordinator config of run {run} in the recording",
-            rec.path.display()
-        )
-    })?;
+    let config = config
+        .with_context(|| format!("{}: no coordinator config of run {run} in the recording", rec.path.display()))?;
     let setpoints = recorded_setpoints(rec, run)?;
     let batches = of_run(rec.decode::<ContactBatch>("contacts")?, run, |b| b.run_id);
     let events = of_run(rec.decode::<GaitEvent>("gait_events")?, run, |e| e.run_id);
@@ -224,11 +207,7 @@ pub fn check(rec: &Recording, run: u64) -> Outcome {
                 next_batch += 1;
                 continue;
             }
-            let mut buf = [ContactReport {
-                leg: 1,
-                t_s: 0.0,
-                pos_mm: Default::default(),
-            }; MAX_LEGS];
+            let mut buf = [ContactReport { leg: 1, t_s: 0.0, pos_mm: Default::default() }; MAX_LEGS];
             let n = b.touchdowns(&mut buf);
             inputs.extend_from_slice(&buf[..n]);
             next_batch += 1;
@@ -299,18 +278,12 @@ pub fn check(rec: &Recording, run: u64) -> Outcome {
             r.to_event()
         )));
     }
-    println!(
-        "identical: {} setpoints (ticks 1 to {last_tick}) and {} gait events",
-        setpoints.len(),
-        produced.len()
-    );
+    println!("identical: {} setpoints (ticks 1 to {last_tick}) and {} gait events", setpoints.len(), produced.len());
     Ok(None)
 }
 
 fn events_of(b: &ContactBatch) -> impl Iterator<Item = (u64, ContactEvent)> + '_ {
-    b.events[..(b.count as usize).min(MAX_LEGS)]
-        .iter()
-        .map(move |e| (b.tick, *e))
+    b.events[..(b.count as usize).min(MAX_LEGS)].iter().map(move |e| (b.tick, *e))
 }
 
 fn kind_name(k: u8) -> &'static str {
@@ -378,16 +351,10 @@ pub fn against_fake(rec: &Recording, run: u64) -> Outcome {
             .with_context(|| format!("starting {}", bin.display()))
     };
     let mut procs = crate::run::Children { list: Vec::new() };
-    procs.list.push((
-        "servo-bridge",
-        spawn(&crate::run::binary("wavecrab-servo-bridge")?, &settings("servo-bridge"))?,
-    ));
+    procs.list.push(("servo-bridge", spawn(&crate::run::binary("wavecrab-servo-bridge")?, &settings("servo-bridge"))?));
     procs.list.push((
         "contact-monitor",
-        spawn(
-            &crate::run::binary("wavecrab-contact-monitor")?,
-            &settings("contact-monitor"),
-        )?,
+        spawn(&crate::run::binary("wavecrab-contact-monitor")?, &settings("contact-monitor"))?,
     ));
     let t0 = Instant::now();
     let (mut bridge, mut monitor) = (false, false);
@@ -430,11 +397,8 @@ pub fn against_fake(rec: &Recording, run: u64) -> Outcome {
     drop(procs);
     let _ = std::fs::remove_file(&scen_path);
     let last_tick = setpoints.last().map(|s| s.tick).unwrap_or(0);
-    let recorded: Vec<(u64, ContactEvent)> = batches
-        .iter()
-        .filter(|b| b.tick <= last_tick)
-        .flat_map(events_of)
-        .collect();
+    let recorded: Vec<(u64, ContactEvent)> =
+        batches.iter().filter(|b| b.tick <= last_tick).flat_map(events_of).collect();
     let n = recorded.len().max(replayed.len());
     for i in 0..n {
         let (r, p) = (recorded.get(i), replayed.get(i));
@@ -468,11 +432,7 @@ pub fn against_fake(rec: &Recording, run: u64) -> Outcome {
 pub fn command(file: &Path, check_only: bool, against: Option<Against>) -> anyhow::Result<bool> {
     let rec = read(file)?;
     if let Some(t) = &rec.truncated {
-        eprintln!(
-            "{}: the file is truncated ({}): replaying what it holds",
-            file.display(),
-            t.reason
-        );
+        eprintln!("{}: the file is truncated ({}): replaying what it holds", file.display(), t.reason);
     }
     let runs = runs(&rec)?;
     if runs.is_empty() {

@@ -108,23 +108,14 @@ fn process_line(p: &ProcessSummary) -> String {
     } else {
         format!("{} ticks", p.ticks)
     };
-    let timing = match (
-        p.deadline_misses,
-        p.lateness_p50_us,
-        p.lateness_p99_us,
-        p.lateness_p999_us,
-        p.lateness_max_us,
-    ) {
+    let timing = match (p.deadline_misses, p.lateness_p50_us, p.lateness_p99_us, p.lateness_p999_us, p.lateness_max_us)
+    {
         (Some(m), Some(a), Some(b), Some(c), Some(d)) => format!(
             ", {m} deadline misses, wake-up lateness p50 {a:.0} us, p99 {b:.0} us, p99.9 {c:.0} us, max {d:.0} us"
         ),
         _ => String::new(),
     };
-    let bus = if p.bus_errors > 0 {
-        format!(", {} bus errors", p.bus_errors)
-    } else {
-        String::new()
-    };
+    let bus = if p.bus_errors > 0 { format!(", {} bus errors", p.bus_errors) } else { String::new() };
     format!("  {:<16} {what}{timing}, {} dropped{bus}\n", p.process, p.dropped)
 }
 
@@ -185,15 +176,7 @@ impl Drop for Children {
 /// `YYYYMMDDTHHMMSSZ` of now (UTC).
 fn utc_stamp() -> String {
     let t = time::OffsetDateTime::now_utc();
-    format!(
-        "{:04}{:02}{:02}T{:02}{:02}{:02}Z",
-        t.year(),
-        t.month() as u8,
-        t.day(),
-        t.hour(),
-        t.minute(),
-        t.second()
-    )
+    format!("{:04}{:02}{:02}T{:02}{:02}{:02}Z", t.year(), t.month() as u8, t.day(), t.hour(), t.minute(), t.second())
 }
 
 pub(crate) fn binary(name: &str) -> anyhow::Result<PathBuf> {
@@ -214,10 +197,7 @@ pub(crate) fn binary(name: &str) -> anyhow::Result<PathBuf> {
 
 /// Runs the stack; exit 2 on bad input (nothing started).
 pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
-    let instance = args
-        .instance
-        .clone()
-        .unwrap_or_else(|| format!("run-{}", std::process::id()));
+    let instance = args.instance.clone().unwrap_or_else(|| format!("run-{}", std::process::id()));
     if let Err(e) = wavecrab_messages::check_instance(&instance) {
         eprintln!("--instance: {e}");
         return Ok(ExitCode::from(2));
@@ -345,11 +325,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         Some(d) => d.to_string(),
         None => cycles.to_string(),
     };
-    let end_flag = if args.duration.is_some() {
-        "--end-time-s"
-    } else {
-        "--end-cycles"
-    };
+    let end_flag = if args.duration.is_some() { "--end-time-s" } else { "--end-cycles" };
     let mut coord: Vec<&str> = vec!["--scenario", &scen, "--tick-hz", &tick_hz_s, end_flag, &end_s];
     if args.lockstep {
         coord.extend(["--lockstep", "--priority", "0", "--no-mlock"]);
@@ -359,12 +335,8 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             coord.extend(["--priority", "0", "--no-mlock"]);
         }
     }
-    let hardware_s = args.hardware.as_ref().map(|p| {
-        std::path::absolute(p)
-            .unwrap_or_else(|_| p.clone())
-            .display()
-            .to_string()
-    });
+    let hardware_s =
+        args.hardware.as_ref().map(|p| std::path::absolute(p).unwrap_or_else(|_| p.clone()).display().to_string());
     let mut bridge: Vec<&str> = vec!["--scenario", &scen];
     if let Some(h) = &hardware_s {
         bridge.extend(["--hardware", h]);
@@ -393,30 +365,13 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     std::fs::write(&settings_path, settings.to_string())
         .with_context(|| format!("writing {}", settings_path.display()))?;
     let settings_s = settings_path.display().to_string();
-    let name_arg = if args.scenario.is_none() {
-        "o-type"
-    } else {
-        scenario.name.as_str()
-    };
-    let logger: [&str; 8] = [
-        "--record",
-        &record_s,
-        "--scenario",
-        &scen,
-        "--scenario-name",
-        name_arg,
-        "--settings",
-        &settings_s,
-    ];
+    let name_arg = if args.scenario.is_none() { "o-type" } else { scenario.name.as_str() };
+    let logger: [&str; 8] =
+        ["--record", &record_s, "--scenario", &scen, "--scenario-name", name_arg, "--settings", &settings_s];
     // One validation path: each service runs the checks of its start (ranges, scenario,
     // hardware against the gait, bus budgets) with the arguments it is about to be started
     // with. A refusal starts nothing and leaves nothing behind.
-    for (bin, a) in [
-        (&bins[0], &logger[..]),
-        (&bins[1], &bridge),
-        (&bins[2], &monitor),
-        (&bins[3], &coord),
-    ] {
+    for (bin, a) in [(&bins[0], &logger[..]), (&bins[1], &bridge), (&bins[2], &monitor), (&bins[3], &coord)] {
         let out = Command::new(bin)
             .args(["--instance", inst])
             .args(a)
@@ -548,49 +503,33 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     while let Some(s) = setpoints_sub.try_recv()? {
         last = s;
     }
-    let end = End {
-        t_s: last.t_s,
-        gait_time: last.gait_time,
-        travel_mm: last.travel_mm,
-        tick: last.tick,
-    };
-    let report = build_report(
-        &scenario,
-        RunOptions { tick_hz, cycles },
-        events,
-        Vec::new(),
-        end,
-        0,
-        Default::default(),
-    );
-    let processes: Vec<ProcessSummary> = [
-        process::COORDINATOR,
-        process::SERVO_BRIDGE,
-        process::CONTACT_MONITOR,
-        process::LOGGER,
-    ]
-    .iter()
-    .filter_map(|p| health[*p as usize].map(|h| (p, h)))
-    .map(|(p, h)| {
-        // Only the coordinator paces itself, and only by the wall clock.
-        let paced = *p == process::COORDINATOR && !args.lockstep;
-        let us = |ns: u64| paced.then_some(ns as f64 / 1e3);
-        ProcessSummary {
-            process: process::name(*p),
-            ticks: h.tick,
-            deadline_misses: paced.then_some(h.deadline_misses),
-            lateness_p50_us: us(h.lateness_p50_ns),
-            lateness_p99_us: us(h.lateness_p99_ns),
-            lateness_p999_us: us(h.lateness_p999_ns),
-            lateness_max_us: us(h.lateness_max_ns),
-            dropped: h.dropped,
-            loop_allocations: h.loop_allocations,
-            rt_granted: h.rt_granted != 0,
-            bus_errors: h.bus_errors,
-            reason: reason::name(h.reason),
-        }
-    })
-    .collect();
+    let end = End { t_s: last.t_s, gait_time: last.gait_time, travel_mm: last.travel_mm, tick: last.tick };
+    let report =
+        build_report(&scenario, RunOptions { tick_hz, cycles }, events, Vec::new(), end, 0, Default::default());
+    let processes: Vec<ProcessSummary> =
+        [process::COORDINATOR, process::SERVO_BRIDGE, process::CONTACT_MONITOR, process::LOGGER]
+            .iter()
+            .filter_map(|p| health[*p as usize].map(|h| (p, h)))
+            .map(|(p, h)| {
+                // Only the coordinator paces itself, and only by the wall clock.
+                let paced = *p == process::COORDINATOR && !args.lockstep;
+                let us = |ns: u64| paced.then_some(ns as f64 / 1e3);
+                ProcessSummary {
+                    process: process::name(*p),
+                    ticks: h.tick,
+                    deadline_misses: paced.then_some(h.deadline_misses),
+                    lateness_p50_us: us(h.lateness_p50_ns),
+                    lateness_p99_us: us(h.lateness_p99_ns),
+                    lateness_p999_us: us(h.lateness_p999_ns),
+                    lateness_max_us: us(h.lateness_max_ns),
+                    dropped: h.dropped,
+                    loop_allocations: h.loop_allocations,
+                    rt_granted: h.rt_granted != 0,
+                    bus_errors: h.bus_errors,
+                    reason: reason::name(h.reason),
+                }
+            })
+            .collect();
     let coordinator = health[process::COORDINATOR as usize];
     let legs = scenario.params.legs;
     let summary = RunSummary {
@@ -670,10 +609,7 @@ mod tests {
         let logger = process_line(&summary(process::LOGGER, None));
         assert!(logger.contains("recorded through tick 110000"), "{logger}");
         let coord = process_line(&summary(process::COORDINATOR, Some(153)));
-        assert!(
-            coord.contains("153 deadline misses, wake-up lateness p50 12 us"),
-            "{coord}"
-        );
+        assert!(coord.contains("153 deadline misses, wake-up lateness p50 12 us"), "{coord}");
         assert!(deadline_hint(&summary(process::COORDINATOR, Some(0))).is_none());
         let hint = deadline_hint(&summary(process::COORDINATOR, Some(153))).unwrap();
         assert!(

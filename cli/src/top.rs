@@ -133,12 +133,7 @@ pub fn run(args: &TopArgs) -> anyhow::Result<()> {
             "{:<16} {:<9} {:>10} {:>8} {:>9} {:>9} {:>9} {:>9} {:>8} {:>7} {:>8}",
             "process", "state", "tick", "misses", "p50 us", "p99 us", "p99.9 us", "max us", "dropped", "allocs", "age"
         );
-        for code in [
-            process::COORDINATOR,
-            process::SERVO_BRIDGE,
-            process::CONTACT_MONITOR,
-            process::LOGGER,
-        ] {
+        for code in [process::COORDINATOR, process::SERVO_BRIDGE, process::CONTACT_MONITOR, process::LOGGER] {
             match &health[code as usize] {
                 Some((h, at)) => {
                     let _ = writeln!(

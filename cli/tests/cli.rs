@@ -8,10 +8,7 @@ fn wavecrab() -> Command {
 }
 
 fn scenario(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("..")
-        .join("scenarios")
-        .join(format!("{name}.toml"))
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("scenarios").join(format!("{name}.toml"))
 }
 
 fn temp(dir: &wavecrab_testkit::TempDir, name: &str) -> PathBuf {
@@ -20,12 +17,7 @@ fn temp(dir: &wavecrab_testkit::TempDir, name: &str) -> PathBuf {
 
 #[test]
 fn sim_json_to_stdout_is_the_documented_document() {
-    let out = wavecrab()
-        .args(["sim", "--scenario"])
-        .arg(scenario("o-type"))
-        .args(["--json", "-"])
-        .output()
-        .unwrap();
+    let out = wavecrab().args(["sim", "--scenario"]).arg(scenario("o-type")).args(["--json", "-"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stdout is only the JSON");
     assert_eq!(v["scenario"], "o-type");
@@ -42,12 +34,7 @@ fn sim_json_to_stdout_is_the_documented_document() {
     assert!(hollow["t_m_s"].is_null());
     let prot = controls.iter().find(|c| c["kind"] == "protrusion").unwrap();
     assert!(prot["t_m_s"].is_f64() && prot["h_e_mm"].is_null() && prot["steps"].is_null());
-    let kinds: Vec<&str> = v["events"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|e| e["kind"].as_str().unwrap())
-        .collect();
+    let kinds: Vec<&str> = v["events"].as_array().unwrap().iter().map(|e| e["kind"].as_str().unwrap()).collect();
     for k in ["lift_off", "touch_down", "no_contact", "contact", "extra_transfer_end"] {
         assert!(kinds.contains(&k), "no {k} event");
     }
@@ -85,10 +72,7 @@ fn sim_writes_json_and_plot_files() {
     assert_eq!(v["tick_hz"], 500.0);
     assert_eq!(v["cycles"].as_array().unwrap().len(), 1);
     let doc = std::fs::read_to_string(&svg).unwrap();
-    assert!(
-        doc.starts_with("<svg") && doc.trim_end().ends_with("</svg>"),
-        "not an SVG document"
-    );
+    assert!(doc.starts_with("<svg") && doc.trim_end().ends_with("</svg>"), "not an SVG document");
     assert!(doc.contains("longitudinal stability margin") && doc.contains("gait diagram"));
     assert!(doc.contains(">\nfs4\n</text>"), "event points are labelled");
     assert!(doc.contains("<polyline"), "the LSM curve is drawn");
@@ -100,18 +84,12 @@ fn a_bad_scenario_exits_2_naming_file_line_and_key_and_runs_nothing() {
     let bad = temp(&dir, "bad.toml");
     std::fs::write(&bad, "name = \"bad\"\n[gait]\nduty-factor = 0.7\nstroke-mm = -5\n").unwrap();
     let json = temp(&dir, "bad.json");
-    let out = wavecrab()
-        .args(["sim", "--scenario"])
-        .arg(&bad)
-        .arg("--json")
-        .arg(&json)
-        .output()
-        .unwrap();
+    let out = wavecrab().args(["sim", "--scenario"]).arg(&bad).arg("--json").arg(&json).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     let file = bad.display().to_string();
-    assert!(err.contains(&format!("{file}:3:15: key `gait.duty-factor`")), "{err}");
-    assert!(err.contains(&format!("{file}:4:13: key `gait.stroke-mm`")), "{err}");
+    assert!(err.contains(&format!("{file}:3:15: gait.duty-factor")), "{err}");
+    assert!(err.contains(&format!("{file}:4:13: gait.stroke-mm")), "{err}");
     assert!(out.stdout.is_empty());
     assert!(!json.exists(), "nothing may run on an invalid file");
 }
@@ -120,43 +98,25 @@ fn a_bad_scenario_exits_2_naming_file_line_and_key_and_runs_nothing() {
 fn every_misspelt_key_of_a_scenario_is_named_with_its_table() {
     let dir = wavecrab_testkit::scratch();
     let bad = temp(&dir, "typos.toml");
-    std::fs::write(
-        &bad,
-        "name = \"typos\"\n[gait]\nduty-facter = 0.8\nspeed-mm-s = 9.0\n[plant]\nvz-max-mms = 50.0\n",
-    )
-    .unwrap();
+    std::fs::write(&bad, "name = \"typos\"\n[gait]\nduty-facter = 0.8\nspeed-mm-s = 9.0\n[plant]\nvz-max-mms = 50.0\n")
+        .unwrap();
     let out = wavecrab().args(["sim", "--scenario"]).arg(&bad).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     let file = bad.display().to_string();
     let lines: Vec<&str> = err.lines().collect();
     assert_eq!(lines.len(), 2, "{err}");
-    assert!(
-        lines[0].starts_with(&format!("{file}:3:1: key `gait.duty-facter`: unknown key")),
-        "{err}"
-    );
-    assert!(
-        lines[1].starts_with(&format!("{file}:6:1: key `plant.vz-max-mms`: unknown key")),
-        "{err}"
-    );
+    assert!(lines[0].starts_with(&format!("{file}:3:1: gait.duty-facter: unknown key")), "{err}");
+    assert!(lines[1].starts_with(&format!("{file}:6:1: plant.vz-max-mms: unknown key")), "{err}");
 }
 
 #[test]
 fn negative_numbers_are_values_and_get_the_range_error() {
     let dir = wavecrab_testkit::scratch();
     for (args, msg) in [
-        (
-            vec!["run", "--time-scale", "-1"],
-            "--time-scale must be above 0 and at most 1000, got -1",
-        ),
-        (
-            vec!["run", "--duration", "-3"],
-            "--duration must be a positive number of seconds, got -3",
-        ),
-        (
-            vec!["sim", "--tick-hz", "-5", "--scenario"],
-            "--tick-hz must be from 10 to 100000, got -5",
-        ),
+        (vec!["run", "--time-scale", "-1"], "--time-scale must be above 0 and at most 1000, got -1"),
+        (vec!["run", "--duration", "-3"], "--duration must be a positive number of seconds, got -3"),
+        (vec!["sim", "--tick-hz", "-5", "--scenario"], "--tick-hz must be from 10 to 100000, got -5"),
     ] {
         let mut c = wavecrab();
         c.args(&args).current_dir(temp(&dir, ""));
@@ -176,7 +136,7 @@ fn malformed_truncated_and_wrong_type_files_exit_2() {
     for (name, text, needle) in [
         ("syntax.toml", "[gait\nlegs = 4\n", ":1:"),
         ("type.toml", "[gait]\nlegs = \"four\"\n", ":2:8:"),
-        ("unknown.toml", "[gait]\nduty = 0.8\n", "key `gait.duty`: unknown key"),
+        ("unknown.toml", "[gait]\nduty = 0.8\n", "gait.duty: unknown key"),
         ("truncated.toml", "[[terrain.cell]]\nleg = 2\n", "height-mm"),
     ] {
         let f = temp(&dir, name);
@@ -184,26 +144,16 @@ fn malformed_truncated_and_wrong_type_files_exit_2() {
         let out = wavecrab().args(["sim", "--scenario"]).arg(&f).output().unwrap();
         assert_eq!(out.status.code(), Some(2), "{name}");
         let err = String::from_utf8_lossy(&out.stderr);
-        assert!(
-            err.contains(&f.display().to_string()) && err.contains(needle),
-            "{name}: {err}"
-        );
+        assert!(err.contains(&f.display().to_string()) && err.contains(needle), "{name}: {err}");
     }
-    let out = wavecrab()
-        .args(["sim", "--scenario", "no/such/file.toml"])
-        .output()
-        .unwrap();
+    let out = wavecrab().args(["sim", "--scenario", "no/such/file.toml"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no/such/file.toml: cannot read"));
 }
 
 #[test]
 fn the_deep_hole_stop_is_reported() {
-    let out = wavecrab()
-        .args(["sim", "--scenario"])
-        .arg(scenario("deep-hole"))
-        .output()
-        .unwrap();
+    let out = wavecrab().args(["sim", "--scenario"]).arg(scenario("deep-hole")).output().unwrap();
     assert!(out.status.success());
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("STOPPED: deadlock"), "{stdout}");
@@ -237,9 +187,7 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
     }
     let metrics = v["metrics"].as_object().unwrap();
     for n in &names {
-        let m = &metrics
-            .get(n)
-            .unwrap_or_else(|| panic!("metric {n} missing: {metrics:?}"));
+        let m = &metrics.get(n).unwrap_or_else(|| panic!("metric {n} missing: {metrics:?}"));
         assert!(m["samples"].as_u64().unwrap() > 0, "{n} has samples: {m}");
         for p in ["p50_us", "p99_us", "p999_us", "max_us"] {
             assert!(m[p].is_number(), "{n}.{p}");
@@ -273,10 +221,8 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
 
 #[test]
 fn a_short_soak_reports_memory_and_misses_over_time() {
-    let out = Command::new(env!("CARGO_BIN_EXE_wavecrab"))
-        .args(["bench", "--soak", "0.2", "--json", "-"])
-        .output()
-        .unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_wavecrab")).args(["bench", "--soak", "0.2", "--json", "-"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let samples = v["soak"].as_array().unwrap();
@@ -290,7 +236,5 @@ fn a_short_soak_reports_memory_and_misses_over_time() {
         assert!(s["deadline_misses"].is_u64() && s["lateness_p99_us"].is_number());
     }
     let targets = v["targets"].as_array().unwrap();
-    assert!(targets
-        .iter()
-        .any(|t| t["what"].as_str().unwrap().starts_with("RSS growth")));
+    assert!(targets.iter().any(|t| t["what"].as_str().unwrap().starts_with("RSS growth")));
 }

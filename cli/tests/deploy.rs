@@ -56,9 +56,7 @@ fn a_staged_install_holds_the_binaries_units_and_config_and_uninstalls() {
         }
         // Shared memory must outlive each service.
         let settings: Vec<&str> = unit.lines().filter(|l| !l.starts_with('#')).collect();
-        assert!(!settings
-            .iter()
-            .any(|l| l.starts_with("RemoveIPC=yes") || l.starts_with("DynamicUser=yes")));
+        assert!(!settings.iter().any(|l| l.starts_with("RemoveIPC=yes") || l.starts_with("DynamicUser=yes")));
     }
     let coord = std::fs::read_to_string(root.join("etc/systemd/system/wavecrab-coordinator.service")).unwrap();
     assert!(coord.contains("Requires=wavecrab-servo-bridge.service"));
@@ -77,9 +75,7 @@ fn a_staged_install_holds_the_binaries_units_and_config_and_uninstalls() {
     assert!(ipc.contains("root-path = \"/run/wavecrab/iceoryx2/\""));
     // An installed config is never overwritten.
     let conf = root.join("etc/wavecrab/wavecrab.toml");
-    let mine = std::fs::read_to_string(&conf)
-        .unwrap()
-        .replace("tick-hz = 500", "tick-hz = 250");
+    let mine = std::fs::read_to_string(&conf).unwrap().replace("tick-hz = 500", "tick-hz = 250");
     std::fs::write(&conf, &mine).unwrap();
     assert!(install(&root, &[]).status.success());
     assert_eq!(std::fs::read_to_string(&conf).unwrap(), mine);
@@ -103,13 +99,7 @@ fn an_install_with_a_bad_config_stops_and_names_file_line_and_key() {
     let out = install(&root, &[]);
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
-    assert!(
-        err.contains(&format!(
-            "{}:5: servo-bridge.deadman-period: unknown key",
-            conf.display()
-        )),
-        "{err}"
-    );
+    assert!(err.contains(&format!("{}:5:1: servo-bridge.deadman-period: unknown key", conf.display())), "{err}");
 }
 
 /// Every file under `root`, relative to it.
@@ -155,11 +145,8 @@ fn an_install_with_an_out_of_range_value_exits_2_naming_it_and_installs_nothing(
         let out = install(&root, &[]);
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{table}.{key} = {value}: {err}");
-        let at = format!("{}:{line}: {table}.{key}: --{key}", conf.display());
-        assert!(
-            err.contains(&at),
-            "{table}.{key} = {value}: the error names {at}: {err}"
-        );
+        let at = format!("{}:{line}:1: {table}.{key}: --{key}", conf.display());
+        assert!(err.contains(&at), "{table}.{key} = {value}: the error names {at}: {err}");
         assert!(err.contains("nothing was installed"), "{err}");
         assert_eq!(
             files_under(&root),
@@ -203,15 +190,7 @@ fn every_unit_verifies_cleanly_and_scores_within_the_security_threshold() {
         assert!(out.status.success(), "{u}");
     }
     for u in &units[..SERVICES.len()] {
-        let out = analyze(
-            &root,
-            &[
-                "security",
-                "--offline=yes",
-                &format!("--threshold={SECURITY_THRESHOLD}"),
-                u,
-            ],
-        );
+        let out = analyze(&root, &["security", "--offline=yes", &format!("--threshold={SECURITY_THRESHOLD}"), u]);
         let text = String::from_utf8_lossy(&out.stdout);
         let score: f64 = text
             .lines()
@@ -220,10 +199,7 @@ fn every_unit_verifies_cleanly_and_scores_within_the_security_threshold() {
             .and_then(|r| r.split_whitespace().next())
             .and_then(|n| n.parse().ok())
             .unwrap_or_else(|| panic!("no score for {u}: {text}"));
-        assert!(
-            score * 10.0 <= SECURITY_THRESHOLD as f64 && out.status.success(),
-            "{u}: exposure {score}"
-        );
+        assert!(score * 10.0 <= SECURITY_THRESHOLD as f64 && out.status.success(), "{u}: exposure {score}");
     }
 }
 
@@ -232,36 +208,18 @@ fn a_service_refuses_a_bad_config_before_it_starts() {
     let dir = tmp("bad-configs");
     std::fs::create_dir_all(&dir).unwrap();
     let cases: [(&str, &str, &str); 4] = [
-        ("malformed.toml", "[coordinator]\ntick-hz = = 500\n", ":2: syntax:"),
-        (
-            "wrong-type.toml",
-            "[coordinator]\ntick-hz = \"fast\"\n",
-            ":2: coordinator.tick-hz: invalid value `fast`",
-        ),
-        (
-            "unknown.toml",
-            "[coordinator]\ntickhz = 500\n",
-            ":2: coordinator.tickhz: unknown key",
-        ),
+        ("malformed.toml", "[coordinator]\ntick-hz = = 500\n", ":2:11: syntax:"),
+        ("wrong-type.toml", "[coordinator]\ntick-hz = \"fast\"\n", ":2:1: coordinator.tick-hz: invalid value `fast`"),
+        ("unknown.toml", "[coordinator]\ntickhz = 500\n", ":2:1: coordinator.tickhz: unknown key"),
         ("truncated.toml", "[coordinator]\ntick-hz = 5", ""),
     ];
     let exe = bin_dir().join("wavecrab-coordinator");
     for (name, text, expect) in cases {
         let f = dir.join(name);
-        let text = if name == "truncated.toml" {
-            "[coordinator\n"
-        } else {
-            text
-        };
+        let text = if name == "truncated.toml" { "[coordinator\n" } else { text };
         std::fs::write(&f, text).unwrap();
         let out = Command::new(&exe)
-            .args([
-                "--scenario",
-                "/nonexistent.toml",
-                "--instance",
-                "bad-config",
-                "--config",
-            ])
+            .args(["--scenario", "/nonexistent.toml", "--instance", "bad-config", "--config"])
             .arg(&f)
             .output()
             .unwrap();
@@ -283,24 +241,17 @@ fn a_service_refuses_a_bad_scenario_before_it_starts() {
         ("malformed.toml", "[gait]\nlegs = = 4\n", ":2:"),
         ("truncated.toml", "[gait]\nlegs = 4\n[terrain\n", ":3:"),
         ("wrong-type.toml", "[gait]\nlegs = \"four\"\n", ":2:"),
-        ("out-of-range.toml", "[gait]\nlegs = 5\n", ":2:8: key `gait.legs`"),
+        ("out-of-range.toml", "[gait]\nlegs = 5\n", ":2:8: gait.legs"),
     ];
     for service in ["coordinator", "servo-bridge"] {
         let exe = bin_dir().join(format!("wavecrab-{service}"));
         for (name, text, expect) in cases {
             let f = dir.join(name);
             std::fs::write(&f, text).unwrap();
-            let out = Command::new(&exe)
-                .args(["--instance", "bad-scenario", "--scenario"])
-                .arg(&f)
-                .output()
-                .unwrap();
+            let out = Command::new(&exe).args(["--instance", "bad-scenario", "--scenario"]).arg(&f).output().unwrap();
             let err = String::from_utf8_lossy(&out.stderr);
             assert_eq!(out.status.code(), Some(2), "{service} {name}: {err}");
-            assert!(
-                err.starts_with(&format!("{}{expect}", f.display())),
-                "{service} {name}: {err}"
-            );
+            assert!(err.starts_with(&format!("{}{expect}", f.display())), "{service} {name}: {err}");
             assert!(wavecrab_messages::ipc::nodes_of("bad-scenario").is_empty());
         }
     }

@@ -21,10 +21,7 @@ const SERVICES: [&str; 4] = ["logger", "servo-bridge", "contact-monitor", "coord
 
 /// The logger's arguments: recording to `rec`, with the scenario in its header.
 fn logger(rec: &Path, scen: &str) -> (&'static str, Vec<String>) {
-    (
-        "logger",
-        args(&["--record", &rec.display().to_string(), "--scenario", scen]),
-    )
+    ("logger", args(&["--record", &rec.display().to_string(), "--scenario", scen]))
 }
 
 fn args(list: &[&str]) -> Vec<String> {
@@ -40,11 +37,7 @@ struct Services {
 
 impl Services {
     fn new(instance: &str, args: &[(&'static str, Vec<String>)]) -> Self {
-        Self {
-            instance: instance.to_owned(),
-            args: args.iter().cloned().collect(),
-            children: HashMap::new(),
-        }
+        Self { instance: instance.to_owned(), args: args.iter().cloned().collect(), children: HashMap::new() }
     }
 
     fn start(&mut self, service: &'static str) {
@@ -55,12 +48,8 @@ impl Services {
             .append(true)
             .open(tmp(&format!("{}-{service}.log", self.instance)))
             .unwrap();
-        let child = Command::new(common::service_exe(service))
-            .args(&a)
-            .stdout(Stdio::null())
-            .stderr(log)
-            .spawn()
-            .unwrap();
+        let child =
+            Command::new(common::service_exe(service)).args(&a).stdout(Stdio::null()).stderr(log).spawn().unwrap();
         self.children.insert(service, child);
     }
 
@@ -175,11 +164,7 @@ impl Watch {
                 std::thread::sleep(Duration::from_millis(1));
             }
         });
-        Self {
-            seen,
-            stop,
-            thread: Some(thread),
-        }
+        Self { seen, stop, thread: Some(thread) }
     }
 
     fn now(&self) -> Seen {
@@ -198,12 +183,7 @@ impl Watch {
                 let h: Vec<String> = s
                     .health
                     .values()
-                    .map(|h| {
-                        format!(
-                            "process {} state {} reason {} tick {}",
-                            h.process, h.state, h.reason, h.tick
-                        )
-                    })
+                    .map(|h| format!("process {} state {} reason {} tick {}", h.process, h.state, h.reason, h.tick))
                     .collect();
                 panic!(
                     "{what}: not within {timeout:?}. health: {h:?}; last setpoints tick {:?} mode {:?} run {:?}; runs {:?}; reasons {:?}",
@@ -220,13 +200,10 @@ impl Watch {
 
     /// Waits until the current run's setpoints advance by `ticks` in walking mode.
     fn walking(&self, what: &str, ticks: u64, timeout: Duration) -> Seen {
-        let s = self.wait_for(&format!("{what}: setpoints"), timeout, |s| {
-            s.setpoints.is_some_and(|p| p.mode == 0)
-        });
+        let s = self.wait_for(&format!("{what}: setpoints"), timeout, |s| s.setpoints.is_some_and(|p| p.mode == 0));
         let (run, from) = (s.run(), s.setpoints.unwrap().tick);
         self.wait_for(&format!("{what}: walking on"), timeout, move |s| {
-            s.setpoints
-                .is_some_and(|p| p.run_id == run && p.mode == 0 && p.tick >= from + ticks)
+            s.setpoints.is_some_and(|p| p.run_id == run && p.mode == 0 && p.tick >= from + ticks)
         })
     }
 }
@@ -265,11 +242,7 @@ fn nothing_lost_silently(rec: &Path, from_first_tick: bool) -> Vec<u64> {
     let (runs, missing) = recorded_runs(rec, from_first_tick);
     let drops = wavecrab_recording::read(rec).unwrap().drops().unwrap();
     let counted = drops.per_topic.get("setpoints").copied().unwrap_or(0);
-    assert!(
-        missing <= counted,
-        "{}: {missing} setpoints missing, {drops:?}",
-        rec.display()
-    );
+    assert!(missing <= counted, "{}: {missing} setpoints missing, {drops:?}", rec.display());
     runs
 }
 
@@ -291,21 +264,14 @@ fn recorded_runs(rec: &Path, from_first_tick: bool) -> (Vec<u64>, u64) {
                 }
             }
             Some(&t) => {
-                assert!(
-                    sp.tick >= t,
-                    "{}: run {} goes back from tick {t}",
-                    rec.display(),
-                    sp.run_id
-                );
+                assert!(sp.tick >= t, "{}: run {} goes back from tick {t}", rec.display(), sp.run_id);
                 missing += sp.tick.saturating_sub(t + 1);
             }
         }
         last.insert(sp.run_id, sp.tick);
     }
     let fbs: Vec<Feedback> = r.decode("feedback").unwrap();
-    assert!(fbs
-        .iter()
-        .all(|f| (0..f.legs as usize).all(|i| f.foot_mm[i].z.is_finite())));
+    assert!(fbs.iter().all(|f| (0..f.legs as usize).all(|i| f.foot_mm[i].z.is_finite())));
     (runs, missing)
 }
 
@@ -331,15 +297,7 @@ fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_a
         &instance,
         &[
             logger(rec1.as_path(), &scen),
-            (
-                "servo-bridge",
-                vec![
-                    "--scenario".into(),
-                    scen.clone(),
-                    "--deadman-periods".into(),
-                    "250".into(),
-                ],
-            ),
+            ("servo-bridge", vec!["--scenario".into(), scen.clone(), "--deadman-periods".into(), "250".into()]),
             ("contact-monitor", vec![]),
             ("coordinator", coordinator),
         ],
@@ -389,21 +347,14 @@ fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_a
         watch.wait_for(&format!("the coordinator notices the {dead} is gone"), t, |s| {
             coordinator_state(s) == Some((state::HOLDING, reason::NO_FEEDBACK))
         });
-        let s = watch.wait_for(
-            &format!("the gait stops at a four-leg stance without the {dead}"),
-            t,
-            |s| {
-                s.setpoints
-                    .is_some_and(|p| p.mode == 3 && p.leg_state[..4].iter().all(|l| *l == 0))
-            },
-        );
+        let s = watch.wait_for(&format!("the gait stops at a four-leg stance without the {dead}"), t, |s| {
+            s.setpoints.is_some_and(|p| p.mode == 3 && p.leg_state[..4].iter().all(|l| *l == 0))
+        });
         assert_eq!(s.run(), run2);
         svc.start(dead);
-        watch.wait_for(
-            &format!("the coordinator sees feedback again after the {dead}'s restart"),
-            t,
-            |s| coordinator_state(s) == Some((state::RUNNING, reason::NONE)),
-        );
+        watch.wait_for(&format!("the coordinator sees feedback again after the {dead}'s restart"), t, |s| {
+            coordinator_state(s) == Some((state::RUNNING, reason::NONE))
+        });
         let s = watch.walking(&format!("after the {dead}'s restart"), 2500, t);
         assert_eq!(s.run(), run2, "the same coordinator run walks on");
     }
@@ -439,10 +390,7 @@ fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_a
         coord.reconnect_allocations,
         coord.loop_allocations
     );
-    assert!(
-        s.bad_feedback == 0 && s.feedback > 0,
-        "no NaN or wild foot in any feedback"
-    );
+    assert!(s.bad_feedback == 0 && s.feedback > 0, "no NaN or wild foot in any feedback");
     assert!(
         !s.reasons.contains(&(process::SERVO_BRIDGE, reason::START_MISMATCH)),
         "no restart asked the legs to jump: {:?}",
@@ -456,12 +404,7 @@ fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_a
     let runs = nothing_lost(&rec1, true);
     assert_eq!(runs, vec![run1, run2]);
     assert_eq!(nothing_lost(&rec2, false), vec![run2]);
-    let out = common::wavecrab()
-        .arg("replay")
-        .arg(&rec1)
-        .arg("--check")
-        .output()
-        .unwrap();
+    let out = common::wavecrab().arg("replay").arg(&rec1).arg("--check").output().unwrap();
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(text.matches("identical:").count(), 2, "both runs replay: {text}");
@@ -478,10 +421,7 @@ fn lockstep_kill_9_of_each_process_then_the_walk_goes_on() {
             logger(rec.as_path(), &scen),
             ("servo-bridge", vec!["--scenario".into(), scen.clone()]),
             ("contact-monitor", vec![]),
-            (
-                "coordinator",
-                args(&["--scenario", &scen, "--lockstep", "--priority", "0", "--no-mlock"]),
-            ),
+            ("coordinator", args(&["--scenario", &scen, "--lockstep", "--priority", "0", "--no-mlock"])),
         ],
     );
     let watch = Watch::new(&instance);
@@ -542,12 +482,7 @@ fn nan_and_out_of_volume_setpoints_never_reach_the_legs() {
     let stack = Stack::open_with(&instance, "fault-injector", false).unwrap();
     let pub_sp = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
     std::thread::sleep(Duration::from_millis(300));
-    let mut sp = Setpoints {
-        version: VERSION,
-        legs: 4,
-        run_id: 77,
-        ..Setpoints::default()
-    };
+    let mut sp = Setpoints { version: VERSION, legs: 4, run_id: 77, ..Setpoints::default() };
     let send = |sp: &mut Setpoints, tick: u64, change: &dyn Fn(&mut Setpoints)| {
         sp.tick = tick;
         sp.t_s = tick as f64 * 0.002;
@@ -577,24 +512,18 @@ fn nan_and_out_of_volume_setpoints_never_reach_the_legs() {
         tick += 1;
         let s = watch.wait_for(what, Duration::from_secs(10), |s| {
             s.last_feedback.is_some_and(|f| f.tick == tick - 1)
-                && s.health_of(process::SERVO_BRIDGE)
-                    .is_some_and(|h| h.reason == reason::REJECTED_SETPOINT)
+                && s.health_of(process::SERVO_BRIDGE).is_some_and(|h| h.reason == reason::REJECTED_SETPOINT)
         });
         let fb = s.last_feedback.unwrap();
         for i in 0..4 {
             let p: wavecrab_gait::Vec3 = fb.foot_mm[i].into();
-            assert!(
-                (p - pose[i]).norm() < 1e-6,
-                "{what}: leg {} held where it was, at {p:?}",
-                i + 1
-            );
+            assert!((p - pose[i]).norm() < 1e-6, "{what}: leg {} held where it was, at {p:?}", i + 1);
         }
     }
     // Valid setpoints again: the fault clears, and the count says what was refused.
     send(&mut sp, tick, &|_| {});
     let s = watch.wait_for("valid setpoints clear the fault", Duration::from_secs(10), |s| {
-        s.health_of(process::SERVO_BRIDGE)
-            .is_some_and(|h| h.reason == reason::NONE && h.dropped == 4)
+        s.health_of(process::SERVO_BRIDGE).is_some_and(|h| h.reason == reason::NONE && h.dropped == 4)
     });
     assert_eq!(s.bad_feedback, 0);
     // A new coordinator run that does not start where the legs are is not followed: the
@@ -609,16 +538,11 @@ fn nan_and_out_of_volume_setpoints_never_reach_the_legs() {
         bridge_state(s) == Some((state::HOLDING, reason::START_MISMATCH))
     });
     let fb = s.last_feedback.unwrap();
-    assert!(
-        (wavecrab_gait::Vec3::from(fb.foot_mm[0]) - pose[0]).norm() < 1e-6,
-        "no jump"
-    );
+    assert!((wavecrab_gait::Vec3::from(fb.foot_mm[0]) - pose[0]).norm() < 1e-6, "no jump");
     send(&mut sp, 2, &|_| {});
-    watch.wait_for(
-        "a run starting at the held pose is followed",
-        Duration::from_secs(10),
-        |s| bridge_state(s) == Some((state::RUNNING, reason::NONE)) && s.last_feedback.is_some_and(|f| f.run_id == 78),
-    );
+    watch.wait_for("a run starting at the held pose is followed", Duration::from_secs(10), |s| {
+        bridge_state(s) == Some((state::RUNNING, reason::NONE)) && s.last_feedback.is_some_and(|f| f.run_id == 78)
+    });
 }
 
 #[test]
@@ -631,9 +555,7 @@ fn a_dead_man_hold_settles_a_lifted_foot_to_the_ground() {
     let pose = wavecrab_gait::engine::initial_pose(params);
     let stack = Stack::open_with(&instance, "fault-injector", false).unwrap();
     let pub_sp = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
-    let pub_cfg = stack
-        .publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config)
-        .unwrap();
+    let pub_cfg = stack.publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config).unwrap();
     std::thread::sleep(Duration::from_millis(300));
     // A coordinator at 500 Hz in real time.
     pub_cfg
@@ -646,12 +568,7 @@ fn a_dead_man_hold_settles_a_lifted_foot_to_the_ground() {
             ..Default::default()
         })
         .unwrap();
-    let mut sp = Setpoints {
-        version: VERSION,
-        legs: 4,
-        run_id: 5,
-        ..Setpoints::default()
-    };
+    let mut sp = Setpoints { version: VERSION, legs: 4, run_id: 5, ..Setpoints::default() };
     // Standing, then leg 1 lifted 30 mm, 0.05 mm a tick (25 mm/s), then the setpoints stop.
     for tick in 1..=620u64 {
         sp.tick = tick;
@@ -675,21 +592,12 @@ fn a_dead_man_hold_settles_a_lifted_foot_to_the_ground() {
     // The dead-man trips, and the hold lowers the unloaded foot until it bears load.
     let s = watch.wait_for("the foot settles on the ground", Duration::from_secs(10), |s| {
         bridge_state(s) == Some((state::HOLDING, reason::NO_SETPOINTS))
-            && s.last_feedback
-                .is_some_and(|f| f.holding == 1 && f.contact_force_n[0] > 20.0)
+            && s.last_feedback.is_some_and(|f| f.holding == 1 && f.contact_force_n[0] > 20.0)
     });
     let fb = s.last_feedback.unwrap();
-    assert!(
-        (fb.foot_mm[0].z - pose[0].z).abs() < 1.0,
-        "on the ground: {:?}",
-        fb.foot_mm[0]
-    );
+    assert!((fb.foot_mm[0].z - pose[0].z).abs() < 1.0, "on the ground: {:?}", fb.foot_mm[0]);
     for i in 1..4 {
-        assert!(
-            (wavecrab_gait::Vec3::from(fb.foot_mm[i]) - pose[i]).norm() < 1e-6,
-            "leg {} held",
-            i + 1
-        );
+        assert!((wavecrab_gait::Vec3::from(fb.foot_mm[i]) - pose[i]).norm() < 1e-6, "leg {} held", i + 1);
     }
 }
 
@@ -702,18 +610,7 @@ fn a_flooded_topic_is_counted_and_the_walk_goes_on() {
         &[
             ("servo-bridge", vec!["--scenario".into(), scen.clone()]),
             ("contact-monitor", vec![]),
-            (
-                "coordinator",
-                args(&[
-                    "--scenario",
-                    &scen,
-                    "--time-scale",
-                    "2",
-                    "--priority",
-                    "0",
-                    "--no-mlock",
-                ]),
-            ),
+            ("coordinator", args(&["--scenario", &scen, "--time-scale", "2", "--priority", "0", "--no-mlock"])),
         ],
     );
     let watch = Watch::new(&instance);
@@ -726,17 +623,9 @@ fn a_flooded_topic_is_counted_and_the_walk_goes_on() {
     // process can send them.
     let stack = Stack::open_with(&instance, "fault-flood", false).unwrap();
     let sp_pub = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
-    let cb_pub = stack
-        .publisher::<wavecrab_messages::ContactBatch>(Topic::Contacts)
-        .unwrap();
-    let junk_sp = Setpoints {
-        version: VERSION + 100,
-        ..Setpoints::default()
-    };
-    let junk_cb = wavecrab_messages::ContactBatch {
-        version: VERSION + 100,
-        ..Default::default()
-    };
+    let cb_pub = stack.publisher::<wavecrab_messages::ContactBatch>(Topic::Contacts).unwrap();
+    let junk_sp = Setpoints { version: VERSION + 100, ..Setpoints::default() };
+    let junk_cb = wavecrab_messages::ContactBatch { version: VERSION + 100, ..Default::default() };
     let start = Instant::now();
     let mut sent = 0u64;
     while start.elapsed() < Duration::from_secs(2) {
@@ -769,16 +658,7 @@ fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json:
             ("contact-monitor", vec![]),
             (
                 "coordinator",
-                args(&[
-                    "--scenario",
-                    &scen,
-                    "--lockstep",
-                    "--priority",
-                    "0",
-                    "--no-mlock",
-                    "--max-ticks",
-                    "40000",
-                ]),
+                args(&["--scenario", &scen, "--lockstep", "--priority", "0", "--no-mlock", "--max-ticks", "40000"]),
             ),
         ],
     );
@@ -787,14 +667,7 @@ fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json:
         svc.start(s);
     }
     let start = Instant::now();
-    while svc
-        .children
-        .get_mut("coordinator")
-        .unwrap()
-        .try_wait()
-        .unwrap()
-        .is_none()
-    {
+    while svc.children.get_mut("coordinator").unwrap().try_wait().unwrap().is_none() {
         assert!(start.elapsed() < Duration::from_secs(120), "the walk ends");
         std::thread::sleep(Duration::from_millis(50));
     }
@@ -804,10 +677,8 @@ fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json:
     nothing_lost_silently(&rec, true);
     let r = wavecrab_recording::read(&rec).unwrap();
     let events: Vec<wavecrab_messages::GaitEvent> = r.decode("gait_events").unwrap();
-    let kinds: Vec<serde_json::Value> = events
-        .iter()
-        .map(|e| serde_json::json!({"kind": e.kind, "leg": e.leg, "tick": e.tick}))
-        .collect();
+    let kinds: Vec<serde_json::Value> =
+        events.iter().map(|e| serde_json::json!({"kind": e.kind, "leg": e.leg, "tick": e.tick})).collect();
     (serde_json::Value::Array(kinds), seen)
 }
 
@@ -832,25 +703,75 @@ fn a_bouncing_sensor_changes_nothing_and_a_stuck_one_is_found_and_worked_around(
     // Leg 2 lands again: read late from its tracking error, the landing comes as a contact
     // in the extra-transfer (a hollow of no depth), and the walk goes on.
     let landed = |code: wavecrab_messages::EventCode| {
-        stuck
-            .as_array()
-            .unwrap()
-            .iter()
-            .filter(|e| e["leg"] == 2 && e["kind"] == code as u8)
-            .count()
+        stuck.as_array().unwrap().iter().filter(|e| e["leg"] == 2 && e["kind"] == code as u8).count()
     };
     assert!(
         landed(wavecrab_messages::EventCode::TouchDown) + landed(wavecrab_messages::EventCode::Contact) >= 1,
         "leg 2 keeps landing: {stuck}"
     );
     let events = stuck.as_array().unwrap();
-    let last_of_leg_2 = events
-        .iter()
-        .filter(|e| e["leg"] == 2)
-        .filter_map(|e| e["tick"].as_u64())
-        .max();
+    let last_of_leg_2 = events.iter().filter(|e| e["leg"] == 2).filter_map(|e| e["tick"].as_u64()).max();
     let lift_after = events.iter().any(|e| {
         e["leg"] != 2 && e["kind"] == wavecrab_messages::EventCode::LiftOff as u8 && e["tick"].as_u64() > last_of_leg_2
     });
     assert!(lift_after, "the other legs walk on after it: {stuck}");
+}
+
+#[test]
+fn after_a_stall_the_bridge_drives_the_newest_setpoint_and_counts_the_skipped() {
+    let instance = inst("f-newest");
+    // A ten-second dead-man: the stall below must not read as a lost coordinator.
+    let (_svc, watch) = bridge_alone(&instance, &["--deadman-periods", "5000"]);
+    let pose = wavecrab_gait::engine::initial_pose(wavecrab_gait::GaitParams::section7());
+    let stack = Stack::open_with(&instance, "fault-injector", false).unwrap();
+    let pub_sp = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
+    let pub_cfg = stack.publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    // A coordinator at 500 Hz in real time.
+    let cfg = wavecrab_messages::CoordinatorConfig {
+        version: VERSION,
+        legs: 4,
+        tick_hz: 500.0,
+        time_scale: 1.0,
+        run_id: 9,
+        ..Default::default()
+    };
+    pub_cfg.send(&cfg).unwrap();
+    let mut sp = Setpoints { version: VERSION, legs: 4, run_id: 9, ..Setpoints::default() };
+    let mut send = |tick: u64| {
+        sp.tick = tick;
+        sp.t_s = tick as f64 * 0.002;
+        for i in 0..4 {
+            sp.foot_mm[i] = pose[i].into();
+        }
+        pub_sp.send(&sp).unwrap();
+    };
+    for tick in 1..=20 {
+        send(tick);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let before = watch
+        .wait_for("the bridge follows tick 20", Duration::from_secs(10), |s| {
+            bridge_state(s) == Some((state::RUNNING, reason::NONE)) && s.last_feedback.is_some_and(|f| f.tick == 20)
+        })
+        .last_feedback
+        .unwrap();
+    // The bridge stalls (stopped by a signal) while ten setpoints arrive.
+    let pid = common::pid_of(&instance, "wavecrab-servo-bridge").expect("the bridge's pid");
+    // SAFETY: kill(2) on the pid of a bridge this test started.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGSTOP) }, 0);
+    std::thread::sleep(Duration::from_millis(100));
+    for tick in 21..=30 {
+        send(tick);
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    // SAFETY: as above.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGCONT) }, 0);
+    let s = watch.wait_for("the newest setpoint is driven", Duration::from_secs(10), |s| {
+        s.last_feedback.is_some_and(|f| f.tick == 30)
+            && s.health_of(process::SERVO_BRIDGE).is_some_and(|h| h.skipped_setpoints > 0)
+    });
+    let after = s.last_feedback.unwrap();
+    assert_eq!(after.seq, before.seq + 1, "one cycle for the ten: the backlog was not driven");
+    assert_eq!(s.health_of(process::SERVO_BRIDGE).unwrap().skipped_setpoints, 9);
 }

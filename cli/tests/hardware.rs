@@ -40,9 +40,7 @@ fn run(hw: &Path, instance: &str) -> (Output, Option<Value>) {
         .arg(scenario("o-type"))
         .output()
         .unwrap();
-    let v = std::fs::read_to_string(&json)
-        .ok()
-        .map(|t| serde_json::from_str(&t).unwrap());
+    let v = std::fs::read_to_string(&json).ok().map(|t| serde_json::from_str(&t).unwrap());
     (out, v)
 }
 
@@ -51,13 +49,7 @@ fn stderr(o: &Output) -> String {
 }
 
 fn bridge(v: &Value) -> Value {
-    v["processes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|p| p["process"] == "servo-bridge")
-        .unwrap()
-        .clone()
+    v["processes"].as_array().unwrap().iter().find(|p| p["process"] == "servo-bridge").unwrap().clone()
 }
 
 /// The walk matches the offline simulator's (the fake backend's) controls, and the bridge's
@@ -118,10 +110,7 @@ after = 2000
     let (o, v) = run(&hw, &instance);
     let log = stderr(&o);
     assert_eq!(o.status.code(), Some(1), "{log}");
-    assert!(
-        log.contains("safe hold: servo 7 on bus `rs485`: 5 failed cycles in a row"),
-        "{log}"
-    );
+    assert!(log.contains("safe hold: servo 7 on bus `rs485`: 5 failed cycles in a row"), "{log}");
     assert!(
         log.contains("the servo bridge holds the legs: safe hold: a bus device failed, device 7 on bus 1"),
         "{log}"
@@ -131,16 +120,11 @@ after = 2000
     // After the safe hold the bridge followed no setpoint: every later feedback holds.
     let rec = tmp(&format!("{instance}.mcap"));
     let r = wavecrab_recording::read(&rec).unwrap();
-    let fb: Vec<Value> = r
-        .of("feedback")
-        .map(|m| serde_json::from_slice(&m.data).unwrap())
-        .collect();
+    let fb: Vec<Value> = r.of("feedback").map(|m| serde_json::from_slice(&m.data).unwrap()).collect();
     let first_hold = fb.iter().rposition(|m| m["holding"] == 0).expect("it walked before");
     assert!(fb.len() > first_hold + 1, "holding feedback after the safe hold");
     let held = &fb[first_hold + 1]["foot_mm"];
-    assert!(fb[first_hold + 1..]
-        .iter()
-        .all(|m| m["holding"] == 1 && &m["foot_mm"] == held));
+    assert!(fb[first_hold + 1..].iter().all(|m| m["holding"] == 1 && &m["foot_mm"] == held));
 }
 
 #[test]
@@ -197,7 +181,7 @@ fn the_bus_budget_refuses_the_over_full_example_and_accepts_the_shipped_descript
     assert_eq!(o.status.code(), Some(2));
     let e = stderr(&o);
     assert!(
-        e.contains("over-full-can.toml:8:1: key `bus[1]`: 12 drives on can0 need 3.07 ms per cycle at 1 Mbit/s")
+        e.contains("over-full-can.toml:8:1: bus[1]: 12 drives on can0 need 3.07 ms per cycle at 1 Mbit/s")
             && e.contains("the 500 Hz loop allows 1.60 ms (80 % of its 2.00 ms period)"),
         "{e}"
     );
@@ -217,13 +201,10 @@ fn a_bad_hardware_description_exits_2_naming_file_line_and_key_and_starts_nothin
     let e = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "a refused start exits 2: {e}");
     assert!(
-        e.contains("bad-hw.toml:") && e.contains("key `bus[1].bitrate`: must be from 10000 to 1000000, got 2000000"),
+        e.contains("bad-hw.toml:") && e.contains("bus[1].bitrate: must be from 10000 to 1000000, got 2000000"),
         "{e}"
     );
-    assert!(
-        wavecrab_messages::ipc::nodes_of(&instance).is_empty(),
-        "nothing is left running"
-    );
+    assert!(wavecrab_messages::ipc::nodes_of(&instance).is_empty(), "nothing is left running");
     // Hardware options without a description.
     let o = std::process::Command::new(service_exe("servo-bridge"))
         .args(["--check-hardware", "--scenario"])
@@ -244,10 +225,7 @@ fn a_bad_hardware_description_exits_2_naming_file_line_and_key_and_starts_nothin
         .unwrap();
     let e = stderr(&o);
     assert_eq!(o.status.code(), Some(2), "{e}");
-    assert!(
-        e.contains("leg 1 cannot reach") && e.contains("of its working volume"),
-        "{e}"
-    );
+    assert!(e.contains("leg 1 cannot reach") && e.contains("of its working volume"), "{e}");
 }
 
 /// Every file below `dir`, relative to it.
@@ -277,9 +255,7 @@ fn a_refused_run_exits_2_starts_nothing_and_leaves_no_file_behind() {
     let bad_hw = wavecrab_testkit::write(
         dir.path(),
         "bad-hw.toml",
-        &std::fs::read_to_string(hardware("rimho-dynamixel"))
-            .unwrap()
-            .replacen("timeout-us", "timeout-usec", 1),
+        &std::fs::read_to_string(hardware("rimho-dynamixel")).unwrap().replacen("timeout-us", "timeout-usec", 1),
     );
     // A valid description that does not fit the scenario: 4 legs under a hexapod gait. Only
     // the servo bridge's own check finds that: `run` must ask it before starting anything.
@@ -310,25 +286,18 @@ fn a_refused_run_exits_2_starts_nothing_and_leaves_no_file_behind() {
         (
             "bad scenario",
             vec!["--scenario".into(), bad_scenario.display().to_string()],
-            format!("{}:2:8: key `gait.legs`", bad_scenario.display()),
+            format!("{}:2:8: gait.legs", bad_scenario.display()),
         ),
     ];
     for (what, args, says) in cases {
         let instance = inst(&format!("refused-{}", what.len()));
-        let out = wavecrab()
-            .current_dir(dir.path())
-            .args(["run", "--instance", &instance])
-            .args(&args)
-            .output()
-            .unwrap();
+        let out =
+            wavecrab().current_dir(dir.path()).args(["run", "--instance", &instance]).args(&args).output().unwrap();
         let err = String::from_utf8_lossy(&out.stderr);
         assert_eq!(out.status.code(), Some(2), "{what}: {err}");
         assert!(err.contains(&says), "{what}: the error says `{says}`: {err}");
         assert_eq!(files_in(dir.path()), written, "{what}: no file left behind");
-        assert!(
-            wavecrab_messages::ipc::nodes_of(&instance).is_empty(),
-            "{what}: no process left running"
-        );
+        assert!(wavecrab_messages::ipc::nodes_of(&instance).is_empty(), "{what}: no process left running");
     }
 }
 
@@ -337,11 +306,7 @@ fn pty() -> (std::fs::File, String) {
     use std::os::fd::AsRawFd;
     use std::os::unix::fs::OpenOptionsExt;
     let open = |p: &str| {
-        std::fs::OpenOptions::new()
-            .read(true)
-            .write(true)
-            .custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK)
-            .open(p)
+        std::fs::OpenOptions::new().read(true).write(true).custom_flags(libc::O_NOCTTY | libc::O_NONBLOCK).open(p)
     };
     let f = open("/dev/pts/ptmx").or_else(|_| open("/dev/ptmx")).expect("a pty");
     let (mut unlock, mut n): (libc::c_int, libc::c_int) = (0, 0);
@@ -364,9 +329,8 @@ fn dynamixel_servos_stop_by_their_bus_watchdog_when_the_bridge_is_killed() {
     // killing the bridge leaves them running, as on the robot. The pty comes from the ptmx of
     // the mounted /dev/pts, so that its slave is there by path for the bridge to open.
     let (master, port) = pty();
-    let servos = (0..4)
-        .flat_map(|leg| (0..3).map(move |axis| EmuServo::new((leg * 3 + axis + 1) as u8, leg, axis)))
-        .collect();
+    let servos =
+        (0..4).flat_map(|leg| (0..3).map(move |axis| EmuServo::new((leg * 3 + axis + 1) as u8, leg, axis))).collect();
     let bus = DynamixelBus::new(servos, Box::new(Ideal::new(&[[0.0; 3]; 4])), Vec::new());
     let stop = Arc::new(AtomicBool::new(false));
     let st = stop.clone();
@@ -391,10 +355,7 @@ fn dynamixel_servos_stop_by_their_bus_watchdog_when_the_bridge_is_killed() {
     // cycling the bus every 20 ms.
     let t0 = Instant::now();
     while wavecrab_messages::ipc::nodes_of(&instance).is_empty() {
-        assert!(
-            bridge.try_wait().unwrap().is_none(),
-            "the bridge exited during bring-up"
-        );
+        assert!(bridge.try_wait().unwrap().is_none(), "the bridge exited during bring-up");
         assert!(t0.elapsed() < Duration::from_secs(30), "the bridge did not come up");
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -413,11 +374,114 @@ fn dynamixel_servos_stop_by_their_bus_watchdog_when_the_bridge_is_killed() {
         let at = s.watchdog_tripped_at().unwrap();
         assert!(at > killed, "servo {}: tripped while the bridge was alive", s.id);
         let after = at.duration_since(killed);
-        assert!(
-            after <= Duration::from_millis(100 + 100),
-            "servo {}: tripped {after:?} after the kill",
-            s.id
-        );
+        assert!(after <= Duration::from_millis(100 + 100), "servo {}: tripped {after:?} after the kill", s.id);
         assert!(s.torque_on(), "stopped with torque on: it holds where it is");
+    }
+}
+
+/// Sends SIGTERM to `child` and waits for it to exit.
+fn terminate(child: &mut std::process::Child) -> std::process::ExitStatus {
+    // SAFETY: kill(2) with the pid of a child this test spawned and has not yet reaped.
+    assert_eq!(unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGTERM) }, 0);
+    child.wait().unwrap()
+}
+
+/// Waits until the bridge of `instance` has brought its buses up (its IPC node is open).
+fn wait_up(bridge: &mut std::process::Child, instance: &str) {
+    use std::time::{Duration, Instant};
+    let t0 = Instant::now();
+    while wavecrab_messages::ipc::nodes_of(instance).is_empty() {
+        assert!(bridge.try_wait().unwrap().is_none(), "the bridge exited during bring-up");
+        assert!(t0.elapsed() < Duration::from_secs(30), "the bridge did not come up");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    std::thread::sleep(Duration::from_millis(300));
+}
+
+#[test]
+fn sigterm_leaves_dynamixel_servos_with_their_torque_off_when_so_configured() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use wavecrab_emulator::{DynamixelBus, EmuServo, Ideal};
+    let (master, port) = pty();
+    let servos =
+        (0..4).flat_map(|leg| (0..3).map(move |axis| EmuServo::new((leg * 3 + axis + 1) as u8, leg, axis))).collect();
+    let bus = DynamixelBus::new(servos, Box::new(Ideal::new(&[[0.0; 3]; 4])), Vec::new());
+    let stop = Arc::new(AtomicBool::new(false));
+    let st = stop.clone();
+    let emulator = std::thread::spawn(move || bus.serve(master, st));
+    let dir = wavecrab_testkit::scratch();
+    let text = std::fs::read_to_string(hardware("rimho-dynamixel"))
+        .unwrap()
+        .replacen("port = \"/dev/ttyUSB0\"", &format!("port = \"{port}\""), 1)
+        .replacen("timeout-us = 1500", "timeout-us = 50000\nsafe-state = \"torque-off\"", 1);
+    let hw = wavecrab_testkit::write(dir.path(), "pty.toml", &text);
+    let instance = inst("sigterm-dxl");
+    let mut bridge = std::process::Command::new(service_exe("servo-bridge"))
+        .args(["--instance", &instance, "--priority", "0", "--no-mlock", "--scenario"])
+        .arg(scenario("o-type"))
+        .arg("--hardware")
+        .arg(&hw)
+        .stdin(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_up(&mut bridge, &instance);
+    let status = terminate(&mut bridge);
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut bridge.stderr.take().unwrap(), &mut err).unwrap();
+    stop.store(true, Ordering::Relaxed);
+    let bus = emulator.join().unwrap();
+    assert!(status.success(), "a SIGTERM is a normal stop: {err}");
+    assert!(err.contains("bus `rs485`: 12 devices left in safe state torque-off"), "{err}");
+    for s in bus.servos() {
+        assert!(!s.torque_on(), "servo {}: torque off after the bridge's SIGTERM", s.id);
+    }
+}
+
+#[test]
+fn sigterm_puts_each_can_bus_in_its_safe_state_and_the_log_shows_the_frames() {
+    // CiA 402: quick stop (controlword 0x0002 in each drive's RPDO, then the SYNC; the drives
+    // answer "quick stop active", statusword 0x0017). MIT: exit motor mode (0xFD).
+    for (name, state, sent, answer) in [
+        ("revolute-canopen", "quick-stop", "#0200", Some("#1700")),
+        ("revolute-mit", "torque-off", "#FFFFFFFFFFFFFFFD", None),
+    ] {
+        let dir = wavecrab_testkit::scratch();
+        let text = std::fs::read_to_string(hardware(name))
+            .unwrap()
+            .replacen("[[bus]]\n", &format!("[[bus]]\nsafe-state = \"{state}\"\nlog = \"can0.log\"\n"), 1)
+            .replace("timeout-us = 1000", "timeout-us = 20000");
+        let hw = wavecrab_testkit::write(dir.path(), "hw.toml", &text);
+        let instance = inst(&format!("sigterm-{name}"));
+        let mut bridge = std::process::Command::new(service_exe("servo-bridge"))
+            .args(["--instance", &instance, "--priority", "0", "--no-mlock", "--emulate", "--scenario"])
+            .arg(scenario("o-type"))
+            .arg("--hardware")
+            .arg(&hw)
+            .stdin(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        wait_up(&mut bridge, &instance);
+        let status = terminate(&mut bridge);
+        let mut err = String::new();
+        std::io::Read::read_to_string(&mut bridge.stderr.take().unwrap(), &mut err).unwrap();
+        assert!(status.success(), "{name}: {err}");
+        assert!(err.contains(&format!("bus `can0`: 6 devices left in safe state {state}")), "{name}: {err}");
+        let log = std::fs::read_to_string(dir.path().join("can0.log")).unwrap_or_else(|e| {
+            panic!("{name}: can0.log: {e}: {:?}\n{err}", std::fs::read_dir(dir.path()).unwrap().collect::<Vec<_>>())
+        });
+        // The last frames the bridge sent: the safe state, to each of the bus's six devices.
+        let tail: Vec<&str> = log.lines().rev().take(40).collect();
+        for id in 1..=6u16 {
+            let cob = if answer.is_some() { 0x200 + id } else { id };
+            let frame = format!(" can0 {cob:03X}{sent}");
+            assert!(tail.iter().any(|l| l.contains(&frame) && l.ends_with(" T")), "{name}: no {frame} in\n{log}");
+            if let Some(a) = answer {
+                let reply = format!(" can0 {:03X}{a}", 0x180 + id);
+                assert!(tail.iter().any(|l| l.contains(&reply) && l.ends_with(" R")), "{name}: no {reply}");
+            }
+        }
     }
 }

@@ -150,11 +150,7 @@ fn main() {
                 let in_ci = CI.contains(&(m.name, *backend, *sc));
                 index += 1;
                 let trial = Trial::test(name.clone(), move || cell(index, m, backend, *hw, sc));
-                trials.push(if full || in_ci {
-                    trial
-                } else {
-                    trial.with_ignored_flag(true)
-                });
+                trials.push(if full || in_ci { trial } else { trial.with_ignored_flag(true) });
             }
         }
     }
@@ -190,16 +186,7 @@ fn with_table(src: &Path, table: &str, lines: &str, name: &str) -> PathBuf {
 /// `wavecrab sim` of a scenario at the stack's tick rate for `CYCLES` cycles.
 fn sim(name: &str) -> Value {
     let out = wavecrab()
-        .args([
-            "sim",
-            "--tick-hz",
-            "500",
-            "--cycles",
-            &CYCLES.to_string(),
-            "--json",
-            "-",
-            "--scenario",
-        ])
+        .args(["sim", "--tick-hz", "500", "--cycles", &CYCLES.to_string(), "--json", "-", "--scenario"])
         .arg(scenario(name))
         .output()
         .unwrap();
@@ -211,14 +198,7 @@ fn cell(index: usize, m: &Model, backend: &str, hw: Option<&str>, sc: &str) -> R
     let tag = format!("{sc}-{backend}-{}", m.name);
     let instance = inst(&format!("land{index}"));
     let mut cmd = wavecrab();
-    cmd.args([
-        "run",
-        "--lockstep",
-        "--cycles",
-        &CYCLES.to_string(),
-        "--instance",
-        &instance,
-    ]);
+    cmd.args(["run", "--lockstep", "--cycles", &CYCLES.to_string(), "--instance", &instance]);
     cmd.args(["--debounce", &m.debounce.to_string()]);
     match hw {
         None => {
@@ -310,15 +290,7 @@ fn terrain_map() -> Result<(), Failed> {
     let _ = std::fs::remove_file(&rec);
     succeed(
         wavecrab()
-            .args([
-                "run",
-                "--lockstep",
-                "--cycles",
-                "2",
-                "--instance",
-                &instance,
-                "--scenario",
-            ])
+            .args(["run", "--lockstep", "--cycles", "2", "--instance", &instance, "--scenario"])
             .arg(scenario("o-type"))
             .arg("--record")
             .arg(&rec),
@@ -327,11 +299,7 @@ fn terrain_map() -> Result<(), Failed> {
     let _ = std::fs::remove_dir_all(&dir);
     succeed(wavecrab().arg("plot").arg(&rec).arg("--out").arg(&dir))?;
     // The export names the contact kinds the map is drawn from.
-    let csv = succeed(
-        wavecrab()
-            .args(["log", "export", "--topic", "contacts", "--format", "csv"])
-            .arg(&rec),
-    )?;
+    let csv = succeed(wavecrab().args(["log", "export", "--topic", "contacts", "--format", "csv"]).arg(&rec))?;
     let csv = String::from_utf8_lossy(&csv.stdout);
     for kind in [",no_contact,", ",early_contact,", ",touch_down,"] {
         if !csv.contains(kind) {
@@ -398,16 +366,7 @@ fn real_time_flat() -> Result<(), Failed> {
     let _ = std::fs::remove_file(&rec);
     succeed(
         wavecrab()
-            .args([
-                "run",
-                "--time-scale",
-                "1",
-                "--cycles",
-                "3",
-                "--instance",
-                &instance,
-                "--scenario",
-            ])
+            .args(["run", "--time-scale", "1", "--cycles", "3", "--instance", &instance, "--scenario"])
             .arg(scenario("flat"))
             .arg("--hardware")
             .arg(repo().join("deploy/hardware/rimho-dynamixel.toml"))

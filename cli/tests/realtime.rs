@@ -63,25 +63,14 @@ fn control_path_is_real_time() {
     // (service, priority, cpu): distinct priorities, so each shows its own configuration.
     let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     let last = cpus - 1;
-    let plan = [
-        ("servo-bridge", 71, 0),
-        ("contact-monitor", 72, 0),
-        ("coordinator", 73, last),
-    ];
+    let plan = [("servo-bridge", 71, 0), ("contact-monitor", 72, 0), ("coordinator", 73, last)];
     let mut procs = Stop(Vec::new());
     for (service, prio, cpu) in plan {
         let mut cmd = Command::new(service_exe(service));
-        cmd.args([
-            "--instance",
-            &instance,
-            "--priority",
-            &prio.to_string(),
-            "--cpu",
-            &cpu.to_string(),
-        ])
-        .arg("--require-rt")
-        .stdin(Stdio::null())
-        .stdout(Stdio::null());
+        cmd.args(["--instance", &instance, "--priority", &prio.to_string(), "--cpu", &cpu.to_string()])
+            .arg("--require-rt")
+            .stdin(Stdio::null())
+            .stdout(Stdio::null());
         if service != "contact-monitor" {
             cmd.args(["--scenario", &scen]);
         }
@@ -94,10 +83,7 @@ fn control_path_is_real_time() {
     let start = Instant::now();
     let pids: Vec<i32> = procs.0.iter().map(|c| c.id() as i32).collect();
     loop {
-        let supervisors = pids
-            .iter()
-            .filter(|p| thread_named(**p, "supervisor").is_some())
-            .count();
+        let supervisors = pids.iter().filter(|p| thread_named(**p, "supervisor").is_some()).count();
         if supervisors == pids.len() {
             break;
         }

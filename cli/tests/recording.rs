@@ -14,15 +14,7 @@ use common::{inst, pid_of, scenario, tmp, wait_for_stack, wavecrab};
 fn record(name: &str, duration_s: &str, instance: &str) -> PathBuf {
     let rec = tmp(&format!("{instance}.mcap"));
     let out = wavecrab()
-        .args([
-            "run",
-            "--lockstep",
-            "--instance",
-            instance,
-            "--duration",
-            duration_s,
-            "--record",
-        ])
+        .args(["run", "--lockstep", "--instance", instance, "--duration", duration_s, "--record"])
         .arg(&rec)
         .arg("--scenario")
         .arg(scenario(name))
@@ -49,16 +41,7 @@ fn the_mcap_python_package_reads_and_validates_every_message() {
     let theirs: Value = serde_json::from_slice(&out.stdout).unwrap();
     let ours = wavecrab_recording::read(&rec).unwrap();
     assert_eq!(theirs["messages"].as_u64().unwrap(), ours.messages.len() as u64);
-    for topic in [
-        "header",
-        "setpoints",
-        "feedback",
-        "contacts",
-        "gait_events",
-        "health",
-        "config",
-        "logger_drops",
-    ] {
+    for topic in ["header", "setpoints", "feedback", "contacts", "gait_events", "health", "config", "logger_drops"] {
         let n = ours.of(topic).count() as u64;
         assert!(n > 0, "{topic} recorded");
         assert_eq!(theirs["topics"][topic].as_u64(), Some(n), "{topic}: {theirs}");
@@ -82,19 +65,18 @@ fn log_info_and_export_describe_the_recording() {
     // (before the first setpoints and after the last).
     let fb: Vec<wavecrab_messages::Feedback> = wavecrab_recording::read(&rec).unwrap().decode("feedback").unwrap();
     assert_eq!(fb.iter().filter(|f| f.holding == 0).count() as u64, ticks);
+    // Publish times are wall clock (carried over from the publishers' monotonic stamps): at or
+    // before the logger's receipt, by less than the run lasted.
+    let started_ns = wavecrab_messages::wall_ns() - 600_000_000_000;
+    for m in wavecrab_recording::read(&rec).unwrap().of("setpoints") {
+        assert!(m.publish_ns <= m.log_ns && m.publish_ns > started_ns, "publish {} log {}", m.publish_ns, m.log_ns);
+    }
     assert_eq!(info["topics"]["feedback"]["messages"].as_u64(), Some(fb.len() as u64));
     let human = wavecrab().args(["log", "info"]).arg(&rec).output().unwrap();
     let h = text(&human);
-    assert!(
-        h.contains("complete") && h.contains("setpoints") && h.contains("logger drops: none"),
-        "{h}"
-    );
+    assert!(h.contains("complete") && h.contains("setpoints") && h.contains("logger drops: none"), "{h}");
 
-    let csv = wavecrab()
-        .args(["log", "export", "--topic", "setpoints", "--format", "csv"])
-        .arg(&rec)
-        .output()
-        .unwrap();
+    let csv = wavecrab().args(["log", "export", "--topic", "setpoints", "--format", "csv"]).arg(&rec).output().unwrap();
     assert!(csv.status.success(), "{}", text(&csv));
     let csv = String::from_utf8(csv.stdout).unwrap();
     let mut lines = csv.lines();
@@ -107,36 +89,19 @@ fn log_info_and_export_describe_the_recording() {
     let first_lsm: f64 = rows[0].split(',').nth(lsm).unwrap().parse().unwrap();
     assert!(first_lsm > 0.0);
 
-    let jsonl = wavecrab()
-        .args(["log", "export", "--topic", "gait_events", "--format", "jsonl"])
-        .arg(&rec)
-        .output()
-        .unwrap();
+    let jsonl =
+        wavecrab().args(["log", "export", "--topic", "gait_events", "--format", "jsonl"]).arg(&rec).output().unwrap();
     assert!(jsonl.status.success());
-    let events: Vec<Value> = String::from_utf8(jsonl.stdout)
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let events: Vec<Value> =
+        String::from_utf8(jsonl.stdout).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert!(!events.is_empty());
     assert!(events.iter().all(|e| e["message"]["seq"] == e["sequence"]));
     // Kinds by name, as in the simulator's JSON.
-    assert!(
-        events.iter().all(|e| e["message"]["kind"].is_string()),
-        "every kind by name: {events:?}"
-    );
+    assert!(events.iter().all(|e| e["message"]["kind"].is_string()), "every kind by name: {events:?}");
     assert_eq!(events[0]["message"]["kind"], "lift_off", "leg 4 lifts first");
-    assert!(
-        head.contains(&"leg_state.0") && rows[0].contains("support"),
-        "{}",
-        rows[0]
-    );
+    assert!(head.contains(&"leg_state.0") && rows[0].contains("support"), "{}", rows[0]);
 
-    let bad = wavecrab()
-        .args(["log", "export", "--topic", "nope"])
-        .arg(&rec)
-        .output()
-        .unwrap();
+    let bad = wavecrab().args(["log", "export", "--topic", "nope"]).arg(&rec).output().unwrap();
     assert_eq!(bad.status.code(), Some(2));
     assert!(text(&bad).contains("no topic `nope`; it has: "), "{}", text(&bad));
 }
@@ -151,10 +116,8 @@ fn svg_texts(path: &Path) -> (Vec<String>, usize) {
         .filter(|n| n.tag_name().name() == "text")
         .filter_map(|n| n.text().map(|t| t.trim().to_owned()))
         .collect();
-    let lines = doc
-        .descendants()
-        .filter(|n| n.tag_name().name() == "polyline" || n.tag_name().name() == "path")
-        .count();
+    let lines =
+        doc.descendants().filter(|n| n.tag_name().name() == "polyline" || n.tag_name().name() == "path").count();
     (texts, lines)
 }
 
@@ -162,13 +125,7 @@ fn svg_texts(path: &Path) -> (Vec<String>, usize) {
 fn plots_of_a_recorded_hollow_walk() {
     let rec = record("hollows", "60", &inst("r-plot"));
     let dir = tmp("r-plot-svg");
-    let out = wavecrab()
-        .arg("plot")
-        .arg(&rec)
-        .arg("--out")
-        .arg(&dir)
-        .output()
-        .unwrap();
+    let out = wavecrab().arg("plot").arg(&rec).arg("--out").arg(&dir).output().unwrap();
     assert!(out.status.success(), "{}", text(&out));
     let expect: [(&str, &[&str]); 5] = [
         ("lsm.svg", &["LSM", "hollow control", "LSM (mm)"]),
@@ -225,18 +182,12 @@ fn a_killed_logger_leaves_a_readable_file_with_everything_but_the_last_flush() {
     assert!(r.truncated.is_some());
     let ticks: Vec<u32> = r.of("setpoints").map(|m| m.sequence).collect();
     assert!(ticks.len() > 500, "seconds of walking recorded: {}", ticks.len());
-    assert!(
-        ticks.iter().enumerate().all(|(i, t)| *t == i as u32 + 1),
-        "no setpoint missing before the cut"
-    );
+    assert!(ticks.iter().enumerate().all(|(i, t)| *t == i as u32 + 1), "no setpoint missing before the cut");
     // Everything received more than one flush interval (100 ms) before the kill is there; the
     // allowance above it is the timer's own scheduling on a loaded machine.
     let last_ns = r.of("setpoints").map(|m| m.log_ns).max().unwrap();
     let lost_ms = killed_ns.saturating_sub(last_ns) as f64 / 1e6;
-    assert!(
-        lost_ms < 250.0,
-        "only the last flush interval is lost, here {lost_ms:.0} ms"
-    );
+    assert!(lost_ms < 250.0, "only the last flush interval is lost, here {lost_ms:.0} ms");
     // The file is still good for the rest of the tools.
     let (_, out) = (0, wavecrab().arg("replay").arg(&rec).arg("--check").output().unwrap());
     assert_eq!(out.status.code(), Some(0), "{}", text(&out));

@@ -53,12 +53,8 @@ fn replays_identically(rec: &Path) {
     let (code, out) = replay(rec, &["--against", "fake"]);
     assert_eq!(code, Some(0), "{out}");
     assert!(out.contains("contact events reproduced at the same ticks"), "{out}");
-    let events: usize = out
-        .split("identical: ")
-        .nth(1)
-        .and_then(|t| t.split_whitespace().next())
-        .and_then(|n| n.parse().ok())
-        .unwrap();
+    let events: usize =
+        out.split("identical: ").nth(1).and_then(|t| t.split_whitespace().next()).and_then(|n| n.parse().ok()).unwrap();
     assert_eq!(events, contact_events(rec).len(), "every recorded contact event: {out}");
     assert!(events > 0);
 }
@@ -73,10 +69,7 @@ fn contact_events(rec: &Path) -> Vec<Value> {
 
 #[test]
 fn lockstep_hollows_matches_the_offline_simulator() {
-    let (_, v, rec) = run(
-        &["--lockstep", "--scenario", scenario("hollows").to_str().unwrap()],
-        &inst("t-hollows"),
-    );
+    let (_, v, rec) = run(&["--lockstep", "--scenario", scenario("hollows").to_str().unwrap()], &inst("t-hollows"));
     same_results(&v, &sim("hollows"), 0.05);
     assert_eq!(v["mode"], "lockstep");
     // Lockstep has no wall-clock deadlines: no lateness is printed or reported.
@@ -84,9 +77,7 @@ fn lockstep_hollows_matches_the_offline_simulator() {
         assert!(p["lateness_p50_us"].is_null() && p["deadline_misses"].is_null(), "{p}");
     }
     // A hole: the monitor reports no-contact for leg 2, then the coordinator's hollow control.
-    let nc = contact_events(&rec)
-        .into_iter()
-        .find(|e| e["kind"] == 3 && e["leg"] == 2);
+    let nc = contact_events(&rec).into_iter().find(|e| e["kind"] == 3 && e["leg"] == 2);
     let nc = nc.expect("no-contact of leg 2 in the recording");
     let hollow = samples(&rec, "gait_events")
         .into_iter()
@@ -103,23 +94,13 @@ fn lockstep_hollows_matches_the_offline_simulator() {
 
 #[test]
 fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
-    let (_, a, rec_a) = run(
-        &["--lockstep", "--scenario", scenario("o-type").to_str().unwrap()],
-        &inst("t-otype-a"),
-    );
+    let (_, a, rec_a) = run(&["--lockstep", "--scenario", scenario("o-type").to_str().unwrap()], &inst("t-otype-a"));
     same_results(&a, &sim("o-type"), 0.05);
     // A protrusion: early contact of leg 2 reported by the monitor, then protrusion control.
-    let early = contact_events(&rec_a)
-        .into_iter()
-        .find(|e| e["kind"] == 2 && e["leg"] == 2);
+    let early = contact_events(&rec_a).into_iter().find(|e| e["kind"] == 2 && e["leg"] == 2);
     assert!(early.is_some(), "early contact of leg 2");
-    assert!(samples(&rec_a, "gait_events")
-        .iter()
-        .any(|e| e["kind"] == 8 && e["leg"] == 2));
-    let (_, b, rec_b) = run(
-        &["--lockstep", "--scenario", scenario("o-type").to_str().unwrap()],
-        &inst("t-otype-b"),
-    );
+    assert!(samples(&rec_a, "gait_events").iter().any(|e| e["kind"] == 8 && e["leg"] == 2));
+    let (_, b, rec_b) = run(&["--lockstep", "--scenario", scenario("o-type").to_str().unwrap()], &inst("t-otype-b"));
     same_results(&a, &b, 1e-9);
     same_streams(&rec_a, &rec_b);
     replays_identically(&rec_a);
@@ -137,7 +118,7 @@ fn same_streams(rec_a: &Path, rec_b: &Path) {
         for s in v {
             let mut s = s.clone();
             let o = s.as_object_mut().unwrap();
-            for k in ["publish_ns", "run_id", "source_id"] {
+            for k in ["publish_mono_ns", "run_id", "source_id"] {
                 o.remove(k);
             }
             if topic == "setpoints" && out.last().is_some_and(|l| l["tick"] == s["tick"]) {
@@ -152,10 +133,7 @@ fn same_streams(rec_a: &Path, rec_b: &Path) {
         let a = strip(samples(rec_a, topic), topic);
         let b = strip(samples(rec_b, topic), topic);
         if let Some(k) = (0..a.len().min(b.len())).find(|&k| a[k] != b[k]) {
-            panic!(
-                "two lockstep runs differ in `{topic}` at sample {k}:\n{}\n{}",
-                a[k], b[k]
-            );
+            panic!("two lockstep runs differ in `{topic}` at sample {k}:\n{}\n{}", a[k], b[k]);
         }
         assert_eq!(
             a.len(),
@@ -204,8 +182,7 @@ fn rewrite(
         macro_rules! copy {
             ($t:ty) => {{
                 let v: $t = m.decode().unwrap();
-                w.write(&m.topic, Some(m.sequence as u64), m.log_ns, m.publish_ns, &v)
-                    .unwrap();
+                w.write(&m.topic, Some(m.sequence as u64), m.log_ns, m.publish_ns, &v).unwrap();
             }};
         }
         match m.topic.as_str() {
@@ -231,15 +208,13 @@ fn a_resent_tick_is_one_sample(rec: &Path) {
                 return false;
             }
             let mut sp: Setpoints = m.decode().unwrap();
-            w.write("setpoints", Some(sp.tick), m.log_ns, m.publish_ns, &sp)
-                .unwrap();
+            w.write("setpoints", Some(sp.tick), m.log_ns, m.publish_ns, &sp).unwrap();
             change(&mut sp);
-            w.write("setpoints", Some(sp.tick), m.log_ns + 1000, m.publish_ns + 1000, &sp)
-                .unwrap();
+            w.write("setpoints", Some(sp.tick), m.log_ns + 1000, m.publish_ns + 1000, &sp).unwrap();
             true
         })
     };
-    let resent = twice("resent.mcap", |sp| sp.publish_ns += 1000);
+    let resent = twice("resent.mcap", |sp| sp.publish_mono_ns += 1000);
     let (code, out) = replay(&resent, &["--check"]);
     assert_eq!(code, Some(0), "{out}");
     assert!(out.contains("identical:"), "{out}");
@@ -286,43 +261,24 @@ fn an_altered_contact_event_is_found_by_replay(rec: &Path) {
 
 #[test]
 fn lockstep_flat_walk() {
-    let (_, v, rec) = run(
-        &["--lockstep", "--scenario", scenario("flat").to_str().unwrap()],
-        &inst("t-flat"),
-    );
+    let (_, v, rec) = run(&["--lockstep", "--scenario", scenario("flat").to_str().unwrap()], &inst("t-flat"));
     assert!(v["controls"].as_array().unwrap().is_empty());
     assert!((v["cycles"][0]["min_lsm_mm"].as_f64().unwrap() - 12.987).abs() < 0.01);
     assert!((v["summary"]["mean_speed_mm_s"].as_f64().unwrap() - 9.0).abs() < 0.01);
     assert_eq!(v["processes"].as_array().unwrap().len(), 4);
-    assert!(
-        wavecrab_messages::ipc::nodes_of(&inst("t-flat")).is_empty(),
-        "every process left cleanly"
-    );
+    assert!(wavecrab_messages::ipc::nodes_of(&inst("t-flat")).is_empty(), "every process left cleanly");
     replays_identically(&rec);
 }
 
 #[test]
 fn real_time_o_type_walks_with_the_lockstep_controls() {
-    let (_, rt, _) = run(
-        &["--time-scale", "1", "--scenario", scenario("o-type").to_str().unwrap()],
-        &inst("t-otype-rt"),
-    );
+    let (_, rt, _) =
+        run(&["--time-scale", "1", "--scenario", scenario("o-type").to_str().unwrap()], &inst("t-otype-rt"));
     assert_eq!(rt["mode"], "real_time");
     same_results(&rt, &sim("o-type"), 0.5);
-    let coord = rt["processes"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|p| p["process"] == "coordinator")
-        .unwrap()
-        .clone();
+    let coord = rt["processes"].as_array().unwrap().iter().find(|p| p["process"] == "coordinator").unwrap().clone();
     assert!(coord["ticks"].as_u64().unwrap() > 100_000);
-    for k in [
-        "lateness_p50_us",
-        "lateness_p99_us",
-        "lateness_p999_us",
-        "lateness_max_us",
-    ] {
+    for k in ["lateness_p50_us", "lateness_p99_us", "lateness_p999_us", "lateness_max_us"] {
         assert!(coord[k].as_f64().unwrap() > 0.0, "{k} measured: {coord}");
     }
     // The others react to samples and have no deadline: nothing is reported as measured.
@@ -351,31 +307,18 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     // into a three-leg phase, then ask for the stop.
     let start = Instant::now();
     loop {
-        let out = wavecrab()
-            .args(["ctl", "--instance", instance, "speed", "9"])
-            .output()
-            .unwrap();
+        let out = wavecrab().args(["ctl", "--instance", instance, "speed", "9"]).output().unwrap();
         if out.status.success() {
             break;
         }
-        assert!(
-            start.elapsed() < Duration::from_secs(30),
-            "no coordinator: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        assert!(start.elapsed() < Duration::from_secs(30), "no coordinator: {}", String::from_utf8_lossy(&out.stderr));
         std::thread::sleep(Duration::from_millis(200));
     }
     std::thread::sleep(Duration::from_millis(1500));
-    let out = wavecrab()
-        .args(["ctl", "--instance", instance, "stop"])
-        .output()
-        .unwrap();
+    let out = wavecrab().args(["ctl", "--instance", instance, "stop"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     assert!(String::from_utf8_lossy(&out.stdout).contains("four-leg stance"));
-    let rejected = wavecrab()
-        .args(["ctl", "--instance", instance, "speed", "500"])
-        .output()
-        .unwrap();
+    let rejected = wavecrab().args(["ctl", "--instance", instance, "speed", "500"]).output().unwrap();
     assert_eq!(rejected.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&rejected.stderr).contains("eq 8"));
     assert!(child.wait().unwrap().success());
@@ -389,10 +332,7 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     assert!(t_stop > 10.0, "walked before stopping: {stop}");
     // Flat ground at 20x the wall clock: contact reports arrive many ticks late, and the
     // engine's latency window still places every foot on time (no spurious hollow control).
-    assert!(
-        !events.iter().any(|e| e["kind"] == "no_contact"),
-        "spurious no-contact on flat ground"
-    );
+    assert!(!events.iter().any(|e| e["kind"] == "no_contact"), "spurious no-contact on flat ground");
     for leg in 1..=4u64 {
         let before = |kind: &str| {
             events
@@ -400,19 +340,11 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
                 .filter(|e| e["kind"] == kind && e["leg"] == leg && e["t_s"].as_f64().unwrap() <= t_stop)
                 .count()
         };
-        assert_eq!(
-            before("lift_off"),
-            before("touch_down"),
-            "leg {leg} in the air at the halt"
-        );
+        assert_eq!(before("lift_off"), before("touch_down"), "leg {leg} in the air at the halt");
     }
     let last = samples(&rec, "setpoints").pop().unwrap();
     assert_eq!(last["mode"], 3, "halted");
-    assert_eq!(
-        last["leg_state"].as_array().unwrap()[..4],
-        [0, 0, 0, 0],
-        "all four legs on the ground"
-    );
+    assert_eq!(last["leg_state"].as_array().unwrap()[..4], [0, 0, 0, 0], "all four legs on the ground");
 }
 
 #[test]
@@ -427,7 +359,7 @@ fn a_malformed_scenario_exits_2_and_starts_nothing() {
         .arg(&bad)
         .output()
         .unwrap();
-    let at = format!("{}:2:8: key `gait.legs`", bad.display());
+    let at = format!("{}:2:8: gait.legs", bad.display());
     wavecrab_testkit::assert_refused(&out, &at, &inst("t-bad"));
     assert!(!rec.exists(), "the logger was not started");
 }
@@ -436,11 +368,8 @@ fn a_malformed_scenario_exits_2_and_starts_nothing() {
 fn an_existing_recording_is_never_overwritten() {
     let rec = tmp("existing.mcap");
     std::fs::write(&rec, b"an earlier recording").unwrap();
-    let out = wavecrab()
-        .args(["run", "--lockstep", "--instance", &inst("t-exists"), "--record"])
-        .arg(&rec)
-        .output()
-        .unwrap();
+    let out =
+        wavecrab().args(["run", "--lockstep", "--instance", &inst("t-exists"), "--record"]).arg(&rec).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("the file exists"), "{err}");
@@ -468,21 +397,9 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     }
     let _ = child.wait();
     std::thread::sleep(Duration::from_millis(200));
-    assert!(
-        !wavecrab_messages::ipc::nodes_of(instance).is_empty(),
-        "kill -9 leaves dead nodes behind"
-    );
+    assert!(!wavecrab_messages::ipc::nodes_of(instance).is_empty(), "kill -9 leaves dead nodes behind");
     // A second run on the same instance cleans them up and walks.
-    let (_, v, _) = run(
-        &[
-            "--lockstep",
-            "--cycles",
-            "1",
-            "--scenario",
-            scenario("flat").to_str().unwrap(),
-        ],
-        instance,
-    );
+    let (_, v, _) = run(&["--lockstep", "--cycles", "1", "--scenario", scenario("flat").to_str().unwrap()], instance);
     assert!(v["summary"]["completed"].as_bool().unwrap());
     // SIGTERM to a running stack: everything exits and nothing is left.
     let child = wavecrab()
@@ -498,15 +415,9 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let out = child.wait_with_output().unwrap();
     assert!(out.status.success());
-    assert!(
-        String::from_utf8_lossy(&out.stdout).contains("coordinator"),
-        "a summary was printed"
-    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("coordinator"), "a summary was printed");
     assert!(pids_of(instance).is_empty(), "every process exited");
-    assert!(
-        wavecrab_messages::ipc::nodes_of(instance).is_empty(),
-        "no stale iceoryx2 nodes"
-    );
+    assert!(wavecrab_messages::ipc::nodes_of(instance).is_empty(), "no stale iceoryx2 nodes");
 }
 
 /// The coordinator's tick on a `wavecrab top` screen.
@@ -532,10 +443,7 @@ fn top_shows_a_running_stack_in_a_terminal_and_updates() {
         .unwrap();
     wait_for_stack(instance);
     let session = format!("wavecrab-top-{}", std::process::id());
-    let top = format!(
-        "{} top --instance {instance} --interval-ms 300",
-        env!("CARGO_BIN_EXE_wavecrab")
-    );
+    let top = format!("{} top --instance {instance} --interval-ms 300", env!("CARGO_BIN_EXE_wavecrab"));
     let tmux = |args: &[&str]| {
         std::process::Command::new("tmux")
             .args(args)
@@ -565,15 +473,7 @@ fn top_shows_a_running_stack_in_a_terminal_and_updates() {
     // SAFETY: kill() with our child's pid and a valid signal.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let _ = child.wait();
-    for name in [
-        "coordinator",
-        "servo-bridge",
-        "contact-monitor",
-        "logger",
-        "running",
-        "LSM",
-        "legs:",
-    ] {
+    for name in ["coordinator", "servo-bridge", "contact-monitor", "logger", "running", "LSM", "legs:"] {
         assert!(first.contains(name), "top shows {name}:\n{first}");
     }
     let (a, b) = (top_tick(&first).unwrap(), top_tick(&second).unwrap_or(0));

@@ -18,10 +18,10 @@ use std::time::{Duration, Instant};
 const SERVICES: [&str; 4] = ["logger", "servo-bridge", "contact-monitor", "coordinator"];
 
 fn os_release(key: &str) -> Option<String> {
-    std::fs::read_to_string("/etc/os-release").ok()?.lines().find_map(|l| {
-        l.strip_prefix(&format!("{key}="))
-            .map(|v| v.trim_matches('"').to_owned())
-    })
+    std::fs::read_to_string("/etc/os-release")
+        .ok()?
+        .lines()
+        .find_map(|l| l.strip_prefix(&format!("{key}=")).map(|v| v.trim_matches('"').to_owned()))
 }
 
 /// The first `URIs:` (deb822) or `deb URL` (one-line) source of the machine's apt config.
@@ -39,10 +39,10 @@ fn debian_mirror() -> String {
             continue;
         };
         for l in text.lines().map(str::trim) {
-            let url = l.strip_prefix("URIs:").map(str::trim).or_else(|| {
-                l.strip_prefix("deb ")
-                    .and_then(|r| r.split_whitespace().find(|w| w.starts_with("http")))
-            });
+            let url = l
+                .strip_prefix("URIs:")
+                .map(str::trim)
+                .or_else(|| l.strip_prefix("deb ").and_then(|r| r.split_whitespace().find(|w| w.starts_with("http"))));
             if let Some(u) = url.and_then(|u| u.split_whitespace().next()) {
                 if u.starts_with("http") && !u.contains("security") {
                     return u.to_owned();
@@ -54,10 +54,7 @@ fn debian_mirror() -> String {
 }
 
 fn found(tool: &str) -> bool {
-    Command::new("sh")
-        .args(["-c", &format!("command -v {tool}")])
-        .output()
-        .is_ok_and(|o| o.status.success())
+    Command::new("sh").args(["-c", &format!("command -v {tool}")]).output().is_ok_and(|o| o.status.success())
 }
 
 /// Why the test cannot run on this machine (None: it can).
@@ -66,10 +63,7 @@ fn cannot_run() -> Option<String> {
     if unsafe { libc::geteuid() } != 0 {
         return Some("it boots a container: run it as root".into());
     }
-    let missing: Vec<&str> = ["systemd-nspawn", "debootstrap", "nsenter"]
-        .into_iter()
-        .filter(|t| !found(t))
-        .collect();
+    let missing: Vec<&str> = ["systemd-nspawn", "debootstrap", "nsenter"].into_iter().filter(|t| !found(t)).collect();
     (!missing.is_empty()).then(|| format!("{} not installed (tests/setup installs them)", missing.join(", ")))
 }
 
@@ -102,11 +96,7 @@ fn rootfs() -> PathBuf {
     let _ = std::fs::remove_dir_all(&dir);
     let mirror = debian_mirror();
     let out = Command::new("debootstrap")
-        .args([
-            "--variant=minbase",
-            "--include=systemd,systemd-sysv,dbus,procps,util-linux",
-            &codename,
-        ])
+        .args(["--variant=minbase", "--include=systemd,systemd-sysv,dbus,procps,util-linux", &codename])
         .arg(&dir)
         .arg(&mirror)
         .output()
@@ -143,10 +133,7 @@ impl Container {
             if let Some(p) = child_named(nspawn.id() as i32, "systemd") {
                 break p;
             }
-            assert!(
-                start.elapsed() < Duration::from_secs(30),
-                "the container's systemd did not start"
-            );
+            assert!(start.elapsed() < Duration::from_secs(30), "the container's systemd did not start");
             std::thread::sleep(Duration::from_millis(100));
         };
         let c = Self { nspawn, init, log };
@@ -159,10 +146,8 @@ impl Container {
 
     /// Runs a shell command inside the container: (stdout, success).
     fn sh(&self, cmd: &str) -> (String, bool) {
-        let out = Command::new("nsenter")
-            .args(["-t", &self.init.to_string(), "-a", "/bin/sh", "-c", cmd])
-            .output()
-            .unwrap();
+        let out =
+            Command::new("nsenter").args(["-t", &self.init.to_string(), "-a", "/bin/sh", "-c", cmd]).output().unwrap();
         (
             String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr),
             out.status.success(),
@@ -186,15 +171,11 @@ impl Container {
     }
 
     fn main_pid(&self, service: &str) -> i32 {
-        self.prop(&format!("wavecrab-{service}.service"), "MainPID")
-            .parse()
-            .unwrap_or(0)
+        self.prop(&format!("wavecrab-{service}.service"), "MainPID").parse().unwrap_or(0)
     }
 
     fn all_active(&self) -> bool {
-        SERVICES
-            .iter()
-            .all(|s| self.sh(&format!("systemctl is-active wavecrab-{s}.service")).0.trim() == "active")
+        SERVICES.iter().all(|s| self.sh(&format!("systemctl is-active wavecrab-{s}.service")).0.trim() == "active")
     }
 
     /// Two frames of `wavecrab top` a second apart: the coordinator's ticks and the gait mode.
@@ -251,11 +232,7 @@ fn nspawn_cgroups() -> Vec<PathBuf> {
     if let Ok(d) = std::fs::read_dir(base) {
         roots.extend(d.flatten().map(|e| e.path()).filter(|p| p.is_dir()));
     }
-    roots
-        .iter()
-        .flat_map(|r| [r.join("payload"), r.join("supervisor")])
-        .filter(|p| p.is_dir())
-        .collect()
+    roots.iter().flat_map(|r| [r.join("payload"), r.join("supervisor")]).filter(|p| p.is_dir()).collect()
 }
 
 fn remove_empty_dirs(d: &Path) {
@@ -283,11 +260,7 @@ fn child_named(parent: i32, name: &str) -> Option<i32> {
             };
             let Some(close) = stat.rfind(')') else { continue };
             let comm = &stat[stat.find('(').unwrap_or(0) + 1..close];
-            let ppid: i32 = stat[close + 2..]
-                .split_whitespace()
-                .nth(1)
-                .and_then(|p| p.parse().ok())
-                .unwrap_or(0);
+            let ppid: i32 = stat[close + 2..].split_whitespace().nth(1).and_then(|p| p.parse().ok()).unwrap_or(0);
             if frontier.contains(&ppid) {
                 if comm == name {
                     return Some(pid);
@@ -316,9 +289,7 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     // The shipped config, faster than the wall clock so that a test walks far enough.
     let conf = root.join("etc/wavecrab/wavecrab.toml");
-    let text = std::fs::read_to_string(&conf)
-        .unwrap()
-        .replace("tick-hz = 500\n", "tick-hz = 500\ntime-scale = 10\n");
+    let text = std::fs::read_to_string(&conf).unwrap().replace("tick-hz = 500\n", "tick-hz = 500\ntime-scale = 10\n");
     std::fs::write(&conf, text).unwrap();
 
     let c = Container::boot(&root);
@@ -329,22 +300,14 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
     assert!(ok, "{out}");
     let (_, ok) = c.sh("systemctl start wavecrab.target");
     assert!(ok, "systemctl start wavecrab.target");
-    c.wait_for(
-        "all four services active",
-        Duration::from_secs(60),
-        Container::all_active,
-    );
+    c.wait_for("all four services active", Duration::from_secs(60), Container::all_active);
     for s in SERVICES {
         assert_eq!(c.prop(&format!("wavecrab-{s}.service"), "Type"), "notify");
     }
     c.wait_for("the stack walks", Duration::from_secs(60), |c| {
         let w = c.walking();
         if !w {
-            eprintln!(
-                "{}",
-                c.sh("runuser -u wavecrab -- /usr/local/bin/wavecrab top --instance robot --frames 1")
-                    .0
-            );
+            eprintln!("{}", c.sh("runuser -u wavecrab -- /usr/local/bin/wavecrab top --instance robot --frames 1").0);
         }
         w
     });
@@ -362,19 +325,11 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
         let (pid, restarts) = (c.main_pid(s), c.prop(&unit, "NRestarts"));
         let (_, ok) = c.sh(&format!("kill -9 {pid}"));
         assert!(ok);
-        c.wait_for(
-            &format!("{unit} restarted after kill -9"),
-            Duration::from_secs(30),
-            |c| {
-                let p = c.main_pid(s);
-                p != 0 && p != pid && c.prop(&unit, "NRestarts") != restarts && c.all_active()
-            },
-        );
-        c.wait_for(
-            &format!("walking again after {unit} was killed"),
-            Duration::from_secs(90),
-            Container::walking,
-        );
+        c.wait_for(&format!("{unit} restarted after kill -9"), Duration::from_secs(30), |c| {
+            let p = c.main_pid(s);
+            p != 0 && p != pid && c.prop(&unit, "NRestarts") != restarts && c.all_active()
+        });
+        c.wait_for(&format!("walking again after {unit} was killed"), Duration::from_secs(90), Container::walking);
     }
 
     // A hung coordinator: the bridge holds the legs at once, the watchdog (2 s) ends the
@@ -382,23 +337,15 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
     let restarts = c.prop("wavecrab-coordinator.service", "NRestarts");
     let (_, ok) = c.sh("systemctl kill -s SIGSTOP wavecrab-coordinator.service");
     assert!(ok);
-    c.wait_for(
-        "the servo bridge holds while the coordinator hangs",
-        Duration::from_secs(10),
-        |c| c.prop("wavecrab-servo-bridge.service", "StatusText") == "no setpoints",
-    );
-    c.wait_for(
-        "the watchdog restarts the hung coordinator",
-        Duration::from_secs(30),
-        |c| c.prop("wavecrab-coordinator.service", "NRestarts") != restarts && c.all_active(),
-    );
+    c.wait_for("the servo bridge holds while the coordinator hangs", Duration::from_secs(10), |c| {
+        c.prop("wavecrab-servo-bridge.service", "StatusText") == "no setpoints"
+    });
+    c.wait_for("the watchdog restarts the hung coordinator", Duration::from_secs(30), |c| {
+        c.prop("wavecrab-coordinator.service", "NRestarts") != restarts && c.all_active()
+    });
     let (journal, _) = c.sh("journalctl --no-pager -u wavecrab-coordinator.service");
     assert!(journal.to_lowercase().contains("watchdog"), "{journal}");
-    c.wait_for(
-        "walking again after the watchdog",
-        Duration::from_secs(90),
-        Container::walking,
-    );
+    c.wait_for("walking again after the watchdog", Duration::from_secs(90), Container::walking);
     // With every peer back, the coordinator's ticks allocate nothing (reconnections are
     // housekeeping, counted apart): its count stands still over two seconds of walking. One
     // `top` reads it at the start and the end of the window: a reader that joins while a tick
@@ -413,15 +360,8 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
         .collect();
     assert!(counts.len() >= 5, "{top}");
     // The first frame may predate the join of this very reader; from the second on, nothing.
-    assert!(
-        counts[1..].iter().all(|n| *n == counts[1]),
-        "no allocation in the coordinator's ticks: {counts:?}"
-    );
+    assert!(counts[1..].iter().all(|n| *n == counts[1]), "no allocation in the coordinator's ticks: {counts:?}");
     drop(c);
-    assert!(
-        nspawn_cgroups().is_empty(),
-        "the container's cgroups are cleaned up: {:?}",
-        nspawn_cgroups()
-    );
+    assert!(nspawn_cgroups().is_empty(), "the container's cgroups are cleaned up: {:?}", nspawn_cgroups());
     assert!(!Path::new("/run/systemd/nspawn").exists());
 }

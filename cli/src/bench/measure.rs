@@ -10,7 +10,7 @@ use anyhow::{bail, Context};
 use hdrhistogram::Histogram;
 use wavecrab_gait::{Engine, GaitParams};
 use wavecrab_messages::ipc::Stack;
-use wavecrab_messages::{process, wall_ns, ContactBatch, Feedback, Health, Setpoints, Topic};
+use wavecrab_messages::{mono_ns, process, ContactBatch, Feedback, Health, Setpoints, Topic};
 use wavecrab_rt::{now_ns, FixedRate, RtRequest};
 
 use super::*;
@@ -100,17 +100,9 @@ pub(super) fn stack_run(
     // As deployed: with the logger recording every topic.
     let rec = std::env::temp_dir().join(format!("wavecrab-{instance}.mcap"));
     let rec_s = rec.display().to_string();
-    procs.list.push((
-        "logger",
-        spawn("wavecrab-logger", &["--record", &rec_s, "--scenario", &scen_s])?,
-    ));
-    procs.list.push((
-        "servo-bridge",
-        spawn("wavecrab-servo-bridge", &["--scenario", &scen_s])?,
-    ));
-    procs
-        .list
-        .push(("contact-monitor", spawn("wavecrab-contact-monitor", &[])?));
+    procs.list.push(("logger", spawn("wavecrab-logger", &["--record", &rec_s, "--scenario", &scen_s])?));
+    procs.list.push(("servo-bridge", spawn("wavecrab-servo-bridge", &["--scenario", &scen_s])?));
+    procs.list.push(("contact-monitor", spawn("wavecrab-contact-monitor", &[])?));
     let ticks = ((args.tick_hz * seconds) as u64).to_string();
     let hz = args.tick_hz.to_string();
     let prio = args.priority.to_string();
@@ -119,18 +111,7 @@ pub(super) fn stack_run(
         "coordinator",
         spawn(
             "wavecrab-coordinator",
-            &[
-                "--scenario",
-                &scen_s,
-                "--tick-hz",
-                &hz,
-                "--max-ticks",
-                &ticks,
-                "--priority",
-                &prio,
-                "--cpu",
-                &cpu_s,
-            ],
+            &["--scenario", &scen_s, "--tick-hz", &hz, "--max-ticks", &ticks, "--priority", &prio, "--cpu", &cpu_s],
         )?,
     ));
     let mut last: [Option<Health>; 5] = [None; 5];
@@ -151,18 +132,18 @@ pub(super) fn stack_run(
             }
         }
         while let Some(f) = fb_sub.try_recv()? {
-            feedback_ns.insert(f.tick, f.publish_ns);
+            feedback_ns.insert(f.tick, f.publish_mono_ns);
         }
         while let Some(b) = cb_sub.try_recv()? {
             if let Some(f) = feedback_ns.get(&b.tick) {
-                monitor_stage.saturating_record(b.publish_ns.saturating_sub(*f).max(1));
+                monitor_stage.saturating_record(b.publish_mono_ns.saturating_sub(*f).max(1));
             }
         }
         while let Some(s) = sp_sub.try_recv()? {
             // Every feedback tick whose batch this tick consumed for the first time.
             for k in (through + 1)..=s.contacts_through_tick {
                 if let Some(f) = feedback_ns.remove(&k) {
-                    reaction.saturating_record(s.publish_ns.saturating_sub(f).max(1));
+                    reaction.saturating_record(s.publish_mono_ns.saturating_sub(f).max(1));
                 }
             }
             through = through.max(s.contacts_through_tick);
@@ -175,11 +156,7 @@ pub(super) fn stack_run(
         if let (Some(every), Some(h)) = (sample_every, last[process::COORDINATOR as usize]) {
             if last_sample.elapsed() >= every {
                 last_sample = Instant::now();
-                let rss_kib = procs
-                    .list
-                    .iter()
-                    .map(|(n, c)| (n.to_string(), rss_kib(c.id())))
-                    .collect();
+                let rss_kib = procs.list.iter().map(|(n, c)| (n.to_string(), rss_kib(c.id()))).collect();
                 let s = SoakSample {
                     t_s: started.elapsed().as_secs_f64(),
                     tick: h.tick,
@@ -278,15 +255,7 @@ pub(super) fn delivery(
     let instance = format!("bp-{}-{transport}-{mode}", std::process::id());
     let me = std::env::current_exe().context("locating wavecrab")?;
     let mut child = Command::new(me)
-        .args([
-            "bench-peer",
-            "--transport",
-            transport,
-            "--mode",
-            mode,
-            "--instance",
-            &instance,
-        ])
+        .args(["bench-peer", "--transport", transport, "--mode", mode, "--instance", &instance])
         .args(["--samples", &samples.to_string(), "--cpu", &peer_cpu.to_string()])
         .args(["--priority", &priority.to_string()])
         .stdin(Stdio::null())
@@ -314,10 +283,7 @@ pub(super) fn delivery(
     out.read_line(&mut line)?;
     let _ = child.wait();
     if line.trim().is_empty() {
-        bail!(
-            "bench peer ({transport}, {mode}) gave no result after {:?}",
-            waited.elapsed()
-        );
+        bail!("bench peer ({transport}, {mode}) gave no result after {:?}", waited.elapsed());
     }
     serde_json::from_str(line.trim()).context("bench peer result")
 }
@@ -351,14 +317,10 @@ pub mod peer {
         iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Setpoints, ()>,
         iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
     )> {
-        let sn: ServiceName = format!("raw/{instance}/setpoints")
-            .as_str()
-            .try_into()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let en: ServiceName = format!("raw/{instance}/wakeup")
-            .as_str()
-            .try_into()
-            .map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let sn: ServiceName =
+            format!("raw/{instance}/setpoints").as_str().try_into().map_err(|e| anyhow::anyhow!("{e:?}"))?;
+        let en: ServiceName =
+            format!("raw/{instance}/wakeup").as_str().try_into().map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let ps = node
             .service_builder(&sn)
             .publish_subscribe::<Setpoints>()
@@ -404,21 +366,14 @@ pub mod peer {
                 "wavecrab" => {
                     let stack = Stack::open_with(instance, "bench-send", false)?;
                     let publisher = stack.publisher::<Setpoints>(Topic::Setpoints)?;
-                    Sender::Wavecrab {
-                        _stack: stack,
-                        publisher,
-                    }
+                    Sender::Wavecrab { _stack: stack, publisher }
                 }
                 "iceoryx2" => {
                     let node = raw_node(instance, "send")?;
                     let (ps, ev) = raw_services(&node, instance)?;
                     let publisher = ps.publisher_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
                     let notifier = ev.notifier_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                    Sender::Raw {
-                        _node: node,
-                        publisher,
-                        notifier,
-                    }
+                    Sender::Raw { _node: node, publisher, notifier }
                 }
                 _ => Sender::Uds(UnixDatagram::unbound()?, uds_path(instance)),
             })
@@ -426,25 +381,20 @@ pub mod peer {
 
         /// Sends message `seq`, stamped now.
         pub fn send(&self, seq: u64) -> anyhow::Result<()> {
-            let sp = Setpoints {
-                tick: seq,
-                ..Setpoints::default()
-            };
+            let sp = Setpoints { tick: seq, ..Setpoints::default() };
             match self {
                 Sender::Wavecrab { publisher, .. } => publisher.send(&sp)?,
-                Sender::Raw {
-                    publisher, notifier, ..
-                } => {
+                Sender::Raw { publisher, notifier, .. } => {
                     let s = publisher.loan_uninit().map_err(|e| anyhow::anyhow!("{e:?}"))?;
                     let mut v = sp;
-                    v.publish_ns = wall_ns();
+                    v.publish_mono_ns = mono_ns();
                     s.write_payload(v).send().map_err(|e| anyhow::anyhow!("{e:?}"))?;
                     notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
                 }
                 Sender::Uds(sock, path) => {
                     // A datagram of the payload's size: the stamp, then zeros.
                     let mut buf = [0u8; core::mem::size_of::<Setpoints>()];
-                    buf[..8].copy_from_slice(&wall_ns().to_le_bytes());
+                    buf[..8].copy_from_slice(&mono_ns().to_le_bytes());
                     buf[8..16].copy_from_slice(&seq.to_le_bytes());
                     sock.send_to(&buf, path)?;
                 }
@@ -476,10 +426,10 @@ pub mod peer {
         let mut h = histogram();
         let want = samples as u64 + 50;
         let mut got = 0u64;
-        fn record(got: &mut u64, publish_ns: u64, h: &mut Histogram<u64>) {
+        fn record(got: &mut u64, publish_mono_ns: u64, h: &mut Histogram<u64>) {
             *got += 1;
             if *got > 50 {
-                h.saturating_record(wall_ns().saturating_sub(publish_ns).max(1));
+                h.saturating_record(mono_ns().saturating_sub(publish_mono_ns).max(1));
             }
         }
         let deadline = Instant::now() + Duration::from_secs(60);
@@ -497,7 +447,7 @@ pub mod peer {
                         sub.wait(Duration::from_millis(100))?;
                     }
                     while let Some(s) = sub.try_recv()? {
-                        record(&mut got, s.publish_ns, &mut h);
+                        record(&mut got, s.publish_mono_ns, &mut h);
                     }
                 }
             }
@@ -518,7 +468,7 @@ pub mod peer {
                         }
                     }
                     while let Ok(Some(s)) = sub.receive() {
-                        record(&mut got, s.payload().publish_ns, &mut h);
+                        record(&mut got, s.payload().publish_mono_ns, &mut h);
                     }
                 }
             }

@@ -94,9 +94,8 @@ pub struct Stats {
 }
 
 /// Quantiles of the `cdf` of [`Stats`].
-const CDF_QUANTILES: [f64; 15] = [
-    0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99, 0.995, 0.999, 0.9995, 0.9999, 1.0,
-];
+const CDF_QUANTILES: [f64; 15] =
+    [0.0, 0.01, 0.05, 0.1, 0.25, 0.5, 0.75, 0.9, 0.95, 0.99, 0.995, 0.999, 0.9995, 0.9999, 1.0];
 
 impl Stats {
     fn of(h: &Histogram<u64>) -> Self {
@@ -109,10 +108,7 @@ impl Stats {
             p99_us: h.value_at_quantile(0.99) as f64 / 1e3,
             p999_us: h.value_at_quantile(0.999) as f64 / 1e3,
             max_us: h.max() as f64 / 1e3,
-            cdf: CDF_QUANTILES
-                .iter()
-                .map(|q| [*q, h.value_at_quantile(*q) as f64 / 1e3])
-                .collect(),
+            cdf: CDF_QUANTILES.iter().map(|q| [*q, h.value_at_quantile(*q) as f64 / 1e3]).collect(),
         }
     }
 }
@@ -137,22 +133,12 @@ pub struct Target {
 impl Target {
     /// Met when `measured <= limit`.
     fn at_most(what: impl Into<String>, measured: f64, limit: f64) -> Self {
-        Self {
-            what: what.into(),
-            measured,
-            limit,
-            met: measured <= limit,
-        }
+        Self { what: what.into(), measured, limit, met: measured <= limit }
     }
 
     /// Met when `measured >= limit`.
     fn at_least(what: impl Into<String>, measured: f64, limit: f64) -> Self {
-        Self {
-            what: what.into(),
-            measured,
-            limit,
-            met: measured >= limit,
-        }
+        Self { what: what.into(), measured, limit, met: measured >= limit }
     }
 }
 
@@ -198,21 +184,9 @@ pub struct Results {
 /// the baseline) and the shipped hardware descriptions with their buses emulated.
 pub const WIRE_BACKENDS: [(&str, &str, Option<&str>); 4] = [
     ("fake_cycle", "fake", None),
-    (
-        "dynamixel_pty",
-        "rimho-dynamixel.toml",
-        Some(include_str!("../../../deploy/hardware/rimho-dynamixel.toml")),
-    ),
-    (
-        "canopen_memory",
-        "revolute-canopen.toml",
-        Some(include_str!("../../../deploy/hardware/revolute-canopen.toml")),
-    ),
-    (
-        "mit_memory",
-        "revolute-mit.toml",
-        Some(include_str!("../../../deploy/hardware/revolute-mit.toml")),
-    ),
+    ("dynamixel_pty", "rimho-dynamixel.toml", Some(include_str!("../../../deploy/hardware/rimho-dynamixel.toml"))),
+    ("canopen_memory", "revolute-canopen.toml", Some(include_str!("../../../deploy/hardware/revolute-canopen.toml"))),
+    ("mit_memory", "revolute-mit.toml", Some(include_str!("../../../deploy/hardware/revolute-mit.toml"))),
 ];
 
 /// Delivery transports measured.
@@ -234,11 +208,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         bail!("--cpu {cpu}: this machine has {cores} CPUs");
     }
     let send_cpu = if cores > 1 { (cpu + cores - 1) % cores } else { 0 };
-    let (loop_s, delivery_n, compute_n) = if args.quick {
-        (4.0, 1500, 20_000)
-    } else {
-        (30.0, 20_000, 200_000)
-    };
+    let (loop_s, delivery_n, compute_n) = if args.quick { (4.0, 1500, 20_000) } else { (30.0, 20_000, 200_000) };
     let req = RtRequest {
         fifo_priority: (args.priority > 0).then_some(args.priority),
         cpu: Some(cpu),
@@ -248,20 +218,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let mut metrics = BTreeMap::new();
     eprintln!("wavecrab bench: engine tick ({compute_n} ticks)");
     metrics.insert("compute.engine_tick".to_owned(), Stats::of(&engine_tick(compute_n)));
-    eprintln!(
-        "wavecrab bench: bare clock_nanosleep loop, {loop_s} s at {} Hz on CPU {cpu}",
-        args.tick_hz
-    );
+    eprintln!("wavecrab bench: bare clock_nanosleep loop, {loop_s} s at {} Hz on CPU {cpu}", args.tick_hz);
     let (bare, rt) = bare_loop(args.tick_hz, loop_s, &req);
     metrics.insert("loop.bare".to_owned(), Stats::of(&bare));
     eprintln!("wavecrab bench: the coordinator's loop with the stack, {loop_s} s");
     let stack = stack_run(args, loop_s, cpu, None)?;
     metrics.insert("loop.coordinator".to_owned(), stack.coordinator);
     metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&stack.reaction));
-    metrics.insert(
-        "reaction.feedback_to_contacts".to_owned(),
-        Stats::of(&stack.monitor_stage),
-    );
+    metrics.insert("reaction.feedback_to_contacts".to_owned(), Stats::of(&stack.monitor_stage));
     for t in TRANSPORTS {
         for m in MODES {
             eprintln!("wavecrab bench: delivery {t}, {m} ({delivery_n} messages)");
@@ -299,16 +263,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         );
         let r50 = ratio(w.p50_us, raw.p50_us);
         let r99 = ratio(w.p99_us, raw.p99_us);
-        targets.push(Target::at_most(
-            format!("delivery ({mode}) p50, wavecrab / raw iceoryx2"),
-            r50,
-            1.1,
-        ));
-        targets.push(Target::at_most(
-            format!("delivery ({mode}) p99, wavecrab / raw iceoryx2"),
-            r99,
-            1.1,
-        ));
+        targets.push(Target::at_most(format!("delivery ({mode}) p50, wavecrab / raw iceoryx2"), r50, 1.1));
+        targets.push(Target::at_most(format!("delivery ({mode}) p99, wavecrab / raw iceoryx2"), r99, 1.1));
         let speedup = ratio(uds.p50_us, w.p50_us);
         targets.push(Target::at_least(
             format!("delivery ({mode}) p50, Unix socket / wavecrab (speed-up)"),
@@ -346,10 +302,7 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
     let cpu = args.cpu.unwrap_or(cores - 1);
     let seconds = minutes * 60.0;
     let every = Duration::from_secs_f64((seconds / 20.0).clamp(5.0, 60.0));
-    eprintln!(
-        "wavecrab bench: soak, the stack in real time for {minutes} min at {} Hz on CPU {cpu}",
-        args.tick_hz
-    );
+    eprintln!("wavecrab bench: soak, the stack in real time for {minutes} min at {} Hz on CPU {cpu}", args.tick_hz);
     let run = stack_run(args, seconds, cpu, Some(every))?;
     let mut metrics = BTreeMap::new();
     metrics.insert("loop.coordinator".to_owned(), run.coordinator);
@@ -362,11 +315,7 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
             (Some(a), Some(b)) => *b as f64 - *a as f64,
             _ => 0.0,
         };
-        targets.push(Target::at_most(
-            format!("RSS growth over the soak, {name}, KiB"),
-            growth,
-            1024.0,
-        ));
+        targets.push(Target::at_most(format!("RSS growth over the soak, {name}, KiB"), growth, 1024.0));
         targets.push(Target::at_most(
             format!("allocations per loop iteration, {name}"),
             p.allocations_per_iteration,

@@ -18,11 +18,8 @@ pub fn table(r: &Results) -> String {
         f.governor.as_deref().unwrap_or("unreadable"),
         r.rt
     );
-    let _ = writeln!(
-        s,
-        "{:<38} {:>9} {:>10} {:>10} {:>10} {:>10}",
-        "metric (us)", "samples", "p50", "p99", "p99.9", "max"
-    );
+    let _ =
+        writeln!(s, "{:<38} {:>9} {:>10} {:>10} {:>10} {:>10}", "metric (us)", "samples", "p50", "p99", "p99.9", "max");
     for (k, v) in &r.metrics {
         let _ = writeln!(
             s,
@@ -44,11 +41,7 @@ pub fn table(r: &Results) -> String {
     }
     if let Some(base) = r.metrics.get("wire.fake_cycle") {
         let _ = writeln!(s, "setpoint to wire, against the fake backend's cycle (same run):");
-        for (k, v) in r
-            .metrics
-            .iter()
-            .filter(|(k, _)| k.starts_with("wire.") && *k != "wire.fake_cycle")
-        {
+        for (k, v) in r.metrics.iter().filter(|(k, _)| k.starts_with("wire.") && *k != "wire.fake_cycle") {
             let _ = writeln!(
                 s,
                 "  {:<36} p50 {:>8.2} us ({:>6.2}x)  p99 {:>8.2} us ({:>6.2}x)  max {:>9.2} us",
@@ -91,10 +84,7 @@ pub fn svg(r: &Results) -> String {
                 .x_label_area_size(35)
                 .y_label_area_size(60)
                 .build_cartesian_2d((0.05f64..hi).log_scale(), 0.0f64..1.0f64)?;
-            c.configure_mesh()
-                .x_desc("latency (us, log scale)")
-                .y_desc("fraction of samples at or below")
-                .draw()?;
+            c.configure_mesh().x_desc("latency (us, log scale)").y_desc("fraction of samples at or below").draw()?;
             for (i, (k, v)) in r.metrics.iter().enumerate() {
                 let color = Palette99::pick(i).to_rgba();
                 let pts: Vec<(f64, f64)> = if v.cdf.is_empty() {

@@ -27,10 +27,7 @@ pub fn repo() -> PathBuf {
 
 /// Where the built binaries are (the services beside `wavecrab`).
 pub fn bin_dir() -> PathBuf {
-    PathBuf::from(env!("CARGO_BIN_EXE_wavecrab"))
-        .parent()
-        .unwrap()
-        .to_owned()
+    PathBuf::from(env!("CARGO_BIN_EXE_wavecrab")).parent().unwrap().to_owned()
 }
 
 /// A service's binary (`coordinator`, `servo-bridge`, `contact-monitor`, `logger`).
@@ -39,10 +36,7 @@ pub fn service_exe(service: &str) -> PathBuf {
 }
 
 pub fn scenario(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .join("..")
-        .join("scenarios")
-        .join(format!("{name}.toml"))
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("scenarios").join(format!("{name}.toml"))
 }
 
 /// This test process's temporary folder.
@@ -76,14 +70,8 @@ pub fn pids_of(instance: &str) -> Vec<i32> {
             continue;
         };
         let args: Vec<&[u8]> = cmd.split(|b| *b == 0).collect();
-        let is_service = args
-            .first()
-            .is_some_and(|a| String::from_utf8_lossy(a).contains("wavecrab-"));
-        if is_service
-            && args
-                .windows(2)
-                .any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes())
-        {
+        let is_service = args.first().is_some_and(|a| String::from_utf8_lossy(a).contains("wavecrab-"));
+        if is_service && args.windows(2).any(|w| w[0] == b"--instance" && w[1] == instance.as_bytes()) {
             pids.push(pid);
         }
     }
@@ -95,22 +83,15 @@ pub fn pid_of(instance: &str, binary: &str) -> Option<i32> {
     pids_of(instance).into_iter().find(|pid| {
         std::fs::read(format!("/proc/{pid}/cmdline"))
             .ok()
-            .and_then(|c| {
-                c.split(|b| *b == 0)
-                    .next()
-                    .map(|a| String::from_utf8_lossy(a).into_owned())
-            })
+            .and_then(|c| c.split(|b| *b == 0).next().map(|a| String::from_utf8_lossy(a).into_owned()))
             .is_some_and(|a| a.ends_with(binary))
     })
 }
 
 /// The offline simulator's JSON report of a scenario at 500 Hz.
 pub fn sim(name: &str) -> Value {
-    let out = wavecrab()
-        .args(["sim", "--tick-hz", "500", "--json", "-", "--scenario"])
-        .arg(scenario(name))
-        .output()
-        .unwrap();
+    let out =
+        wavecrab().args(["sim", "--tick-hz", "500", "--json", "-", "--scenario"]).arg(scenario(name)).output().unwrap();
     assert!(out.status.success());
     serde_json::from_slice(&out.stdout).unwrap()
 }
@@ -121,10 +102,7 @@ pub fn same_results(a: &Value, b: &Value, tol_mm: f64) {
     assert_eq!(ca.len(), cb.len());
     for (x, y) in ca.iter().zip(cb) {
         assert_eq!(x["min_lsm_event"], y["min_lsm_event"]);
-        assert!(
-            (x["min_lsm_mm"].as_f64().unwrap() - y["min_lsm_mm"].as_f64().unwrap()).abs() < tol_mm,
-            "{x} vs {y}"
-        );
+        assert!((x["min_lsm_mm"].as_f64().unwrap() - y["min_lsm_mm"].as_f64().unwrap()).abs() < tol_mm, "{x} vs {y}");
     }
     let (ka, kb) = (a["controls"].as_array().unwrap(), b["controls"].as_array().unwrap());
     assert_eq!(ka.len(), kb.len(), "{ka:?}\nvs\n{kb:?}");
@@ -133,9 +111,6 @@ pub fn same_results(a: &Value, b: &Value, tol_mm: f64) {
             (&x["kind"], &x["leg"], &x["cycle"], &x["steps"]),
             (&y["kind"], &y["leg"], &y["cycle"], &y["steps"])
         );
-        assert!(
-            (x["stroke_mm"].as_f64().unwrap() - y["stroke_mm"].as_f64().unwrap()).abs() < tol_mm,
-            "{x} vs {y}"
-        );
+        assert!((x["stroke_mm"].as_f64().unwrap() - y["stroke_mm"].as_f64().unwrap()).abs() < tol_mm, "{x} vs {y}");
     }
 }

@@ -72,13 +72,7 @@ impl Detector {
             l.nc_t = f64::NAN;
             l.end_t = f64::NAN;
         }
-        Self {
-            s,
-            legs,
-            gaps: 0,
-            stuck_legs: 0,
-            last_tick: 0,
-        }
+        Self { s, legs, gaps: 0, stuck_legs: 0, last_tick: 0 }
     }
 
     /// Notes the tick of a feedback sample, fresh or repeated: a tick that does not follow
@@ -94,17 +88,9 @@ impl Detector {
     /// at (if known); `dt_s` is the time since the previous fresh sample. Returns what it
     /// concluded.
     pub fn update(&mut self, fb: &Feedback, sp: Option<&Setpoints>, dt_s: f64) -> ContactBatch {
-        let mut out = ContactBatch {
-            version: VERSION,
-            tick: fb.tick,
-            ..ContactBatch::default()
-        };
+        let mut out = ContactBatch { version: VERSION, tick: fb.tick, ..ContactBatch::default() };
         // When the values were measured (older feedback carries no stamp: the tick's end).
-        let t_sample = if fb.sample_tick != 0 && fb.sample_t_s.is_finite() {
-            fb.sample_t_s
-        } else {
-            fb.t_s
-        };
+        let t_sample = if fb.sample_tick != 0 && fb.sample_t_s.is_finite() { fb.sample_t_s } else { fb.t_s };
         let legs = (fb.legs as usize).min(MAX_LEGS);
         for i in 0..legs {
             let leg_state = sp.map(|s| s.leg_state[i]);
@@ -180,21 +166,9 @@ impl Detector {
                     t.loaded = contact_now;
                     t.run = 0;
                     if contact_now {
-                        let kind = if t.edge_early {
-                            contact_kind::EARLY_CONTACT
-                        } else {
-                            contact_kind::TOUCH_DOWN
-                        };
+                        let kind = if t.edge_early { contact_kind::EARLY_CONTACT } else { contact_kind::TOUCH_DOWN };
                         t.end_decided = true;
-                        push(
-                            &mut out,
-                            ContactEvent {
-                                leg: i as u8 + 1,
-                                kind,
-                                t_s: t.edge_t,
-                                pos_mm: t.edge_pos,
-                            },
-                        );
+                        push(&mut out, ContactEvent { leg: i as u8 + 1, kind, t_s: t.edge_t, pos_mm: t.edge_pos });
                     }
                 }
             } else {
@@ -209,12 +183,7 @@ impl Detector {
                 t.end_decided = true;
                 push(
                     &mut out,
-                    ContactEvent {
-                        leg: i as u8 + 1,
-                        kind: contact_kind::NO_CONTACT,
-                        t_s: t.nc_t,
-                        pos_mm: t.nc_pos,
-                    },
+                    ContactEvent { leg: i as u8 + 1, kind: contact_kind::NO_CONTACT, t_s: t.nc_t, pos_mm: t.nc_pos },
                 );
             }
         }
@@ -234,13 +203,7 @@ mod tests {
     use super::*;
 
     fn fb(tick: u64, force: f64, z: f64, edge: f64) -> Feedback {
-        let mut f = Feedback {
-            version: VERSION,
-            legs: 1,
-            tick,
-            t_s: tick as f64 * 0.002,
-            ..Feedback::default()
-        };
+        let mut f = Feedback { version: VERSION, legs: 1, tick, t_s: tick as f64 * 0.002, ..Feedback::default() };
         f.contact_force_n[0] = force;
         f.foot_mm[0] = PointMm { x: 0.0, y: 0.0, z };
         f.contact_edge_t_s[0] = edge;
@@ -248,11 +211,7 @@ mod tests {
     }
 
     fn sp(state: u8, z: f64) -> Setpoints {
-        let mut s = Setpoints {
-            version: VERSION,
-            legs: 1,
-            ..Setpoints::default()
-        };
+        let mut s = Setpoints { version: VERSION, legs: 1, ..Setpoints::default() };
         s.leg_state[0] = state;
         s.foot_mm[0].z = z;
         // Transfers end at the base plane, 400 mm down.
@@ -262,26 +221,14 @@ mod tests {
         s
     }
 
-    const S: Settings = Settings {
-        force_threshold_n: 20.0,
-        debounce: 2,
-        tracking_mm: 2.0,
-    };
+    const S: Settings = Settings { force_threshold_n: 20.0, debounce: 2, tracking_mm: 2.0 };
 
     #[test]
     fn a_debounced_touch_down_carries_the_sensor_edge_time() {
         let mut d = Detector::new(S);
         // The foot lifts (confirmed after two samples) and moves in transfer.
-        assert_eq!(
-            d.update(&fb(1, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002)
-                .count,
-            0
-        );
-        assert_eq!(
-            d.update(&fb(2, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002)
-                .count,
-            0
-        );
+        assert_eq!(d.update(&fb(1, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002).count, 0);
+        assert_eq!(d.update(&fb(2, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002).count, 0);
         let b = d.update(&fb(3, 100.0, -380.0, 0.00521), Some(&sp(1, -380.5)), 0.002);
         assert_eq!(b.count, 0, "one sample is not enough");
         let b = d.update(&fb(4, 100.0, -380.0, f64::NAN), Some(&sp(1, -381.0)), 0.002);
@@ -296,9 +243,7 @@ mod tests {
         let mut d = Detector::new(S);
         let mut events = 0;
         for (k, f) in [100.0, 0.0, 100.0, 100.0, 100.0].iter().enumerate() {
-            events += d
-                .update(&fb(k as u64 + 1, *f, -400.0, f64::NAN), Some(&sp(0, -400.0)), 0.002)
-                .count;
+            events += d.update(&fb(k as u64 + 1, *f, -400.0, f64::NAN), Some(&sp(0, -400.0)), 0.002).count;
         }
         assert_eq!(events, 0, "still standing");
     }
@@ -310,11 +255,7 @@ mod tests {
         d.update(&fb(2, 0.0, -350.0, f64::NAN), Some(&sp(1, -350.0)), 0.002);
         let b = d.update(&fb(3, 0.0, -400.0, f64::NAN), Some(&sp(2, -400.0)), 0.002);
         assert_eq!((b.count, b.events[0].kind), (1, contact_kind::NO_CONTACT));
-        assert_eq!(
-            d.update(&fb(4, 0.0, -401.0, f64::NAN), Some(&sp(2, -401.0)), 0.002)
-                .count,
-            0
-        );
+        assert_eq!(d.update(&fb(4, 0.0, -401.0, f64::NAN), Some(&sp(2, -401.0)), 0.002).count, 0);
     }
 
     /// Feedback measured at `tick` (stamped), the leg's transfer ending at 1.0 s.
@@ -356,11 +297,7 @@ mod tests {
         assert_eq!(b.count, 0);
         let b = d.update(&stamped(501, 0.0, -400.07), Some(&sp(2, -400.07)), 0.002);
         assert_eq!((b.count, b.events[0].kind), (1, contact_kind::NO_CONTACT));
-        assert!(
-            (b.events[0].t_s - 1.0).abs() < 1e-9,
-            "the end of the transfer: {}",
-            b.events[0].t_s
-        );
+        assert!((b.events[0].t_s - 1.0).abs() < 1e-9, "the end of the transfer: {}", b.events[0].t_s);
     }
 
     #[test]
@@ -414,13 +351,7 @@ mod tests {
         // Down again: the foot stops on the ground at -380 while its setpoint goes on down;
         // the tracking error reports the touch-down (at the first blocked sample).
         let mut got = Vec::new();
-        for (zf, zs) in [
-            (-375.0, -375.0),
-            (-380.0, -380.0),
-            (-380.0, -383.0),
-            (-380.0, -386.0),
-            (-380.0, -389.0),
-        ] {
+        for (zf, zs) in [(-375.0, -375.0), (-380.0, -380.0), (-380.0, -383.0), (-380.0, -386.0), (-380.0, -389.0)] {
             let b = d.update(&fb(k, 100.0, zf, f64::NAN), Some(&sp(1, zs)), 0.002);
             got.extend(b.events[..b.count as usize].iter().copied());
             k += 1;
@@ -447,9 +378,7 @@ mod tests {
         ];
         let mut events = 0;
         for (k, (f, z)) in samples.iter().enumerate() {
-            events += d
-                .update(&fb(k as u64 + 2, *f, *z, f64::NAN), Some(&sp(1, *z)), 0.002)
-                .count;
+            events += d.update(&fb(k as u64 + 2, *f, *z, f64::NAN), Some(&sp(1, *z)), 0.002).count;
         }
         assert_eq!(d.stuck_legs, 0);
         assert_eq!(events, 1, "the early contact on the protrusion");

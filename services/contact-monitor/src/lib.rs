@@ -23,11 +23,7 @@ pub struct Monitor {
 impl Monitor {
     /// A monitor with these detection settings.
     pub fn new(s: detect::Settings) -> Self {
-        Self {
-            det: detect::Detector::new(s),
-            ring: [Setpoints::default(); RING],
-            last_sample: (0, 0, 0.0),
-        }
+        Self { det: detect::Detector::new(s), ring: [Setpoints::default(); RING], last_sample: (0, 0, 0.0) }
     }
 
     /// Keeps setpoints to read later feedback against (other versions are passed over).
@@ -46,11 +42,7 @@ impl Monitor {
         let sample_tick = if fb.sample_tick != 0 { fb.sample_tick } else { fb.tick };
         let sample_t = if fb.sample_tick != 0 { fb.sample_t_s } else { fb.t_s };
         let mut batch = if (fb.run_id, sample_tick) == (self.last_sample.0, self.last_sample.1) {
-            ContactBatch {
-                version: VERSION,
-                tick: fb.tick,
-                ..ContactBatch::default()
-            }
+            ContactBatch { version: VERSION, tick: fb.tick, ..ContactBatch::default() }
         } else {
             let sp = &self.ring[(sample_tick as usize) % RING];
             let sp = (sp.tick == sample_tick && sp.run_id == fb.run_id).then_some(sp);

@@ -7,14 +7,12 @@ use clap::Parser;
 use std::process::ExitCode;
 use std::time::{Duration, Instant};
 
+use wavecrab_messages::ipc::reconnect;
 use wavecrab_messages::{process, reason, state, ContactBatch, Feedback, Health, Setpoints, Topic, VERSION};
 
+/// Detects foot contacts from servo feedback.
 #[derive(Parser, Debug)]
-#[command(
-    name = "wavecrab-contact-monitor",
-    version,
-    about = "Detects foot contacts from servo feedback"
-)]
+#[command(name = "wavecrab-contact-monitor", version)]
 struct Args {
     #[command(flatten)]
     common: wavecrab_service::Common,
@@ -56,10 +54,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         return wavecrab_service::usage(format!("--debounce must be from 1 to 50, got {}", args.debounce));
     }
     if !(args.tracking_mm.is_finite() && args.tracking_mm >= 0.0) {
-        return wavecrab_service::usage(format!(
-            "--tracking-mm must be 0 (off) or positive, got {}",
-            args.tracking_mm
-        ));
+        return wavecrab_service::usage(format!("--tracking-mm must be 0 (off) or positive, got {}", args.tracking_mm));
     }
     if let Some(code) = wavecrab_service::validated("contact-monitor") {
         return Ok(code);
@@ -103,14 +98,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         feedback_sub.wait(Duration::from_millis(20))?;
         // Connect to peers that joined or restarted first (allocates, counted apart).
-        let t0 = wavecrab_rt::now_ns();
-        wavecrab_rt::alloc_count::housekeeping(|| -> Result<(), wavecrab_messages::ipc::IpcError> {
-            feedback_sub.update_connections()?;
-            setpoints_sub.update_connections()?;
-            contacts_pub.update_connections()?;
-            health_pub.update_connections()
-        })?;
-        reconnect_max_ns = reconnect_max_ns.max(wavecrab_rt::now_ns() - t0);
+        let took_ns = reconnect(&[&feedback_sub, &setpoints_sub, &contacts_pub, &health_pub])?;
+        reconnect_max_ns = reconnect_max_ns.max(took_ns);
         while let Some(sp) = setpoints_sub.try_recv()? {
             mon.setpoints(&sp);
         }

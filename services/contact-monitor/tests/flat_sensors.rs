@@ -26,24 +26,10 @@ fn walk(
     let mut params = scenario.params;
     params.touchdown_tolerance_mm = params.touchdown_tolerance_mm.max(model.landing_tolerance_mm(0.0));
     let mut engine = Engine::new(params, TICK_HZ, model.contact_latency_ticks(debounce, 0));
-    let mut fake = Fake::new(
-        scenario,
-        FakeSensor {
-            model,
-            seed: 7,
-            ..FakeSensor::CLEAN
-        },
-    );
-    let mut mon = Monitor::new(detect::Settings {
-        force_threshold_n: THRESHOLD_N,
-        debounce,
-        tracking_mm: 2.0,
-    });
+    let mut fake = Fake::new(scenario, FakeSensor { model, seed: 7, ..FakeSensor::CLEAN });
+    let mut mon = Monitor::new(detect::Settings { force_threshold_n: THRESHOLD_N, debounce, tracking_mm: 2.0 });
     let start = wavecrab_gait::engine::initial_pose(params);
-    let mut fb = Feedback {
-        version: VERSION,
-        ..Feedback::default()
-    };
+    let mut fb = Feedback { version: VERSION, ..Feedback::default() };
     // The bridge holds before the first setpoints.
     fake.cycle(0.0, 0.0, &start[..params.legs], &mut fb).unwrap();
     let mut inputs = Vec::new();
@@ -63,19 +49,14 @@ fn walk(
         for i in 0..params.legs {
             targets[i] = sp.foot_mm[i].into();
         }
-        fake.cycle(last_t, sp.t_s - last_t, &targets[..params.legs], &mut fb)
-            .unwrap();
+        fake.cycle(last_t, sp.t_s - last_t, &targets[..params.legs], &mut fb).unwrap();
         last_t = sp.t_s;
         fb.tick = sp.tick;
         fb.run_id = 1;
         fb.sample_tick = sp.tick.saturating_sub(fake.sample_lag());
         let batch = mon.feedback(&fb);
         contacts.extend(batch.events[..batch.count as usize].iter().map(|e| (sp.tick, *e)));
-        let mut buf = [wavecrab_gait::ContactReport {
-            leg: 1,
-            t_s: 0.0,
-            pos_mm: Vec3::zeros(),
-        }; MAX_LEGS];
+        let mut buf = [wavecrab_gait::ContactReport { leg: 1, t_s: 0.0, pos_mm: Vec3::zeros() }; MAX_LEGS];
         let n = batch.touchdowns(&mut buf);
         inputs.clear();
         inputs.extend_from_slice(&buf[..n]);
@@ -90,20 +71,14 @@ fn flat() -> Scenario {
 fn assert_no_adaptation(events: &[wavecrab_gait::Event], contacts: &[(u64, wavecrab_messages::ContactEvent)]) {
     for e in events {
         assert!(
-            matches!(
-                e.kind,
-                EventKind::LiftOff { .. } | EventKind::TouchDown { early: false, .. }
-            ),
+            matches!(e.kind, EventKind::LiftOff { .. } | EventKind::TouchDown { early: false, .. }),
             "flat ground gave {:?} on leg {} at {:.4} s",
             e.kind,
             e.leg,
             e.t_s
         );
     }
-    let touch_downs = events
-        .iter()
-        .filter(|e| matches!(e.kind, EventKind::TouchDown { .. }))
-        .count();
+    let touch_downs = events.iter().filter(|e| matches!(e.kind, EventKind::TouchDown { .. })).count();
     assert!(touch_downs >= 4, "a whole cycle of landings: {touch_downs}");
     for (tick, c) in contacts {
         assert_eq!(
@@ -120,11 +95,7 @@ fn assert_no_adaptation(events: &[wavecrab_gait::Event], contacts: &[(u64, wavec
 /// timestamps, read with the default debounce.
 #[test]
 fn a_rigid_quantized_foot_walks_flat_ground_without_adaptations() {
-    let model = SensorModel {
-        quantum_mm: 1.0 / 204.8,
-        edge_timestamp: false,
-        ..SensorModel::IDEAL
-    };
+    let model = SensorModel { quantum_mm: 1.0 / 204.8, edge_timestamp: false, ..SensorModel::IDEAL };
     let (events, contacts) = walk(&flat(), model, 2, 1.3);
     assert_no_adaptation(&events, &contacts);
 }

@@ -8,6 +8,7 @@ use std::time::{Duration, Instant};
 
 use wavecrab_gait::{ContactReport, GaitParams, Vec3, Walk};
 use wavecrab_messages::ipc::Stack;
+use wavecrab_messages::ipc::{reconnect, Port};
 use wavecrab_messages::{
     command_kind, process, reason, state, Command, CommandReply, ContactBatch, CoordinatorConfig, Feedback, GaitEvent,
     Health, Setpoints, Topic, MAX_LEGS, VERSION,
@@ -18,12 +19,9 @@ use wavecrab_scenario::Scenario;
 #[global_allocator]
 static ALLOC: wavecrab_rt::alloc_count::Counting = wavecrab_rt::alloc_count::Counting;
 
+/// Runs the gait engine and publishes leg setpoints.
 #[derive(Parser, Debug)]
-#[command(
-    name = "wavecrab-coordinator",
-    version,
-    about = "Runs the gait engine and publishes leg setpoints"
-)]
+#[command(name = "wavecrab-coordinator", version)]
 struct Args {
     /// Scenario or configuration file with the `[gait]` table.
     #[arg(long)]
@@ -102,10 +100,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         return usage(format!("--tick-hz must be from 10 to 20000, got {}", args.tick_hz));
     }
     if !(args.time_scale.is_finite() && args.time_scale > 0.0 && args.time_scale <= 1000.0) {
-        return usage(format!(
-            "--time-scale must be above 0 and at most 1000, got {}",
-            args.time_scale
-        ));
+        return usage(format!("--time-scale must be above 0 and at most 1000, got {}", args.time_scale));
     }
     if let Err(code) = wavecrab_service::check_instance(&args.common.instance) {
         return Ok(code);
@@ -121,10 +116,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     for (flag, v) in [("--end-cycles", args.end_cycles), ("--end-time-s", args.end_time_s)] {
         if v.is_some_and(|v| !(v.is_finite() && v > 0.0)) {
-            return usage(format!(
-                "{flag} must be a positive number, got {}",
-                v.unwrap_or_default()
-            ));
+            return usage(format!("{flag} must be a positive number, got {}", v.unwrap_or_default()));
         }
     }
     if let Some(code) = wavecrab_service::validated("coordinator") {
@@ -192,9 +184,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     // What the sensors need: every transfer's end is decided with the report of a touch-down
     // at that end in hand, and a landing within the sensors' tolerance of it is on time.
-    params.touchdown_tolerance_mm = args
-        .landing_tolerance_mm
-        .unwrap_or(params.touchdown_tolerance_mm.max(bridge_tolerance_mm));
+    params.touchdown_tolerance_mm =
+        args.landing_tolerance_mm.unwrap_or(params.touchdown_tolerance_mm.max(bridge_tolerance_mm));
 
     drop(health_sub);
     let rt = match wavecrab_service::preflight(&args.rt) {
@@ -206,14 +197,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // normal-priority process on a loaded machine can wait that long to run. The window only
     // delays when decisions become final (the setpoints follow the provisional present),
     // so it is cheap. Lockstep waits for each batch: none.
-    let delivery = if args.lockstep {
-        0
-    } else {
-        (DELIVERY_S * args.tick_hz * args.time_scale).ceil() as u32
-    };
-    let latency = args
-        .contact_latency_ticks
-        .unwrap_or_else(|| sensor.contact_latency_ticks(debounce, delivery));
+    let delivery = if args.lockstep { 0 } else { (DELIVERY_S * args.tick_hz * args.time_scale).ceil() as u32 };
+    let latency = args.contact_latency_ticks.unwrap_or_else(|| sensor.contact_latency_ticks(debounce, delivery));
     if latency > wavecrab_gait::engine::MAX_LATENCY_TICKS {
         return usage(format!(
             "--contact-latency-ticks: {latency} exceeds the engine's window of {} ticks",
@@ -276,7 +261,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         feedback_delay_samples: sensor.delay_samples,
         feedback_every_ticks: sensor.every_ticks,
         debounce,
-        publish_ns: 0,
+        publish_mono_ns: 0,
     };
     config_pub.send(&config)?;
     let (heartbeat, supervisor) = wavecrab_service::supervise("coordinator", &stop)?;
@@ -296,11 +281,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // that makes its events final).
     let mut end_tick: Option<u64> = None;
     let health_every = ((args.tick_hz / 10.0).round() as u64).max(1);
-    let mut inputs = [ContactReport {
-        leg: 1,
-        t_s: 0.0,
-        pos_mm: Default::default(),
-    }; 64];
+    let mut inputs = [ContactReport { leg: 1, t_s: 0.0, pos_mm: Default::default() }; 64];
     let mut last_batch: u64 = 0;
     let mut dropped: u64 = 0;
 
@@ -314,27 +295,25 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // operator stopped the gait (then a returning feedback does not restart it).
     let watch_feedback = !args.lockstep && args.feedback_timeout_periods > 0;
     // At least 100 ms of wall clock, whatever the rate and time scale.
-    let feedback_timeout_ticks = args
-        .feedback_timeout_periods
-        .max((0.1 * args.tick_hz * args.time_scale).ceil() as u64);
+    let feedback_timeout_ticks =
+        args.feedback_timeout_periods.max((0.1 * args.tick_hz * args.time_scale).ceil() as u64);
     let mut fault_stopped = false;
     let mut operator_stopped = false;
     // Housekeeping, before a tick's work: connect to peers that joined or restarted (this
     // maps their shared memory and allocates, counted apart), so that the tick's sends and
     // receives find nothing new to connect.
     let mut reconnect_max_ns = 0u64;
+    // The contact batches that came in, into this tick's inputs.
+    macro_rules! take_contacts {
+        ($n:ident) => {
+            drain(&contacts_sub, run_id, &mut inputs, &mut $n, &mut last_batch, &mut dropped)?
+        };
+    }
     macro_rules! housekeep {
         () => {{
-            let t0 = wavecrab_rt::now_ns();
-            alloc_count::housekeeping(|| -> Result<(), wavecrab_messages::ipc::IpcError> {
-                setpoints_pub.update_connections()?;
-                events_pub.update_connections()?;
-                health_pub.update_connections()?;
-                config_pub.update_connections()?;
-                contacts_sub.update_connections()?;
-                feedback_sub.update_connections()
-            })?;
-            reconnect_max_ns = reconnect_max_ns.max(wavecrab_rt::now_ns() - t0);
+            let ports: [&dyn Port; 6] =
+                [&setpoints_pub, &events_pub, &health_pub, &config_pub, &contacts_sub, &feedback_sub];
+            reconnect_max_ns = reconnect_max_ns.max(reconnect(&ports)?);
         }};
     }
     let result = loop {
@@ -351,14 +330,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             // Tick k needs the contact monitor's batch for tick k-1.
             let mut waited = 0u32;
             loop {
-                drain(
-                    &contacts_sub,
-                    run_id,
-                    &mut inputs,
-                    &mut n,
-                    &mut last_batch,
-                    &mut dropped,
-                )?;
+                take_contacts!(n);
                 if tick == 0 || last_batch >= tick || wavecrab_rt::terminated(&stop) {
                     break;
                 }
@@ -391,14 +363,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         } else {
             rate.wait();
             housekeep!();
-            drain(
-                &contacts_sub,
-                run_id,
-                &mut inputs,
-                &mut n,
-                &mut last_batch,
-                &mut dropped,
-            )?;
+            take_contacts!(n);
         }
         while let Ok(Some(_)) = feedback_sub.try_recv() {}
         // What the engine is given this tick is recorded with its setpoints (for replay).
@@ -497,14 +462,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             config_pub.send(&config)?;
         }
         if tick.is_multiple_of(health_every) {
-            let p = rate.lateness.percentiles();
             health.tick = tick;
             health.iterations = tick;
-            health.deadline_misses = rate.lateness.deadline_misses;
-            health.lateness_p50_ns = p.p50_ns;
-            health.lateness_p99_ns = p.p99_ns;
-            health.lateness_p999_ns = p.p999_ns;
-            health.lateness_max_ns = p.max_ns;
+            health.set_lateness(&rate.lateness);
             health.dropped = dropped;
             health.loop_allocations = alloc_count::allocations();
             health.reconnect_allocations = alloc_count::housekeeping_allocations();
@@ -523,11 +483,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // A last health sample, so the front door sees the final figures.
     health.state = state::STOPPING;
     health.tick = tick;
-    health.deadline_misses = rate.lateness.deadline_misses;
-    health.lateness_p50_ns = p.p50_ns;
-    health.lateness_p99_ns = p.p99_ns;
-    health.lateness_p999_ns = p.p999_ns;
-    health.lateness_max_ns = p.max_ns;
+    health.set_lateness(&rate.lateness);
     health.loop_allocations = allocs;
     let _ = health_pub.send(&health);
     tracing::info!(
@@ -561,11 +517,7 @@ fn drain(
             continue; // concluded from another run's setpoints
         }
         *last_batch = (*last_batch).max(b.tick);
-        let mut buf = [ContactReport {
-            leg: 1,
-            t_s: 0.0,
-            pos_mm: Default::default(),
-        }; MAX_LEGS];
+        let mut buf = [ContactReport { leg: 1, t_s: 0.0, pos_mm: Default::default() }; MAX_LEGS];
         let k = b.touchdowns(&mut buf);
         for c in &buf[..k] {
             if *n < inputs.len() {
@@ -638,12 +590,7 @@ fn serve_commands(
     // retry for a few seconds before giving up.
     let mut attempt = 0;
     let service = loop {
-        match stack
-            .node()
-            .service_builder(&sn)
-            .request_response::<Command, CommandReply>()
-            .open_or_create()
-        {
+        match stack.node().service_builder(&sn).request_response::<Command, CommandReply>().open_or_create() {
             Ok(s) => break s,
             Err(e) if attempt < 50 && !wavecrab_rt::terminated(stop) => {
                 tracing::debug!("iceoryx2 service `{name}`: {e:?}, retrying");
@@ -653,10 +600,7 @@ fn serve_commands(
             Err(e) => anyhow::bail!("iceoryx2 service `{name}`: {e:?}"),
         }
     };
-    let server = service
-        .server_builder()
-        .create()
-        .map_err(|e| anyhow::anyhow!("iceoryx2 service `{name}`: {e:?}"))?;
+    let server = service.server_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2 service `{name}`: {e:?}"))?;
     while !wavecrab_rt::terminated(stop) {
         std::thread::sleep(Duration::from_millis(10));
         while let Some(req) = server.receive().map_err(|e| anyhow::anyhow!("{name}: {e:?}"))? {
@@ -678,8 +622,7 @@ fn serve_commands(
                     k => CommandReply::new(false, &format!("unknown command kind {k}")),
                 }
             };
-            req.send_copy(reply)
-                .map_err(|e| anyhow::anyhow!("{name}: reply failed: {e:?}"))?;
+            req.send_copy(reply).map_err(|e| anyhow::anyhow!("{name}: reply failed: {e:?}"))?;
         }
     }
     Ok(())

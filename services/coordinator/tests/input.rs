@@ -11,7 +11,7 @@ fn a_malformed_scenario_exits_2_naming_file_line_and_key() {
         .arg(&bad)
         .output()
         .unwrap();
-    let at = format!("{}:2:14: key `gait.speed-mm-s`", bad.display());
+    let at = format!("{}:2:14: gait.speed-mm-s", bad.display());
     wavecrab_testkit::assert_refused(&out, &at, "coord-input-test");
 }
 
@@ -24,11 +24,6 @@ fn bad_flags_exit_2() {
             .args(args)
             .output()
             .unwrap();
-        assert_eq!(
-            out.status.code(),
-            Some(2),
-            "{args:?}: {}",
-            String::from_utf8_lossy(&out.stderr)
-        );
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
     }
 }

@@ -16,17 +16,14 @@ use schemars::JsonSchema;
 use serde::Serialize;
 use wavecrab_messages::ipc::Sub;
 use wavecrab_messages::{
-    process, state, wall_ns, ContactBatch, CoordinatorConfig, Feedback, GaitEvent, Health, Payload, Setpoints, Topic,
-    VERSION,
+    mono_ns, process, state, wall_ns, ContactBatch, CoordinatorConfig, Feedback, GaitEvent, Health, Payload, Setpoints,
+    Topic, VERSION,
 };
 use wavecrab_recording::{Drops, Header, Rotation, Writer, DROPS_TOPIC};
 
+/// Records every topic of a wavecrab stack to MCAP.
 #[derive(Parser, Debug)]
-#[command(
-    name = "wavecrab-logger",
-    version,
-    about = "Records every topic of a wavecrab stack to MCAP"
-)]
+#[command(name = "wavecrab-logger", version)]
 struct Args {
     #[command(flatten)]
     common: wavecrab_service::Common,
@@ -82,27 +79,20 @@ struct Recorder {
 
 /// How a sample is recorded.
 struct Meta {
-    publish_ns: u64,
+    /// The publisher's stamp, CLOCK_MONOTONIC ns.
+    publish_mono_ns: u64,
     /// The MCAP message sequence (the tick, or the event number).
     sequence: Option<u64>,
     /// (sender, number): the sender's own count of what it sent, for loss accounting.
     counted: Option<(u64, u64)>,
 }
 
-fn meta(publish_ns: u64, sequence: u64, sender: u64, n: u64) -> Meta {
-    Meta {
-        publish_ns,
-        sequence: Some(sequence),
-        counted: Some((sender, n)),
-    }
+fn meta(publish_mono_ns: u64, sequence: u64, sender: u64, n: u64) -> Meta {
+    Meta { publish_mono_ns, sequence: Some(sequence), counted: Some((sender, n)) }
 }
 
-fn unsequenced(publish_ns: u64) -> Meta {
-    Meta {
-        publish_ns,
-        sequence: None,
-        counted: None,
-    }
+fn unsequenced(publish_mono_ns: u64) -> Meta {
+    Meta { publish_mono_ns, sequence: None, counted: None }
 }
 
 impl Recorder {
@@ -121,8 +111,11 @@ impl Recorder {
         if name == "setpoints" {
             self.last_tick = meta.sequence.unwrap_or(self.last_tick);
         }
-        self.out
-            .write(name, meta.sequence, wall_ns(), meta.publish_ns, sample)?;
+        // The recording keeps wall time (MCAP log and publish times): the publication stamp
+        // is carried over from the monotonic clock at the age it has now.
+        let log_ns = wall_ns();
+        let age_ns = mono_ns().saturating_sub(meta.publish_mono_ns);
+        self.out.write(name, meta.sequence, log_ns, log_ns.saturating_sub(age_ns), sample)?;
         *self.counts.entry(name).or_insert(0) += 1;
         Ok(())
     }
@@ -202,11 +195,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         protocol_version: VERSION,
         instance: args.common.instance.clone(),
         scenario_name,
-        scenario_file: args
-            .scenario
-            .as_ref()
-            .map(|p| p.display().to_string())
-            .unwrap_or_default(),
+        scenario_file: args.scenario.as_ref().map(|p| p.display().to_string()).unwrap_or_default(),
         scenario_toml,
         processes,
         fingerprint: wavecrab_rt::fingerprint(),
@@ -221,11 +210,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // --record) writes beside the earlier file.
     let record = wavecrab_recording::free_path(&args.record);
     if record != args.record {
-        tracing::info!(
-            "{} exists: recording to {} instead",
-            args.record.display(),
-            record.display()
-        );
+        tracing::info!("{} exists: recording to {} instead", args.record.display(), record.display());
     }
     if let Some(code) = wavecrab_service::validated("logger") {
         return Ok(code);
@@ -246,12 +231,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         last_tick: 0,
     };
     rec.out.fsync_every_flush(args.fsync)?;
-    let mut health = Health {
-        version: VERSION,
-        process: process::LOGGER,
-        state: state::RUNNING,
-        ..Health::default()
-    };
+    let mut health = Health { version: VERSION, process: process::LOGGER, state: state::RUNNING, ..Health::default() };
     let flush_every = Duration::from_millis(args.flush_ms);
     let mut last_flush = Instant::now();
     let mut last_health = Instant::now() - Duration::from_secs(1);
@@ -272,20 +252,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             draining_since = Some(Instant::now());
         }
         let mut n = 0;
-        n += rec.drain(Topic::Setpoints, &setpoints, |s| {
-            meta(s.publish_ns, s.tick, s.run_id, s.tick)
-        })?;
-        n += rec.drain(Topic::Feedback, &feedback, |s| {
-            meta(s.publish_ns, s.tick, s.source_id, s.seq)
-        })?;
-        n += rec.drain(Topic::Contacts, &contacts, |s| {
-            meta(s.publish_ns, s.tick, s.source_id, s.seq)
-        })?;
-        n += rec.drain(Topic::GaitEvents, &events, |s| {
-            meta(s.publish_ns, s.seq, s.run_id, s.seq)
-        })?;
-        n += rec.drain(Topic::Health, &healths, |s| unsequenced(s.publish_ns))?;
-        n += rec.drain(Topic::Config, &configs, |s| unsequenced(s.publish_ns))?;
+        n += rec.drain(Topic::Setpoints, &setpoints, |s| meta(s.publish_mono_ns, s.tick, s.run_id, s.tick))?;
+        n += rec.drain(Topic::Feedback, &feedback, |s| meta(s.publish_mono_ns, s.tick, s.source_id, s.seq))?;
+        n += rec.drain(Topic::Contacts, &contacts, |s| meta(s.publish_mono_ns, s.tick, s.source_id, s.seq))?;
+        n += rec.drain(Topic::GaitEvents, &events, |s| meta(s.publish_mono_ns, s.seq, s.run_id, s.seq))?;
+        n += rec.drain(Topic::Health, &healths, |s| unsequenced(s.publish_mono_ns))?;
+        n += rec.drain(Topic::Config, &configs, |s| unsequenced(s.publish_mono_ns))?;
         if last_drops.elapsed() >= Duration::from_secs(1) {
             rec.write_drops()?;
             last_drops = Instant::now();

@@ -67,6 +67,11 @@ pub trait Backend {
     fn sensor(&self) -> (SensorModel, f64) {
         (SensorModel::IDEAL, 0.0)
     }
+    /// Leaves the actuators in their configured safe state as the bridge stops: one line per
+    /// bus, what it was left in or why it could not be.
+    fn stop(&mut self) -> Vec<Result<String, String>> {
+        Vec::new()
+    }
 }
 
 /// The fake backend's contact sensor: a load cell per foot, read through the feedback path
@@ -89,13 +94,7 @@ pub struct FakeSensor {
 
 impl FakeSensor {
     /// A clean sensor: 100 N on a loaded rigid foot, exact and immediate, no bounce.
-    pub const CLEAN: Self = Self {
-        model: SensorModel::IDEAL,
-        force_n: 100.0,
-        bounce_after: 0,
-        seed: 1,
-        stuck_leg: 0,
-    };
+    pub const CLEAN: Self = Self { model: SensorModel::IDEAL, force_n: 100.0, bounce_after: 0, seed: 1, stuck_leg: 0 };
 }
 
 /// Measurements kept for the feedback delay (more than the largest delay plus period).
@@ -165,8 +164,7 @@ impl Fake {
     /// See [`Plant::set_lift_threshold_mm`]; never below the foot's compliance (a compliant
     /// foot stays loaded until its target rises above its pad).
     pub fn set_lift_threshold_mm(&mut self, mm: f64) {
-        self.plant
-            .set_lift_threshold_mm(mm.max(self.sensor.model.compliance_mm));
+        self.plant.set_lift_threshold_mm(mm.max(self.sensor.model.compliance_mm));
     }
 
     fn draw_noise(&mut self) -> f64 {
@@ -236,11 +234,7 @@ impl Fake {
             }
             out.force_n[i] = (f + self.noise[i]).max(0.0);
             let q = m.quantum_mm;
-            out.feet[i] = if q > 0.0 {
-                foot.map(|v| (v / q).round() * q)
-            } else {
-                foot
-            };
+            out.feet[i] = if q > 0.0 { foot.map(|v| (v / q).round() * q) } else { foot };
         }
         out
     }

@@ -30,11 +30,7 @@ pub fn wire_latency_ns(
             for b in &mut hw.buses {
                 b.emulate = true;
             }
-            Box::new(HardwareBackend::open(
-                hw,
-                || Fake::new(scenario, SENSOR),
-                &start[..legs],
-            )?)
+            Box::new(HardwareBackend::open(hw, || Fake::new(scenario, SENSOR), &start[..legs])?)
         }
     };
     let baseline = backend.measured_feet().is_none();
@@ -49,9 +45,7 @@ pub fn wire_latency_ns(
         }
         take_wire_probe();
         let t0 = mono_ns();
-        backend
-            .cycle(k as f64 * dt, dt, &targets[..legs], &mut fb)
-            .map_err(|e| e.to_string())?;
+        backend.cycle(k as f64 * dt, dt, &targets[..legs], &mut fb).map_err(|e| e.to_string())?;
         let t1 = if baseline { mono_ns() } else { take_wire_probe() };
         if t1 > t0 {
             out.push(t1 - t0);

@@ -15,12 +15,12 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use serialport::SerialPort;
-use wavecrab_emulator::{Cia402Drive, DynamixelBus, EmuServo, Mechanism, MitMotor};
+use wavecrab_emulator::{Actuator, Cia402Drive, DynamixelBus, EmuServo, Mechanism, MitMotor};
 use wavecrab_gait::Vec3;
 use wavecrab_messages::{Feedback, PointMm, MAX_LEGS};
 use wavecrab_servo::can::{CanTransport, Logged, MemoryBus, Replay, SocketCan};
 use wavecrab_servo::canopen;
-use wavecrab_servo::hardware::{Bus, CanLink, Hardware, LegHw, Link};
+use wavecrab_servo::hardware::{Bus, CanLink, Hardware, LegHw, Link, SafeState};
 use wavecrab_servo::kinematics::AXES;
 use wavecrab_servo::master::{bus_err, BusMaster, CanBus, DeviceStats, DxlBus, Failure, Slot};
 
@@ -174,13 +174,7 @@ impl HardwareBackend {
                 .iter()
                 .enumerate()
                 .filter(|(_, l)| l.bus == k)
-                .flat_map(|(i, l)| {
-                    (0..AXES).map(move |a| Slot {
-                        id: l.ids[a],
-                        leg: i,
-                        axis: a,
-                    })
-                })
+                .flat_map(|(i, l)| (0..AXES).map(move |a| Slot { id: l.ids[a], leg: i, axis: a }))
                 .collect();
             let driver: Box<dyn BusMaster> = match &b.link {
                 Link::Dynamixel { port, baud, .. } => {
@@ -212,25 +206,15 @@ impl HardwareBackend {
                         let mut bus = MemoryBus::new(&can.interface);
                         let period_s = 1.0 / hw.loop_hz;
                         for s in &slots {
-                            let m: Rc<RefCell<dyn Mechanism>> = robot.clone();
+                            let actuator = Actuator { leg: s.leg, axis: s.axis, mech: robot.clone() };
+                            let faults = b.faults.clone();
                             match &b.link {
-                                Link::Canopen { .. } => bus.attach(Box::new(Cia402Drive::new(
-                                    s.id,
-                                    s.leg,
-                                    s.axis,
-                                    m,
-                                    period_s,
-                                    b.faults.clone(),
-                                ))),
-                                Link::Mit { master_id, ranges, .. } => bus.attach(Box::new(MitMotor::new(
-                                    s.id,
-                                    *master_id,
-                                    s.leg,
-                                    s.axis,
-                                    *ranges,
-                                    m,
-                                    b.faults.clone(),
-                                ))),
+                                Link::Canopen { .. } => {
+                                    bus.attach(Box::new(Cia402Drive::new(s.id, actuator, period_s, faults)))
+                                }
+                                Link::Mit { master_id, ranges, .. } => {
+                                    bus.attach(Box::new(MitMotor::new(s.id, *master_id, actuator, *ranges, faults)))
+                                }
                                 Link::Dynamixel { .. } => unreachable!(),
                             }
                         }
@@ -321,9 +305,7 @@ fn spawn_dxl_emulator(
     let bus = DynamixelBus::new(servos, Box::new(robot), b.faults.clone());
     let stop = Arc::new(AtomicBool::new(false));
     let st = stop.clone();
-    master
-        .set_timeout(Duration::from_millis(50))
-        .map_err(|e| bus_err(&b.name, e))?;
+    master.set_timeout(Duration::from_millis(50)).map_err(|e| bus_err(&b.name, e))?;
     let h = std::thread::Builder::new()
         .name("dxl-emulator".into())
         .spawn(move || {
@@ -347,6 +329,17 @@ impl Drop for HardwareBackend {
 impl Backend for HardwareBackend {
     fn name(&self) -> &'static str {
         "hardware"
+    }
+
+    fn stop(&mut self) -> Vec<Result<String, String>> {
+        let mut out = Vec::new();
+        for b in self.buses.iter_mut() {
+            let state = self.hw.buses.iter().find(|x| x.name == b.name()).map_or(SafeState::Hold, |x| x.safe_state);
+            out.push(b.stop(state, &self.targets).map(|()| {
+                format!("bus `{}`: {} devices left in safe state {}", b.name(), b.slots().len(), state.name())
+            }));
+        }
+        out
     }
 
     fn sensor(&self) -> (wavecrab_gait::SensorModel, f64) {
@@ -393,10 +386,7 @@ impl Backend for HardwareBackend {
         }
         // CANopen: every bus's targets are out before any SYNC.
         for (k, b) in self.buses.iter_mut().enumerate() {
-            if let (Err(f), None) = (
-                b.collect(&mut self.present, &mut self.load, &mut self.fault),
-                &first_err,
-            ) {
+            if let (Err(f), None) = (b.collect(&mut self.present, &mut self.load, &mut self.fault), &first_err) {
                 first_err = Some((k, f));
             }
         }
@@ -431,12 +421,7 @@ impl Backend for HardwareBackend {
                             st.in_a_row, st.bad_crc, st.no_reply, st.late, st.short, st.status_errors
                         );
                         if st.emcy > 0 {
-                            let e = canopen::Emcy {
-                                node: id,
-                                code: st.last_emcy,
-                                register: 0,
-                                vendor: [0; 5],
-                            };
+                            let e = canopen::Emcy { node: id, code: st.last_emcy, register: 0, vendor: [0; 5] };
                             msg += &format!(", last EMCY {:#06x}: {}", e.code, e.meaning());
                         }
                         (id, msg + ")")
@@ -448,30 +433,18 @@ impl Backend for HardwareBackend {
                             slots[k].id
                         ),
                     ),
-                    Failure::Link => (
-                        0,
-                        format!(
-                            "safe hold: bus `{name}`: {}",
-                            link_error.unwrap_or("the interface failed")
-                        ),
-                    ),
+                    Failure::Link => {
+                        (0, format!("safe hold: bus `{name}`: {}", link_error.unwrap_or("the interface failed")))
+                    }
                 };
-                Err(BackendError {
-                    message: msg,
-                    safe_hold: true,
-                    bus: bus as u8 + 1,
-                    device: u16::from(id),
-                })
+                Err(BackendError { message: msg, safe_hold: true, bus: bus as u8 + 1, device: u16::from(id) })
             }
             _ => Ok(()),
         }
     }
 
     fn bus_errors(&self) -> u64 {
-        self.buses
-            .iter()
-            .map(|b| b.stats().iter().map(DeviceStats::errors).sum::<u64>())
-            .sum()
+        self.buses.iter().map(|b| b.stats().iter().map(DeviceStats::errors).sum::<u64>()).sum()
     }
 
     fn report(&self) -> String {
@@ -526,8 +499,7 @@ mod tests {
                 targets[i] = start[i] + Vec3::new(2.0 * (k as f64 * 0.02).sin(), 0.0, 0.0);
             }
             let mut fb = Feedback::default();
-            b.cycle(k as f64 * 0.002, 0.002, &targets, &mut fb)
-                .map_err(|e| (k, e))?;
+            b.cycle(k as f64 * 0.002, 0.002, &targets, &mut fb).map_err(|e| (k, e))?;
             out.push(fb);
         }
         Ok(out)
@@ -547,29 +519,16 @@ mod tests {
             // 25/65535 motor rad over a 3:1 belt (MIT, about 0.09 mm at the foot).
             let tol = if name == "revolute-mit" { 0.2 } else { 0.01 };
             for i in 0..4 {
-                assert!(
-                    (feet[i] - start[i]).norm() < tol,
-                    "{name} leg {}: {} vs {}",
-                    i + 1,
-                    feet[i],
-                    start[i]
-                );
+                assert!((feet[i] - start[i]).norm() < tol, "{name} leg {}: {} vs {}", i + 1, feet[i], start[i]);
             }
             let fb = walk(&mut b, 200).unwrap();
             // Target x of cycle 199 is 2 sin(3.98) = -1.49 mm off the start; the MIT motors
             // answer each command with the position before it (one cycle behind).
             let want = start[0].x + 2.0 * (199.0f64 * 0.02).sin();
             let lag = if name == "revolute-mit" { 0.3 } else { 0.01 };
-            assert!(
-                (foot_x(&fb[199], 0) - want).abs() < lag,
-                "{name}: {} vs {want}",
-                foot_x(&fb[199], 0)
-            );
+            assert!((foot_x(&fb[199], 0) - want).abs() < lag, "{name}: {} vs {want}", foot_x(&fb[199], 0));
             assert_eq!(b.bus_errors(), 0, "{name}: {}", b.report());
-            assert!(
-                (fb[199].contact_force_n[0] - 100.0).abs() < 1.0,
-                "{name}: the stance is loaded"
-            );
+            assert!((fb[199].contact_force_n[0] - 100.0).abs() < 1.0, "{name}: the stance is loaded");
         }
     }
 
@@ -577,18 +536,8 @@ mod tests {
     fn dynamixel_reply_faults_are_counted_and_past_the_limit_end_in_safe_hold() {
         let mut hw = hardware("rimho-dynamixel");
         hw.buses[0].faults = vec![
-            Fault {
-                device: 5,
-                kind: FaultKind::CorruptCrc,
-                after: 20,
-                count: 3,
-            },
-            Fault {
-                device: 8,
-                kind: FaultKind::DropReply,
-                after: 40,
-                count: 1,
-            },
+            Fault { device: 5, kind: FaultKind::CorruptCrc, after: 20, count: 3 },
+            Fault { device: 8, kind: FaultKind::DropReply, after: 40, count: 1 },
         ];
         let mut b = open(hw).unwrap();
         walk(&mut b, 100).unwrap();
@@ -598,19 +547,11 @@ mod tests {
         assert_eq!(b.bus_errors(), 4);
 
         let mut hw = hardware("rimho-dynamixel");
-        hw.buses[0].faults = vec![Fault {
-            device: 5,
-            kind: FaultKind::CorruptCrc,
-            after: 20,
-            count: 0,
-        }];
+        hw.buses[0].faults = vec![Fault { device: 5, kind: FaultKind::CorruptCrc, after: 20, count: 0 }];
         let mut b = open(hw).unwrap();
         let (k, e) = walk(&mut b, 100).unwrap_err();
         assert!(e.safe_hold && e.device == 5 && e.bus == 1, "{e}");
-        assert!(
-            e.message.contains("servo 5 on bus `rs485`: 5 failed cycles in a row"),
-            "{e}"
-        );
+        assert!(e.message.contains("servo 5 on bus `rs485`: 5 failed cycles in a row"), "{e}");
         // The bring-up took 7 answers, each cycle then takes one: answer 20 is cycle 13's.
         // A failed cycle fails its retry too; the fifth failed cycle is cycle 17.
         assert_eq!(k, 17, "safe hold at cycle {k}");
@@ -623,12 +564,7 @@ mod tests {
         // retry takes that servo's late answer, and the retries' own answers come in the next
         // cycle and are counted late there.
         let mut hw = hardware("rimho-dynamixel");
-        hw.buses[0].faults = vec![Fault {
-            device: 3,
-            kind: FaultKind::DelayReply(150_000),
-            after: 20,
-            count: 1,
-        }];
+        hw.buses[0].faults = vec![Fault { device: 3, kind: FaultKind::DelayReply(150_000), after: 20, count: 1 }];
         let mut b = open(hw).unwrap();
         walk(&mut b, 30).unwrap();
         let r = b.report();
@@ -643,16 +579,9 @@ mod tests {
         let dir = wavecrab_testkit::scratch();
         let mut hw = hardware("revolute-canopen");
         let log = tmp(&dir, "can0.log");
-        let Link::Canopen { can, .. } = &mut hw.buses[0].link else {
-            panic!()
-        };
+        let Link::Canopen { can, .. } = &mut hw.buses[0].link else { panic!() };
         can.log = Some(log.clone());
-        hw.buses[0].faults = vec![Fault {
-            device: 2,
-            kind: FaultKind::DriveFault(0x2310),
-            after: 60,
-            count: 1,
-        }];
+        hw.buses[0].faults = vec![Fault { device: 2, kind: FaultKind::DriveFault(0x2310), after: 60, count: 1 }];
         let mut b = open(hw).unwrap();
         let fb = walk(&mut b, 150).unwrap();
         // Leg 1's hip (axis 2, node 2) is flagged while it is enabled at start and while it
@@ -661,10 +590,7 @@ mod tests {
         assert_eq!(flagged, vec![0, 1, 60, 61, 62, 63]);
         assert_eq!(fb[149].axis_fault[0], 0);
         let r = b.report();
-        assert!(
-            r.contains("device 2: 0 wrong CRC, 0 no reply, 0 late, 0 short, 1 status errors, 1 EMCY"),
-            "{r}"
-        );
+        assert!(r.contains("device 2: 0 wrong CRC, 0 no reply, 0 late, 0 short, 1 status errors, 1 EMCY"), "{r}");
         drop(b);
         // The log: node 2's controlwords walk the CiA 402 states from "switch on disabled"
         // twice (bring-up, then after the fault reset).
@@ -678,21 +604,13 @@ mod tests {
             }
         }
         assert_eq!(cws, vec![0x06, 0x07, 0x0F, 0x80, 0x06, 0x07, 0x0F], "{cws:04x?}");
-        assert!(
-            text.lines().any(|l| l.contains(" can0 082#1023")),
-            "the EMCY is in the log"
-        );
+        assert!(text.lines().any(|l| l.contains(" can0 082#1023")), "the EMCY is in the log");
     }
 
     #[test]
     fn a_drive_whose_heartbeat_stops_is_lost_and_named() {
         let mut hw = hardware("revolute-canopen");
-        hw.buses[1].faults = vec![Fault {
-            device: 4,
-            kind: FaultKind::HeartbeatLoss,
-            after: 50,
-            count: 0,
-        }];
+        hw.buses[1].faults = vec![Fault { device: 4, kind: FaultKind::HeartbeatLoss, after: 50, count: 0 }];
         let mut b = open(hw).unwrap();
         let (k, e) = walk(&mut b, 400).unwrap_err();
         assert!(e.safe_hold && e.device == 4 && e.bus == 2, "{e}");
@@ -704,18 +622,10 @@ mod tests {
     #[test]
     fn a_silent_mit_motor_ends_in_safe_hold() {
         let mut hw = hardware("revolute-mit");
-        hw.buses[0].faults = vec![Fault {
-            device: 3,
-            kind: FaultKind::DropReply,
-            after: 30,
-            count: 0,
-        }];
+        hw.buses[0].faults = vec![Fault { device: 3, kind: FaultKind::DropReply, after: 30, count: 0 }];
         let mut b = open(hw).unwrap();
         let (_, e) = walk(&mut b, 100).unwrap_err();
-        assert!(
-            e.message.contains("motor 3 on bus `can0`: 5 failed cycles in a row"),
-            "{e}"
-        );
+        assert!(e.message.contains("motor 3 on bus `can0`: 5 failed cycles in a row"), "{e}");
     }
 
     #[test]
@@ -745,11 +655,7 @@ mod tests {
         // A backend that sends past the end of the log: the bus fails, naming the line.
         let e = walk(&mut b, 1).unwrap_err().1;
         assert!(e.safe_hold && e.device == 0, "{e}");
-        assert!(
-            e.message
-                .starts_with("safe hold: bus `can0`: the CAN interface failed: replay ended at line"),
-            "{e}"
-        );
+        assert!(e.message.starts_with("safe hold: bus `can0`: the CAN interface failed: replay ended at line"), "{e}");
     }
 
     #[test]

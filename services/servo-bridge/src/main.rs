@@ -10,6 +10,7 @@ use std::time::{Duration, Instant};
 
 use clap::{Parser, ValueEnum};
 use wavecrab_gait::{Gait, Vec3};
+use wavecrab_messages::ipc::reconnect;
 use wavecrab_messages::{
     process, reason, state, CoordinatorConfig, Feedback, Health, Setpoints, Topic, MAX_LEGS, VERSION,
 };
@@ -25,12 +26,9 @@ enum BackendKind {
     Hardware,
 }
 
+/// Drives the legs and publishes their feedback.
 #[derive(Parser, Debug)]
-#[command(
-    name = "wavecrab-servo-bridge",
-    version,
-    about = "Drives the legs and publishes their feedback"
-)]
+#[command(name = "wavecrab-servo-bridge", version)]
 struct Args {
     /// Scenario file: gait geometry (working volumes) and, for the fake backend, the terrain.
     #[arg(long)]
@@ -130,35 +128,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     let in_range = |v: f64, lo: f64, hi: f64| v.is_finite() && v >= lo && v <= hi;
     for (flag, v, lo, hi, unit) in [
-        (
-            "--contact-force-n",
-            args.contact_force_n,
-            f64::MIN_POSITIVE,
-            100_000.0,
-            "N",
-        ),
-        (
-            "--resume-tolerance-mm",
-            args.resume_tolerance_mm,
-            f64::MIN_POSITIVE,
-            1000.0,
-            "mm",
-        ),
+        ("--contact-force-n", args.contact_force_n, f64::MIN_POSITIVE, 100_000.0, "N"),
+        ("--resume-tolerance-mm", args.resume_tolerance_mm, f64::MIN_POSITIVE, 1000.0, "mm"),
         ("--settle-mm-s", args.settle_mm_s, 0.0, 1000.0, "mm/s"),
-        (
-            "--force-threshold-n",
-            args.force_threshold_n,
-            f64::MIN_POSITIVE,
-            100_000.0,
-            "N",
-        ),
+        ("--force-threshold-n", args.force_threshold_n, f64::MIN_POSITIVE, 100_000.0, "N"),
     ] {
         if !in_range(v, lo, hi) {
-            let lo = if lo > 0.0 {
-                "above 0".to_owned()
-            } else {
-                format!("from {lo}")
-            };
+            let lo = if lo > 0.0 { "above 0".to_owned() } else { format!("from {lo}") };
             return wavecrab_service::usage(format!("{flag} must be {lo} and at most {hi} {unit}, got {v}"));
         }
     }
@@ -175,11 +151,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         stuck_leg: args.contact_stuck_leg,
         seed: args.seed,
     };
-    let kind = args.backend.unwrap_or(if args.hardware.is_some() {
-        BackendKind::Hardware
-    } else {
-        BackendKind::Fake
-    });
+    let kind = args.backend.unwrap_or(if args.hardware.is_some() { BackendKind::Hardware } else { BackendKind::Fake });
     let mut hw_rate_hz = f64::INFINITY;
     let mut backend: Box<dyn Backend> = match (kind, &args.hardware) {
         (BackendKind::Fake, None) if args.emulate || args.check_hardware => {
@@ -241,13 +213,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             let start = wavecrab_gait::engine::initial_pose(scenario.params);
             // The emulated robot reads as the description says the real one does (its
             // positions are whole units of each bus already).
-            let emulated = FakeSensor {
-                model: wavecrab_gait::SensorModel {
-                    quantum_mm: 0.0,
-                    ..hw.sensor
-                },
-                ..sensor
-            };
+            let emulated = FakeSensor { model: wavecrab_gait::SensorModel { quantum_mm: 0.0, ..hw.sensor }, ..sensor };
             match hw::HardwareBackend::open(hw, || Fake::new(&scenario, emulated), &start[..gait.legs]) {
                 Ok(b) => Box::new(b),
                 Err(e) => {
@@ -305,15 +271,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     };
     let mut bridge = Bridge::new(
         legs,
-        backend
-            .measured_feet()
-            .unwrap_or_else(|| wavecrab_gait::engine::initial_pose(scenario.params)),
+        backend.measured_feet().unwrap_or_else(|| wavecrab_gait::engine::initial_pose(scenario.params)),
     );
-    let mut fb = Feedback {
-        version: VERSION,
-        source_id: wavecrab_messages::wall_ns(),
-        ..Feedback::default()
-    };
+    let mut fb = Feedback { version: VERSION, source_id: wavecrab_messages::wall_ns(), ..Feedback::default() };
     let mut last_fb = fb;
     // The coordinator's wall-clock period (from its config topic); none yet: no dead-man.
     let mut period: Option<Duration> = None;
@@ -339,6 +299,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 state::RUNNING
             };
             health.bus_errors = backend.bus_errors();
+            health.skipped_setpoints = bridge.skipped;
             health.loop_allocations = wavecrab_rt::alloc_count::allocations();
             health.reconnect_allocations = wavecrab_rt::alloc_count::housekeeping_allocations();
             health.reconnect_max_ns = reconnect_max_ns;
@@ -353,6 +314,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         while let Some(c) = config_sub.try_recv()? {
             if c.version == VERSION && c.tick_hz > 0.0 {
                 tick_s = 1.0 / c.tick_hz;
+                bridge.realtime = c.lockstep == 0;
                 // The buses are budgeted for the hardware's loop rate; a faster coordinator
                 // would overrun them (lockstep has no wall-clock rate).
                 let rate_hz = if c.lockstep != 0 { 0.0 } else { c.tick_hz * c.time_scale };
@@ -389,16 +351,18 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         // Connect to peers that joined or restarted before handling anything (allocates,
         // counted apart from the loop's own allocations).
-        let t0 = wavecrab_rt::now_ns();
-        wavecrab_rt::alloc_count::housekeeping(|| -> Result<(), wavecrab_messages::ipc::IpcError> {
-            setpoints_sub.update_connections()?;
-            config_sub.update_connections()?;
-            health_sub.update_connections()?;
-            feedback_pub.update_connections()?;
-            health_pub.update_connections()
-        })?;
-        reconnect_max_ns = reconnect_max_ns.max(wavecrab_rt::now_ns() - t0);
-        while let Some(sp) = setpoints_sub.try_recv()? {
+        let took_ns = reconnect(&[&setpoints_sub, &config_sub, &health_sub, &feedback_pub, &health_pub])?;
+        reconnect_max_ns = reconnect_max_ns.max(took_ns);
+        while let Some(mut sp) = setpoints_sub.try_recv()? {
+            if bridge.realtime {
+                // In real time only the newest setpoint counts: after a stall the backlog is
+                // skipped (and counted), never driven back to back. Lockstep answers every
+                // tick.
+                while let Some(newer) = setpoints_sub.try_recv()? {
+                    bridge.skipped += 1;
+                    sp = newer;
+                }
+            }
             if sp.version != VERSION || sp.legs as usize != legs {
                 bridge.rejected += 1;
                 continue;
@@ -407,11 +371,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 // Nothing is followed until the bridge is restarted (safe hold) or the
                 // coordinator runs within the bus budget.
                 bridge.holding = true;
-                bridge.reason = if bridge.safe_hold {
-                    reason::SAFE_HOLD
-                } else {
-                    reason::OVER_BUDGET
-                };
+                bridge.reason = if bridge.safe_hold { reason::SAFE_HOLD } else { reason::OVER_BUDGET };
                 continue;
             }
             if sp.run_id == bridge.run_id && sp.tick == bridge.last_tick && bridge.ever {
@@ -463,19 +423,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 // Dead-man: the coordinator is gone or hung (or ended its run). Hold the last
                 // valid targets.
                 bridge.holding = true;
-                bridge.reason = if coordinator_stopped {
-                    reason::COORDINATOR_STOPPED
-                } else {
-                    reason::NO_SETPOINTS
-                };
+                bridge.reason = if coordinator_stopped { reason::COORDINATOR_STOPPED } else { reason::NO_SETPOINTS };
                 heartbeat.set_reason(bridge.reason);
             }
         }
         // While holding, keep reporting the legs' state (a restarted coordinator starts from
         // it), at the coordinator's period or every 20 ms; settle feet that bear no load.
-        let every = period
-            .unwrap_or(Duration::from_millis(20))
-            .max(Duration::from_millis(1));
+        let every = period.unwrap_or(Duration::from_millis(20)).max(Duration::from_millis(1));
         if bridge.holding && last_hold_report.elapsed() >= every {
             last_hold_report = Instant::now();
             let mut dt = 0.0;
@@ -505,12 +459,20 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         heartbeat.set_reason(bridge.reason);
     }
+    // The cycle in progress has finished: every bus goes to its configured safe state.
+    for line in backend.stop() {
+        match line {
+            Ok(l) => tracing::info!("{l}"),
+            Err(e) => tracing::error!("safe state not confirmed: {e}"),
+        }
+    }
     health.state = state::STOPPING;
     let _ = health_pub.send(&health);
     tracing::info!(
-        "stopped at tick {}, {} setpoints rejected, {} bus errors",
+        "stopped at tick {}, {} setpoints rejected, {} skipped for a newer one, {} bus errors",
         bridge.last_tick,
         bridge.rejected,
+        bridge.skipped,
         backend.bus_errors()
     );
     for line in backend.report().lines() {
@@ -538,6 +500,11 @@ struct Bridge {
     last_tick: u64,
     last_t: f64,
     rejected: u64,
+    /// Setpoints skipped in real time for a newer one.
+    skipped: u64,
+    /// The coordinator runs on the wall clock (not lockstep): only the newest setpoint
+    /// counts.
+    realtime: bool,
     reason: u8,
 }
 
@@ -552,6 +519,8 @@ impl Bridge {
             over_budget: false,
             run_id: 0,
             ever: false,
+            skipped: 0,
+            realtime: false,
             last_tick: 0,
             last_t: 0.0,
             rejected: 0,
@@ -574,9 +543,7 @@ impl Bridge {
 
     /// How far `targets` are from the held pose, mm (the largest over the legs).
     fn off(&self, targets: &[Vec3; MAX_LEGS]) -> f64 {
-        (0..self.legs)
-            .map(|i| (targets[i] - self.held[i]).norm())
-            .fold(0.0, f64::max)
+        (0..self.legs).map(|i| (targets[i] - self.held[i]).norm()).fold(0.0, f64::max)
     }
 
     /// How far the valid targets of `sp` are from the held pose, mm (NaN or out-of-volume
@@ -641,11 +608,7 @@ impl Bridge {
         }
         self.ever = true;
         self.held = targets;
-        self.reason = if rejected {
-            reason::REJECTED_SETPOINT
-        } else {
-            reason::NONE
-        };
+        self.reason = if rejected { reason::REJECTED_SETPOINT } else { reason::NONE };
         Some(targets)
     }
 }
@@ -721,28 +684,17 @@ mod tests {
 
     #[test]
     fn a_target_the_backend_cannot_reach_is_held_and_counted() {
-        let scenario = Scenario::load(std::path::Path::new(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../scenarios/o-type.toml"
-        )))
-        .unwrap();
+        let scenario =
+            Scenario::load(std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/o-type.toml")))
+                .unwrap();
         let gait = Gait::new(scenario.params);
         let start = wavecrab_gait::engine::initial_pose(scenario.params);
         let mut bridge = Bridge::new(4, start);
-        let mut sp = Setpoints {
-            version: VERSION,
-            legs: 4,
-            tick: 1,
-            t_s: 0.002,
-            run_id: 7,
-            ..Setpoints::default()
-        };
+        let mut sp = Setpoints { version: VERSION, legs: 4, tick: 1, t_s: 0.002, run_id: 7, ..Setpoints::default() };
         for i in 0..4 {
             sp.foot_mm[i] = PointMm::from(start[i]);
         }
-        let t = bridge
-            .accept(&sp, &gait, &mut ShortLeg2, 5.0)
-            .expect("starts from the held pose");
+        let t = bridge.accept(&sp, &gait, &mut ShortLeg2, 5.0).expect("starts from the held pose");
         assert_eq!(t[1], start[1]);
         // Tick 2: leg 2 goes to z = -460 (inside the working volume, out of its reach).
         sp.tick = 2;

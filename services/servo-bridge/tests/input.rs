@@ -11,6 +11,6 @@ fn a_malformed_scenario_exits_2_naming_file_line_and_key() {
         .arg(&bad)
         .output()
         .unwrap();
-    let at = format!("{}:2:7: key `terrain.cell.leg`", bad.display());
+    let at = format!("{}:2:7: terrain.cell.leg", bad.display());
     wavecrab_testkit::assert_refused(&out, &at, "bridge-input-test");
 }

@@ -10,7 +10,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use libtest_mimic::{Arguments, Failed, Trial};
-use wavecrab_emulator::{Cia402Drive, Mechanism};
+use wavecrab_emulator::{Actuator, Cia402Drive, Mechanism};
 use wavecrab_gait::Vec3;
 use wavecrab_messages::Feedback;
 use wavecrab_servo::can::SocketCan;
@@ -45,7 +45,10 @@ fn walk_on_vcan0(sock: SocketCan) -> Result<(), Failed> {
         let mut sock = sock;
         let mech: Rc<RefCell<dyn Mechanism>> = Rc::new(RefCell::new(wavecrab_emulator::Ideal::new(&[[0.0; 3]; 4])));
         let mut devices: Vec<Box<dyn wavecrab_servo::can::CanDevice>> = (0..3)
-            .map(|a| Box::new(Cia402Drive::new(a as u8 + 1, 0, a, mech.clone(), 0.002, Vec::new())) as Box<_>)
+            .map(|axis| {
+                let actuator = Actuator { leg: 0, axis, mech: mech.clone() };
+                Box::new(Cia402Drive::new(axis as u8 + 1, actuator, 0.002, Vec::new())) as Box<_>
+            })
             .collect();
         wavecrab_emulator::serve_can(&mut sock, &mut devices, &st).unwrap();
     });
@@ -64,8 +67,7 @@ fn walk_on_vcan0(sock: SocketCan) -> Result<(), Failed> {
     let target = home + Vec3::new(5.0, 0.0, 10.0);
     let mut fb = Feedback::default();
     for k in 0..20 {
-        b.cycle(k as f64 * 0.002, 0.002, &[target], &mut fb)
-            .map_err(|e| e.to_string())?;
+        b.cycle(k as f64 * 0.002, 0.002, &[target], &mut fb).map_err(|e| e.to_string())?;
     }
     stop.store(true, Ordering::Relaxed);
     server.join().map_err(|_| "the emulated drives' thread panicked")?;

@@ -21,93 +21,44 @@ use clap::{CommandFactory, FromArgMatches};
 /// The tables a configuration file may hold.
 pub const TABLES: [&str; 5] = ["stack", "coordinator", "servo-bridge", "contact-monitor", "logger"];
 
-/// A configuration mistake, located.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ConfigError {
-    /// File.
-    pub file: PathBuf,
-    /// Line, from 1 (0: the file as a whole).
-    pub line: usize,
-    /// `table.key` (or the table).
-    pub key: String,
-    /// What is wrong.
-    pub message: String,
-}
-
-impl std::fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        if self.line > 0 {
-            write!(
-                f,
-                "{}:{}: {}: {}",
-                self.file.display(),
-                self.line,
-                self.key,
-                self.message
-            )
-        } else {
-            write!(f, "{}: {}: {}", self.file.display(), self.key, self.message)
-        }
-    }
-}
-
-impl std::error::Error for ConfigError {}
+pub use wavecrab_diag::ConfigError;
 
 /// One option read from the file.
 #[derive(Debug, Clone)]
 struct Entry {
     table: String,
     key: String,
-    line: usize,
+    /// Line and column of the key.
+    at: (usize, usize),
     /// `--key` and its value (none for a flag).
     args: Vec<String>,
-}
-
-fn line_of(src: &str, at: usize) -> usize {
-    src[..at.min(src.len())].matches('\n').count() + 1
 }
 
 /// Reads `file` for `service` (one of [`TABLES`], not `stack`), checking every table and
 /// key against the service's options (`cmd`), and returns the arguments it stands for.
 fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result<Vec<Entry>, ConfigError> {
-    let err = |line: usize, key: &str, message: String| ConfigError {
-        file: file.to_owned(),
-        line,
-        key: key.to_owned(),
-        message,
-    };
-    let doc = toml::de::DeTable::parse(src).map_err(|e| {
-        let line = e.span().map(|s| line_of(src, s.start)).unwrap_or(0);
-        err(line, "syntax", e.message().trim().to_owned())
-    })?;
+    let file_name = file.display().to_string();
+    let err = |at: usize, key: &str, message: String| wavecrab_diag::at(src, &file_name, Some(at..at), key, message);
+    let doc = toml::de::DeTable::parse(src)
+        .map_err(|e| wavecrab_diag::at(src, &file_name, e.span(), "syntax", e.message().trim().to_owned()))?;
     let mut out = Vec::new();
     for (table, value) in doc.get_ref() {
         let t = table.get_ref().as_ref();
-        let tline = line_of(src, table.span().start);
+        let table_at = table.span().start;
         if !TABLES.contains(&t) {
-            return Err(err(tline, t, format!("unknown table (tables: {})", TABLES.join(", "))));
+            return Err(err(table_at, t, format!("unknown table (tables: {})", TABLES.join(", "))));
         }
         let Some(keys) = value.get_ref().as_table() else {
-            return Err(err(
-                tline,
-                t,
-                "must be a table ([name] followed by key = value lines)".into(),
-            ));
+            return Err(err(table_at, t, "must be a table ([name] followed by key = value lines)".into()));
         };
         for (key, v) in keys {
             let k = key.get_ref().as_ref();
-            let line = line_of(src, key.span().start);
+            let at = key.span().start;
             let name = format!("{t}.{k}");
-            let arg = cmd
-                .get_arguments()
-                .find(|a| a.get_long() == Some(k) && !["config", "check-config"].contains(&k));
+            let arg = cmd.get_arguments().find(|a| a.get_long() == Some(k) && !["config", "check-config"].contains(&k));
             if t == "stack" {
                 if !["instance", "scenario"].contains(&k) {
-                    return Err(err(
-                        line,
-                        &name,
-                        "unknown key ([stack] holds instance and scenario)".into(),
-                    ));
+                    return Err(err(at, &name, "unknown key ([stack] holds instance and scenario)".into()));
                 }
                 if arg.is_none() {
                     continue; // a service without that option (the contact monitor has no scenario)
@@ -122,11 +73,7 @@ fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result
                     .filter(|l| !["config", "check-config", "help", "version"].contains(l))
                     .collect();
                 known.sort();
-                return Err(err(
-                    line,
-                    &name,
-                    format!("unknown key (keys of [{t}]: {})", known.join(", ")),
-                ));
+                return Err(err(at, &name, format!("unknown key (keys of [{t}]: {})", known.join(", "))));
             };
             let is_flag = matches!(arg.get_action(), clap::ArgAction::SetTrue);
             let flag = format!("--{k}");
@@ -138,13 +85,13 @@ fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result
                         vec![]
                     }
                 }
-                _ if is_flag => return Err(err(line, &name, "must be true or false".into())),
+                _ if is_flag => return Err(err(at, &name, "must be true or false".into())),
                 // `--key=value`, one argument: a value that starts with `-` (a negative
                 // number) is never taken for an option.
                 toml::de::DeValue::String(s) => vec![format!("{flag}={s}")],
                 toml::de::DeValue::Integer(i) => {
                     let n = i64::from_str_radix(&i.as_str().replace('_', ""), i.radix())
-                        .map_err(|e| err(line, &name, format!("not an integer: {e}")))?;
+                        .map_err(|e| err(at, &name, format!("not an integer: {e}")))?;
                     vec![format!("{flag}={n}")]
                 }
                 toml::de::DeValue::Float(x) => {
@@ -152,23 +99,14 @@ fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result
                         .as_str()
                         .replace('_', "")
                         .parse()
-                        .map_err(|e| err(line, &name, format!("not a number: {e}")))?;
+                        .map_err(|e| err(at, &name, format!("not a number: {e}")))?;
                     vec![format!("{flag}={f}")]
                 }
                 other => {
-                    return Err(err(
-                        line,
-                        &name,
-                        format!("must be a string or a number, not a {}", other.type_str()),
-                    ))
+                    return Err(err(at, &name, format!("must be a string or a number, not a {}", other.type_str())))
                 }
             };
-            out.push(Entry {
-                table: t.to_owned(),
-                key: k.to_owned(),
-                line,
-                args,
-            });
+            out.push(Entry { table: t.to_owned(), key: k.to_owned(), at: wavecrab_diag::line_col(src, at), args });
         }
     }
     Ok(out)
@@ -286,8 +224,9 @@ fn parse_with_origins<A: CommandFactory + FromArgMatches>(
     };
     let src = std::fs::read_to_string(&file).map_err(|e| {
         Failure::Config(ConfigError {
-            file: file.clone(),
+            file: file.display().to_string(),
             line: 0,
+            column: 0,
             key: "file".into(),
             message: format!("cannot read: {e}"),
         })
@@ -301,10 +240,7 @@ fn parse_with_origins<A: CommandFactory + FromArgMatches>(
     let matches = cmd.try_get_matches_from(&merged).map_err(|e| {
         // A value the option refuses: name the key it came from, when it came from the file.
         let bad = match e.get(ContextKind::InvalidArg) {
-            Some(ContextValue::String(s)) => s
-                .split_whitespace()
-                .next()
-                .map(|f| f.trim_start_matches('-').to_owned()),
+            Some(ContextValue::String(s)) => s.split_whitespace().next().map(|f| f.trim_start_matches('-').to_owned()),
             _ => None,
         };
         match bad.and_then(|k| entries.iter().find(|x| x.key == k)) {
@@ -314,8 +250,9 @@ fn parse_with_origins<A: CommandFactory + FromArgMatches>(
                     _ => String::new(),
                 };
                 Failure::Config(ConfigError {
-                    file: file.clone(),
-                    line: x.line,
+                    file: file.display().to_string(),
+                    line: x.at.0,
+                    column: x.at.1,
                     key: format!("{}.{}", x.table, x.key),
                     message: format!(
                         "invalid value{value}: {}",
@@ -336,12 +273,7 @@ fn parse_with_origins<A: CommandFactory + FromArgMatches>(
     let origins = entries
         .iter()
         .filter(|e| !given(&format!("--{}", e.key)))
-        .map(|e| {
-            (
-                format!("--{}", e.key),
-                format!("{}:{}: {}.{}", file.display(), e.line, e.table, e.key),
-            )
-        })
+        .map(|e| (format!("--{}", e.key), format!("{}:{}:{}: {}.{}", file.display(), e.at.0, e.at.1, e.table, e.key)))
         .collect();
     Ok((A::from_arg_matches(&matches).map_err(Failure::Cli)?, origins))
 }
@@ -405,11 +337,8 @@ mod tests {
     fn a_negative_number_in_the_file_is_a_value_for_the_service_to_judge() {
         // Not taken for an option: the service's own range check names it (file, line, key).
         let dir = wavecrab_testkit::scratch();
-        let f = write(
-            &dir,
-            "neg.toml",
-            "[stack]\nscenario = \"s.toml\"\n[coordinator]\ntick-hz = -5.5\npriority = -1\n",
-        );
+        let f =
+            write(&dir, "neg.toml", "[stack]\nscenario = \"s.toml\"\n[coordinator]\ntick-hz = -5.5\npriority = -1\n");
         let a = run(&f, &[]).unwrap();
         assert_eq!(a.tick_hz, -5.5);
         assert_eq!(a.priority, -1);
@@ -419,38 +348,21 @@ mod tests {
     fn mistakes_name_file_line_and_key() {
         let dir = wavecrab_testkit::scratch();
         let e = config_error(run(
-            &write(
-                &dir,
-                "k.toml",
-                "[stack]\nscenario = \"s.toml\"\n[coordinator]\ntick-hz = 500\ntick_hz = 5\n",
-            ),
+            &write(&dir, "k.toml", "[stack]\nscenario = \"s.toml\"\n[coordinator]\ntick-hz = 500\ntick_hz = 5\n"),
             &[],
         ));
         assert_eq!((e.line, e.key.as_str()), (5, "coordinator.tick_hz"));
-        assert!(
-            e.message.contains("unknown key") && e.message.contains("tick-hz"),
-            "{e}"
-        );
+        assert!(e.message.contains("unknown key") && e.message.contains("tick-hz"), "{e}");
         let e = config_error(run(&write(&dir, "t.toml", "[coordinater]\ntick-hz = 500\n"), &[]));
         assert_eq!((e.line, e.key.as_str()), (1, "coordinater"));
         let e = config_error(run(
-            &write(
-                &dir,
-                "v.toml",
-                "[stack]\nscenario = \"s\"\n[coordinator]\npriority = \"high\"\n",
-            ),
+            &write(&dir, "v.toml", "[stack]\nscenario = \"s\"\n[coordinator]\npriority = \"high\"\n"),
             &[],
         ));
         assert_eq!((e.line, e.key.as_str()), (4, "coordinator.priority"));
         assert!(e.message.contains("invalid value"), "{e}");
-        let e = config_error(run(
-            &write(
-                &dir,
-                "b.toml",
-                "[stack]\nscenario = \"s\"\n[coordinator]\nlockstep = 1\n",
-            ),
-            &[],
-        ));
+        let e =
+            config_error(run(&write(&dir, "b.toml", "[stack]\nscenario = \"s\"\n[coordinator]\nlockstep = 1\n"), &[]));
         assert_eq!((e.line, e.key.as_str()), (4, "coordinator.lockstep"));
         let e = config_error(run(&write(&dir, "a.toml", "[stack]\nscenario = [1, 2]\n"), &[]));
         assert_eq!((e.line, e.key.as_str()), (2, "stack.scenario"));
@@ -458,10 +370,6 @@ mod tests {
         assert_eq!((e.line, e.key.as_str()), (2, "syntax"));
         let e = config_error(run(Path::new("/nonexistent/wavecrab.toml"), &[]));
         assert_eq!(e.key, "file");
-        assert!(
-            e.to_string()
-                .starts_with("/nonexistent/wavecrab.toml: file: cannot read"),
-            "{e}"
-        );
+        assert!(e.to_string().starts_with("/nonexistent/wavecrab.toml: file: cannot read"), "{e}");
     }
 }

@@ -1,20 +1,15 @@
 //! An emulated CiA 402 drive on a CAN bus: SDO server, NMT, SYNC-driven PDOs, heartbeat and
 //! EMCY.
 
-use std::cell::RefCell;
-use std::rc::Rc;
-
 use wavecrab_servo::can::{CanDevice, Frame, Outbox};
 use wavecrab_servo::canopen::{self, cob, nmt, nmt_state, od, DriveState, SdoReply};
 
-use crate::{probe, Fault, FaultKind, Mechanism};
+use crate::{probe, Actuator, Fault, FaultKind};
 
 /// An emulated CiA 402 drive in cyclic synchronous position.
 pub struct Cia402Drive {
     node: u8,
-    leg: usize,
-    axis: usize,
-    mech: Rc<RefCell<dyn Mechanism>>,
+    actuator: Actuator,
     faults: Vec<Fault>,
     nmt: u8,
     state: DriveState,
@@ -29,20 +24,11 @@ pub struct Cia402Drive {
 }
 
 impl Cia402Drive {
-    /// Drive `node` moving actuator `(leg, axis)` of `mech`; SYNCs come every `period_s`.
-    pub fn new(
-        node: u8,
-        leg: usize,
-        axis: usize,
-        mech: Rc<RefCell<dyn Mechanism>>,
-        period_s: f64,
-        faults: Vec<Fault>,
-    ) -> Self {
+    /// Drive `node` moving `actuator`; SYNCs come every `period_s`.
+    pub fn new(node: u8, actuator: Actuator, period_s: f64, faults: Vec<Fault>) -> Self {
         Self {
             node,
-            leg,
-            axis,
-            mech,
+            actuator,
             faults,
             nmt: nmt_state::PRE_OPERATIONAL,
             state: DriveState::SwitchOnDisabled,
@@ -58,13 +44,11 @@ impl Cia402Drive {
     }
 
     fn silent(&self) -> bool {
-        self.faults
-            .iter()
-            .any(|f| f.device == self.node && f.kind == FaultKind::HeartbeatLoss && f.active(self.syncs))
+        self.faults.iter().any(|f| f.device == self.node && f.kind == FaultKind::HeartbeatLoss && f.active(self.syncs))
     }
 
     fn position(&self) -> i32 {
-        self.mech.borrow().actual(self.leg, self.axis).round() as i32
+        self.actuator.actual().round() as i32
     }
 
     fn on_controlword(&mut self, cw: u16) {
@@ -76,11 +60,20 @@ impl Cia402Drive {
             DriveState::Fault | DriveState::FaultReactionActive => self.state,
             s => match cw & 0x8F {
                 x if x & 0x02 == 0 => DriveState::SwitchOnDisabled, // disable voltage
-                x if x & 0x07 == 0x02 => DriveState::SwitchOnDisabled, // quick stop
+                // Quick stop: from "operation enabled" the drive stops and stays in "quick
+                // stop active" (quick-stop option code 6, 0x605A), holding with power on;
+                // from the other states it goes to "switch on disabled".
+                x if x & 0x07 == 0x02 && matches!(s, DriveState::OperationEnabled | DriveState::QuickStopActive) => {
+                    DriveState::QuickStopActive
+                }
+                x if x & 0x07 == 0x02 => DriveState::SwitchOnDisabled,
                 x if x & 0x0F == c::SHUTDOWN => DriveState::ReadyToSwitchOn,
                 x if x & 0x0F == c::SWITCH_ON && s != DriveState::SwitchOnDisabled => DriveState::SwitchedOn,
                 x if x & 0x0F == c::ENABLE_OPERATION
-                    && matches!(s, DriveState::SwitchedOn | DriveState::OperationEnabled) =>
+                    && matches!(
+                        s,
+                        DriveState::SwitchedOn | DriveState::OperationEnabled | DriveState::QuickStopActive
+                    ) =>
                 {
                     DriveState::OperationEnabled
                 }
@@ -117,18 +110,10 @@ impl Cia402Drive {
                 };
                 match value {
                     Some(value) => SdoReply::Read { index, sub, value },
-                    None => SdoReply::Abort {
-                        index,
-                        sub,
-                        code: 0x0602_0000,
-                    },
+                    None => SdoReply::Abort { index, sub, code: 0x0602_0000 },
                 }
             }
-            _ => SdoReply::Abort {
-                index,
-                sub,
-                code: 0x0504_0001,
-            },
+            _ => SdoReply::Abort { index, sub, code: 0x0504_0001 },
         };
         out.send(canopen::sdo_answer(self.node, reply));
     }
@@ -145,15 +130,7 @@ impl Cia402Drive {
             match f.kind {
                 FaultKind::DriveFault(code) if n == f.after && self.state != DriveState::Fault => {
                     self.state = DriveState::Fault;
-                    out.send(
-                        canopen::Emcy {
-                            node: self.node,
-                            code,
-                            register: 0x81,
-                            vendor: [0; 5],
-                        }
-                        .frame(),
-                    );
+                    out.send(canopen::Emcy { node: self.node, code, register: 0x81, vendor: [0; 5] }.frame());
                 }
                 FaultKind::DelayReply(_) => late = true,
                 FaultKind::DropReply => drop = true,
@@ -162,15 +139,12 @@ impl Cia402Drive {
         }
         // The targets of this cycle were taken with their RPDOs; the mechanism moves once
         // per cycle, at the first SYNC of every bus.
-        self.mech.borrow_mut().advance();
+        self.actuator.advance();
         if self.nmt == nmt_state::OPERATIONAL && !drop {
-            let t = {
-                let m = self.mech.borrow();
-                canopen::Tpdo1 {
-                    statusword: self.state.statusword(),
-                    position: m.actual(self.leg, self.axis).round() as i32,
-                    torque: m.load(self.leg, self.axis).round().clamp(-32768.0, 32767.0) as i16,
-                }
+            let t = canopen::Tpdo1 {
+                statusword: self.state.statusword(),
+                position: self.actuator.actual().round() as i32,
+                torque: self.actuator.load().round().clamp(-32768.0, 32767.0) as i16,
             };
             let f = canopen::tpdo1(self.node, t);
             if late {
@@ -212,7 +186,7 @@ impl CanDevice for Cia402Drive {
                 self.on_controlword(cw);
                 // Cyclic synchronous position: the target is followed from the next SYNC.
                 if self.state == DriveState::OperationEnabled && self.mode == od::MODE_CSP {
-                    self.mech.borrow_mut().command(self.leg, self.axis, target as f64);
+                    self.actuator.command(target as f64);
                 }
             }
         }

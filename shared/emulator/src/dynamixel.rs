@@ -34,15 +34,7 @@ impl EmuServo {
         table[0..2].copy_from_slice(&1020u16.to_le_bytes());
         table[7] = id;
         table[9] = 250; // return delay 500 us, the factory setting
-        Self {
-            id,
-            leg,
-            axis,
-            table,
-            answers: 0,
-            last_instruction: None,
-            tripped_at: None,
-        }
+        Self { id, leg, axis, table, answers: 0, last_instruction: None, tripped_at: None }
     }
 
     /// The Bus Watchdog register (address 98): 0 off, 1-127 on (units of 20 ms), -1 tripped.
@@ -105,14 +97,8 @@ pub struct DynamixelBus {
 impl DynamixelBus {
     /// A bus with `servos` moving `mech`.
     pub fn new(servos: Vec<EmuServo>, mech: Box<dyn Mechanism + Send>, faults: Vec<Fault>) -> Self {
-        let mut bus = Self {
-            servos,
-            faults,
-            mech,
-            parser: Parser::default(),
-            rx: Received::default(),
-            pkt: Packet::default(),
-        };
+        let mut bus =
+            Self { servos, faults, mech, parser: Parser::default(), rx: Received::default(), pkt: Packet::default() };
         bus.sense();
         bus
     }

@@ -17,6 +17,8 @@ pub use dynamixel::{DynamixelBus, EmuServo};
 pub use mit::MitMotor;
 pub use wavecrab_servo::fault::{Fault, FaultKind};
 
+use std::cell::RefCell;
+use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::Duration;
 
@@ -25,12 +27,7 @@ use wavecrab_servo::can::{CanDevice, CanTransport, Outbox, TransportError};
 static WIRE_NS: AtomicU64 = AtomicU64::new(0);
 
 /// Monotonic clock, ns (CLOCK_MONOTONIC, the clock of [`take_wire_probe`]).
-pub fn mono_ns() -> u64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
-    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
-    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
-    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
-}
+pub use wavecrab_rt::now_ns as mono_ns;
 
 /// When an emulated device last received its first complete frame since the previous call
 /// ([`mono_ns`] time; 0: none): for measuring setpoint-to-wire latency.
@@ -76,6 +73,40 @@ pub trait Mechanism {
     fn actual(&self, leg: usize, axis: usize) -> f64;
     /// Load reading of actuator `(leg, axis)`, in its bus's unit.
     fn load(&self, leg: usize, axis: usize) -> f64;
+}
+
+/// The actuator an emulated CAN device moves: axis `axis` of leg `leg` of a mechanism the
+/// devices of a robot share.
+#[derive(Clone)]
+pub struct Actuator {
+    /// Leg, from 0.
+    pub leg: usize,
+    /// Axis of the leg, from 0.
+    pub axis: usize,
+    /// The mechanism.
+    pub mech: Rc<RefCell<dyn Mechanism>>,
+}
+
+impl Actuator {
+    /// Commands the actuator to `units`.
+    fn command(&self, units: f64) {
+        self.mech.borrow_mut().command(self.leg, self.axis, units);
+    }
+
+    /// One control cycle has been commanded.
+    fn advance(&self) {
+        self.mech.borrow_mut().advance();
+    }
+
+    /// Present value, units.
+    fn actual(&self) -> f64 {
+        self.mech.borrow().actual(self.leg, self.axis)
+    }
+
+    /// Load reading, in the bus's unit.
+    fn load(&self) -> f64 {
+        self.mech.borrow().load(self.leg, self.axis)
+    }
 }
 
 /// Actuators that are where they were commanded, with no load.

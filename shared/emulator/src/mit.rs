@@ -1,48 +1,30 @@
 //! An emulated MIT-protocol motor on a CAN bus.
 
-use std::cell::RefCell;
-use std::rc::Rc;
-
 use wavecrab_servo::can::{CanDevice, Frame, Outbox};
 use wavecrab_servo::mit;
 
-use crate::{probe, Fault, FaultKind, Mechanism};
+use crate::{probe, Actuator, Fault, FaultKind};
 
 /// An emulated MIT-protocol motor.
 pub struct MitMotor {
+    /// CAN ID of the motor.
     id: u8,
+    /// CAN ID its replies go to.
     master: u16,
-    leg: usize,
-    axis: usize,
+    actuator: Actuator,
     ranges: mit::Ranges,
-    mech: Rc<RefCell<dyn Mechanism>>,
     faults: Vec<Fault>,
+    /// In motor mode (after 0xFC, until 0xFD).
     enabled: bool,
+    /// Commands answered: the clock of the fault script.
     answers: u64,
 }
 
 impl MitMotor {
-    /// Motor `id` answering to `master`, moving actuator `(leg, axis)` of `mech`.
-    pub fn new(
-        id: u8,
-        master: u16,
-        leg: usize,
-        axis: usize,
-        ranges: mit::Ranges,
-        mech: Rc<RefCell<dyn Mechanism>>,
-        faults: Vec<Fault>,
-    ) -> Self {
-        Self {
-            id,
-            master,
-            leg,
-            axis,
-            ranges,
-            mech,
-            faults,
-            enabled: false,
-            answers: 0,
-        }
+    /// Motor `id` answering to `master`, moving `actuator`, with the value ranges of its
+    /// model.
+    pub fn new(id: u8, master: u16, actuator: Actuator, ranges: mit::Ranges, faults: Vec<Fault>) -> Self {
+        Self { id, master, actuator, ranges, faults, enabled: false, answers: 0 }
     }
 }
 
@@ -55,14 +37,14 @@ impl CanDevice for MitMotor {
         // A motor answers each command with its state when the command arrives: the
         // mechanism first moves by the cycle just ended (once per cycle, by its clock, on
         // the commands of that cycle), then takes the new command.
-        self.mech.borrow_mut().advance();
+        self.actuator.advance();
         match mit::special_of(f) {
             Some(0xFC) => self.enabled = true,
             Some(0xFD) => self.enabled = false,
             Some(_) => {}
             None => {
                 if let (true, Some(c)) = (self.enabled, mit::parse_command(f, &self.ranges)) {
-                    self.mech.borrow_mut().command(self.leg, self.axis, c.p_rad);
+                    self.actuator.command(c.p_rad);
                 }
             }
         }
@@ -78,13 +60,8 @@ impl CanDevice for MitMotor {
                 }
             }
         }
-        let m = self.mech.borrow();
-        let r = mit::Reply {
-            motor: self.id,
-            p_rad: m.actual(self.leg, self.axis),
-            v_rad_s: 0.0,
-            current: m.load(self.leg, self.axis),
-        };
+        let r =
+            mit::Reply { motor: self.id, p_rad: self.actuator.actual(), v_rad_s: 0.0, current: self.actuator.load() };
         let frame = mit::reply(self.master, &r, &self.ranges);
         if late {
             out.send_late(1, frame);

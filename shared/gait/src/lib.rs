@@ -25,7 +25,6 @@ pub mod engine;
 pub mod gait;
 pub mod geometry;
 pub mod hollow;
-pub mod keys;
 pub mod params;
 pub mod protrusion;
 pub mod reposition;
@@ -41,6 +40,6 @@ pub use engine::{
 };
 pub use gait::Gait;
 pub use geometry::{Vec2, Vec3};
-pub use params::{ConfigError, ConfigErrors, GaitParams, RawGait, SpeedError};
+pub use params::{GaitParams, RawGait, SpeedError};
 pub use reposition::{RepositionError, RepositionPlan, Walk};
 pub use sensor::SensorModel;

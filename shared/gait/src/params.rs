@@ -3,10 +3,10 @@
 //! the file, line and key.
 
 use core::fmt;
-use core::ops::Range;
 
 use serde::Deserialize;
 use toml::Spanned;
+use wavecrab_diag::{ConfigError, ConfigErrors};
 
 use crate::geometry::{self, Vec2};
 use crate::{control, hollow, timing, MAX_LEGS};
@@ -150,19 +150,10 @@ impl GaitParams {
 
     /// Validates a raw table; `src` and `file` locate errors, `table` prefixes key names.
     pub fn from_raw(raw: &RawGait, src: &str, file: &str, table: &str) -> Result<Self, ConfigErrors> {
-        let mut v = Validator {
-            src,
-            file,
-            table,
-            errors: Vec::new(),
-        };
+        let mut v = Validator { src, file, table, errors: Vec::new() };
         let legs_raw = v.get(&raw.legs, "legs", 4);
         let legs = if legs_raw < 4 || legs_raw % 2 != 0 || legs_raw as usize > MAX_LEGS {
-            v.fail(
-                &raw.legs,
-                "legs",
-                format!("must be an even number from 4 to {MAX_LEGS}, got {legs_raw}"),
-            );
+            v.fail(&raw.legs, "legs", format!("must be an even number from 4 to {MAX_LEGS}, got {legs_raw}"));
             4
         } else {
             legs_raw as usize
@@ -219,11 +210,7 @@ impl GaitParams {
         let vz = v.positive(&raw.vz_mm_s, "vz-mm-s", 35.0);
         let vz_max = v.positive(&raw.vz_max_mm_s, "vz-max-mm-s", 50.0);
         if vz > vz_max {
-            v.fail(
-                &raw.vz_mm_s,
-                "vz-mm-s",
-                format!("exceeds vz-max-mm-s ({vz_max}), got {vz}"),
-            );
+            v.fail(&raw.vz_mm_s, "vz-mm-s", format!("exceeds vz-max-mm-s ({vz_max}), got {vz}"));
         }
         let vxy_max = v.positive(&raw.vxy_max_mm_s, "vxy-max-mm-s", 100.0);
         let d_r = v.positive(&raw.stroke_step_mm, "stroke-step-mm", 4.0);
@@ -308,21 +295,9 @@ impl GaitParams {
         };
         let (m, leg, lifting) = crate::Gait::new(params).flat_min_lsm();
         if m <= 0.0 {
-            let key = if raw.crab_angle_deg.is_some() {
-                "crab-angle-deg"
-            } else {
-                "duty-factor"
-            };
-            let span = if raw.crab_angle_deg.is_some() {
-                &raw.crab_angle_deg
-            } else {
-                &raw.duty_factor
-            };
-            let at = if lifting {
-                format!("fs{leg}")
-            } else {
-                format!("ft{leg}")
-            };
+            let key = if raw.crab_angle_deg.is_some() { "crab-angle-deg" } else { "duty-factor" };
+            let span = if raw.crab_angle_deg.is_some() { &raw.crab_angle_deg } else { &raw.duty_factor };
+            let at = if lifting { format!("fs{leg}") } else { format!("ft{leg}") };
             v.fail(
                 span,
                 key,
@@ -371,98 +346,6 @@ impl fmt::Display for SpeedError {
     }
 }
 
-/// One problem in a configuration file: where it is and what is wrong.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ConfigError {
-    /// The file as the user named it.
-    pub file: String,
-    /// 1-based line, 0 when unknown.
-    pub line: usize,
-    /// 1-based column, 0 when unknown.
-    pub column: usize,
-    /// The dotted key, e.g. `gait.duty-factor`.
-    pub key: String,
-    /// What is wrong.
-    pub message: String,
-}
-
-impl fmt::Display for ConfigError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        write!(
-            f,
-            "{}:{}:{}: key `{}`: {}",
-            self.file, self.line, self.column, self.key, self.message
-        )
-    }
-}
-
-/// Every problem found in one file.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct ConfigErrors(pub Vec<ConfigError>);
-
-impl fmt::Display for ConfigErrors {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        for (i, e) in self.0.iter().enumerate() {
-            if i > 0 {
-                writeln!(f)?;
-            }
-            write!(f, "{e}")?;
-        }
-        Ok(())
-    }
-}
-
-impl std::error::Error for ConfigErrors {}
-
-impl ConfigErrors {
-    /// Converts a TOML syntax or type error, locating it in `src`.
-    pub fn from_toml(e: &toml::de::Error, src: &str, file: &str) -> Self {
-        let (line, column) = e.span().map(|s| line_col(src, s.start)).unwrap_or((0, 0));
-        let key = e
-            .message()
-            .split('`')
-            .nth(1)
-            .map(str::to_owned)
-            .unwrap_or_else(|| key_at(src, line));
-        ConfigErrors(vec![ConfigError {
-            file: file.to_owned(),
-            line,
-            column,
-            key,
-            message: e.message().trim().to_owned(),
-        }])
-    }
-
-    /// A single error at a span of `src`.
-    pub fn at(src: &str, file: &str, span: Option<Range<usize>>, key: &str, message: String) -> ConfigError {
-        let (line, column) = span.map(|s| line_col(src, s.start)).unwrap_or((0, 0));
-        ConfigError {
-            file: file.to_owned(),
-            line,
-            column,
-            key: key.to_owned(),
-            message,
-        }
-    }
-}
-
-/// 1-based line and column of byte offset `at` in `src`.
-pub fn line_col(src: &str, at: usize) -> (usize, usize) {
-    let at = at.min(src.len());
-    let before = &src[..at];
-    let line = before.matches('\n').count() + 1;
-    let col = before.rfind('\n').map_or(at, |nl| at - nl - 1) + 1;
-    (line, col)
-}
-
-fn key_at(src: &str, line: usize) -> String {
-    src.lines()
-        .nth(line.saturating_sub(1))
-        .and_then(|l| l.split('=').next())
-        .map(|k| k.trim().to_owned())
-        .unwrap_or_default()
-}
-
 pub(crate) struct Validator<'a> {
     pub(crate) src: &'a str,
     pub(crate) file: &'a str,
@@ -477,18 +360,9 @@ impl Validator<'_> {
 
     pub(crate) fn fail<T>(&mut self, v: &Option<Spanned<T>>, key: &str, message: String) {
         let span = v.as_ref().map(|s| s.span());
-        let full = if self.table.is_empty() {
-            key.to_owned()
-        } else {
-            format!("{}.{key}", self.table)
-        };
-        let message = if span.is_none() {
-            format!("{message} (from the default; set it explicitly)")
-        } else {
-            message
-        };
-        self.errors
-            .push(ConfigErrors::at(self.src, self.file, span, &full, message));
+        let full = if self.table.is_empty() { key.to_owned() } else { format!("{}.{key}", self.table) };
+        let message = if span.is_none() { format!("{message} (from the default; set it explicitly)") } else { message };
+        self.errors.push(wavecrab_diag::at(self.src, self.file, span, &full, message));
     }
 
     fn finite(&mut self, v: &Option<Spanned<f64>>, key: &str, x: f64) {
@@ -533,12 +407,9 @@ mod tests {
         let src = "[gait]\nduty-factor = 0.7\nstroke-mm = 700.0\nclearance-mm = nan\n";
         let e = GaitParams::from_toml_str(src, "bad.toml").unwrap_err();
         let text = e.to_string();
-        assert!(text.contains("bad.toml:2:15: key `gait.duty-factor`"), "{text}");
-        assert!(
-            text.contains("bad.toml:3:13: key `gait.stroke-mm`: exceeds R_max"),
-            "{text}"
-        );
-        assert!(text.contains("bad.toml:4:16: key `gait.clearance-mm`"), "{text}");
+        assert!(text.contains("bad.toml:2:15: gait.duty-factor"), "{text}");
+        assert!(text.contains("bad.toml:3:13: gait.stroke-mm: exceeds R_max"), "{text}");
+        assert!(text.contains("bad.toml:4:16: gait.clearance-mm"), "{text}");
         assert_eq!(e.0.len(), 3);
     }
 
@@ -546,17 +417,13 @@ mod tests {
     fn too_fast_for_eq8() {
         let src = "[gait]\nspeed-mm-s = 40.0\n";
         let e = GaitParams::from_toml_str(src, "f.toml").unwrap_err();
-        assert!(
-            e.to_string()
-                .contains("f.toml:2:14: key `gait.speed-mm-s`: gives a period"),
-            "{e}"
-        );
+        assert!(e.to_string().contains("f.toml:2:14: gait.speed-mm-s: gives a period"), "{e}");
     }
 
     #[test]
     fn unknown_and_mistyped_keys() {
         let e = GaitParams::from_toml_str("[gait]\nduty = 0.8\n", "u.toml").unwrap_err();
-        assert!(e.to_string().starts_with("u.toml:2:1: key `duty`"), "{e}");
+        assert!(e.to_string().starts_with("u.toml:2:1: gait.duty"), "{e}");
         let e = GaitParams::from_toml_str("[gait]\nlegs = \"four\"\n", "t.toml").unwrap_err();
         assert!(e.to_string().starts_with("t.toml:2:8:"), "{e}");
     }
@@ -565,8 +432,7 @@ mod tests {
     fn an_unstable_crab_angle_is_refused() {
         let e = GaitParams::from_toml_str("[gait]\nstroke-mm = 450.0\ncrab-angle-deg = -24.0\n", "c.toml").unwrap_err();
         assert!(
-            e.to_string()
-                .contains("c.toml:3:18: key `gait.crab-angle-deg`: the wave gait is not statically stable"),
+            e.to_string().contains("c.toml:3:18: gait.crab-angle-deg: the wave gait is not statically stable"),
             "{e}"
         );
         let p = GaitParams::from_toml_str(
@@ -590,11 +456,7 @@ mod tests {
         assert!(p.check_speed(9.0).is_ok());
         let e = p.check_speed(50.0).unwrap_err();
         // t_r,min = 2*50/50 + 500/100 = 7 s; bound 7 / 0.23 = 30.435 s; at most 500/(0.77*30.435).
-        assert!(
-            e.to_string()
-                .contains("below the eq 8 bound of 30.435 s: at most 21.336 mm/s"),
-            "{e}"
-        );
+        assert!(e.to_string().contains("below the eq 8 bound of 30.435 s: at most 21.336 mm/s"), "{e}");
         assert!(matches!(p.check_speed(f64::NAN), Err(SpeedError::NotPositive { .. })));
     }
 

@@ -35,9 +35,7 @@ pub fn static_margin(feet_mm: &[Vec2]) -> f64 {
             if i == j || len < 1e-9 {
                 continue;
             }
-            let hull_edge = (0..n)
-                .filter(|&k| k != i && k != j)
-                .all(|k| cross(a, b, feet_mm[k]) / len > 1e-9);
+            let hull_edge = (0..n).filter(|&k| k != i && k != j).all(|k| cross(a, b, feet_mm[k]) / len > 1e-9);
             if hull_edge {
                 edges += 1;
                 margin = margin.min(cross(a, b, Vec2::zeros()) / len);
@@ -205,12 +203,7 @@ impl RepositionPlan {
         }
         let mut plan = Self {
             start: pose,
-            segments: [Segment {
-                from: pose,
-                to: pose,
-                ticks: 0,
-                lifted: None,
-            }; MAX_SEGMENTS],
+            segments: [Segment { from: pose, to: pose, ticks: 0, lifted: None }; MAX_SEGMENTS],
             n: 0,
             ticks: 0,
         };
@@ -222,12 +215,7 @@ impl RepositionPlan {
                 let d = (0..legs).map(|i| (to[i] - from[i]).norm()).fold(0.0, f64::max);
                 let ticks = ticks_for(d, v_mm_s);
                 if ticks > 0 {
-                    plan.segments[plan.n] = Segment {
-                        from: *from,
-                        to,
-                        ticks,
-                        lifted,
-                    };
+                    plan.segments[plan.n] = Segment { from: *from, to, ticks, lifted };
                     plan.n += 1;
                     plan.ticks += ticks;
                 }
@@ -241,9 +229,7 @@ impl RepositionPlan {
             if !gait.in_working_volume(leg, to) {
                 return Err(RepositionError::OutOfReach { leg: leg + 1 });
             }
-            let lift_z = (from.z.max(to.z) + params.clearance_mm)
-                .min(top_z)
-                .max(from.z.max(to.z));
+            let lift_z = (from.z.max(to.z) + params.clearance_mm).min(top_z).max(from.z.max(to.z));
             let mut p = *pose;
             p[leg].z = lift_z;
             push(plan, p, Some(leg), v_z, pose);
@@ -405,13 +391,7 @@ impl Walk {
             out.speed_mm_s = 0.0;
             out.leg_state = [LegState::Support; MAX_LEGS];
         }
-        Ok(Self {
-            plan,
-            engine,
-            tick: 0,
-            offset_s,
-            out,
-        })
+        Ok(Self { plan, engine, tick: 0, offset_s, out })
     }
 
     /// The reposition plan.
@@ -456,18 +436,11 @@ impl Walk {
             self.out.events = Default::default();
             return &self.out;
         }
-        let mut shifted = [ContactReport {
-            leg: 1,
-            t_s: 0.0,
-            pos_mm: Vec3::zeros(),
-        }; 64];
+        let mut shifted = [ContactReport { leg: 1, t_s: 0.0, pos_mm: Vec3::zeros() }; 64];
         let mut n = 0;
         for c in contacts {
             if c.t_s > self.offset_s && n < shifted.len() {
-                shifted[n] = ContactReport {
-                    t_s: c.t_s - self.offset_s,
-                    ..*c
-                };
+                shifted[n] = ContactReport { t_s: c.t_s - self.offset_s, ..*c };
                 n += 1;
             }
         }
@@ -498,10 +471,7 @@ mod tests {
         let tri = [v2(1.0, -5.0), v2(6.0, 0.0), v2(1.0, 5.0)];
         assert!((static_margin(&tri) + 1.0).abs() < 1e-12);
         assert_eq!(static_margin(&square[..2]), f64::NEG_INFINITY);
-        assert_eq!(
-            static_margin(&[v2(0.0, 0.0), v2(1.0, 0.0), v2(2.0, 0.0)]),
-            f64::NEG_INFINITY
-        );
+        assert_eq!(static_margin(&[v2(0.0, 0.0), v2(1.0, 0.0), v2(2.0, 0.0)]), f64::NEG_INFINITY);
     }
 
     #[test]
@@ -531,14 +501,10 @@ mod tests {
             let out = *w.step(&[]);
             assert_eq!(out.tick, k);
             assert_eq!(out.mode, GaitMode::Repositioning);
-            let in_air: Vec<usize> = (0..p.legs)
-                .filter(|&i| out.leg_state[i] == LegState::Transfer)
-                .collect();
+            let in_air: Vec<usize> = (0..p.legs).filter(|&i| out.leg_state[i] == LegState::Transfer).collect();
             assert!(in_air.len() <= 1, "one leg at a time");
-            let support: Vec<Vec2> = (0..p.legs)
-                .filter(|i| !in_air.contains(i))
-                .map(|i| out.setpoints_mm[i].xy())
-                .collect();
+            let support: Vec<Vec2> =
+                (0..p.legs).filter(|i| !in_air.contains(i)).map(|i| out.setpoints_mm[i].xy()).collect();
             assert!(static_margin(&support) > 0.0, "statically stable at tick {k}");
             let body = out.setpoints_mm[0] - prev[0];
             for i in 0..p.legs {
@@ -546,10 +512,7 @@ mod tests {
                 assert!(d.z.abs() <= p.vz_max_mm_s * dt + 1e-9, "tick {k} leg {i}: dz {}", d.z);
                 assert!(d.xy().norm() <= p.vxy_max_mm_s * dt + 1e-9, "tick {k} leg {i}");
                 if in_air.is_empty() {
-                    assert!(
-                        (d - body).norm() < 1e-9,
-                        "tick {k}: the body shifts, every foot with it"
-                    );
+                    assert!((d - body).norm() < 1e-9, "tick {k}: the body shifts, every foot with it");
                     assert!(d.z.abs() < 1e-12);
                 } else if !in_air.contains(&i) {
                     assert_eq!(d.norm(), 0.0, "tick {k}: leg {i} stays on the ground");

@@ -14,7 +14,8 @@
 use serde::Deserialize;
 use toml::Spanned;
 
-use crate::params::{ConfigErrors, Validator};
+use crate::params::Validator;
+use wavecrab_diag::ConfigErrors;
 
 /// Documented bounds of a sensor model (the property tests draw from them).
 pub mod bounds {
@@ -106,12 +107,7 @@ impl SensorModel {
         table: &str,
         quantum_key: bool,
     ) -> Result<Self, ConfigErrors> {
-        let mut v = Validator {
-            src,
-            file,
-            table,
-            errors: Vec::new(),
-        };
+        let mut v = Validator { src, file, table, errors: Vec::new() };
         let compliance = v.get(&raw.compliance_mm, "compliance-mm", 0.0);
         if !(compliance.is_finite() && (0.0..=bounds::COMPLIANCE_MM).contains(&compliance)) {
             let m = format!("must be from 0 to {} mm, got {compliance}", bounds::COMPLIANCE_MM);
@@ -220,20 +216,13 @@ mod tests {
         assert!((rigid.landing_tolerance_mm(0.0) - 0.001).abs() < 1e-15);
         // A rigid foot on 204.8 counts per mm: 1 um + 2 counts.
         assert!((rigid.landing_tolerance_mm(1.0 / 204.8) - (0.001 + 2.0 / 204.8)).abs() < 1e-12);
-        let pad = SensorModel {
-            compliance_mm: 0.5,
-            ..SensorModel::IDEAL
-        };
+        let pad = SensorModel { compliance_mm: 0.5, ..SensorModel::IDEAL };
         assert!((pad.landing_tolerance_mm(0.0) - 0.501).abs() < 1e-12);
     }
 
     #[test]
     fn confirmation_covers_delay_period_and_debounce() {
-        let s = SensorModel {
-            delay_samples: 3,
-            every_ticks: 2,
-            ..SensorModel::IDEAL
-        };
+        let s = SensorModel { delay_samples: 3, every_ticks: 2, ..SensorModel::IDEAL };
         // Seen 3 ticks late, up to 1 tick before the next fresh sample, 3 samples 2 ticks apart.
         assert_eq!(s.confirmation_ticks(3), 3 + 2 * 3);
         assert_eq!(SensorModel::IDEAL.confirmation_ticks(2), 2);
@@ -244,12 +233,9 @@ mod tests {
         let e = parse("[sensor]\nfoot = \"rubber\"\ncompliance-mm = -1.0\nfeedback-every-ticks = 0\n").unwrap_err();
         let t = e.to_string();
         assert_eq!(e.0.len(), 3, "{t}");
-        assert!(t.contains("s.toml:2:8: key `plant.sensor.foot`"), "{t}");
-        assert!(t.contains("s.toml:3:17: key `plant.sensor.compliance-mm`"), "{t}");
-        assert!(
-            t.contains("key `plant.sensor.feedback-every-ticks`: must be from 1 to 8"),
-            "{t}"
-        );
+        assert!(t.contains("s.toml:2:8: plant.sensor.foot"), "{t}");
+        assert!(t.contains("s.toml:3:17: plant.sensor.compliance-mm"), "{t}");
+        assert!(t.contains("plant.sensor.feedback-every-ticks: must be from 1 to 8"), "{t}");
         let e = parse("[sensor]\nfoot = \"compliant\"\n").unwrap_err();
         assert!(e.to_string().contains("needs compliance-mm above 0"), "{e}");
         let ok = parse(

@@ -61,11 +61,7 @@ pub fn margins(feet_mm: &[Vec2], dir: Vec2) -> (f64, f64) {
 fn point_segment_distance(a: Vec2, b: Vec2) -> f64 {
     let ab = b - a;
     let len2 = ab.norm_squared();
-    let t = if len2 > 0.0 {
-        (-a.dot(&ab) / len2).clamp(0.0, 1.0)
-    } else {
-        0.0
-    };
+    let t = if len2 > 0.0 { (-a.dot(&ab) / len2).clamp(0.0, 1.0) } else { 0.0 };
     (a + ab * t).norm()
 }
 
@@ -77,12 +73,7 @@ mod tests {
 
     #[test]
     fn rectangle_margin_is_the_nearer_edge() {
-        let feet = [
-            Vec2::new(300.0, 50.0),
-            Vec2::new(300.0, -50.0),
-            Vec2::new(-200.0, 50.0),
-            Vec2::new(-200.0, -50.0),
-        ];
+        let feet = [Vec2::new(300.0, 50.0), Vec2::new(300.0, -50.0), Vec2::new(-200.0, 50.0), Vec2::new(-200.0, -50.0)];
         assert!((lsm(&feet, X) - 200.0).abs() < 1e-12);
     }
 
@@ -113,12 +104,8 @@ mod tests {
 
     #[test]
     fn rotated_direction() {
-        let feet = [
-            Vec2::new(300.0, 300.0),
-            Vec2::new(300.0, -300.0),
-            Vec2::new(-300.0, 300.0),
-            Vec2::new(-300.0, -300.0),
-        ];
+        let feet =
+            [Vec2::new(300.0, 300.0), Vec2::new(300.0, -300.0), Vec2::new(-300.0, 300.0), Vec2::new(-300.0, -300.0)];
         let d = Vec2::new(1.0, 1.0).normalize();
         assert!((lsm(&feet, d) - 300.0 * 2f64.sqrt()).abs() < 1e-9);
     }

@@ -142,11 +142,7 @@ impl TransferPlan {
             Vec3::new(xy.x, xy.y, self.top_z_mm)
         } else {
             let rest = self.duration_s - self.liftoff_s - self.forward_s;
-            let f = if rest > 0.0 {
-                (tau - self.liftoff_s - self.forward_s) / rest
-            } else {
-                1.0
-            };
+            let f = if rest > 0.0 { (tau - self.liftoff_s - self.forward_s) / rest } else { 1.0 };
             let z = self.top_z_mm + (self.end_mm.z - self.top_z_mm) * f;
             Vec3::new(self.end_mm.x, self.end_mm.y, z)
         }
@@ -166,11 +162,8 @@ mod tests {
             assert!((p - e).abs() < 1e-12, "{phi:?}");
         }
         // Lift-off at phi + beta (mod 1): 4, 2, 3, 1.
-        let mut order: Vec<(f64, usize)> = phi
-            .iter()
-            .enumerate()
-            .map(|(i, p)| ((p + b).rem_euclid(1.0), i + 1))
-            .collect();
+        let mut order: Vec<(f64, usize)> =
+            phi.iter().enumerate().map(|(i, p)| ((p + b).rem_euclid(1.0), i + 1)).collect();
         order.sort_by(|a, b| a.0.partial_cmp(&b.0).unwrap());
         let legs: Vec<usize> = order.iter().map(|o| o.1).collect();
         assert_eq!(legs, vec![4, 2, 3, 1]);

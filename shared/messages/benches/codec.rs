@@ -24,9 +24,7 @@ fn codec(c: &mut Criterion) {
     };
     let wire = GaitEvent::from_event(36_000, &e);
     let mut g = c.benchmark_group("gait_event");
-    g.bench_function("encode", |b| {
-        b.iter(|| black_box(GaitEvent::from_event(black_box(36_000), black_box(&e))))
-    });
+    g.bench_function("encode", |b| b.iter(|| black_box(GaitEvent::from_event(black_box(36_000), black_box(&e)))));
     g.bench_function("decode", |b| b.iter(|| black_box(black_box(&wire).to_event())));
     g.bench_function("baseline-copy", |b| b.iter(|| black_box(*black_box(&wire))));
     g.finish();

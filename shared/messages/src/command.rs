@@ -47,22 +47,14 @@ pub struct CommandReply {
 
 impl Default for CommandReply {
     fn default() -> Self {
-        Self {
-            version: VERSION,
-            accepted: 0,
-            reason_len: 0,
-            reason: [0; 192],
-        }
+        Self { version: VERSION, accepted: 0, reason_len: 0, reason: [0; 192] }
     }
 }
 
 impl CommandReply {
     /// A reply with a reason (cut to fit).
     pub fn new(accepted: bool, reason: &str) -> Self {
-        let mut r = Self {
-            accepted: accepted as u8,
-            ..Self::default()
-        };
+        let mut r = Self { accepted: accepted as u8, ..Self::default() };
         let mut n = reason.len().min(r.reason.len());
         while !reason.is_char_boundary(n) {
             n -= 1;

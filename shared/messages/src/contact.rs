@@ -53,8 +53,9 @@ pub struct ContactBatch {
     pub source_id: u64,
     /// Batches this monitor process sent, this one included (a gap is a lost one).
     pub seq: u64,
-    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
-    pub publish_ns: u64,
+    /// Time of publication, CLOCK_MONOTONIC ns (set by the publisher; one clock for every
+    /// process of the machine, so latencies between them are differences of these stamps).
+    pub publish_mono_ns: u64,
 }
 
 impl ContactBatch {
@@ -64,11 +65,7 @@ impl ContactBatch {
         let mut n = 0;
         for e in &self.events[..(self.count as usize).min(MAX_LEGS)] {
             if e.kind == contact_kind::TOUCH_DOWN || e.kind == contact_kind::EARLY_CONTACT {
-                out[n] = ContactReport {
-                    leg: e.leg,
-                    t_s: e.t_s,
-                    pos_mm: e.pos_mm.into(),
-                };
+                out[n] = ContactReport { leg: e.leg, t_s: e.t_s, pos_mm: e.pos_mm.into() };
                 n += 1;
             }
         }

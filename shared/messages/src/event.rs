@@ -40,8 +40,9 @@ pub struct GaitEvent {
     pub seq: u64,
     /// The coordinator run ([`Setpoints::run_id`]).
     pub run_id: u64,
-    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
-    pub publish_ns: u64,
+    /// Time of publication, CLOCK_MONOTONIC ns (set by the publisher; one clock for every
+    /// process of the machine, so latencies between them are differences of these stamps).
+    pub publish_mono_ns: u64,
 }
 
 /// Event kinds on the wire.
@@ -129,7 +130,7 @@ impl GaitEvent {
             values: [0.0; 4],
             seq: 0,
             run_id: 0,
-            publish_ns: 0,
+            publish_mono_ns: 0,
         };
         let (kind, code, values) = match e.kind {
             EventKind::LiftOff { stroke_mm } => (EventCode::LiftOff, 0, [stroke_mm, 0.0, 0.0, 0.0]),
@@ -138,31 +139,15 @@ impl GaitEvent {
             EventKind::Contact => (EventCode::Contact, 0, [0.0; 4]),
             EventKind::ExtraTransferEnd => (EventCode::ExtraTransferEnd, 0, [0.0; 4]),
             EventKind::HollowStep { step, stroke_mm } => (EventCode::HollowStep, 0, [step as f64, stroke_mm, 0.0, 0.0]),
-            EventKind::HollowControl {
-                stroke_mm,
-                prev_stroke_mm,
-                h_e_mm,
-                steps,
-                start_t_s,
-            } => (
-                EventCode::HollowControl,
-                steps.min(255) as u8,
-                [stroke_mm, prev_stroke_mm, h_e_mm, start_t_s],
-            ),
-            EventKind::ProtrusionControl {
-                stroke_mm,
-                t_m_s,
-                branch,
-            } => (
-                EventCode::ProtrusionControl,
-                branch.code(),
-                [stroke_mm, t_m_s, 0.0, 0.0],
-            ),
-            EventKind::VelocityControl {
-                mu,
-                period_s,
-                speed_mm_s,
-            } => (EventCode::VelocityControl, 0, [mu, period_s, speed_mm_s, 0.0]),
+            EventKind::HollowControl { stroke_mm, prev_stroke_mm, h_e_mm, steps, start_t_s } => {
+                (EventCode::HollowControl, steps.min(255) as u8, [stroke_mm, prev_stroke_mm, h_e_mm, start_t_s])
+            }
+            EventKind::ProtrusionControl { stroke_mm, t_m_s, branch } => {
+                (EventCode::ProtrusionControl, branch.code(), [stroke_mm, t_m_s, 0.0, 0.0])
+            }
+            EventKind::VelocityControl { mu, period_s, speed_mm_s } => {
+                (EventCode::VelocityControl, 0, [mu, period_s, speed_mm_s, 0.0])
+            }
             EventKind::Stop { reason } => (EventCode::Stop, stop_code(reason), [0.0; 4]),
             EventKind::Resume => (EventCode::Resume, 0, [0.0; 4]),
         };
@@ -177,17 +162,11 @@ impl GaitEvent {
         let v = self.values;
         let kind = match EventCode::from_code(self.kind)? {
             EventCode::LiftOff => EventKind::LiftOff { stroke_mm: v[0] },
-            EventCode::TouchDown => EventKind::TouchDown {
-                early: self.code != 0,
-                early_mm: v[0],
-            },
+            EventCode::TouchDown => EventKind::TouchDown { early: self.code != 0, early_mm: v[0] },
             EventCode::NoContact => EventKind::NoContact,
             EventCode::Contact => EventKind::Contact,
             EventCode::ExtraTransferEnd => EventKind::ExtraTransferEnd,
-            EventCode::HollowStep => EventKind::HollowStep {
-                step: v[0] as u32,
-                stroke_mm: v[1],
-            },
+            EventCode::HollowStep => EventKind::HollowStep { step: v[0] as u32, stroke_mm: v[1] },
             EventCode::HollowControl => EventKind::HollowControl {
                 stroke_mm: v[0],
                 prev_stroke_mm: v[1],
@@ -200,14 +179,8 @@ impl GaitEvent {
                 t_m_s: v[1],
                 branch: EarlyBranch::from_code(self.code)?,
             },
-            EventCode::VelocityControl => EventKind::VelocityControl {
-                mu: v[0],
-                period_s: v[1],
-                speed_mm_s: v[2],
-            },
-            EventCode::Stop => EventKind::Stop {
-                reason: stop_reason(self.code)?,
-            },
+            EventCode::VelocityControl => EventKind::VelocityControl { mu: v[0], period_s: v[1], speed_mm_s: v[2] },
+            EventCode::Stop => EventKind::Stop { reason: stop_reason(self.code)? },
             EventCode::Resume => EventKind::Resume,
         };
         Some(Event {

@@ -139,6 +139,9 @@ pub struct Health {
     pub fault_bus: u8,
     /// Servo bridge: that device's ID (servo ID, CANopen node, motor ID).
     pub fault_device: u16,
+    /// Servo bridge: setpoints skipped in real time for a newer one that was already there
+    /// (after a stall the newest is driven, never the backlog back to back).
+    pub skipped_setpoints: u64,
     /// Servo bridge: samples by which its feedback lags the tick it answers.
     pub feedback_delay_samples: u32,
     /// Servo bridge: its feedback is measured every this many ticks (0: not a bridge).
@@ -154,8 +157,22 @@ pub struct Health {
     /// Coordinator: the transfers' vertical speed v_z, mm/s (mm of descent per second, to
     /// read the landing figures as times); 0: not the coordinator.
     pub vz_mm_s: f64,
-    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
-    pub publish_ns: u64,
+    /// Time of publication, CLOCK_MONOTONIC ns (set by the publisher; one clock for every
+    /// process of the machine, so latencies between them are differences of these stamps).
+    pub publish_mono_ns: u64,
+}
+
+impl Health {
+    /// Sets the loop's lateness figures from `lateness`: deadline misses and the wake-up
+    /// lateness percentiles. Allocation-free.
+    pub fn set_lateness(&mut self, lateness: &wavecrab_rt::Lateness) {
+        let p = lateness.percentiles();
+        self.deadline_misses = lateness.deadline_misses;
+        self.lateness_p50_ns = p.p50_ns;
+        self.lateness_p99_ns = p.p99_ns;
+        self.lateness_p999_ns = p.p999_ns;
+        self.lateness_max_ns = p.max_ns;
+    }
 }
 
 /// Upper edges of the landing histogram's bins, mm of descent: how early a touch-down was
@@ -188,13 +205,7 @@ pub struct LandingHistogram {
 
 impl Default for LandingHistogram {
     fn default() -> Self {
-        Self {
-            counts: [0; LANDING_BINS],
-            on_time: 0,
-            early: 0,
-            on_time_early_max_mm: f64::NAN,
-            late_max_mm: f64::NAN,
-        }
+        Self { counts: [0; LANDING_BINS], on_time: 0, early: 0, on_time_early_max_mm: f64::NAN, late_max_mm: f64::NAN }
     }
 }
 
@@ -205,10 +216,7 @@ impl LandingHistogram {
         if early_mm.is_nan() {
             return;
         }
-        let bin = LANDING_EDGES_MM
-            .iter()
-            .position(|e| early_mm < *e)
-            .unwrap_or(LANDING_BINS - 1);
+        let bin = LANDING_EDGES_MM.iter().position(|e| early_mm < *e).unwrap_or(LANDING_BINS - 1);
         self.counts[bin] += 1;
         if early {
             self.early += 1;
@@ -265,8 +273,9 @@ pub struct CoordinatorConfig {
     pub feedback_every_ticks: u32,
     /// The contact monitor's debounce, samples, that widened it.
     pub debounce: u32,
-    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
-    pub publish_ns: u64,
+    /// Time of publication, CLOCK_MONOTONIC ns (set by the publisher; one clock for every
+    /// process of the machine, so latencies between them are differences of these stamps).
+    pub publish_mono_ns: u64,
 }
 
 /// Leg state code.

@@ -32,10 +32,7 @@ impl core::fmt::Display for IpcError {
 impl std::error::Error for IpcError {}
 
 fn err(service: &str, what: impl core::fmt::Display) -> IpcError {
-    IpcError {
-        service: service.to_owned(),
-        what: what.to_string(),
-    }
+    IpcError { service: service.to_owned(), what: what.to_string() }
 }
 
 /// The process's node in stack `instance`.
@@ -70,10 +67,7 @@ impl Stack {
             .signal_handling_mode(SignalHandlingMode::Disabled)
             .create::<ipc::Service>()
             .map_err(|e| err(&name, format!("cannot create node: {e:?}")))?;
-        Ok(Self {
-            node,
-            instance: instance.to_owned(),
-        })
+        Ok(Self { node, instance: instance.to_owned() })
     }
 
     /// The instance name.
@@ -83,10 +77,7 @@ impl Stack {
 
     fn event(&self, topic: Topic) -> Result<PortFactoryEvent, IpcError> {
         let name = topic.wakeup(&self.instance);
-        let sn: ServiceName = name
-            .as_str()
-            .try_into()
-            .map_err(|e| err(&name, format!("bad name: {e:?}")))?;
+        let sn: ServiceName = name.as_str().try_into().map_err(|e| err(&name, format!("bad name: {e:?}")))?;
         self.node
             .service_builder(&sn)
             .event()
@@ -101,10 +92,7 @@ impl Stack {
         topic: Topic,
     ) -> Result<PortFactoryPubSub<T>, IpcError> {
         let name = topic.service(&self.instance);
-        let sn: ServiceName = name
-            .as_str()
-            .try_into()
-            .map_err(|e| err(&name, format!("bad name: {e:?}")))?;
+        let sn: ServiceName = name.as_str().try_into().map_err(|e| err(&name, format!("bad name: {e:?}")))?;
         let mut attempt = 0;
         loop {
             let r = self
@@ -150,11 +138,7 @@ impl Stack {
             .notifier_builder()
             .create()
             .map_err(|e| err(&name, format!("cannot create notifier: {e:?}")))?;
-        Ok(Pub {
-            publisher,
-            notifier,
-            name,
-        })
+        Ok(Pub { publisher, notifier, name })
     }
 
     /// A subscriber on `topic`, with the listener its publishers wake: for the one topic a
@@ -184,11 +168,7 @@ impl Stack {
             .subscriber_builder()
             .create()
             .map_err(|e| err(&name, format!("cannot create subscriber: {e:?}")))?;
-        Ok(Sub {
-            subscriber,
-            listener: None,
-            name,
-        })
+        Ok(Sub { subscriber, listener: None, name })
     }
 
     /// The underlying node (for request-response services).
@@ -211,19 +191,12 @@ impl<T: crate::Payload> Pub<T> {
     /// Sends a copy of `value`, stamped with its publication time, into shared memory and
     /// wakes the readers. Allocation-free.
     pub fn send(&self, value: &T) -> Result<(), IpcError> {
-        let sample = self
-            .publisher
-            .loan_uninit()
-            .map_err(|e| err(&self.name, format!("loan failed: {e:?}")))?;
+        let sample = self.publisher.loan_uninit().map_err(|e| err(&self.name, format!("loan failed: {e:?}")))?;
         let mut v = *value;
-        v.set_publish_ns(crate::wall_ns());
+        v.set_publish_mono_ns(crate::mono_ns());
         let sample = sample.write_payload(v);
-        sample
-            .send()
-            .map_err(|e| err(&self.name, format!("send failed: {e:?}")))?;
-        self.notifier
-            .notify()
-            .map_err(|e| err(&self.name, format!("notify failed: {e:?}")))?;
+        sample.send().map_err(|e| err(&self.name, format!("send failed: {e:?}")))?;
+        self.notifier.notify().map_err(|e| err(&self.name, format!("notify failed: {e:?}")))?;
         Ok(())
     }
 
@@ -233,12 +206,8 @@ impl<T: crate::Payload> Pub<T> {
     /// changed.
     pub fn update_connections(&self) -> Result<(), IpcError> {
         use iceoryx2::port::update_connections::UpdateConnections;
-        self.publisher
-            .update_connections()
-            .map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))?;
-        self.notifier
-            .update_connections()
-            .map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))
+        self.publisher.update_connections().map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))?;
+        self.notifier.update_connections().map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))
     }
 
     /// Service name.
@@ -254,13 +223,39 @@ pub struct Sub<T: Debug + Copy + Default + ZeroCopySend + 'static> {
     name: String,
 }
 
+/// A port that connects to peers that joined or restarted ([`Pub`], [`Sub`]).
+pub trait Port {
+    /// Connects to peers that joined since the last call.
+    fn update_connections(&self) -> Result<(), IpcError>;
+}
+
+impl<T: crate::Payload> Port for Pub<T> {
+    fn update_connections(&self) -> Result<(), IpcError> {
+        Pub::update_connections(self)
+    }
+}
+
+impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Port for Sub<T> {
+    fn update_connections(&self) -> Result<(), IpcError> {
+        Sub::update_connections(self)
+    }
+}
+
+/// A control loop's housekeeping step, before a tick's work: connects every port to peers
+/// that joined or restarted (which maps their shared memory and allocates; counted apart from
+/// the loop's own allocations), so that the tick's sends and receives find nothing new to
+/// connect. Returns how long it took, ns.
+pub fn reconnect(ports: &[&dyn Port]) -> Result<u64, IpcError> {
+    let t0 = crate::mono_ns();
+    wavecrab_rt::alloc_count::housekeeping(|| ports.iter().try_for_each(|p| p.update_connections()))?;
+    Ok(crate::mono_ns() - t0)
+}
+
 impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Sub<T> {
     /// Connects to writers that joined since the last call (see [`Pub::update_connections`]).
     pub fn update_connections(&self) -> Result<(), IpcError> {
         use iceoryx2::port::update_connections::UpdateConnections;
-        self.subscriber
-            .update_connections()
-            .map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))
+        self.subscriber.update_connections().map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))
     }
 
     /// The next sample, copied out of shared memory, if one is there.
@@ -284,11 +279,7 @@ impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Sub<T> {
                 // SAFETY: the descriptor stays owned by the listener, which outlives this
                 // call; it is only polled, never closed.
                 let fd = unsafe { l.file_descriptor().native_handle() };
-                let mut pfd = libc::pollfd {
-                    fd,
-                    events: libc::POLLIN,
-                    revents: 0,
-                };
+                let mut pfd = libc::pollfd { fd, events: libc::POLLIN, revents: 0 };
                 let ts = libc::timespec {
                     tv_sec: timeout.as_secs() as libc::time_t,
                     tv_nsec: timeout.subsec_nanos() as libc::c_long,
@@ -351,34 +342,18 @@ pub fn nodes_of(instance: &str) -> Vec<(String, bool)> {
 pub fn command(instance: &str, cmd: crate::Command, timeout: Duration) -> Result<crate::CommandReply, IpcError> {
     let stack = Stack::open_with(instance, &format!("ctl-{}", std::process::id()), false)?;
     let name = Topic::Commands.service(instance);
-    let sn: ServiceName = name
-        .as_str()
-        .try_into()
-        .map_err(|e| err(&name, format!("bad name: {e:?}")))?;
+    let sn: ServiceName = name.as_str().try_into().map_err(|e| err(&name, format!("bad name: {e:?}")))?;
     let service = stack
         .node
         .service_builder(&sn)
         .request_response::<crate::Command, crate::CommandReply>()
         .open()
-        .map_err(|e| {
-            err(
-                &name,
-                format!("no coordinator serves it (is the stack running?): {e:?}"),
-            )
-        })?;
-    let client = service
-        .client_builder()
-        .create()
-        .map_err(|e| err(&name, format!("cannot create client: {e:?}")))?;
-    let pending = client
-        .send_copy(cmd)
-        .map_err(|e| err(&name, format!("send failed: {e:?}")))?;
+        .map_err(|e| err(&name, format!("no coordinator serves it (is the stack running?): {e:?}")))?;
+    let client = service.client_builder().create().map_err(|e| err(&name, format!("cannot create client: {e:?}")))?;
+    let pending = client.send_copy(cmd).map_err(|e| err(&name, format!("send failed: {e:?}")))?;
     let start = std::time::Instant::now();
     while start.elapsed() < timeout {
-        if let Some(r) = pending
-            .receive()
-            .map_err(|e| err(&name, format!("receive failed: {e:?}")))?
-        {
+        if let Some(r) = pending.receive().map_err(|e| err(&name, format!("receive failed: {e:?}")))? {
             return Ok(*r.payload());
         }
         std::thread::sleep(Duration::from_millis(5));

@@ -31,30 +31,34 @@ use iceoryx2::prelude::*;
 pub use wavecrab_gait::MAX_LEGS;
 
 /// Protocol version carried by every payload; a process refuses samples of another version.
-pub const VERSION: u32 = 5;
-/// A payload that can be published: the publisher stamps its wall-clock publication time.
+pub const VERSION: u32 = 6;
+/// A payload that can be published: the publisher stamps its publication time on the
+/// monotonic clock ([`mono_ns`]).
 pub trait Payload: core::fmt::Debug + Copy + Default + ZeroCopySend + 'static {
-    /// Sets the publication time, ns since the Unix epoch.
-    fn set_publish_ns(&mut self, ns: u64);
+    /// Sets the publication time, CLOCK_MONOTONIC ns.
+    fn set_publish_mono_ns(&mut self, ns: u64);
 }
 
 macro_rules! stamped {
     ($($t:ty),*) => {$(
         impl Payload for $t {
-            fn set_publish_ns(&mut self, ns: u64) {
-                self.publish_ns = ns;
+            fn set_publish_mono_ns(&mut self, ns: u64) {
+                self.publish_mono_ns = ns;
             }
         }
     )*};
 }
 stamped!(Setpoints, Feedback, ContactBatch, GaitEvent, Health, CoordinatorConfig);
 
-/// Wall-clock time, ns since the Unix epoch (a vDSO clock read: no system call, no allocation).
+/// Monotonic time, CLOCK_MONOTONIC ns: the clock of latency stamps. It does not step when
+/// the wall clock is set (NTP, an operator), and every process of the machine reads the same
+/// one, so a difference of two stamps is a latency.
+pub use wavecrab_rt::now_ns as mono_ns;
+
+/// Wall-clock time, ns since the Unix epoch (a vDSO clock read: no system call, no allocation):
+/// for recordings and run ids, never for latencies.
 pub fn wall_ns() -> u64 {
-    std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map(|d| d.as_nanos() as u64)
-        .unwrap_or(0)
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos() as u64).unwrap_or(0)
 }
 
 #[cfg(test)]
@@ -67,17 +71,11 @@ mod tests {
     fn gait_events_round_trip() {
         let kinds = [
             EventKind::LiftOff { stroke_mm: 512.0 },
-            EventKind::TouchDown {
-                early: true,
-                early_mm: 12.5,
-            },
+            EventKind::TouchDown { early: true, early_mm: 12.5 },
             EventKind::NoContact,
             EventKind::Contact,
             EventKind::ExtraTransferEnd,
-            EventKind::HollowStep {
-                step: 3,
-                stroke_mm: 512.0,
-            },
+            EventKind::HollowStep { step: 3, stroke_mm: 512.0 },
             EventKind::HollowControl {
                 stroke_mm: 528.0,
                 prev_stroke_mm: 512.0,
@@ -85,30 +83,13 @@ mod tests {
                 steps: 4,
                 start_t_s: 72.1,
             },
-            EventKind::ProtrusionControl {
-                stroke_mm: 510.3,
-                t_m_s: 0.57,
-                branch: EarlyBranch::TransferForward,
-            },
-            EventKind::VelocityControl {
-                mu: 1.2,
-                period_s: 90.0,
-                speed_mm_s: 7.5,
-            },
-            EventKind::Stop {
-                reason: StopReason::Deadlock,
-            },
+            EventKind::ProtrusionControl { stroke_mm: 510.3, t_m_s: 0.57, branch: EarlyBranch::TransferForward },
+            EventKind::VelocityControl { mu: 1.2, period_s: 90.0, speed_mm_s: 7.5 },
+            EventKind::Stop { reason: StopReason::Deadlock },
             EventKind::Resume,
         ];
         for kind in kinds {
-            let e = Event {
-                t_s: 1.5,
-                gait_time: 0.25,
-                leg: 3,
-                kind,
-                lsm_before_mm: 10.0,
-                lsm_after_mm: 5.0,
-            };
+            let e = Event { t_s: 1.5, gait_time: 0.25, leg: 3, kind, lsm_before_mm: 10.0, lsm_after_mm: 5.0 };
             assert_eq!(GaitEvent::from_event(7, &e).to_event(), Some(e));
         }
     }
@@ -138,10 +119,7 @@ mod tests {
 
     #[test]
     fn nan_is_recorded_as_null_and_read_back_as_nan() {
-        let mut fb = Feedback {
-            contact_edge_t_s: [f64::NAN; MAX_LEGS],
-            ..Feedback::default()
-        };
+        let mut fb = Feedback { contact_edge_t_s: [f64::NAN; MAX_LEGS], ..Feedback::default() };
         fb.foot_mm[0].z = f64::NAN;
         let text = serde_json::to_string(&fb).unwrap();
         assert!(text.contains("\"contact_edge_t_s\":[null,"), "{text}");
@@ -156,29 +134,17 @@ mod tests {
             t_s: 1.0,
             gait_time: 0.1,
             leg: 2,
-            kind: EventKind::TouchDown {
-                early: false,
-                early_mm: f64::NAN,
-            },
+            kind: EventKind::TouchDown { early: false, early_mm: f64::NAN },
             lsm_before_mm: 1.0,
             lsm_after_mm: 2.0,
         };
         let text = serde_json::to_string(&GaitEvent::from_event(3, &blind)).unwrap();
         let back: GaitEvent = serde_json::from_str(&text).unwrap();
-        let Some(Event {
-            kind: EventKind::TouchDown { early_mm, .. },
-            ..
-        }) = back.to_event()
-        else {
-            panic!("{text}")
-        };
+        let Some(Event { kind: EventKind::TouchDown { early_mm, .. }, .. }) = back.to_event() else { panic!("{text}") };
         assert!(early_mm.is_nan(), "{text}");
         // The setpoints' planned landings are NaN for legs not in transfer.
-        let sp = Setpoints {
-            landing_t_s: [f64::NAN; MAX_LEGS],
-            landing_z_mm: [f64::NAN; MAX_LEGS],
-            ..Setpoints::default()
-        };
+        let sp =
+            Setpoints { landing_t_s: [f64::NAN; MAX_LEGS], landing_z_mm: [f64::NAN; MAX_LEGS], ..Setpoints::default() };
         let back: Setpoints = serde_json::from_str(&serde_json::to_string(&sp).unwrap()).unwrap();
         assert!(back.landing_t_s[0].is_nan() && back.landing_z_mm[7].is_nan());
     }
@@ -186,15 +152,15 @@ mod tests {
     #[test]
     fn publishers_stamp_every_payload() {
         fn stamp<T: Payload>(mut v: T) -> T {
-            v.set_publish_ns(42);
+            v.set_publish_mono_ns(42);
             v
         }
-        assert_eq!(stamp(Setpoints::default()).publish_ns, 42);
-        assert_eq!(stamp(Feedback::default()).publish_ns, 42);
-        assert_eq!(stamp(ContactBatch::default()).publish_ns, 42);
-        assert_eq!(stamp(GaitEvent::default()).publish_ns, 42);
-        assert_eq!(stamp(Health::default()).publish_ns, 42);
-        assert_eq!(stamp(CoordinatorConfig::default()).publish_ns, 42);
+        assert_eq!(stamp(Setpoints::default()).publish_mono_ns, 42);
+        assert_eq!(stamp(Feedback::default()).publish_mono_ns, 42);
+        assert_eq!(stamp(ContactBatch::default()).publish_mono_ns, 42);
+        assert_eq!(stamp(GaitEvent::default()).publish_mono_ns, 42);
+        assert_eq!(stamp(Health::default()).publish_mono_ns, 42);
+        assert_eq!(stamp(CoordinatorConfig::default()).publish_mono_ns, 42);
     }
 
     #[test]

@@ -60,8 +60,9 @@ pub struct Setpoints {
     /// The coordinator run that computed them (its start time, ns since the Unix epoch): a
     /// restarted coordinator counts ticks from 1 again under a new run.
     pub run_id: u64,
-    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
-    pub publish_ns: u64,
+    /// Time of publication, CLOCK_MONOTONIC ns (set by the publisher; one clock for every
+    /// process of the machine, so latencies between them are differences of these stamps).
+    pub publish_mono_ns: u64,
 }
 
 /// Servo feedback of one tick (topic [`Topic::Feedback`]).
@@ -105,8 +106,9 @@ pub struct Feedback {
     pub source_id: u64,
     /// Feedback samples this bridge process sent, this one included (a gap is a lost one).
     pub seq: u64,
-    /// Wall-clock time of publication, ns since the Unix epoch (set by the publisher).
-    pub publish_ns: u64,
+    /// Time of publication, CLOCK_MONOTONIC ns (set by the publisher; one clock for every
+    /// process of the machine, so latencies between them are differences of these stamps).
+    pub publish_mono_ns: u64,
 }
 
 impl Setpoints {

@@ -21,14 +21,8 @@ pub enum Topic {
 
 impl Topic {
     /// Every publish-subscribe topic (what the logger records).
-    pub const RECORDED: [Topic; 6] = [
-        Topic::Setpoints,
-        Topic::Feedback,
-        Topic::Contacts,
-        Topic::GaitEvents,
-        Topic::Health,
-        Topic::Config,
-    ];
+    pub const RECORDED: [Topic; 6] =
+        [Topic::Setpoints, Topic::Feedback, Topic::Contacts, Topic::GaitEvents, Topic::Health, Topic::Config];
 
     /// Short name, as in recordings.
     pub fn name(self) -> &'static str {
@@ -58,13 +52,9 @@ impl Topic {
 pub fn check_instance(name: &str) -> Result<(), String> {
     if name.is_empty()
         || name.len() > 32
-        || !name
-            .bytes()
-            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
+        || !name.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-' || b == b'_')
     {
-        return Err(format!(
-            "instance name must be 1-32 characters of a-z, 0-9, '-' or '_', got {name:?}"
-        ));
+        return Err(format!("instance name must be 1-32 characters of a-z, 0-9, '-' or '_', got {name:?}"));
     }
     Ok(())
 }

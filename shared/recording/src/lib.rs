@@ -99,10 +99,7 @@ impl std::fmt::Display for Error {
 impl std::error::Error for Error {}
 
 fn error(path: &Path, what: impl std::fmt::Display) -> Error {
-    Error {
-        path: path.to_owned(),
-        what: what.to_string(),
-    }
+    Error { path: path.to_owned(), what: what.to_string() }
 }
 
 /// When the writer starts a new part.
@@ -116,10 +113,7 @@ pub struct Rotation {
 
 impl Default for Rotation {
     fn default() -> Self {
-        Self {
-            max_bytes: 1 << 30,
-            max_duration: None,
-        }
+        Self { max_bytes: 1 << 30, max_duration: None }
     }
 }
 
@@ -141,21 +135,12 @@ pub fn free_path(path: &Path) -> PathBuf {
         return path.to_owned();
     }
     let (stem, ext) = stem_and_extension(path);
-    (2u32..)
-        .map(|n| path.with_file_name(format!("{stem}-{n}.{ext}")))
-        .find(|p| !taken(p))
-        .expect("a free file name")
+    (2u32..).map(|n| path.with_file_name(format!("{stem}-{n}.{ext}"))).find(|p| !taken(p)).expect("a free file name")
 }
 
 fn stem_and_extension(path: &Path) -> (String, String) {
-    let stem = path
-        .file_stem()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_default();
-    let ext = path
-        .extension()
-        .map(|s| s.to_string_lossy().into_owned())
-        .unwrap_or_else(|| "mcap".into());
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let ext = path.extension().map(|s| s.to_string_lossy().into_owned()).unwrap_or_else(|| "mcap".into());
     (stem, ext)
 }
 
@@ -238,10 +223,7 @@ impl Writer {
         let file = File::create(&path).map_err(|e| error(&path, format!("cannot create: {e}")))?;
         self.sync_file = Some(file.try_clone().map_err(|e| error(&path, e))?);
         self.written = Arc::new(AtomicU64::new(0));
-        let out = Counting {
-            inner: BufWriter::with_capacity(1 << 20, file),
-            written: self.written.clone(),
-        };
+        let out = Counting { inner: BufWriter::with_capacity(1 << 20, file), written: self.written.clone() };
         let mcap = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Lz4))
             .chunk_size(Some(8 << 20))
@@ -273,20 +255,13 @@ impl Writer {
         // No allocation per message: the file name is only built for an error.
         let (part, base) = (self.part, &self.path);
         let path = || part_path(base, part);
-        let mcap = self
-            .mcap
-            .as_mut()
-            .ok_or_else(|| error(&path(), "the recording is closed"))?;
+        let mcap = self.mcap.as_mut().ok_or_else(|| error(&path(), "the recording is closed"))?;
         if !self.channels.contains_key(topic) {
             let schema = schemars::schema_for!(T);
             let schema_text = serde_json::to_vec(&schema).map_err(|e| error(&path(), e))?;
             let name = T::schema_name();
-            let schema_id = mcap
-                .add_schema(&name, "jsonschema", &schema_text)
-                .map_err(|e| error(&path(), e))?;
-            let id = mcap
-                .add_channel(schema_id, topic, "json", &BTreeMap::new())
-                .map_err(|e| error(&path(), e))?;
+            let schema_id = mcap.add_schema(&name, "jsonschema", &schema_text).map_err(|e| error(&path(), e))?;
+            let id = mcap.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(|e| error(&path(), e))?;
             self.channels.insert(topic.to_owned(), Channel { id, count: 0 });
         }
         let ch = self.channels.get_mut(topic).expect("inserted above");
@@ -299,8 +274,7 @@ impl Writer {
             log_time: log_ns,
             publish_time: publish_ns,
         };
-        mcap.write_to_known_channel(&header, &self.buf)
-            .map_err(|e| error(&path(), e))?;
+        mcap.write_to_known_channel(&header, &self.buf).map_err(|e| error(&path(), e))?;
         Ok(())
     }
 
@@ -315,10 +289,7 @@ impl Writer {
         mcap.flush().map_err(|e| error(&path, e))?;
         self.sync()?;
         let full = self.rotation.max_bytes > 0 && self.bytes() >= self.rotation.max_bytes;
-        let old = self
-            .rotation
-            .max_duration
-            .is_some_and(|d| self.part_started.elapsed() >= d);
+        let old = self.rotation.max_duration.is_some_and(|d| self.part_started.elapsed() >= d);
         if full || old {
             self.close_part()?;
             self.part += 1;
@@ -478,27 +449,14 @@ pub fn read(path: &Path) -> Result<Recording, Error> {
                 break;
             }
             Ok(mcap::records::Record::Schema { header, data }) => {
-                schemas.insert(
-                    header.id,
-                    (
-                        header.name,
-                        header.encoding,
-                        String::from_utf8_lossy(&data).into_owned(),
-                    ),
-                );
+                schemas.insert(header.id, (header.name, header.encoding, String::from_utf8_lossy(&data).into_owned()));
             }
             Ok(mcap::records::Record::Channel(c)) => {
                 let (schema_name, schema_encoding, schema) = schemas.get(&c.schema_id).cloned().unwrap_or_default();
                 by_id.insert(c.id, c.topic.clone());
                 rec.channels.insert(
                     c.topic.clone(),
-                    ChannelInfo {
-                        topic: c.topic,
-                        encoding: c.message_encoding,
-                        schema_name,
-                        schema_encoding,
-                        schema,
-                    },
+                    ChannelInfo { topic: c.topic, encoding: c.message_encoding, schema_name, schema_encoding, schema },
                 );
             }
             Ok(mcap::records::Record::Message { header, data }) => {

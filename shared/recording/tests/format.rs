@@ -28,12 +28,7 @@ fn header() -> Header {
 }
 
 fn setpoints(tick: u64) -> Setpoints {
-    Setpoints {
-        tick,
-        t_s: tick as f64 * 0.002,
-        lsm_mm: 12.5 + tick as f64 * 1e-3,
-        ..Setpoints::default()
-    }
+    Setpoints { tick, t_s: tick as f64 * 0.002, lsm_mm: 12.5 + tick as f64 * 1e-3, ..Setpoints::default() }
 }
 
 #[test]
@@ -57,16 +52,10 @@ fn messages_round_trip_exactly_with_header_and_schema() {
     let m: Vec<_> = r.of("setpoints").collect();
     assert_eq!((m[4].sequence, m[4].log_ns, m[4].publish_ns), (5, 1005, 905));
     let ch = &r.channels["setpoints"];
-    assert_eq!(
-        (ch.encoding.as_str(), ch.schema_encoding.as_str()),
-        ("json", "jsonschema")
-    );
+    assert_eq!((ch.encoding.as_str(), ch.schema_encoding.as_str()), ("json", "jsonschema"));
     let schema: serde_json::Value = serde_json::from_str(&ch.schema).unwrap();
     assert!(
-        schema["properties"]["lsm_mm"]["description"]
-            .as_str()
-            .unwrap()
-            .contains("LSM"),
+        schema["properties"]["lsm_mm"]["description"].as_str().unwrap().contains("LSM"),
         "field documentation is in the schema: {schema}"
     );
 }
@@ -123,15 +112,9 @@ fn with_fsync_every_flushed_message_is_in_the_file_while_the_writer_lives() {
 fn rotation_starts_self_contained_parts() {
     let dir = wavecrab_testkit::scratch();
     let p = tmp(&dir, "rot.mcap");
-    let mut w = Writer::create(
-        &p,
-        header(),
-        Rotation {
-            max_bytes: 2000,
-            max_duration: Some(Duration::from_secs(3600)),
-        },
-    )
-    .unwrap();
+    let mut w =
+        Writer::create(&p, header(), Rotation { max_bytes: 2000, max_duration: Some(Duration::from_secs(3600)) })
+            .unwrap();
     for t in 1..=60 {
         w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
         if t % 10 == 0 {

@@ -33,12 +33,7 @@ pub struct RtRequest {
 
 impl Default for RtRequest {
     fn default() -> Self {
-        Self {
-            fifo_priority: Some(80),
-            cpu: None,
-            lock_memory: true,
-            prefault_stack_bytes: 256 * 1024,
-        }
+        Self { fifo_priority: Some(80), cpu: None, lock_memory: true, prefault_stack_bytes: 256 * 1024 }
     }
 }
 
@@ -84,18 +79,9 @@ impl fmt::Display for RtReport {
             Some(Ok(s)) => format!("granted ({s})"),
             Some(Err(e)) => format!("REFUSED ({e})"),
         };
-        let fifo = self
-            .fifo
-            .as_ref()
-            .map(|r| r.as_ref().map(|p| format!("priority {p}")).map_err(Clone::clone));
-        let aff = self
-            .affinity
-            .as_ref()
-            .map(|r| r.as_ref().map(|c| format!("cpu {c}")).map_err(Clone::clone));
-        let ml = self
-            .mlock
-            .as_ref()
-            .map(|r| r.as_ref().map(|_| "all memory".to_owned()).map_err(Clone::clone));
+        let fifo = self.fifo.as_ref().map(|r| r.as_ref().map(|p| format!("priority {p}")).map_err(Clone::clone));
+        let aff = self.affinity.as_ref().map(|r| r.as_ref().map(|c| format!("cpu {c}")).map_err(Clone::clone));
+        let ml = self.mlock.as_ref().map(|r| r.as_ref().map(|_| "all memory".to_owned()).map_err(Clone::clone));
         write!(
             f,
             "SCHED_FIFO {}, pinning {}, mlockall {}, stack prefault {} KiB",
@@ -124,11 +110,7 @@ pub fn preflight(req: &RtRequest) -> RtReport {
     if req.lock_memory {
         // SAFETY: mlockall takes flags only and has no memory-safety preconditions.
         let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
-        r.mlock = Some(if rc == 0 {
-            Ok(())
-        } else {
-            Err(std::io::Error::last_os_error().to_string())
-        });
+        r.mlock = Some(if rc == 0 { Ok(()) } else { Err(std::io::Error::last_os_error().to_string()) });
     }
     if req.prefault_stack_bytes > 0 {
         prefault_stack(req.prefault_stack_bytes);
@@ -138,9 +120,7 @@ pub fn preflight(req: &RtRequest) -> RtReport {
 }
 
 fn set_fifo(priority: i32) -> Result<(), String> {
-    let param = libc::sched_param {
-        sched_priority: priority,
-    };
+    let param = libc::sched_param { sched_priority: priority };
     // SAFETY: `param` is a valid, initialised sched_param that outlives the call;
     // pthread_self() is always a valid thread handle for the calling thread.
     let rc = unsafe { libc::pthread_setschedparam(libc::pthread_self(), libc::SCHED_FIFO, &param) };
@@ -311,11 +291,7 @@ impl FixedRate {
     /// A loop at `hz`, first deadline one period from now.
     pub fn new(hz: f64) -> Self {
         let period_ns = (1e9 / hz).round() as u64;
-        Self {
-            period_ns,
-            next_ns: now_ns() + period_ns,
-            lateness: Lateness::new(),
-        }
+        Self { period_ns, next_ns: now_ns() + period_ns, lateness: Lateness::new() }
     }
 
     /// Period, ns.

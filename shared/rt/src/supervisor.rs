@@ -63,10 +63,7 @@ pub fn spawn(
         if let Err(e) = crate::housekeeping_thread() {
             tracing::warn!("{service}: supervisor thread: {e}");
         }
-        let every = watchdog
-            .map(|w| w / 2)
-            .unwrap_or(Duration::from_millis(100))
-            .min(Duration::from_millis(100));
+        let every = watchdog.map(|w| w / 2).unwrap_or(Duration::from_millis(100)).min(Duration::from_millis(100));
         let mut told_ready = false;
         let mut last_beats = 0u64;
         let mut since_ping = Duration::ZERO;

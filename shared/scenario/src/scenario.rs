@@ -34,8 +34,9 @@
 
 use serde::Deserialize;
 use toml::Spanned;
+use wavecrab_diag::ConfigErrors;
 use wavecrab_gait::sensor::RawSensor;
-use wavecrab_gait::{ConfigErrors, GaitParams, RawGait, SensorModel};
+use wavecrab_gait::{GaitParams, RawGait, SensorModel};
 
 use crate::terrain::{Terrain, MAX_FOOTHOLDS};
 use crate::PlantLimits;
@@ -136,7 +137,7 @@ impl Scenario {
     /// Parses and validates a scenario; `file` names it in errors and gives the default name.
     pub fn from_toml_str(src: &str, file: &str) -> Result<Self, ConfigErrors> {
         // Every misspelt key at once, each with its table (serde would stop at the first).
-        use wavecrab_gait::keys::{check_keys, fields_of};
+        use wavecrab_diag::keys::{check_keys, fields_of};
         check_keys(
             src,
             file,
@@ -153,18 +154,10 @@ impl Scenario {
         )?;
         let raw: RawScenario = toml::from_str(src).map_err(|e| ConfigErrors::from_toml(&e, src, file))?;
         let params = GaitParams::from_raw(&raw.gait, src, file, "gait");
-        let mut e = Errs {
-            src,
-            file,
-            list: Vec::new(),
-        };
+        let mut e = Errs { src, file, list: Vec::new() };
         let cycles = match &raw.sim.cycles {
             Some(c) if !(1..=(MAX_FOOTHOLDS as i64 - 2)).contains(c.get_ref()) => {
-                e.push(
-                    c.span(),
-                    "sim.cycles",
-                    format!("must be from 1 to {}, got {}", MAX_FOOTHOLDS - 2, c.get_ref()),
-                );
+                e.push(c.span(), "sim.cycles", format!("must be from 1 to {}, got {}", MAX_FOOTHOLDS - 2, c.get_ref()));
                 3
             }
             Some(c) => *c.get_ref() as u32,
@@ -172,20 +165,13 @@ impl Scenario {
         };
         let tick_hz = match &raw.sim.tick_hz {
             Some(t) if !(t.get_ref().is_finite() && (10.0..=100_000.0).contains(t.get_ref())) => {
-                e.push(
-                    t.span(),
-                    "sim.tick-hz",
-                    format!("must be from 10 to 100000 Hz, got {}", t.get_ref()),
-                );
+                e.push(t.span(), "sim.tick-hz", format!("must be from 10 to 100000 Hz, got {}", t.get_ref()));
                 1000.0
             }
             Some(t) => *t.get_ref(),
             None => 1000.0,
         };
-        let defaults = params
-            .as_ref()
-            .map(|p| (p.vxy_max_mm_s, p.vz_max_mm_s))
-            .unwrap_or((100.0, 50.0));
+        let defaults = params.as_ref().map(|p| (p.vxy_max_mm_s, p.vz_max_mm_s)).unwrap_or((100.0, 50.0));
         let limits = PlantLimits {
             vxy_max_mm_s: e.positive(&raw.plant.vxy_max_mm_s, "plant.vxy-max-mm-s", defaults.0),
             vz_max_mm_s: e.positive(&raw.plant.vz_max_mm_s, "plant.vz-max-mm-s", defaults.1),
@@ -208,21 +194,13 @@ impl Scenario {
         if let Some(r) = &raw.terrain.random {
             let p = *r.probability.get_ref();
             if !(0.0..=1.0).contains(&p) {
-                e.push(
-                    r.probability.span(),
-                    "terrain.random.probability",
-                    format!("must be from 0 to 1, got {p}"),
-                );
+                e.push(r.probability.span(), "terrain.random.probability", format!("must be from 0 to 1, got {p}"));
             }
             let hole = e.non_negative(&r.hole_max_mm, "terrain.random.hole-max-mm");
             let prot = e.non_negative(&r.protrusion_max_mm, "terrain.random.protrusion-max-mm");
             let seed = *r.seed.get_ref();
             if seed < 0 {
-                e.push(
-                    r.seed.span(),
-                    "terrain.random.seed",
-                    format!("must be zero or positive, got {seed}"),
-                );
+                e.push(r.seed.span(), "terrain.random.seed", format!("must be zero or positive, got {seed}"));
             }
             if e.list.is_empty() {
                 terrain.add_random(legs, seed as u64, p, hole, prot);
@@ -231,30 +209,18 @@ impl Scenario {
         for cell in &raw.terrain.cell {
             let leg = *cell.leg.get_ref();
             if leg < 1 || leg as usize > legs {
-                e.push(
-                    cell.leg.span(),
-                    "terrain.cell.leg",
-                    format!("must be a leg from 1 to {legs}, got {leg}"),
-                );
+                e.push(cell.leg.span(), "terrain.cell.leg", format!("must be a leg from 1 to {legs}, got {leg}"));
                 continue;
             }
             let h = *cell.height_mm.get_ref();
             if !h.is_finite() {
-                e.push(
-                    cell.height_mm.span(),
-                    "terrain.cell.height-mm",
-                    format!("must be a finite number, got {h}"),
-                );
+                e.push(cell.height_mm.span(), "terrain.cell.height-mm", format!("must be a finite number, got {h}"));
                 continue;
             }
             let ks: Option<Vec<usize>> = match &cell.cycles {
                 Some(c) => {
-                    let bad: Vec<i64> = c
-                        .get_ref()
-                        .iter()
-                        .copied()
-                        .filter(|k| *k < 1 || *k as usize >= MAX_FOOTHOLDS)
-                        .collect();
+                    let bad: Vec<i64> =
+                        c.get_ref().iter().copied().filter(|k| *k < 1 || *k as usize >= MAX_FOOTHOLDS).collect();
                     if !bad.is_empty() {
                         e.push(
                             c.span(),
@@ -277,10 +243,7 @@ impl Scenario {
                 return Err(pe);
             }
         };
-        let stem = std::path::Path::new(file)
-            .file_stem()
-            .and_then(|s| s.to_str())
-            .unwrap_or("scenario");
+        let stem = std::path::Path::new(file).file_stem().and_then(|s| s.to_str()).unwrap_or("scenario");
         Ok(Self {
             name: raw.name.unwrap_or_else(|| stem.to_owned()),
             description: raw.description.unwrap_or_default(),
@@ -297,23 +260,18 @@ impl Scenario {
 struct Errs<'a> {
     src: &'a str,
     file: &'a str,
-    list: Vec<wavecrab_gait::ConfigError>,
+    list: Vec<wavecrab_diag::ConfigError>,
 }
 
 impl Errs<'_> {
     fn push(&mut self, span: core::ops::Range<usize>, key: &str, message: String) {
-        self.list
-            .push(ConfigErrors::at(self.src, self.file, Some(span), key, message));
+        self.list.push(wavecrab_diag::at(self.src, self.file, Some(span), key, message));
     }
 
     fn positive(&mut self, v: &Option<Spanned<f64>>, key: &str, default: f64) -> f64 {
         match v {
             Some(x) if !(x.get_ref().is_finite() && *x.get_ref() > 0.0) => {
-                self.push(
-                    x.span(),
-                    key,
-                    format!("must be a positive finite number, got {}", x.get_ref()),
-                );
+                self.push(x.span(), key, format!("must be a positive finite number, got {}", x.get_ref()));
                 default
             }
             Some(x) => *x.get_ref(),
@@ -324,11 +282,7 @@ impl Errs<'_> {
     fn non_negative(&mut self, v: &Spanned<f64>, key: &str) -> f64 {
         let x = *v.get_ref();
         if !(x.is_finite() && x >= 0.0) {
-            self.push(
-                v.span(),
-                key,
-                format!("must be zero or a positive finite number, got {x}"),
-            );
+            self.push(v.span(), key, format!("must be zero or a positive finite number, got {x}"));
         }
         x
     }
@@ -354,11 +308,8 @@ mod tests {
         let src = "[gait]\nduty-factor = 0.5\n[[terrain.cell]]\nleg = 9\nheight-mm = 3\n";
         let e = Scenario::from_toml_str(src, "s.toml").unwrap_err();
         let t = e.to_string();
-        assert!(t.contains("s.toml:2:15: key `gait.duty-factor`"), "{t}");
-        assert!(
-            t.contains("s.toml:4:7: key `terrain.cell.leg`: must be a leg from 1 to 4, got 9"),
-            "{t}"
-        );
+        assert!(t.contains("s.toml:2:15: gait.duty-factor"), "{t}");
+        assert!(t.contains("s.toml:4:7: terrain.cell.leg: must be a leg from 1 to 4, got 9"), "{t}");
     }
 
     #[test]

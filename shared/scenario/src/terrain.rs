@@ -26,10 +26,7 @@ pub struct Terrain {
 impl Terrain {
     /// Flat ground.
     pub fn flat(cell_mm: f64) -> Self {
-        Self {
-            cell_mm,
-            heights_mm: Box::new([[0.0; MAX_FOOTHOLDS]; MAX_LEGS]),
-        }
+        Self { cell_mm, heights_mm: Box::new([[0.0; MAX_FOOTHOLDS]; MAX_LEGS]) }
     }
 
     /// Height of leg `leg` (0-based)'s foothold `k`, mm above the base plane.

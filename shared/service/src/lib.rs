@@ -39,10 +39,7 @@ pub fn main<A: CommandFactory + FromArgMatches>(
 /// it stands there: `FILE:LINE: table.key: --tick-hz must be ...`.
 pub fn usage(msg: impl Display) -> anyhow::Result<ExitCode> {
     let msg = msg.to_string();
-    let flag = msg
-        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '-'))
-        .next()
-        .filter(|f| f.starts_with("--"));
+    let flag = msg.split(|c: char| !(c.is_ascii_alphanumeric() || c == '-')).next().filter(|f| f.starts_with("--"));
     match flag.and_then(wavecrab_config::origin) {
         Some(at) => eprintln!("{at}: {msg}"),
         None => eprintln!("{msg}"),

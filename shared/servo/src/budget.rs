@@ -28,11 +28,7 @@ pub fn dynamixel(servos: usize, baud: u32, parity: bool, stop_bits: u32, return_
         + servos * dynamixel::status_bytes(DYNAMIXEL_READ_LEN);
     let bits_per_byte = 1 + 8 + u32::from(parity) + stop_bits;
     let bits = (bytes as u32 * bits_per_byte) as f64;
-    Load {
-        frames: 2 + servos as u32,
-        bits,
-        busy_s: bits / baud as f64 + servos as f64 * return_delay_s,
-    }
+    Load { frames: 2 + servos as u32, bits, busy_s: bits / baud as f64 + servos as f64 * return_delay_s }
 }
 
 /// A CANopen bus in cyclic synchronous position: one SYNC, an RPDO1 (6 bytes) and a TPDO1
@@ -41,21 +37,13 @@ pub fn canopen(drives: usize, bitrate: u32, period_s: f64, heartbeat_s: f64) -> 
     let per_drive = frame_bits_worst(6) + frame_bits_worst(8);
     let heartbeats = drives as f64 * frame_bits_worst(1) as f64 * (period_s / heartbeat_s).min(1.0);
     let bits = (frame_bits_worst(0) + drives as u32 * per_drive) as f64 + heartbeats;
-    Load {
-        frames: 1 + 2 * drives as u32,
-        bits,
-        busy_s: bits / bitrate as f64,
-    }
+    Load { frames: 1 + 2 * drives as u32, bits, busy_s: bits / bitrate as f64 }
 }
 
 /// A bus of MIT-protocol motors: a command (8 bytes) and a reply (6 bytes) per motor.
 pub fn mit(motors: usize, bitrate: u32) -> Load {
     let bits = (motors as u32 * (frame_bits_worst(8) + frame_bits_worst(6))) as f64;
-    Load {
-        frames: 2 * motors as u32,
-        bits,
-        busy_s: bits / bitrate as f64,
-    }
+    Load { frames: 2 * motors as u32, bits, busy_s: bits / bitrate as f64 }
 }
 
 /// A bit rate for people: "1 Mbit/s", "500 kbit/s", "4 Mbaud".

@@ -35,11 +35,7 @@ impl Frame {
         let n = data.len().min(8);
         let mut d = [0; 8];
         d[..n].copy_from_slice(&data[..n]);
-        Self {
-            id: id & 0x7FF,
-            len: n as u8,
-            data: d,
-        }
+        Self { id: id & 0x7FF, len: n as u8, data: d }
     }
 
     /// The data bytes.
@@ -77,22 +73,12 @@ impl std::fmt::Display for TransportError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Self::Io(e) => write!(f, "{e}"),
-            Self::Diverged {
-                line,
-                expected: Some(x),
-                sent,
-            } => write!(
-                f,
-                "replay diverged at line {line}: the log sends {x:?}, the backend sent {sent:?}"
-            ),
-            Self::Diverged {
-                line,
-                expected: None,
-                sent,
-            } => write!(
-                f,
-                "replay ended at line {line}: the backend sent {sent:?} past the end of the log"
-            ),
+            Self::Diverged { line, expected: Some(x), sent } => {
+                write!(f, "replay diverged at line {line}: the log sends {x:?}, the backend sent {sent:?}")
+            }
+            Self::Diverged { line, expected: None, sent } => {
+                write!(f, "replay ended at line {line}: the backend sent {sent:?} past the end of the log")
+            }
         }
     }
 }
@@ -170,10 +156,7 @@ impl MemoryBus {
         Self {
             name: name.to_owned(),
             devices: Vec::new(),
-            out: Outbox {
-                now: VecDeque::with_capacity(1024),
-                later: VecDeque::with_capacity(1024),
-            },
+            out: Outbox { now: VecDeque::with_capacity(1024), later: VecDeque::with_capacity(1024) },
         }
     }
 
@@ -212,10 +195,7 @@ impl SocketCan {
     pub fn open(name: &str) -> std::io::Result<Self> {
         use socketcan::Socket;
         let sock = socketcan::CanSocket::open(name)?;
-        Ok(Self {
-            name: name.to_owned(),
-            sock,
-        })
+        Ok(Self { name: name.to_owned(), sock })
     }
 }
 
@@ -303,24 +283,17 @@ impl<T: CanTransport> Logged<T> {
         let file = std::fs::OpenOptions::new().write(true).create_new(true).open(path)?;
         let (tx, rx) = crossbeam_channel::bounded::<(u64, Direction, Frame)>(65_536);
         let iface = inner.name().to_owned();
-        let writer = std::thread::Builder::new()
-            .name("candump-log".into())
-            .spawn(move || -> std::io::Result<()> {
-                let mut w = std::io::BufWriter::new(file);
-                while let Ok((t, d, f)) = rx.recv() {
-                    writeln!(w, "{}", candump_line(t, &iface, &f, d))?;
-                    if rx.is_empty() {
-                        w.flush()?;
-                    }
+        let writer = std::thread::Builder::new().name("candump-log".into()).spawn(move || -> std::io::Result<()> {
+            let mut w = std::io::BufWriter::new(file);
+            while let Ok((t, d, f)) = rx.recv() {
+                writeln!(w, "{}", candump_line(t, &iface, &f, d))?;
+                if rx.is_empty() {
+                    w.flush()?;
                 }
-                w.flush()
-            })?;
-        Ok(Self {
-            inner,
-            tx: Some(tx),
-            writer: Some(writer),
-            dropped: 0,
-        })
+            }
+            w.flush()
+        })?;
+        Ok(Self { inner, tx: Some(tx), writer: Some(writer), dropped: 0 })
     }
 
     fn log(&mut self, d: Direction, f: &Frame) {
@@ -400,11 +373,7 @@ impl std::error::Error for LogError {}
 impl Replay {
     /// Reads the lines of `iface` from the log at `path`.
     pub fn open(path: &Path, iface: &str, sent_by_host: impl Fn(u16) -> bool) -> Result<Self, LogError> {
-        let err = |line, message: String| LogError {
-            path: path.to_owned(),
-            line,
-            message,
-        };
+        let err = |line, message: String| LogError { path: path.to_owned(), line, message };
         let text = std::fs::read_to_string(path).map_err(|e| err(0, e.to_string()))?;
         let mut frames = Vec::new();
         for (i, l) in text.lines().enumerate() {
@@ -433,11 +402,7 @@ impl Replay {
             };
             frames.push((i + 1, dir, f));
         }
-        Ok(Self {
-            name: iface.to_owned(),
-            frames,
-            next: 0,
-        })
+        Ok(Self { name: iface.to_owned(), frames, next: 0 })
     }
 
     /// Whether every frame of the log was played.
@@ -461,11 +426,7 @@ impl CanTransport for Replay {
                 self.next += 1;
                 Ok(())
             }
-            Some((line, _, g)) => Err(TransportError::Diverged {
-                line: *line,
-                expected: Some(*g),
-                sent: *f,
-            }),
+            Some((line, _, g)) => Err(TransportError::Diverged { line: *line, expected: Some(*g), sent: *f }),
             None => Err(TransportError::Diverged {
                 line: self.frames.last().map(|x| x.0 + 1).unwrap_or(1),
                 expected: None,
@@ -504,10 +465,7 @@ mod tests {
             candump_line(1_436_509_052_249_713, "can0", &f, Direction::Sent),
             "(1436509052.249713) can0 123#DEADBEEF T"
         );
-        assert_eq!(
-            candump_line(5, "vcan0", &Frame::new(0x80, &[]), Direction::Received),
-            "(0.000005) vcan0 080# R"
-        );
+        assert_eq!(candump_line(5, "vcan0", &Frame::new(0x80, &[]), Direction::Received), "(0.000005) vcan0 080# R");
     }
 
     struct Echo;
@@ -534,10 +492,7 @@ mod tests {
                 }
             }
             assert_eq!(t.log_dropped(), 0);
-            assert!(
-                Logged::new(MemoryBus::new("can0"), &path).is_err(),
-                "a log is never overwritten"
-            );
+            assert!(Logged::new(MemoryBus::new("can0"), &path).is_err(), "a log is never overwritten");
         }
         // Late replies come after two more host frames.
         assert_eq!(got.iter().filter(|f| f.id == 0x700).count(), 1);
@@ -554,10 +509,7 @@ mod tests {
         let mut r = Replay::open(&path, "can0", |_| false).unwrap();
         r.send(&Frame::new(0x10, &[0])).unwrap();
         let e = r.send(&Frame::new(0x10, &[9])).unwrap_err().to_string();
-        assert!(
-            e.contains("line 3") && e.contains("010#01") && e.contains("010#09"),
-            "{e}"
-        );
+        assert!(e.contains("line 3") && e.contains("010#01") && e.contains("010#09"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -100,10 +100,7 @@ pub fn sdo_write(node: u8, index: u16, sub: u8, value: u32, size: u8) -> Frame {
     let ccs = 0x23 | ((4 - size) << 2);
     let i = index.to_le_bytes();
     let v = value.to_le_bytes();
-    Frame::new(
-        cob::SDO_RX + node as u16,
-        &[ccs, i[0], i[1], sub, v[0], v[1], v[2], v[3]],
-    )
+    Frame::new(cob::SDO_RX + node as u16, &[ccs, i[0], i[1], sub, v[0], v[1], v[2], v[3]])
 }
 
 /// An SDO upload (read) request.
@@ -153,20 +150,12 @@ pub fn parse_sdo(node: u8, f: &Frame) -> Option<SdoReply> {
     let value = u32::from_le_bytes([d[4], d[5], d[6], d[7]]);
     match d[0] {
         0x60 => Some(SdoReply::Written { index, sub }),
-        0x80 => Some(SdoReply::Abort {
-            index,
-            sub,
-            code: value,
-        }),
+        0x80 => Some(SdoReply::Abort { index, sub, code: value }),
         c if c & 0xE0 == 0x40 && c & 0x02 != 0 => {
             // Expedited upload: n unused bytes when s is set.
             let n = if c & 0x01 != 0 { (c >> 2) & 0x03 } else { 0 };
             let mask = if n == 0 { u32::MAX } else { u32::MAX >> (8 * n) };
-            Some(SdoReply::Read {
-                index,
-                sub,
-                value: value & mask,
-            })
+            Some(SdoReply::Read { index, sub, value: value & mask })
         }
         _ => None,
     }
@@ -216,10 +205,7 @@ impl Emcy {
     pub fn frame(&self) -> Frame {
         let c = self.code.to_le_bytes();
         let v = self.vendor;
-        Frame::new(
-            cob::EMCY + self.node as u16,
-            &[c[0], c[1], self.register, v[0], v[1], v[2], v[3], v[4]],
-        )
+        Frame::new(cob::EMCY + self.node as u16, &[c[0], c[1], self.register, v[0], v[1], v[2], v[3], v[4]])
     }
 
     /// What the error code means (its class, per CiA 301 and CiA 402).
@@ -360,10 +346,7 @@ pub fn parse_rpdo1(node: u8, f: &Frame) -> Option<(u16, i32)> {
         return None;
     }
     let d = f.data;
-    Some((
-        u16::from_le_bytes([d[0], d[1]]),
-        i32::from_le_bytes([d[2], d[3], d[4], d[5]]),
-    ))
+    Some((u16::from_le_bytes([d[0], d[1]]), i32::from_le_bytes([d[2], d[3], d[4], d[5]])))
 }
 
 /// TPDO1 contents.
@@ -382,10 +365,7 @@ pub fn tpdo1(node: u8, t: Tpdo1) -> Frame {
     let s = t.statusword.to_le_bytes();
     let p = t.position.to_le_bytes();
     let q = t.torque.to_le_bytes();
-    Frame::new(
-        cob::TPDO1 + node as u16,
-        &[s[0], s[1], p[0], p[1], p[2], p[3], q[0], q[1]],
-    )
+    Frame::new(cob::TPDO1 + node as u16, &[s[0], s[1], p[0], p[1], p[2], p[3], q[0], q[1]])
 }
 
 /// Decodes `node`'s TPDO1.
@@ -443,16 +423,10 @@ mod tests {
         assert_eq!(format!("{:?}", nmt(nmt::PRE_OPERATIONAL, 0)), "000#8000");
         assert_eq!(format!("{:?}", sync()), "080#");
         // Download 1 byte (ccs 1, n 3, e 1, s 1 = 0x2F) of 8 to 0x6060:00 of node 5.
-        assert_eq!(
-            format!("{:?}", sdo_write(5, od::MODES_OF_OPERATION, 0, 8, 1)),
-            "605#2F60600008000000"
-        );
+        assert_eq!(format!("{:?}", sdo_write(5, od::MODES_OF_OPERATION, 0, 8, 1)), "605#2F60600008000000");
         // 2 bytes: 0x2B; 4 bytes: 0x23.
         assert_eq!(format!("{:?}", sdo_write(1, 0x1017, 0, 100, 2)), "601#2B17100064000000");
-        assert_eq!(
-            format!("{:?}", sdo_write(0x7F, 0x1400, 1, 0x8000_027F, 4)),
-            "67F#230014017F020080"
-        );
+        assert_eq!(format!("{:?}", sdo_write(0x7F, 0x1400, 1, 0x8000_027F, 4)), "67F#230014017F020080");
         assert_eq!(format!("{:?}", sdo_read(3, od::STATUSWORD, 0)), "603#4041600000000000");
         assert_eq!(format!("{:?}", heartbeat(0x12, nmt_state::OPERATIONAL)), "712#05");
         // RPDO1 of node 2: controlword 0x000F, target 100 000 (0x000186A0).
@@ -463,23 +437,9 @@ mod tests {
     fn replies_decode() {
         // Upload response, 2 bytes (ccs 2, n 2, e 1, s 1 = 0x4B): statusword 0x0237.
         let f = Frame::new(0x583, &[0x4B, 0x41, 0x60, 0x00, 0x37, 0x02, 0xAA, 0xBB]);
-        assert_eq!(
-            parse_sdo(3, &f),
-            Some(SdoReply::Read {
-                index: 0x6041,
-                sub: 0,
-                value: 0x0237
-            })
-        );
+        assert_eq!(parse_sdo(3, &f), Some(SdoReply::Read { index: 0x6041, sub: 0, value: 0x0237 }));
         let f = Frame::new(0x583, &[0x80, 0x7A, 0x60, 0x00, 0x00, 0x00, 0x02, 0x06]);
-        assert_eq!(
-            parse_sdo(3, &f),
-            Some(SdoReply::Abort {
-                index: 0x607A,
-                sub: 0,
-                code: 0x0602_0000
-            })
-        );
+        assert_eq!(parse_sdo(3, &f), Some(SdoReply::Abort { index: 0x607A, sub: 0, code: 0x0602_0000 }));
         assert_eq!(parse_sdo(4, &f), None);
         let e = parse_emcy(&Frame::new(0x085, &[0x11, 0x86, 0x81, 1, 2, 3, 4, 5])).unwrap();
         assert_eq!((e.node, e.code, e.register), (5, 0x8611, 0x81));

@@ -88,10 +88,7 @@ pub struct Packet {
 
 impl Default for Packet {
     fn default() -> Self {
-        Self {
-            buf: [0; MAX_PACKET],
-            len: 0,
-        }
+        Self { buf: [0; MAX_PACKET], len: 0 }
     }
 }
 
@@ -260,24 +257,13 @@ pub struct Received {
 
 impl std::fmt::Debug for Received {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "Received(id {}, inst {:#04x}, {:02X?})",
-            self.id,
-            self.inst,
-            self.params()
-        )
+        write!(f, "Received(id {}, inst {:#04x}, {:02X?})", self.id, self.inst, self.params())
     }
 }
 
 impl Default for Received {
     fn default() -> Self {
-        Self {
-            id: 0,
-            inst: 0,
-            params: [0; MAX_PACKET],
-            len: 0,
-        }
+        Self { id: 0, inst: 0, params: [0; MAX_PACKET], len: 0 }
     }
 }
 
@@ -315,10 +301,7 @@ pub struct Parser {
 
 impl Default for Parser {
     fn default() -> Self {
-        Self {
-            buf: [0; MAX_PACKET],
-            len: 0,
-        }
+        Self { buf: [0; MAX_PACKET], len: 0 }
     }
 }
 
@@ -415,9 +398,7 @@ mod tests {
     use super::*;
 
     fn hex(s: &str) -> Vec<u8> {
-        s.split_whitespace()
-            .map(|b| u8::from_str_radix(b, 16).unwrap())
-            .collect()
+        s.split_whitespace().map(|b| u8::from_str_radix(b, 16).unwrap()).collect()
     }
 
     // Expected bytes are the worked examples of the ROBOTIS e-Manual, Protocol 2.0.
@@ -426,10 +407,7 @@ mod tests {
         let mut p = Packet::default();
         assert_eq!(p.ping(1).bytes(), hex("FF FF FD 00 01 03 00 01 19 4E"));
         assert_eq!(p.ping(BROADCAST_ID).bytes(), hex("FF FF FD 00 FE 03 00 01 31 42"));
-        assert_eq!(
-            p.read(1, addr::PRESENT_POSITION, 4).bytes(),
-            hex("FF FF FD 00 01 07 00 02 84 00 04 00 1D 15")
-        );
+        assert_eq!(p.read(1, addr::PRESENT_POSITION, 4).bytes(), hex("FF FF FD 00 01 07 00 02 84 00 04 00 1D 15"));
         assert_eq!(
             p.write(1, addr::GOAL_POSITION, &512u32.to_le_bytes()).unwrap().bytes(),
             hex("FF FF FD 00 01 09 00 03 74 00 00 02 00 00 CA 89")
@@ -439,9 +417,7 @@ mod tests {
             hex("FF FF FD 00 FE 09 00 82 84 00 04 00 01 02 CE FA")
         );
         assert_eq!(
-            p.sync_write_i32(addr::GOAL_POSITION, &[1, 2], &[150, 170])
-                .unwrap()
-                .bytes(),
+            p.sync_write_i32(addr::GOAL_POSITION, &[1, 2], &[150, 170]).unwrap().bytes(),
             hex("FF FF FD 00 FE 11 00 83 74 00 04 00 01 96 00 00 00 02 AA 00 00 00 82 87")
         );
     }
@@ -453,10 +429,7 @@ mod tests {
             p.status(1, 0, &[0x06, 0x04, 0x26]).unwrap().bytes(),
             hex("FF FF FD 00 01 07 00 55 00 06 04 26 65 5D")
         );
-        assert_eq!(
-            p.status(1, 0, &[]).unwrap().bytes(),
-            hex("FF FF FD 00 01 04 00 55 00 A1 0C")
-        );
+        assert_eq!(p.status(1, 0, &[]).unwrap().bytes(), hex("FF FF FD 00 01 04 00 55 00 A1 0C"));
         let mut parser = Parser::default();
         let mut r = Received::default();
         let mut got = None;
@@ -466,10 +439,7 @@ mod tests {
             }
         }
         assert_eq!(got, Some(Ok(())));
-        assert_eq!(
-            (r.id, r.inst, r.error(), r.data()),
-            (1, inst::STATUS, 0, &[0xA6, 0, 0, 0][..])
-        );
+        assert_eq!((r.id, r.inst, r.error(), r.data()), (1, inst::STATUS, 0, &[0xA6, 0, 0, 0][..]));
         let mut bad = hex("FF FF FD 00 02 08 00 55 00 1F 08 00 00 BA BE");
         let mut got = None;
         for &b in &bad {
@@ -515,19 +485,10 @@ mod tests {
     fn wire_sizes_match_built_packets() {
         let mut p = Packet::default();
         assert_eq!(
-            p.sync_write_i32(addr::GOAL_POSITION, &[1, 2, 3], &[1, 2, 3])
-                .unwrap()
-                .bytes()
-                .len(),
+            p.sync_write_i32(addr::GOAL_POSITION, &[1, 2, 3], &[1, 2, 3]).unwrap().bytes().len(),
             sync_write_bytes(3, 4)
         );
-        assert_eq!(
-            p.sync_read(addr::PRESENT_CURRENT, 10, &[1, 2, 3])
-                .unwrap()
-                .bytes()
-                .len(),
-            sync_read_bytes(3)
-        );
+        assert_eq!(p.sync_read(addr::PRESENT_CURRENT, 10, &[1, 2, 3]).unwrap().bytes().len(), sync_read_bytes(3));
         assert_eq!(p.status(3, 0, &[0; 10]).unwrap().bytes().len(), status_bytes(10));
     }
 }

@@ -79,11 +79,9 @@ impl std::fmt::Display for KinematicsError {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         match self {
             Self::NotFinite => write!(f, "target is not finite"),
-            Self::OutOfLimits { axis, value, limits } => write!(
-                f,
-                "axis {axis} would be at {value:.4}, outside [{:.4}, {:.4}]",
-                limits.min, limits.max
-            ),
+            Self::OutOfLimits { axis, value, limits } => {
+                write!(f, "axis {axis} would be at {value:.4}, outside [{:.4}, {:.4}]", limits.min, limits.max)
+            }
             Self::Unreachable { distance_mm, reach_mm } => write!(
                 f,
                 "target is {distance_mm:.1} mm from the hip; the leg reaches {:.1} to {:.1} mm",
@@ -107,10 +105,7 @@ impl Pantograph {
     /// travel (the pantograph ratio); the actuator has `counts_per_mm` of its own travel;
     /// `direction` is +1 or -1; `offset_counts` is its reading with the foot at coordinate 0.
     pub fn axis(ratio: f64, counts_per_mm: f64, direction: f64, offset_counts: f64) -> Linear {
-        Linear {
-            gain: direction * counts_per_mm / ratio,
-            offset: offset_counts,
-        }
+        Linear { gain: direction * counts_per_mm / ratio, offset: offset_counts }
     }
 }
 
@@ -150,15 +145,9 @@ impl Revolute {
         let d = p - self.hip_mm;
         let (l1, l2, l3) = (self.abduction_offset_mm, self.thigh_mm, self.shank_mm);
         let yz2 = d.y * d.y + d.z * d.z;
-        let reach = Limits {
-            min: (l2 - l3).abs(),
-            max: l2 + l3,
-        };
+        let reach = Limits { min: (l2 - l3).abs(), max: l2 + l3 };
         if yz2 < l1 * l1 {
-            return Err(KinematicsError::Unreachable {
-                distance_mm: yz2.sqrt(),
-                reach_mm: reach,
-            });
+            return Err(KinematicsError::Unreachable { distance_mm: yz2.sqrt(), reach_mm: reach });
         }
         // Leg-plane height of the foot below the hip joint (negative: below).
         let zp = -(yz2 - l1 * l1).sqrt();
@@ -167,10 +156,7 @@ impl Revolute {
         let r2 = d.x * d.x + zp * zp;
         let c3 = (r2 - l2 * l2 - l3 * l3) / (2.0 * l2 * l3);
         if !(-1.0..=1.0).contains(&c3) {
-            return Err(KinematicsError::Unreachable {
-                distance_mm: r2.sqrt(),
-                reach_mm: reach,
-            });
+            return Err(KinematicsError::Unreachable { distance_mm: r2.sqrt(), reach_mm: reach });
         }
         let s3 = match self.knee {
             Knee::Backward => (1.0 - c3 * c3).sqrt(),
@@ -214,11 +200,7 @@ impl Leg {
         let mut out = [0.0; AXES];
         for k in 0..AXES {
             if !limits[k].contains(coords[k]) {
-                return Err(KinematicsError::OutOfLimits {
-                    axis: k,
-                    value: coords[k],
-                    limits: limits[k],
-                });
+                return Err(KinematicsError::OutOfLimits { axis: k, value: coords[k], limits: limits[k] });
             }
             out[k] = map[k].to_units(coords[k]);
         }
@@ -233,9 +215,7 @@ impl Leg {
             Leg::Pantograph(l) => (&l.map, 1.0),
             Leg::Revolute(l) => (&l.map, l.thigh_mm + l.shank_mm + l.abduction_offset_mm.abs()),
         };
-        (0..AXES)
-            .map(|k| unit_quantum[k] / map[k].gain.abs() * lever_mm)
-            .fold(0.0, f64::max)
+        (0..AXES).map(|k| unit_quantum[k] / map[k].gain.abs() * lever_mm).fold(0.0, f64::max)
     }
 
     /// Body-frame foot position of actuator values.
@@ -269,14 +249,8 @@ mod tests {
             shank_mm: 320.0,
             knee,
             map: [
-                Linear {
-                    gain: 4096.0 / std::f64::consts::TAU,
-                    offset: 100.0,
-                },
-                Linear {
-                    gain: -1.0,
-                    offset: 0.3,
-                },
+                Linear { gain: 4096.0 / std::f64::consts::TAU, offset: 100.0 },
+                Linear { gain: -1.0, offset: 0.3 },
                 Linear { gain: 8.0, offset: 0.0 },
             ],
             limits: [lim; 3],
@@ -306,28 +280,17 @@ mod tests {
     fn limits_and_reach_are_enforced() {
         let mut r = revolute(Knee::Backward);
         let leg = Leg::Revolute(r);
-        assert!(matches!(
-            leg.to_actuators(Vec3::new(350.0, 100.0, -700.0)),
-            Err(KinematicsError::Unreachable { .. })
-        ));
-        assert_eq!(
-            leg.to_actuators(Vec3::new(f64::NAN, 0.0, 0.0)),
-            Err(KinematicsError::NotFinite)
-        );
+        assert!(matches!(leg.to_actuators(Vec3::new(350.0, 100.0, -700.0)), Err(KinematicsError::Unreachable { .. })));
+        assert_eq!(leg.to_actuators(Vec3::new(f64::NAN, 0.0, 0.0)), Err(KinematicsError::NotFinite));
         r.limits[2] = Limits { min: 0.0, max: 0.5 };
-        let e = Leg::Revolute(r)
-            .to_actuators(Vec3::new(350.0, 160.0, -300.0))
-            .unwrap_err();
+        let e = Leg::Revolute(r).to_actuators(Vec3::new(350.0, 160.0, -300.0)).unwrap_err();
         assert!(matches!(e, KinematicsError::OutOfLimits { axis: 2, .. }), "{e}");
         let p = Leg::Pantograph(Pantograph {
             map: [Pantograph::axis(4.0, 1000.0, -1.0, 2048.0); 3],
             limits: [Limits { min: -10.0, max: 10.0 }; 3],
         });
         assert!(p.to_actuators(Vec3::new(0.0, 0.0, 10.0)).is_ok());
-        assert!(matches!(
-            p.to_actuators(Vec3::new(0.0, 10.5, 0.0)),
-            Err(KinematicsError::OutOfLimits { axis: 1, .. })
-        ));
+        assert!(matches!(p.to_actuators(Vec3::new(0.0, 10.5, 0.0)), Err(KinematicsError::OutOfLimits { axis: 1, .. })));
     }
 
     #[test]

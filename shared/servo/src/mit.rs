@@ -137,14 +137,7 @@ pub fn reply(master: u16, rep: &Reply, r: &Ranges) -> Frame {
     let i = to_uint(rep.current, -r.t_max, r.t_max, 12);
     Frame::new(
         master,
-        &[
-            rep.motor,
-            (p >> 8) as u8,
-            p as u8,
-            (v >> 4) as u8,
-            (((v & 0xF) << 4) | (i >> 8)) as u8,
-            i as u8,
-        ],
+        &[rep.motor, (p >> 8) as u8, p as u8, (v >> 4) as u8, (((v & 0xF) << 4) | (i >> 8)) as u8, i as u8],
     )
 }
 
@@ -166,43 +159,22 @@ pub fn parse_reply(master: u16, f: &Frame, r: &Ranges) -> Option<Reply> {
 mod tests {
     use super::*;
 
-    const AK80: Ranges = Ranges {
-        p_max_rad: 12.5,
-        v_max_rad_s: 65.0,
-        kp_max: 500.0,
-        kd_max: 5.0,
-        t_max: 18.0,
-    };
+    const AK80: Ranges = Ranges { p_max_rad: 12.5, v_max_rad_s: 65.0, kp_max: 500.0, kd_max: 5.0, t_max: 18.0 };
 
     // Worked by hand from the packing rule: u = trunc((x - min) * (2^bits - 1) / (max - min)).
     #[test]
     fn a_zero_command_packs_to_the_middle_of_every_range() {
         // p: 12.5 * 65535 / 25 = 32767.5 -> 0x7FFF; v: 65 * 4095 / 130 = 2047.5 -> 0x7FF;
         // kp, kd 0 -> 0; t: 18 * 4095 / 36 = 2047.5 -> 0x7FF.
-        let c = Command {
-            p_rad: 0.0,
-            v_rad_s: 0.0,
-            kp: 0.0,
-            kd: 0.0,
-            t_ff: 0.0,
-        };
-        assert_eq!(
-            command(1, &c, &AK80).bytes(),
-            &[0x7F, 0xFF, 0x7F, 0xF0, 0x00, 0x00, 0x07, 0xFF]
-        );
+        let c = Command { p_rad: 0.0, v_rad_s: 0.0, kp: 0.0, kd: 0.0, t_ff: 0.0 };
+        assert_eq!(command(1, &c, &AK80).bytes(), &[0x7F, 0xFF, 0x7F, 0xF0, 0x00, 0x00, 0x07, 0xFF]);
     }
 
     #[test]
     fn range_ends_pack_to_all_ones_and_zeros() {
         // p = +12.5 -> 0xFFFF; v = -65 -> 0; kp = 500 -> 0xFFF; kd = 2.5 -> 4095/2 = 2047.5
         // -> 0x7FF; t = -18 -> 0. Bytes: FF FF 00 0F FF 7F F0 00.
-        let c = Command {
-            p_rad: 12.5,
-            v_rad_s: -65.0,
-            kp: 500.0,
-            kd: 2.5,
-            t_ff: -18.0,
-        };
+        let c = Command { p_rad: 12.5, v_rad_s: -65.0, kp: 500.0, kd: 2.5, t_ff: -18.0 };
         let f = command(7, &c, &AK80);
         assert_eq!(f.id, 7);
         assert_eq!(f.bytes(), &[0xFF, 0xFF, 0x00, 0x0F, 0xFF, 0x7F, 0xF0, 0x00]);
@@ -212,10 +184,7 @@ mod tests {
 
     #[test]
     fn special_commands_and_replies() {
-        assert_eq!(
-            enter_motor_mode(3).bytes(),
-            &[0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFC]
-        );
+        assert_eq!(enter_motor_mode(3).bytes(), &[0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFF, 0xFC]);
         assert_eq!(exit_motor_mode(3).bytes()[7], 0xFD);
         assert_eq!(set_zero(3).bytes()[7], 0xFE);
         assert_eq!(special_of(&set_zero(3)), Some(0xFE));

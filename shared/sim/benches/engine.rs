@@ -28,45 +28,20 @@ fn benches(c: &mut Criterion) {
     }
     let mut g = c.benchmark_group("tick");
     g.bench_function("engine", |b| {
-        b.iter_batched_ref(
-            || engine.clone(),
-            |e| black_box(e.step(&[]).lsm_mm),
-            criterion::BatchSize::SmallInput,
-        )
+        b.iter_batched_ref(|| engine.clone(), |e| black_box(e.step(&[]).lsm_mm), criterion::BatchSize::SmallInput)
     });
     g.bench_function("baseline-copy", |b| {
-        b.iter_batched_ref(
-            || engine.clone(),
-            |e| black_box(e.clone()),
-            criterion::BatchSize::SmallInput,
-        )
+        b.iter_batched_ref(|| engine.clone(), |e| black_box(e.clone()), criterion::BatchSize::SmallInput)
     });
     g.finish();
 
-    let feet = [
-        Vec2::new(574.0, 50.0),
-        Vec2::new(249.0, -50.0),
-        Vec2::new(-275.0, 50.0),
-        Vec2::new(-449.0, -50.0),
-    ];
-    c.bench_function("lsm/quadruped", |b| {
-        b.iter(|| stability::lsm(black_box(&feet), Vec2::new(1.0, 0.0)))
-    });
+    let feet = [Vec2::new(574.0, 50.0), Vec2::new(249.0, -50.0), Vec2::new(-275.0, 50.0), Vec2::new(-449.0, -50.0)];
+    c.bench_function("lsm/quadruped", |b| b.iter(|| stability::lsm(black_box(&feet), Vec2::new(1.0, 0.0))));
 
     let s = o_type();
     let mut g = c.benchmark_group("scenario");
     g.sample_size(10).measurement_time(Duration::from_secs(5));
-    g.bench_function("o-type-3-cycles", |b| {
-        b.iter(|| {
-            black_box(run(
-                &s,
-                RunOptions {
-                    tick_hz: 1000.0,
-                    cycles: 3,
-                },
-            ))
-        })
-    });
+    g.bench_function("o-type-3-cycles", |b| b.iter(|| black_box(run(&s, RunOptions { tick_hz: 1000.0, cycles: 3 }))));
     g.finish();
 
     // Ratios against the baselines, measured here and now.
@@ -96,23 +71,11 @@ fn benches(c: &mut Criterion) {
         },
         51,
     );
-    let report = run(
-        &s,
-        RunOptions {
-            tick_hz: 1000.0,
-            cycles: 3,
-        },
-    );
+    let report = run(&s, RunOptions { tick_hz: 1000.0, cycles: 3 });
     let run_s = median(
         &mut || {
             let t = Instant::now();
-            black_box(run(
-                &s,
-                RunOptions {
-                    tick_hz: 1000.0,
-                    cycles: 3,
-                },
-            ));
+            black_box(run(&s, RunOptions { tick_hz: 1000.0, cycles: 3 }));
             t.elapsed().as_secs_f64()
         },
         5,

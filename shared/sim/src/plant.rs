@@ -16,14 +16,7 @@ pub struct Contacts {
 impl Default for Contacts {
     /// No contacts.
     fn default() -> Self {
-        Self {
-            items: [ContactReport {
-                leg: 0,
-                t_s: 0.0,
-                pos_mm: Vec3::zeros(),
-            }; MAX_LEGS],
-            len: 0,
-        }
+        Self { items: [ContactReport { leg: 0, t_s: 0.0, pos_mm: Vec3::zeros() }; MAX_LEGS], len: 0 }
     }
 }
 
@@ -38,15 +31,22 @@ impl Contacts {
 #[derive(Debug, Clone)]
 pub struct Plant {
     legs: usize,
-    base_z: f64,
-    cell_centre: [Vec2; MAX_LEGS],
-    half_cell: f64,
+    /// Height of the base plane in the body frame, mm.
+    base_z_mm: f64,
+    /// Centre of each leg's foothold cells (under FLP-R0), body frame, mm.
+    cell_centre_mm: [Vec2; MAX_LEGS],
+    /// Half the side of a foothold cell, mm.
+    half_cell_mm: f64,
     terrain: Terrain,
     limits: PlantLimits,
-    foot: [Vec3; MAX_LEGS],
-    vel: [Vec3; MAX_LEGS],
+    /// Where each foot is, body frame, mm.
+    foot_mm: [Vec3; MAX_LEGS],
+    /// Each foot's velocity over the last step, mm/s.
+    vel_mm_s: [Vec3; MAX_LEGS],
     on_ground: [bool; MAX_LEGS],
-    stand_z: [f64; MAX_LEGS],
+    /// Height of the ground a loaded foot stands on, mm (body frame).
+    stand_z_mm: [f64; MAX_LEGS],
+    /// Each leg's foothold number k, from 0 (the terrain cell its landing is judged in).
     foothold: [usize; MAX_LEGS],
     /// A loaded foot leaves the ground once its target is this far above where it stands, mm.
     lift_mm: f64,
@@ -58,25 +58,25 @@ impl Plant {
     /// A plant whose feet start at `start` (the engine's initial setpoints); feet that start
     /// on the base plane stand on it.
     pub fn new(gait: &Gait, terrain: Terrain, limits: PlantLimits, start: &[Vec3]) -> Self {
-        let base_z = -gait.p.base_height_mm;
+        let base_z_mm = -gait.p.base_height_mm;
         let mut p = Self {
             legs: gait.legs,
-            base_z,
-            cell_centre: [Vec2::zeros(); MAX_LEGS],
-            half_cell: terrain.cell_mm / 2.0,
+            base_z_mm,
+            cell_centre_mm: [Vec2::zeros(); MAX_LEGS],
+            half_cell_mm: terrain.cell_mm / 2.0,
             terrain,
             limits,
-            foot: [Vec3::zeros(); MAX_LEGS],
-            vel: [Vec3::zeros(); MAX_LEGS],
+            foot_mm: [Vec3::zeros(); MAX_LEGS],
+            vel_mm_s: [Vec3::zeros(); MAX_LEGS],
             on_ground: [false; MAX_LEGS],
-            stand_z: [base_z; MAX_LEGS],
+            stand_z_mm: [base_z_mm; MAX_LEGS],
             lift_mm: 1e-6,
             foothold: [0; MAX_LEGS],
         };
         for i in 0..gait.legs {
-            p.cell_centre[i] = gait.flp_r0_mm[i].xy();
-            p.foot[i] = start[i];
-            let on = (start[i].z - base_z).abs() < 1e-6;
+            p.cell_centre_mm[i] = gait.flp_r0_mm[i].xy();
+            p.foot_mm[i] = start[i];
+            let on = (start[i].z - base_z_mm).abs() < 1e-6;
             p.on_ground[i] = on;
             p.foothold[i] = if on { 0 } else { 1 };
         }
@@ -85,7 +85,7 @@ impl Plant {
 
     /// Foot positions, body frame, mm.
     pub fn feet(&self) -> &[Vec3] {
-        &self.foot[..self.legs]
+        &self.foot_mm[..self.legs]
     }
 
     /// Whether each foot is on the ground.
@@ -96,17 +96,17 @@ impl Plant {
     /// Height of the ground under foot `i` where it is now, mm (its foothold's cell inside
     /// the cell, the base plane elsewhere).
     pub fn ground_z_mm(&self, i: usize) -> f64 {
-        let d = self.foot[i].xy() - self.cell_centre[i];
-        if d.x.abs() <= self.half_cell && d.y.abs() <= self.half_cell {
+        let d = self.foot_mm[i].xy() - self.cell_centre_mm[i];
+        if d.x.abs() <= self.half_cell_mm && d.y.abs() <= self.half_cell_mm {
             self.cell_z(i)
         } else {
-            self.base_z
+            self.base_z_mm
         }
     }
 
     /// Ground of the cell under leg `i`'s current foothold target.
     fn cell_z(&self, i: usize) -> f64 {
-        self.base_z + self.terrain.height(i, self.foothold[i])
+        self.base_z_mm + self.terrain.height(i, self.foothold[i])
     }
 
     /// A loaded foot stays on the ground until its target rises this far above it, mm (the
@@ -129,7 +129,7 @@ impl Plant {
         let dz = self.limits.vz_max_mm_s * dt_s;
         for i in 0..self.legs {
             let sp = setpoints[i];
-            let old = self.foot[i];
+            let old = self.foot_mm[i];
             let d = sp - old;
             let mut step = Vec3::new(d.x.clamp(-dxy, dxy), d.y.clamp(-dxy, dxy), d.z.clamp(-dz, dz));
             if let (Some(a), true) = (self.limits.accel_max_mm_s2, dt_s > 0.0) {
@@ -137,32 +137,28 @@ impl Plant {
                 // brakes so as to stop there: the largest speed v from which braking by a dt
                 // per tick covers at most the distance d left (v²/2a + v dt/2 = d).
                 for k in 0..3 {
-                    let v_prev = self.vel[i][k];
+                    let v_prev = self.vel_mm_s[i][k];
                     let dist = d[k].abs();
                     let brake = a * (-dt_s / 2.0 + (dt_s * dt_s / 4.0 + 2.0 * dist / a).sqrt());
                     let v_want = (step[k] / dt_s).clamp(-brake, brake);
                     let v = v_want.clamp(v_prev - a * dt_s, v_prev + a * dt_s);
                     // Never past the target.
-                    step[k] = if (v * dt_s).abs() > dist && v * d[k] > 0.0 {
-                        d[k]
-                    } else {
-                        v * dt_s
-                    };
+                    step[k] = if (v * dt_s).abs() > dist && v * d[k] > 0.0 { d[k] } else { v * dt_s };
                 }
             }
             if dt_s > 0.0 {
-                self.vel[i] = step / dt_s;
+                self.vel_mm_s[i] = step / dt_s;
             }
             let new = old + step;
             if self.on_ground[i] {
                 // It lifts once its target is above the threshold (not the tick's step: the
                 // step is bounded by the speed limit and may be shorter than the threshold).
-                if sp.z > self.stand_z[i] + self.lift_mm && new.z > self.stand_z[i] {
+                if sp.z > self.stand_z_mm[i] + self.lift_mm && new.z > self.stand_z_mm[i] {
                     self.on_ground[i] = false;
                     self.foothold[i] += 1;
-                    self.foot[i] = new;
+                    self.foot_mm[i] = new;
                 } else {
-                    self.foot[i] = Vec3::new(new.x, new.y, self.stand_z[i]);
+                    self.foot_mm[i] = Vec3::new(new.x, new.y, self.stand_z_mm[i]);
                 }
                 continue;
             }
@@ -171,16 +167,12 @@ impl Plant {
                     let at = old + (new - old) * u;
                     let pos = Vec3::new(at.x, at.y, z);
                     self.on_ground[i] = true;
-                    self.stand_z[i] = z;
-                    self.foot[i] = pos;
-                    out.items[out.len] = ContactReport {
-                        leg: (i + 1) as u8,
-                        t_s: t0_s + u * dt_s,
-                        pos_mm: pos,
-                    };
+                    self.stand_z_mm[i] = z;
+                    self.foot_mm[i] = pos;
+                    out.items[out.len] = ContactReport { leg: (i + 1) as u8, t_s: t0_s + u * dt_s, pos_mm: pos };
                     out.len += 1;
                 }
-                None => self.foot[i] = new,
+                None => self.foot_mm[i] = new,
             }
         }
         out
@@ -193,8 +185,8 @@ impl Plant {
     fn first_contact(&self, i: usize, a: Vec3, b: Vec3) -> Option<(f64, f64)> {
         let cell = self.cell_z(i);
         let pieces = match self.cell_interval(i, a.xy(), b.xy()) {
-            Some((u_in, u_out)) => [(0.0, u_in, self.base_z), (u_in, u_out, cell), (u_out, 1.0, self.base_z)],
-            None => [(0.0, 1.0, self.base_z), (1.0, 0.0, 0.0), (1.0, 0.0, 0.0)],
+            Some((u_in, u_out)) => [(0.0, u_in, self.base_z_mm), (u_in, u_out, cell), (u_out, 1.0, self.base_z_mm)],
+            None => [(0.0, 1.0, self.base_z_mm), (1.0, 0.0, 0.0), (1.0, 0.0, 0.0)],
         };
         let descending = b.z < a.z - 1e-12;
         for (u0, u1, ground) in pieces {
@@ -221,8 +213,8 @@ impl Plant {
 
     /// Fractions of segment `a → b` (xy) inside leg `i`'s cell, if it enters it.
     fn cell_interval(&self, i: usize, a: Vec2, b: Vec2) -> Option<(f64, f64)> {
-        let c = self.cell_centre[i];
-        let h = self.half_cell;
+        let c = self.cell_centre_mm[i];
+        let h = self.half_cell_mm;
         let mut lo: f64 = 0.0;
         let mut hi: f64 = 1.0;
         for axis in 0..2 {
@@ -255,11 +247,7 @@ mod tests {
         let e = Engine::new(GaitParams::section7(), 1000.0, 1);
         let g = *e.gait();
         let start = e.output().setpoints_mm;
-        let limits = PlantLimits {
-            vxy_max_mm_s: 100.0,
-            vz_max_mm_s: 50.0,
-            accel_max_mm_s2: accel,
-        };
+        let limits = PlantLimits { vxy_max_mm_s: 100.0, vz_max_mm_s: 50.0, accel_max_mm_s2: accel };
         (Plant::new(&g, Terrain::flat(120.0), limits, &start[..4]), start)
     }
 
@@ -277,19 +265,12 @@ mod tests {
             let z = p.feet()[0].z;
             let v = (z - z_prev) / dt;
             assert!(v <= 50.0 + 1e-9, "speed limit");
-            assert!(
-                (v - prev_v).abs() <= 500.0 * dt + 1e-9,
-                "acceleration limit at tick {k}: {prev_v} -> {v}"
-            );
+            assert!((v - prev_v).abs() <= 500.0 * dt + 1e-9, "acceleration limit at tick {k}: {prev_v} -> {v}");
             assert!(z <= sp[0].z + 1e-9, "no overshoot");
             prev_v = v;
             z_prev = z;
         }
-        assert!(
-            (p.feet()[0].z - sp[0].z).abs() < 0.05,
-            "reaches the target: {}",
-            p.feet()[0].z
-        );
+        assert!((p.feet()[0].z - sp[0].z).abs() < 0.05, "reaches the target: {}", p.feet()[0].z);
         assert!(!p.on_ground()[0]);
         // Without an acceleration limit the same move is done at the speed limit.
         let (mut p, _) = plant(None);

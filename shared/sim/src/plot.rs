@@ -31,15 +31,9 @@ fn draw<DB: DrawingBackend>(
     root.fill(&WHITE)?;
     let (top, bottom) = root.split_vertically(HEIGHT * 3 / 5);
     let t_end = r.summary.duration_s.max(1.0);
-    let (lo, hi) = r
-        .lsm
-        .iter()
-        .fold((0.0f64, 1.0f64), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
+    let (lo, hi) = r.lsm.iter().fold((0.0f64, 1.0f64), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
     let mut lsm = ChartBuilder::on(&top)
-        .caption(
-            format!("{}: longitudinal stability margin", r.scenario),
-            ("sans-serif", 20),
-        )
+        .caption(format!("{}: longitudinal stability margin", r.scenario), ("sans-serif", 20))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(60)
@@ -70,22 +64,13 @@ fn draw<DB: DrawingBackend>(
     }
     for c in &r.controls {
         let color = if c.kind == "hollow" { GREEN } else { MAGENTA };
-        lsm.draw_series(LineSeries::new(
-            [(c.t_s, lo - 10.0), (c.t_s, hi * 1.08)],
-            color.mix(0.5),
-        ))?;
+        lsm.draw_series(LineSeries::new([(c.t_s, lo - 10.0), (c.t_s, hi * 1.08)], color.mix(0.5)))?;
     }
-    lsm.configure_series_labels()
-        .border_style(BLACK)
-        .background_style(WHITE.mix(0.8))
-        .draw()?;
+    lsm.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
 
     let legs = r.params.legs as u32;
     let mut diagram = ChartBuilder::on(&bottom)
-        .caption(
-            "gait diagram (bar: support; thin: transfer; red: extra-transfer)",
-            ("sans-serif", 16),
-        )
+        .caption("gait diagram (bar: support; thin: transfer; red: extra-transfer)", ("sans-serif", 16))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(60)

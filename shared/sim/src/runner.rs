@@ -179,12 +179,7 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
     let legs = gait.legs;
     let dt = engine.dt_s();
     let first = *engine.output();
-    let mut plant = Plant::new(
-        &gait,
-        scenario.terrain.clone(),
-        scenario.limits,
-        &first.setpoints_mm[..legs],
-    );
+    let mut plant = Plant::new(&gait, scenario.terrain.clone(), scenario.limits, &first.setpoints_mm[..legs]);
     let mut events: Vec<Event> = Vec::new();
     let mut phases: Vec<PhaseSpan> = Vec::new();
     let mut span_start = [0.0f64; MAX_LEGS];
@@ -203,22 +198,12 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
                 outside += 1;
             }
             if out.leg_state[i] != span_state[i] {
-                phases.push(PhaseSpan {
-                    leg: i as u8 + 1,
-                    state: span_state[i],
-                    from_s: span_start[i],
-                    to_s: out.t_s,
-                });
+                phases.push(PhaseSpan { leg: i as u8 + 1, state: span_state[i], from_s: span_start[i], to_s: out.t_s });
                 span_state[i] = out.leg_state[i];
                 span_start[i] = out.t_s;
             }
         }
-        end = End {
-            t_s: out.t_s,
-            gait_time: out.gait_time,
-            travel_mm: out.travel_mm,
-            tick: out.tick,
-        };
+        end = End { t_s: out.t_s, gait_time: out.gait_time, travel_mm: out.travel_mm, tick: out.tick };
         let past_end = out.gait_time > opts.cycles as f64 + 1e-6 || out.mode == GaitMode::Halted;
         if past_end && finish_tick.is_none() {
             finish_tick = Some(out.tick + 2);
@@ -230,12 +215,7 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
         contacts = plant.step(t0, dt, &out.setpoints_mm[..legs]);
     }
     for i in 0..legs {
-        phases.push(PhaseSpan {
-            leg: i as u8 + 1,
-            state: span_state[i],
-            from_s: span_start[i],
-            to_s: end.t_s,
-        });
+        phases.push(PhaseSpan { leg: i as u8 + 1, state: span_state[i], from_s: span_start[i], to_s: end.t_s });
     }
     let stats = engine.stats();
     build_report(scenario, opts, events, phases, end, outside, stats)
@@ -277,13 +257,7 @@ pub fn build_report(
     let mut stop = None;
     for e in events.iter().filter(|e| in_run(e)) {
         match e.kind {
-            EventKind::HollowControl {
-                stroke_mm,
-                h_e_mm,
-                steps,
-                start_t_s,
-                ..
-            } => controls.push(ControlReport {
+            EventKind::HollowControl { stroke_mm, h_e_mm, steps, start_t_s, .. } => controls.push(ControlReport {
                 kind: "hollow",
                 leg: e.leg,
                 t_s: start_t_s,
@@ -360,13 +334,7 @@ pub fn build_report(
         cycles: cycles
             .into_iter()
             .enumerate()
-            .filter_map(|(k, c)| {
-                c.map(|(m, ev)| CycleReport {
-                    index: k as u32 + 1,
-                    min_lsm_mm: m,
-                    min_lsm_event: ev,
-                })
-            })
+            .filter_map(|(k, c)| c.map(|(m, ev)| CycleReport { index: k as u32 + 1, min_lsm_mm: m, min_lsm_event: ev }))
             .collect(),
         controls,
         events: out_events,

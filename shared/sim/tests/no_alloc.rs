@@ -59,11 +59,7 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
     terrain.set(1, None, 20.0); // protrusions under leg 2
     terrain.set(2, None, 20.0); // and leg 3
     terrain.set(3, None, -30.0); // a hole under leg 4
-    let limits = PlantLimits {
-        vxy_max_mm_s: 100.0,
-        vz_max_mm_s: 50.0,
-        accel_max_mm_s2: Some(2000.0),
-    };
+    let limits = PlantLimits { vxy_max_mm_s: 100.0, vz_max_mm_s: 50.0, accel_max_mm_s2: Some(2000.0) };
     let start = engine.output().setpoints_mm;
     let mut plant = Plant::new(&gait, terrain, limits, &start[..4]);
     let dt = engine.dt_s();
@@ -90,9 +86,5 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
     COUNTING.with(|c| c.set(false));
 
     assert!(controls >= 12, "the walk must exercise both controls, saw {controls}");
-    assert_eq!(
-        ALLOCS.load(Ordering::SeqCst),
-        0,
-        "heap allocations inside the control loop"
-    );
+    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "heap allocations inside the control loop");
 }

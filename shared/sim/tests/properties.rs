@@ -18,11 +18,7 @@ fn scenario(p: GaitParams, terrain: Terrain, cycles: u32) -> Scenario {
         params: p,
         cycles,
         tick_hz: 200.0,
-        limits: PlantLimits {
-            vxy_max_mm_s: p.vxy_max_mm_s,
-            vz_max_mm_s: p.vz_max_mm_s,
-            accel_max_mm_s2: None,
-        },
+        limits: PlantLimits { vxy_max_mm_s: p.vxy_max_mm_s, vz_max_mm_s: p.vz_max_mm_s, accel_max_mm_s2: None },
         sensor: wavecrab_gait::SensorModel::IDEAL,
         terrain,
     }

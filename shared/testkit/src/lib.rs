@@ -11,10 +11,7 @@ pub use tempfile::TempDir;
 
 /// A fresh temporary folder, removed with everything in it when the value is dropped.
 pub fn scratch() -> TempDir {
-    tempfile::Builder::new()
-        .prefix("wavecrab-test-")
-        .tempdir()
-        .expect("a temporary folder")
+    tempfile::Builder::new().prefix("wavecrab-test-").tempdir().expect("a temporary folder")
 }
 
 /// Writes `text` to `name` in `dir` and returns its path.
@@ -35,13 +32,10 @@ pub fn scenario(name: &str) -> PathBuf {
 }
 
 /// Asserts that a start was refused as bad input: exit status 2, an error naming `at`
-/// (`FILE:LINE:COL: key `KEY``), and no IPC node of `instance` opened: nothing started.
+/// (`FILE:LINE:COL: table.key: what`), and no IPC node of `instance` opened: nothing started.
 pub fn assert_refused(out: &Output, at: &str, instance: &str) {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(2), "{err}");
     assert!(err.contains(at), "the error should name `{at}`: {err}");
-    assert!(
-        wavecrab_messages::ipc::nodes_of(instance).is_empty(),
-        "a refused start opened IPC nodes of `{instance}`"
-    );
+    assert!(wavecrab_messages::ipc::nodes_of(instance).is_empty(), "a refused start opened IPC nodes of `{instance}`");
 }

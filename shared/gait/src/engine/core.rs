@@ -150,11 +150,7 @@ impl Core {
     /// (decision: cycles, docs/decisions.md).
     pub fn new(g: Gait) -> Self {
         let p = &g.p;
-        let mut legs = [Leg::Extra {
-            t_nc: 0.0,
-            g_nc: 0.0,
-            end: Vec3::zeros(),
-        }; MAX_LEGS];
+        let mut legs = [Leg::Extra { t_nc: 0.0, g_nc: 0.0, end: Vec3::zeros() }; MAX_LEGS];
         for (i, leg) in legs.iter_mut().enumerate().take(g.legs) {
             let phi_l = (-g.phase[i]).rem_euclid(1.0);
             let g_td = -phi_l;
@@ -175,11 +171,7 @@ impl Core {
                 let top = -p.base_height_mm + p.clearance_mm;
                 let plan = TransferPlan::new(start, end, top, dur, p.vz_mm_s, f64::INFINITY)
                     .unwrap_or_else(|_| unreachable_plan(start, end, top, dur, p.vz_mm_s));
-                *leg = Leg::Transfer {
-                    plan,
-                    g_lift: g_td + p.duty_factor,
-                    g_end: g_td + 1.0,
-                };
+                *leg = Leg::Transfer { plan, g_lift: g_td + p.duty_factor, g_end: g_td + 1.0 };
             }
         }
         let mut core = Self {
@@ -429,11 +421,7 @@ impl Core {
                 Leg::Transfer { g_end, .. } => consider(self.t_of_g(g_end), Next::TransferEnd(i)),
                 Leg::Support { liftoff_g, .. } => {
                     let t = self.t_of_g(liftoff_g);
-                    let t = if first_end >= t && first_end <= t + self.tie_s {
-                        first_end
-                    } else {
-                        t
-                    };
+                    let t = if first_end >= t && first_end <= t + self.tie_s { first_end } else { t };
                     consider(t, Next::LiftOff(i))
                 }
                 Leg::Extra { .. } => {}
@@ -444,9 +432,7 @@ impl Core {
         }
         consider(self.stability_t, Next::StabilityLimit);
         if let Some(t_req) = self.stop_request_t {
-            let all_support = self.legs[..self.g.legs]
-                .iter()
-                .all(|l| matches!(l, Leg::Support { .. }));
+            let all_support = self.legs[..self.g.legs].iter().all(|l| matches!(l, Leg::Support { .. }));
             if all_support && matches!(self.mode, Mode::Walking) {
                 consider(t_req.max(self.t), Next::OperatorStop);
             }
@@ -517,23 +503,13 @@ impl Core {
     }
 
     pub(crate) fn on_liftoff(&mut self, i: usize, t: f64, events: &mut EventBuf) {
-        let Leg::Support {
-            next_end_g,
-            hollow_shift,
-            protrusion_ext,
-            ..
-        } = self.legs[i]
-        else {
+        let Leg::Support { next_end_g, hollow_shift, protrusion_ext, .. } = self.legs[i] else {
             return;
         };
         let p = self.g.p;
         let before = self.lsm_at(t);
         let saved = self.legs[i];
-        self.legs[i] = Leg::Extra {
-            t_nc: t,
-            g_nc: 0.0,
-            end: Vec3::zeros(),
-        };
+        self.legs[i] = Leg::Extra { t_nc: t, g_nc: 0.0, end: Vec3::zeros() };
         let after_lift = self.lsm_at(t);
         self.legs[i] = saved;
         if after_lift <= 0.0 {
@@ -558,11 +534,7 @@ impl Core {
         if self.mu != 1.0 {
             self.mu_until_g = self.mu_until_g.max(next_end_g);
         }
-        self.legs[i] = Leg::Transfer {
-            plan,
-            g_lift: g_now,
-            g_end: next_end_g,
-        };
+        self.legs[i] = Leg::Transfer { plan, g_lift: g_now, g_end: next_end_g };
         let after = self.lsm_at(t);
         let stroke = p.stroke_mm + 2.0 * (hollow_shift + protrusion_ext);
         events.push(self.event(t, i + 1, EventKind::LiftOff { stroke_mm: stroke }, before, after));

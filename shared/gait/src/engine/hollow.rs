@@ -49,21 +49,14 @@ impl Core {
             let before = self.lsm_at(t);
             self.touch_down(i, plan.end_mm, t, g_end + self.g.p.duty_factor, g_end + 1.0, 0.0);
             let after = self.lsm_at(t);
-            let kind = EventKind::TouchDown {
-                early: false,
-                early_mm: f64::NAN,
-            };
+            let kind = EventKind::TouchDown { early: false, early_mm: f64::NAN };
             events.push(self.event(t, i + 1, kind, before, after));
             return;
         }
         // No touch-down by the end of the transfer: hollow control over leg i (Section 5).
         let lsm = self.lsm_at(t);
         let r_prev = self.g.p.stroke_mm + 2.0 * self.max_hollow_shift();
-        self.legs[i] = Leg::Extra {
-            t_nc: t,
-            g_nc: g_end,
-            end: plan.end_mm,
-        };
+        self.legs[i] = Leg::Extra { t_nc: t, g_nc: g_end, end: plan.end_mm };
         self.rebase(t);
         self.rate = 0.0;
         events.push(self.event(t, i + 1, EventKind::NoContact, lsm, lsm));
@@ -115,10 +108,7 @@ impl Core {
                 events.push(self.event(
                     t,
                     h.leg + 1,
-                    EventKind::HollowStep {
-                        step: h.steps,
-                        stroke_mm: r_next,
-                    },
+                    EventKind::HollowStep { step: h.steps, stroke_mm: r_next },
                     lsm,
                     lsm,
                 ));

@@ -37,10 +37,9 @@ impl Core {
                 protrusion::early_time_forward(plan.end_mm, c.pos_mm, p.vz_mm_s, plan.vxy_mm_s),
                 EarlyBranch::TransferForward,
             ),
-            Subphase::Placement => (
-                protrusion::early_time_placement(plan.end_mm, c.pos_mm, p.vz_mm_s),
-                EarlyBranch::Placement,
-            ),
+            Subphase::Placement => {
+                (protrusion::early_time_placement(plan.end_mm, c.pos_mm, p.vz_mm_s), EarlyBranch::Placement)
+            }
         };
         let pos = c.pos_mm;
         let ext = t_m * p.speed_mm_s;
@@ -48,11 +47,8 @@ impl Core {
         let limit = protrusion::rear_limit_along(p.stroke_mm, t_m, p.speed_mm_s).max(-self.g.r_max_mm / 2.0);
         let allowed = self.g.along(i, pos.xy()) - limit;
         let scheduled = (g_end - g_c + beta) * self.g.travel_per_cycle_mm;
-        let liftoff_g = if allowed < scheduled - 1e-6 {
-            g_c + allowed / self.g.travel_per_cycle_mm
-        } else {
-            g_end + beta
-        };
+        let liftoff_g =
+            if allowed < scheduled - 1e-6 { g_c + allowed / self.g.travel_per_cycle_mm } else { g_end + beta };
         self.touch_down(i, pos, t, liftoff_g, g_end + 1.0, ext);
         let after = self.lsm_at(t);
         let kind = EventKind::TouchDown { early: true, early_mm };

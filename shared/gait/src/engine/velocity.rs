@@ -14,25 +14,12 @@ impl Core {
         if !matches!(self.mode, Mode::Hollow(_)) {
             self.rate = 1.0 / period;
         }
-        let stopped = matches!(
-            self.mode,
-            Mode::Hollow(Hollow { stopped: Some(_), .. }) | Mode::Halted(_)
-        );
+        let stopped = matches!(self.mode, Mode::Hollow(Hollow { stopped: Some(_), .. }) | Mode::Halted(_));
         if !stopped {
             self.v = speed;
         }
         let l = self.lsm_at(t);
-        events.push(self.event(
-            t,
-            0,
-            EventKind::VelocityControl {
-                mu,
-                period_s: period,
-                speed_mm_s: speed,
-            },
-            l,
-            l,
-        ));
+        events.push(self.event(t, 0, EventKind::VelocityControl { mu, period_s: period, speed_mm_s: speed }, l, l));
     }
 
     pub(crate) fn change_speed(&mut self, t: f64, events: &mut EventBuf) {
@@ -47,11 +34,7 @@ impl Core {
         self.rate = 1.0 / self.period();
         self.v = speed / self.mu;
         let l = self.lsm_at(t);
-        let kind = EventKind::VelocityControl {
-            mu: self.mu,
-            period_s: self.period(),
-            speed_mm_s: self.v,
-        };
+        let kind = EventKind::VelocityControl { mu: self.mu, period_s: self.period(), speed_mm_s: self.v };
         events.push(self.event(t, 0, kind, l, l));
     }
 }

@@ -110,11 +110,7 @@ impl Engine {
             present: core,
             rebuild_present: false,
             late_events: EventBuf::default(),
-            pending: [ContactReport {
-                leg: 1,
-                t_s: 0.0,
-                pos_mm: Vec3::zeros(),
-            }; MAX_PENDING_CONTACTS],
+            pending: [ContactReport { leg: 1, t_s: 0.0, pos_mm: Vec3::zeros() }; MAX_PENDING_CONTACTS],
             pending_len: 0,
             out: TickOutput {
                 tick: 0,
@@ -251,8 +247,7 @@ impl Engine {
         self.late_events.clear();
         let mut consumed = 0u64;
         let pending = &self.pending[..self.pending_len];
-        self.committed
-            .advance(horizon, horizon, pending, &mut consumed, &mut self.out.events);
+        self.committed.advance(horizon, horizon, pending, &mut consumed, &mut self.out.events);
         self.stats.events_dropped += self.out.events.dropped;
         self.out.events.dropped = 0;
         if consumed != 0 {
@@ -275,8 +270,7 @@ impl Engine {
         let mut used = 0u64;
         self.scratch.clear();
         let pending = &self.pending[..self.pending_len];
-        self.present
-            .advance(t_now, f64::INFINITY, pending, &mut used, &mut self.scratch);
+        self.present.advance(t_now, f64::INFINITY, pending, &mut used, &mut self.scratch);
         let now = self.present;
         self.fill(&now, t_now);
         // The gait's mode, stroke and period are decisions: publish the committed ones, so a
@@ -341,10 +335,7 @@ mod blind_tests {
         let kinds = run_blind(&mut e, cycle / 2);
         assert!(!kinds.iter().any(|k| matches!(k, EventKind::NoContact)), "{kinds:?}");
         let lifts = kinds.iter().filter(|k| matches!(k, EventKind::LiftOff { .. })).count();
-        let downs = kinds
-            .iter()
-            .filter(|k| matches!(k, EventKind::TouchDown { early: false, .. }))
-            .count();
+        let downs = kinds.iter().filter(|k| matches!(k, EventKind::TouchDown { early: false, .. })).count();
         assert!(lifts >= 1 && downs >= lifts - 1, "{kinds:?}");
         e.request_stop();
         run_blind(&mut e, cycle);

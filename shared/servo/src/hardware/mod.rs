@@ -75,6 +75,34 @@ pub struct Bus {
     pub timeout_s: f64,
     /// Faults the emulator injects on this bus.
     pub faults: Vec<Fault>,
+    /// What the bus's devices are left in when the bridge stops (SIGTERM, or a failure in
+    /// its loop).
+    pub safe_state: SafeState,
+}
+
+/// The state a bus is put in when the bridge stops.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SafeState {
+    /// Torque on, every actuator held where it stands (the default: a standing robot stays
+    /// standing).
+    Hold,
+    /// Torque off: Dynamixel Torque Enable 0, CiA 402 "shutdown" (power disabled), MIT exit
+    /// motor mode. The legs go limp.
+    TorqueOff,
+    /// CiA 402 only: the drives' quick stop (controlword 0x0002), then they stay in "quick
+    /// stop active" or disable by their own quick-stop option code (0x605A).
+    QuickStop,
+}
+
+impl SafeState {
+    /// The name used in hardware descriptions.
+    pub fn name(self) -> &'static str {
+        match self {
+            SafeState::Hold => "hold",
+            SafeState::TorqueOff => "torque-off",
+            SafeState::QuickStop => "quick-stop",
+        }
+    }
 }
 
 /// Protocol and link of a bus.
@@ -181,13 +209,9 @@ impl Hardware {
         let n = self.devices_on(k);
         let period_s = 1.0 / self.loop_hz;
         match &self.buses[k].link {
-            Link::Dynamixel {
-                baud,
-                parity,
-                stop_bits,
-                return_delay_us,
-                ..
-            } => budget::dynamixel(n, *baud, *parity, *stop_bits, *return_delay_us as f64 * 1e-6),
+            Link::Dynamixel { baud, parity, stop_bits, return_delay_us, .. } => {
+                budget::dynamixel(n, *baud, *parity, *stop_bits, *return_delay_us as f64 * 1e-6)
+            }
             Link::Canopen { can, heartbeat_ms, .. } => {
                 budget::canopen(n, can.bitrate, period_s, *heartbeat_ms as f64 * 1e-3)
             }

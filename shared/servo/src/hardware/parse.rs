@@ -5,10 +5,11 @@ use std::path::Path;
 
 use serde::Deserialize;
 use toml::Spanned;
+use wavecrab_diag::{ConfigError, ConfigErrors};
 use wavecrab_gait::sensor::RawSensor;
-use wavecrab_gait::{ConfigError, ConfigErrors, SensorModel, Vec3};
+use wavecrab_gait::{SensorModel, Vec3};
 
-use super::{Bus, CanLink, Hardware, LegHw, Link, MAX_LEGS};
+use super::{Bus, CanLink, Hardware, LegHw, Link, SafeState, MAX_LEGS};
 use crate::fault::{Fault, FaultKind};
 use crate::kinematics::{Knee, Leg, Limits, Linear, Pantograph, Revolute, AXES};
 use crate::mit::Ranges;
@@ -61,6 +62,7 @@ struct RawBus {
     timeout_us: Option<Spanned<i64>>,
     max_failures: Option<Spanned<i64>>,
     watchdog_ms: Option<Spanned<i64>>,
+    safe_state: Option<Spanned<String>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -127,7 +129,7 @@ impl Hardware {
     /// Parses and checks a description; relative paths (logs) are taken from `base`.
     pub fn from_toml_str(src: &str, file: &str, base: &Path) -> Result<Self, ConfigErrors> {
         // Every misspelt key at once, each with its table (serde would stop at the first).
-        use wavecrab_gait::keys::{check_keys, fields_of};
+        use wavecrab_diag::keys::{check_keys, fields_of};
         check_keys(
             src,
             file,
@@ -142,26 +144,14 @@ impl Hardware {
             ],
         )?;
         let raw: RawHardware = toml::from_str(src).map_err(|e| ConfigErrors::from_toml(&e, src, file))?;
-        let mut v = V {
-            src,
-            file,
-            errors: Vec::new(),
-        };
+        let mut v = V { src, file, errors: Vec::new() };
         let loop_hz = *raw.loop_hz.get_ref();
         if !(loop_hz.is_finite() && (10.0..=20_000.0).contains(&loop_hz)) {
-            v.err(
-                raw.loop_hz.span(),
-                "loop-hz",
-                format!("must be from 10 to 20000 Hz, got {loop_hz}"),
-            );
+            v.err(raw.loop_hz.span(), "loop-hz", format!("must be from 10 to 20000 Hz, got {loop_hz}"));
         }
         let max_bus_load = match &raw.max_bus_load {
             Some(m) if !(m.get_ref().is_finite() && *m.get_ref() > 0.0 && *m.get_ref() <= 1.0) => {
-                v.err(
-                    m.span(),
-                    "max-bus-load",
-                    format!("must be above 0 and at most 1, got {}", m.get_ref()),
-                );
+                v.err(m.span(), "max-bus-load", format!("must be above 0 and at most 1, got {}", m.get_ref()));
                 0.8
             }
             Some(m) => *m.get_ref(),
@@ -175,11 +165,7 @@ impl Hardware {
             }
         }
         if raw.leg.is_empty() || raw.leg.len() > MAX_LEGS {
-            v.err(
-                None,
-                "leg",
-                format!("needs 1 to {MAX_LEGS} [[leg]] tables, got {}", raw.leg.len()),
-            );
+            v.err(None, "leg", format!("needs 1 to {MAX_LEGS} [[leg]] tables, got {}", raw.leg.len()));
         }
         let mut legs = Vec::new();
         for (k, l) in raw.leg.iter().enumerate() {
@@ -196,10 +182,7 @@ impl Hardware {
         let hw = Hardware {
             sensor,
             name: raw.name.unwrap_or_else(|| {
-                Path::new(file)
-                    .file_stem()
-                    .map(|s| s.to_string_lossy().into_owned())
-                    .unwrap_or_default()
+                Path::new(file).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
             }),
             file: file.to_owned(),
             loop_hz,
@@ -260,22 +243,14 @@ fn validate_bus(
     let b = b.get_ref();
     let key = |f: &str| format!("bus[{}].{f}", k + 1);
     if buses.iter().any(|x: &Bus| &x.name == b.name.get_ref()) {
-        v.err(
-            b.name.span(),
-            &key("name"),
-            format!("`{}` names two buses", b.name.get_ref()),
-        );
+        v.err(b.name.span(), &key("name"), format!("`{}` names two buses", b.name.get_ref()));
     }
     let timeout_us = v.int(&b.timeout_us, &key("timeout-us"), 10, 1_000_000).unwrap_or(2000);
     let max_failures = v.int(&b.max_failures, &key("max-failures"), 1, 1000).unwrap_or(5) as u32;
     let can = |v: &mut V| -> CanLink {
         let interface = match &b.interface {
             Some(i) if i.get_ref().is_empty() || i.get_ref().len() > 15 => {
-                v.err(
-                    i.span(),
-                    &key("interface"),
-                    "must be an interface name of 1 to 15 characters".into(),
-                );
+                v.err(i.span(), &key("interface"), "must be an interface name of 1 to 15 characters".into());
                 String::new()
             }
             Some(i) => i.get_ref().clone(),
@@ -290,9 +265,7 @@ fn validate_bus(
                 b.name.get_ref().clone()
             }
         };
-        let bitrate = v
-            .int(&b.bitrate, &key("bitrate"), 10_000, 1_000_000)
-            .unwrap_or(1_000_000) as u32;
+        let bitrate = v.int(&b.bitrate, &key("bitrate"), 10_000, 1_000_000).unwrap_or(1_000_000) as u32;
         CanLink {
             interface,
             bitrate,
@@ -323,40 +296,21 @@ fn validate_bus(
                     v.err(
                         w.span(),
                         &key("watchdog-ms"),
-                        format!(
-                            "must be a multiple of 20 ms (the Bus Watchdog's unit), got {}",
-                            w.get_ref()
-                        ),
+                        format!("must be a multiple of 20 ms (the Bus Watchdog's unit), got {}", w.get_ref()),
                     );
                     100
                 }
                 _ => v.int(&b.watchdog_ms, &key("watchdog-ms"), 20, 2540).unwrap_or(100) as u32,
             };
-            Link::Dynamixel {
-                port,
-                baud,
-                parity: b.parity,
-                stop_bits,
-                return_delay_us,
-                watchdog_ms,
-            }
+            Link::Dynamixel { port, baud, parity: b.parity, stop_bits, return_delay_us, watchdog_ms }
         }
         "canopen" => {
             let can = can(v);
             let heartbeat_ms = v.int(&b.heartbeat_ms, &key("heartbeat-ms"), 1, 10_000).unwrap_or(100) as u16;
             let heartbeat_timeout_ms = v
-                .int(
-                    &b.heartbeat_timeout_ms,
-                    &key("heartbeat-timeout-ms"),
-                    heartbeat_ms as i64 + 1,
-                    60_000,
-                )
+                .int(&b.heartbeat_timeout_ms, &key("heartbeat-timeout-ms"), heartbeat_ms as i64 + 1, 60_000)
                 .unwrap_or(3 * heartbeat_ms as i64) as u32;
-            Link::Canopen {
-                can,
-                heartbeat_ms,
-                heartbeat_timeout_ms,
-            }
+            Link::Canopen { can, heartbeat_ms, heartbeat_timeout_ms }
         }
         "mit" => {
             let can = can(v);
@@ -365,20 +319,12 @@ fn validate_bus(
                 Some(m) => match models.iter().find(|x| &x.0 == m.get_ref()) {
                     Some(x) => x.1,
                     None => {
-                        v.err(
-                            m.span(),
-                            &key("model"),
-                            format!("no [[motor-model]] is named `{}`", m.get_ref()),
-                        );
+                        v.err(m.span(), &key("model"), format!("no [[motor-model]] is named `{}`", m.get_ref()));
                         AK80_6
                     }
                 },
                 None => {
-                    v.err(
-                        Some(span.clone()),
-                        &key("model"),
-                        "an MIT bus needs its motor model".into(),
-                    );
+                    v.err(Some(span.clone()), &key("model"), "an MIT bus needs its motor model".into());
                     AK80_6
                 }
             };
@@ -394,24 +340,14 @@ fn validate_bus(
                     }
                     Some(g) => *g.get_ref(),
                     None => {
-                        v.err(
-                            Some(span.clone()),
-                            &key(f),
-                            "an MIT bus needs its gains kp and kd".into(),
-                        );
+                        v.err(Some(span.clone()), &key(f), "an MIT bus needs its gains kp and kd".into());
                         0.0
                     }
                 }
             };
             let kp = gain(&b.kp, "kp", ranges.kp_max, v);
             let kd = gain(&b.kd, "kd", ranges.kd_max, v);
-            Link::Mit {
-                can,
-                master_id,
-                ranges,
-                kp,
-                kd,
-            }
+            Link::Mit { can, master_id, ranges, kp, kd }
         }
         other => {
             v.err(
@@ -422,6 +358,23 @@ fn validate_bus(
             return None;
         }
     };
+    let safe_state = match b.safe_state.as_ref().map(|s| (s.span(), s.get_ref().as_str())) {
+        None | Some((_, "hold")) => SafeState::Hold,
+        Some((_, "torque-off")) => SafeState::TorqueOff,
+        Some((_, "quick-stop")) if matches!(link, Link::Canopen { .. }) => SafeState::QuickStop,
+        Some((at, "quick-stop")) => {
+            v.err(Some(at), &key("safe-state"), "quick-stop is a CiA 402 state: only a canopen bus has it".into());
+            SafeState::Hold
+        }
+        Some((at, other)) => {
+            v.err(
+                Some(at),
+                &key("safe-state"),
+                format!("`{other}` is not a safe state: hold, torque-off or quick-stop"),
+            );
+            SafeState::Hold
+        }
+    };
     Some(Bus {
         name: b.name.get_ref().clone(),
         emulate: b.emulate,
@@ -429,6 +382,7 @@ fn validate_bus(
         max_failures,
         timeout_s: timeout_us as f64 * 1e-6,
         faults: Vec::new(),
+        safe_state,
     })
 }
 
@@ -438,11 +392,7 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
     let l = l.get_ref();
     let key = |f: &str| format!("leg[{}].{f}", k + 1);
     let Some(bus) = buses.iter().position(|b| &b.name == l.bus.get_ref()) else {
-        v.err(
-            l.bus.span(),
-            &key("bus"),
-            format!("no [[bus]] is named `{}`", l.bus.get_ref()),
-        );
+        v.err(l.bus.span(), &key("bus"), format!("no [[bus]] is named `{}`", l.bus.get_ref()));
         return None;
     };
     let (lo, hi) = match buses[bus].link {
@@ -453,11 +403,7 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
     let mut ids = [0u8; AXES];
     for (a, &id) in l.ids.get_ref().iter().enumerate() {
         if !(lo..=hi).contains(&id) {
-            v.err(
-                l.ids.span(),
-                &key("ids"),
-                format!("ID {id} is outside {lo} to {hi} for this protocol"),
-            );
+            v.err(l.ids.span(), &key("ids"), format!("ID {id} is outside {lo} to {hi} for this protocol"));
         }
         if let Link::Mit { master_id, .. } = buses[bus].link {
             if id == master_id as i64 {
@@ -467,11 +413,7 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
         ids[a] = id.clamp(0, 255) as u8;
         let clash = legs.iter().any(|o: &LegHw| o.bus == bus && o.ids.contains(&ids[a])) || ids[..a].contains(&ids[a]);
         if clash {
-            v.err(
-                l.ids.span(),
-                &key("ids"),
-                format!("ID {id} is used twice on bus `{}`", buses[bus].name),
-            );
+            v.err(l.ids.span(), &key("ids"), format!("ID {id} is used twice on bus `{}`", buses[bus].name));
         }
     }
     let arr = |x: &Option<Spanned<[f64; 3]>>, f: &str, v: &mut V| -> [f64; 3] {
@@ -482,11 +424,7 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
                 [1.0; 3]
             }
             None => {
-                v.err(
-                    Some(span.clone()),
-                    &key(f),
-                    format!("a {} leg needs `{f}`", l.kinematics.get_ref()),
-                );
+                v.err(Some(span.clone()), &key(f), format!("a {} leg needs `{f}`", l.kinematics.get_ref()));
                 [1.0; 3]
             }
         }
@@ -503,11 +441,7 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
         let mut out = [Limits { min: 0.0, max: 0.0 }; 3];
         for a in 0..3 {
             if lo[a] >= hi[a] {
-                v.err(
-                    Some(span.clone()),
-                    &key(f),
-                    format!("axis {}: min {} is not below max {}", a + 1, lo[a], hi[a]),
-                );
+                v.err(Some(span.clone()), &key(f), format!("axis {}: min {} is not below max {}", a + 1, lo[a], hi[a]));
             }
             out[a] = Limits { min: lo[a], max: hi[a] };
         }
@@ -519,11 +453,7 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
             let cpm = arr(&l.counts_per_mm, "counts-per-mm", v);
             let off = arr(&l.offset_counts, "offset-counts", v);
             if ratio.iter().chain(&cpm).any(|x| *x <= 0.0) {
-                v.err(
-                    Some(span.clone()),
-                    &key("ratio"),
-                    "ratio and counts-per-mm must be positive".into(),
-                );
+                v.err(Some(span.clone()), &key("ratio"), "ratio and counts-per-mm must be positive".into());
             }
             let lim = limits(arr(&l.min_mm, "min-mm", v), arr(&l.max_mm, "max-mm", v), "min-mm", v);
             let map = std::array::from_fn(|a| Pantograph::axis(ratio[a], cpm[a], direction[a], off[a]));
@@ -540,11 +470,7 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
                 match x {
                     Some(a) if a.get_ref().is_finite() && *a.get_ref() >= min => *a.get_ref(),
                     Some(a) => {
-                        v.err(
-                            a.span(),
-                            &key(f),
-                            format!("must be at least {min} mm, got {}", a.get_ref()),
-                        );
+                        v.err(a.span(), &key(f), format!("must be at least {min} mm, got {}", a.get_ref()));
                         100.0
                     }
                     None => {
@@ -565,30 +491,18 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
                 None | Some(("backward", _)) => Knee::Backward,
                 Some(("forward", _)) => Knee::Forward,
                 Some((other, sp)) => {
-                    v.err(
-                        sp,
-                        &key("knee"),
-                        format!("`{other}` is not a knee configuration: forward or backward"),
-                    );
+                    v.err(sp, &key("knee"), format!("`{other}` is not a knee configuration: forward or backward"));
                     Knee::Backward
                 }
             };
-            let lim = limits(
-                arr(&l.min_rad, "min-rad", v),
-                arr(&l.max_rad, "max-rad", v),
-                "min-rad",
-                v,
-            );
+            let lim = limits(arr(&l.min_rad, "min-rad", v), arr(&l.max_rad, "max-rad", v), "min-rad", v);
             Leg::Revolute(Revolute {
                 hip_mm: Vec3::from(hip),
                 abduction_offset_mm: abd,
                 thigh_mm: len(&l.thigh_mm, "thigh-mm", 1.0, v),
                 shank_mm: len(&l.shank_mm, "shank-mm", 1.0, v),
                 knee,
-                map: std::array::from_fn(|a| Linear {
-                    gain: direction[a] * upr[a],
-                    offset: off[a],
-                }),
+                map: std::array::from_fn(|a| Linear { gain: direction[a] * upr[a], offset: off[a] }),
                 limits: lim,
             })
         }
@@ -603,11 +517,7 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
     };
     let load_axis = match &l.load_axis {
         Some(a) if !(1..=3).contains(a.get_ref()) => {
-            v.err(
-                a.span(),
-                &key("load-axis"),
-                format!("must be 1, 2 or 3, got {}", a.get_ref()),
-            );
+            v.err(a.span(), &key("load-axis"), format!("must be 1, 2 or 3, got {}", a.get_ref()));
             None
         }
         Some(a) => Some(*a.get_ref() as usize - 1),
@@ -615,31 +525,17 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
     };
     let newtons_per_unit = match &l.newtons_per_unit {
         Some(n) if !(n.get_ref().is_finite() && *n.get_ref() > 0.0) => {
-            v.err(
-                n.span(),
-                &key("newtons-per-unit"),
-                format!("must be positive, got {}", n.get_ref()),
-            );
+            v.err(n.span(), &key("newtons-per-unit"), format!("must be positive, got {}", n.get_ref()));
             1.0
         }
         Some(n) => *n.get_ref(),
         None if load_axis.is_some() => {
-            v.err(
-                Some(span.clone()),
-                &key("newtons-per-unit"),
-                "load-axis needs newtons-per-unit".into(),
-            );
+            v.err(Some(span.clone()), &key("newtons-per-unit"), "load-axis needs newtons-per-unit".into());
             1.0
         }
         None => 1.0,
     };
-    Some(LegHw {
-        bus,
-        ids,
-        kinematics,
-        load_axis,
-        newtons_per_unit,
-    })
+    Some(LegHw { bus, ids, kinematics, load_axis, newtons_per_unit })
 }
 
 /// One `[[emulator.fault]]` table: the bus it acts on and the fault.
@@ -647,23 +543,12 @@ fn validate_fault(k: usize, f: &Spanned<RawFault>, buses: &[Bus], legs: &[LegHw]
     let f = f.get_ref();
     let key = |x: &str| format!("emulator.fault[{}].{x}", k + 1);
     let Some(b) = buses.iter().position(|b| &b.name == f.bus.get_ref()) else {
-        v.err(
-            f.bus.span(),
-            &key("bus"),
-            format!("no [[bus]] is named `{}`", f.bus.get_ref()),
-        );
+        v.err(f.bus.span(), &key("bus"), format!("no [[bus]] is named `{}`", f.bus.get_ref()));
         return None;
     };
     let dev = *f.device.get_ref();
-    if !legs
-        .iter()
-        .any(|l| l.bus == b && l.ids.iter().any(|&i| i as i64 == dev))
-    {
-        v.err(
-            f.device.span(),
-            &key("device"),
-            format!("no actuator of bus `{}` has ID {dev}", buses[b].name),
-        );
+    if !legs.iter().any(|l| l.bus == b && l.ids.iter().any(|&i| i as i64 == dev)) {
+        v.err(f.device.span(), &key("device"), format!("no actuator of bus `{}` has ID {dev}", buses[b].name));
         return None;
     }
     let kind = match f.kind.get_ref().as_str() {
@@ -687,15 +572,7 @@ fn validate_fault(k: usize, f: &Spanned<RawFault>, buses: &[Bus], legs: &[LegHw]
             return None;
         }
     };
-    Some((
-        b,
-        Fault {
-            device: dev as u8,
-            kind,
-            after: f.after,
-            count: f.count,
-        },
-    ))
+    Some((b, Fault { device: dev as u8, kind, after: f.after, count: f.count }))
 }
 
 /// The `[sensor]` table: what the feedback path declares.
@@ -708,10 +585,7 @@ fn validate_sensor(raw: &RawSensor, src: &str, file: &str, v: &mut V) -> SensorM
         );
     }
     match SensorModel::from_raw(raw, src, file, "sensor", false) {
-        Ok(s) => SensorModel {
-            edge_timestamp: false,
-            ..s
-        },
+        Ok(s) => SensorModel { edge_timestamp: false, ..s },
         Err(e) => {
             v.errors.extend(e.0);
             SensorModel::IDEAL
@@ -721,13 +595,7 @@ fn validate_sensor(raw: &RawSensor, src: &str, file: &str, v: &mut V) -> SensorM
 
 /// An AK80-6's ranges (placeholder for a description whose model is missing: the
 /// description is refused anyway).
-const AK80_6: Ranges = Ranges {
-    p_max_rad: 12.5,
-    v_max_rad_s: 50.0,
-    kp_max: 500.0,
-    kd_max: 5.0,
-    t_max: 18.0,
-};
+const AK80_6: Ranges = Ranges { p_max_rad: 12.5, v_max_rad_s: 50.0, kp_max: 500.0, kd_max: 5.0, t_max: 18.0 };
 
 struct V<'a> {
     src: &'a str,
@@ -737,8 +605,7 @@ struct V<'a> {
 
 impl V<'_> {
     fn err(&mut self, span: impl Into<Option<std::ops::Range<usize>>>, key: &str, message: String) {
-        self.errors
-            .push(ConfigErrors::at(self.src, self.file, span.into(), key, message));
+        self.errors.push(wavecrab_diag::at(self.src, self.file, span.into(), key, message));
     }
 
     fn int(&mut self, x: &Option<Spanned<i64>>, key: &str, min: i64, max: i64) -> Option<i64> {

@@ -14,8 +14,8 @@ mod unknown_key_tests {
         let e = Hardware::from_toml_str(&src, "h.toml", Path::new(".")).unwrap_err();
         let t = e.to_string();
         assert_eq!(e.0.len(), 2, "{t}");
-        assert!(t.contains("key `bus.timeout-usec`: unknown key"), "{t}");
-        assert!(t.contains("key `leg.load-axle`: unknown key"), "{t}");
+        assert!(t.contains("bus.timeout-usec: unknown key"), "{t}");
+        assert!(t.contains("leg.load-axle: unknown key"), "{t}");
     }
 }
 
@@ -66,7 +66,7 @@ max-rad = [1, 1, 1]
         let e = load(&format!("{CAN12}{}", legs(4, "can0"))).unwrap_err();
         // 12 drives: SYNC 55 + 12 * (115 + 135) + heartbeats 12 * 65 / 50 = 3070.6 bits.
         assert!(
-            e.contains("hw.toml:4:1: key `bus[1]`: 12 drives on can0 need 3.07 ms per cycle at 1 Mbit/s")
+            e.contains("hw.toml:4:1: bus[1]: 12 drives on can0 need 3.07 ms per cycle at 1 Mbit/s")
                 && e.contains("the 500 Hz loop allows 2.00 ms (100 % of its 2.00 ms period)"),
             "{e}"
         );
@@ -77,23 +77,29 @@ max-rad = [1, 1, 1]
     fn mistakes_name_their_line_and_key() {
         let src = format!("{CAN12}{}", legs(1, "can9"));
         let e = load(&src).unwrap_err();
-        assert!(
-            e.starts_with("hw.toml:11:7: key `leg[1].bus`: no [[bus]] is named `can9`"),
-            "{e}"
-        );
+        assert!(e.starts_with("hw.toml:11:7: leg[1].bus: no [[bus]] is named `can9`"), "{e}");
         let src = format!("{CAN12}{}", legs(1, "can0")).replace("ids = [1, 2, 3]", "ids = [1, 2, 200]");
         let e = load(&src).unwrap_err();
-        assert!(
-            e.contains("hw.toml:12:7: key `leg[1].ids`: ID 200 is outside 1 to 127"),
-            "{e}"
-        );
+        assert!(e.contains("hw.toml:12:7: leg[1].ids: ID 200 is outside 1 to 127"), "{e}");
         let src = format!("{CAN12}{}", legs(1, "can0")).replace("bitrate = 1000000", "bitrate = 5");
         let e = load(&src).unwrap_err();
-        assert!(
-            e.contains("hw.toml:8:11: key `bus[1].bitrate`: must be from 10000 to 1000000, got 5"),
-            "{e}"
-        );
+        assert!(e.contains("hw.toml:8:11: bus[1].bitrate: must be from 10000 to 1000000, got 5"), "{e}");
         let e = load("loop-hz = 500\nspeed = 3\n").unwrap_err();
         assert!(e.contains("hw.toml:2") && e.contains("speed"), "{e}");
+    }
+
+    #[test]
+    fn each_bus_has_a_safe_state_that_its_protocol_has() {
+        let hw = load(&format!("{CAN12}{}", legs(1, "can0"))).unwrap();
+        assert_eq!(hw.buses[0].safe_state, SafeState::Hold, "the default");
+        let src = format!("{CAN12}safe-state = \"quick-stop\"\n{}", legs(1, "can0"));
+        assert_eq!(load(&src).unwrap().buses[0].safe_state, SafeState::QuickStop);
+        let src = format!("{CAN12}safe-state = \"limp\"\n{}", legs(1, "can0"));
+        let e = load(&src).unwrap_err();
+        assert!(e.contains("hw.toml:9:14: bus[1].safe-state: `limp` is not a safe state"), "{e}");
+        let mit = CAN12.replace("protocol = \"canopen\"", "protocol = \"mit\"\nmodel = \"AK80-6\"\nkp = 1.0\nkd = 0.1");
+        let src = format!("{mit}safe-state = \"quick-stop\"\n{}", legs(1, "can0"));
+        let e = load(&src).unwrap_err();
+        assert!(e.contains("bus[1].safe-state: quick-stop is a CiA 402 state"), "{e}");
     }
 }

@@ -4,7 +4,7 @@ use std::time::{Duration, Instant};
 
 use wavecrab_gait::MAX_LEGS;
 
-use super::{bus_err, Axes, BusMaster, BusState, Failure, Slot};
+use super::{bus_err, Axes, BusMaster, BusState, Failure, SafeState, Slot};
 use crate::can::{CanTransport, Frame};
 use crate::canopen::{self, DriveState, SdoReply};
 use crate::hardware::{Bus, Link};
@@ -44,29 +44,16 @@ impl CanBus {
     pub fn open(b: &Bus, slots: Vec<Slot>, t: Box<dyn CanTransport>, loop_hz: f64) -> Result<Self, String> {
         let n = slots.len();
         let kind = match &b.link {
-            Link::Canopen {
-                heartbeat_timeout_ms,
-                heartbeat_ms,
-                ..
-            } => CanKind::Canopen {
+            Link::Canopen { heartbeat_timeout_ms, heartbeat_ms, .. } => CanKind::Canopen {
                 heartbeat_ms: *heartbeat_ms,
                 state: vec![DriveState::NotReadyToSwitchOn; n],
                 since_heartbeat: vec![0; n],
                 not_enabled: vec![0; n],
                 timeout_cycles: ((*heartbeat_timeout_ms as f64 * 1e-3 * loop_hz).ceil() as u32).max(2),
             },
-            Link::Mit {
-                master_id,
-                ranges,
-                kp,
-                kd,
-                ..
-            } => CanKind::Mit {
-                master: *master_id,
-                ranges: *ranges,
-                kp: *kp,
-                kd: *kd,
-            },
+            Link::Mit { master_id, ranges, kp, kd, .. } => {
+                CanKind::Mit { master: *master_id, ranges: *ranges, kp: *kp, kd: *kd }
+            }
             Link::Dynamixel { .. } => unreachable!(),
         };
         Ok(Self {
@@ -111,12 +98,8 @@ impl CanBus {
         let slots = self.bus.slots.clone();
         match &self.kind {
             CanKind::Canopen { .. } => {
-                let CanKind::Canopen { heartbeat_ms: hb, .. } = self.kind else {
-                    unreachable!()
-                };
-                self.t
-                    .send(&canopen::nmt(canopen::nmt::PRE_OPERATIONAL, 0))
-                    .map_err(|e| bus_err(&self.bus.name, e))?;
+                let CanKind::Canopen { heartbeat_ms: hb, .. } = self.kind else { unreachable!() };
+                self.t.send(&canopen::nmt(canopen::nmt::PRE_OPERATIONAL, 0)).map_err(|e| bus_err(&self.bus.name, e))?;
                 for s in &slots {
                     for (i, sub, v, n) in canopen::bring_up_writes(s.id, hb) {
                         self.sdo(s.id, canopen::sdo_write(s.id, i, sub, v, n))?;
@@ -127,17 +110,13 @@ impl CanBus {
                     }
                 }
                 for s in &slots {
-                    self.t
-                        .send(&canopen::nmt(canopen::nmt::START, s.id))
-                        .map_err(|e| bus_err(&self.bus.name, e))?;
+                    self.t.send(&canopen::nmt(canopen::nmt::START, s.id)).map_err(|e| bus_err(&self.bus.name, e))?;
                 }
             }
             CanKind::Mit { master, ranges, .. } => {
                 let (master, ranges) = (*master, *ranges);
                 for s in &slots {
-                    self.t
-                        .send(&mit::enter_motor_mode(s.id))
-                        .map_err(|e| bus_err(&self.bus.name, e))?;
+                    self.t.send(&mit::enter_motor_mode(s.id)).map_err(|e| bus_err(&self.bus.name, e))?;
                     let deadline = Instant::now() + self.timeout * 10;
                     let mut found = false;
                     while !found && Instant::now() < deadline {
@@ -227,16 +206,8 @@ impl CanBus {
                 let (master, ranges, kp, kd) = (*master, *ranges, *kp, *kd);
                 for k in 0..self.bus.slots.len() {
                     let s = self.bus.slots[k];
-                    let c = mit::Command {
-                        p_rad: targets[s.leg][s.axis],
-                        v_rad_s: 0.0,
-                        kp,
-                        kd,
-                        t_ff: 0.0,
-                    };
-                    self.t
-                        .send(&mit::command(s.id, &c, &ranges))
-                        .map_err(|e| self.link_failed(e))?;
+                    let c = mit::Command { p_rad: targets[s.leg][s.axis], v_rad_s: 0.0, kp, kd, t_ff: 0.0 };
+                    self.t.send(&mit::command(s.id, &c, &ranges)).map_err(|e| self.link_failed(e))?;
                 }
                 let deadline = Instant::now() + self.timeout;
                 let mut left = self.bus.slots.len();
@@ -306,14 +277,7 @@ impl CanBus {
             if failed {
                 self.bus.stats[k].no_reply += 1;
             }
-            if let CanKind::Canopen {
-                state,
-                since_heartbeat,
-                not_enabled,
-                timeout_cycles,
-                ..
-            } = &mut self.kind
-            {
+            if let CanKind::Canopen { state, since_heartbeat, not_enabled, timeout_cycles, .. } = &mut self.kind {
                 since_heartbeat[k] = since_heartbeat[k].saturating_add(1);
                 if since_heartbeat[k] > *timeout_cycles {
                     return Err(Failure::Lost(k));
@@ -359,5 +323,57 @@ impl BusMaster for CanBus {
     }
     fn log_dropped(&self) -> u64 {
         self.t.log_dropped()
+    }
+    fn stop(&mut self, state: SafeState, hold: &Axes) -> Result<(), String> {
+        let name = self.bus.name.clone();
+        let slots = self.bus.slots.clone();
+        match self.kind {
+            CanKind::Canopen { .. } => {
+                // The controlword with the held target, taken at the SYNC.
+                let cw = match state {
+                    SafeState::Hold => canopen::controlword::ENABLE_OPERATION,
+                    SafeState::TorqueOff => canopen::controlword::SHUTDOWN,
+                    SafeState::QuickStop => canopen::controlword::QUICK_STOP,
+                };
+                for s in &slots {
+                    let target = hold[s.leg][s.axis].round() as i32;
+                    self.t.send(&canopen::rpdo1(s.id, cw, target)).map_err(|e| bus_err(&name, e))?;
+                }
+                self.t.send(&canopen::sync()).map_err(|e| bus_err(&name, e))?;
+                // The drives' answers to that SYNC show the state they are in.
+                let want = |d: DriveState| match state {
+                    SafeState::Hold => d == DriveState::OperationEnabled,
+                    SafeState::TorqueOff => matches!(d, DriveState::ReadyToSwitchOn | DriveState::SwitchOnDisabled),
+                    SafeState::QuickStop => matches!(d, DriveState::QuickStopActive | DriveState::SwitchOnDisabled),
+                };
+                let mut reached = vec![false; slots.len()];
+                let deadline = Instant::now() + self.timeout * 10;
+                while reached.iter().any(|r| !r) {
+                    let wait = deadline.saturating_duration_since(Instant::now());
+                    let Some(f) = self.t.recv(wait).map_err(|e| bus_err(&name, e))? else { break };
+                    for (k, s) in slots.iter().enumerate() {
+                        if let Some(t) = canopen::parse_tpdo1(s.id, &f) {
+                            reached[k] |= want(DriveState::from_statusword(t.statusword));
+                        }
+                    }
+                }
+                if let Some(k) = reached.iter().position(|r| !r) {
+                    return Err(bus_err(&name, format!("drive {} did not confirm {}", slots[k].id, state.name())));
+                }
+            }
+            CanKind::Mit { ranges, kp, kd, .. } => {
+                for s in &slots {
+                    let f = match state {
+                        SafeState::TorqueOff | SafeState::QuickStop => mit::exit_motor_mode(s.id),
+                        SafeState::Hold => {
+                            let c = mit::Command { p_rad: hold[s.leg][s.axis], v_rad_s: 0.0, kp, kd, t_ff: 0.0 };
+                            mit::command(s.id, &c, &ranges)
+                        }
+                    };
+                    self.t.send(&f).map_err(|e| bus_err(&name, e))?;
+                }
+            }
+        }
+        Ok(())
     }
 }

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use wavecrab_gait::MAX_LEGS;
 
-use super::{bus_err, Axes, BusMaster, BusState, Failure, Slot};
+use super::{bus_err, Axes, BusMaster, BusState, Failure, SafeState, Slot};
 use crate::dynamixel::{self, addr, Packet, PacketError, Parser, Received};
 use crate::hardware::Bus;
 use crate::kinematics::AXES;
@@ -71,11 +71,7 @@ impl DxlBus {
     fn readable_before(&self, deadline: Instant) -> bool {
         use std::os::fd::AsRawFd;
         let left = deadline.saturating_duration_since(Instant::now());
-        let mut fd = libc::pollfd {
-            fd: self.port.as_raw_fd(),
-            events: libc::POLLIN,
-            revents: 0,
-        };
+        let mut fd = libc::pollfd { fd: self.port.as_raw_fd(), events: libc::POLLIN, revents: 0 };
         // ppoll, not poll: a timeout of microseconds (poll rounds up to whole milliseconds,
         // which at 500 Hz is half a period).
         let ts = libc::timespec {
@@ -148,9 +144,7 @@ impl DxlBus {
             }
             self.pkt.write(s.id, addr::TORQUE_ENABLE, &[0]).expect("fits");
             self.transact(s.id)?;
-            self.pkt
-                .write(s.id, addr::OPERATING_MODE, &[addr::MODE_EXTENDED_POSITION])
-                .expect("fits");
+            self.pkt.write(s.id, addr::OPERATING_MODE, &[addr::MODE_EXTENDED_POSITION]).expect("fits");
             self.transact(s.id)?;
             self.pkt.write(s.id, addr::RETURN_DELAY_TIME, &[0]).expect("fits");
             self.transact(s.id)?;
@@ -158,17 +152,12 @@ impl DxlBus {
             self.transact(s.id)?;
             let d = self.rx.data();
             if d.len() != 4 {
-                return Err(bus_err(
-                    &self.bus.name,
-                    format!("servo {}: short present position", s.id),
-                ));
+                return Err(bus_err(&self.bus.name, format!("servo {}: short present position", s.id)));
             }
             let p = i32::from_le_bytes([d[0], d[1], d[2], d[3]]);
             present[s.leg][s.axis] = p as f64;
             // Hold where it is, then torque on.
-            self.pkt
-                .write(s.id, addr::GOAL_POSITION, &p.to_le_bytes())
-                .expect("fits");
+            self.pkt.write(s.id, addr::GOAL_POSITION, &p.to_le_bytes()).expect("fits");
             self.transact(s.id)?;
             self.pkt.write(s.id, addr::TORQUE_ENABLE, &[1]).expect("fits");
             self.transact(s.id)?;
@@ -219,9 +208,7 @@ impl DxlBus {
             // between the two never trips it.
             for k in 0..self.ids.len() {
                 let id = self.ids[k];
-                self.pkt
-                    .write(id, addr::BUS_WATCHDOG, &[self.watchdog_units])
-                    .expect("fits");
+                self.pkt.write(id, addr::BUS_WATCHDOG, &[self.watchdog_units]).expect("fits");
                 if let Err(e) = self.transact(id) {
                     self.bus.link_error = Some(format!("cannot set the Bus Watchdog: {e}"));
                     return Err(Failure::Link);
@@ -232,20 +219,12 @@ impl DxlBus {
         for (k, s) in self.bus.slots.iter().enumerate() {
             self.goals[k] = targets[s.leg][s.axis].round() as i32;
         }
-        self.pkt
-            .sync_write_i32(addr::GOAL_POSITION, &self.ids, &self.goals)
-            .expect("fits");
+        self.pkt.sync_write_i32(addr::GOAL_POSITION, &self.ids, &self.goals).expect("fits");
         if let Err(e) = self.send() {
             self.bus.link_error = Some(format!("the serial port refused a write: {e}"));
             return Err(Failure::Link);
         }
-        self.pkt
-            .sync_read(
-                addr::PRESENT_CURRENT,
-                crate::budget::DYNAMIXEL_READ_LEN as u16,
-                &self.ids,
-            )
-            .expect("fits");
+        self.pkt.sync_read(addr::PRESENT_CURRENT, crate::budget::DYNAMIXEL_READ_LEN as u16, &self.ids).expect("fits");
         if let Err(e) = self.send() {
             self.bus.link_error = Some(format!("the serial port refused a write: {e}"));
             return Err(Failure::Link);
@@ -300,8 +279,7 @@ impl DxlBus {
             }
             self.unsettled = true;
             let id = self.ids[k];
-            self.pkt
-                .read(id, addr::PRESENT_CURRENT, crate::budget::DYNAMIXEL_READ_LEN as u16);
+            self.pkt.read(id, addr::PRESENT_CURRENT, crate::budget::DYNAMIXEL_READ_LEN as u16);
             let ok = self.send().is_ok() && self.read_one(id, k, present, load);
             if ok {
                 self.bus.stats[k].in_a_row = 0;
@@ -359,5 +337,24 @@ impl BusMaster for DxlBus {
     }
     fn command(&mut self, targets: &Axes, present: &mut Axes, load: &mut Axes) -> Result<(), Failure> {
         self.cycle(targets, present, load)
+    }
+    fn stop(&mut self, state: SafeState, hold: &Axes) -> Result<(), String> {
+        self.drain();
+        let slots = self.bus.slots.clone();
+        for s in &slots {
+            match state {
+                // Torque stays on at the held goal; an armed Bus Watchdog then trips and
+                // the servo stops there.
+                SafeState::Hold => {
+                    let goal = hold[s.leg][s.axis].round() as i32;
+                    self.pkt.write(s.id, addr::GOAL_POSITION, &goal.to_le_bytes()).expect("fits");
+                }
+                SafeState::TorqueOff | SafeState::QuickStop => {
+                    self.pkt.write(s.id, addr::TORQUE_ENABLE, &[0]).expect("fits");
+                }
+            }
+            self.transact(s.id)?;
+        }
+        Ok(())
     }
 }

@@ -81,14 +81,11 @@ impl BusState {
     /// Bus `name` with the devices in `slots`, no errors yet.
     pub fn new(name: &str, slots: Vec<Slot>) -> Self {
         let n = slots.len();
-        Self {
-            name: name.to_owned(),
-            slots,
-            stats: vec![DeviceStats::default(); n],
-            link_error: None,
-        }
+        Self { name: name.to_owned(), slots, stats: vec![DeviceStats::default(); n], link_error: None }
     }
 }
+
+pub use crate::hardware::SafeState;
 
 /// A master of one bus.
 pub trait BusMaster {
@@ -122,6 +119,9 @@ pub trait BusMaster {
     fn log_dropped(&self) -> u64 {
         0
     }
+    /// Leaves every device in `state` as the bridge stops, `hold` being the actuator values
+    /// to hold (the last targets). Not for the control loop: it waits for answers.
+    fn stop(&mut self, state: SafeState, hold: &Axes) -> Result<(), String>;
 }
 
 /// An error message that names the bus.

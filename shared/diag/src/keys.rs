@@ -4,7 +4,7 @@
 
 use serde::de::{self, Deserialize, Visitor};
 
-use crate::params::{line_col, ConfigError};
+use crate::{line_col, ConfigError};
 
 /// The field names a `#[derive(Deserialize)]` struct accepts (kebab-case as it renames them).
 pub fn fields_of<'de, T: Deserialize<'de>>() -> &'static [&'static str] {
@@ -85,11 +85,7 @@ fn walk(
     let allowed = tables.iter().find(|(p, _)| *p == path).map(|(_, k)| *k);
     for (key, value) in table {
         let name = key.get_ref().as_ref();
-        let full = if path.is_empty() {
-            name.to_owned()
-        } else {
-            format!("{path}.{name}")
-        };
+        let full = if path.is_empty() { name.to_owned() } else { format!("{path}.{name}") };
         if let Some(allowed) = allowed {
             if !allowed.contains(&name) {
                 let (line, column) = line_col(src, key.span().start);
@@ -127,31 +123,31 @@ fn walk(
 mod tests {
     use super::*;
 
+    #[derive(serde::Deserialize)]
+    #[serde(rename_all = "kebab-case")]
+    #[allow(dead_code)]
+    struct Gait {
+        duty_factor: f64,
+        speed_mm_s: f64,
+        stroke_mm: f64,
+    }
+
     #[test]
     fn the_fields_come_from_the_struct() {
-        let f = fields_of::<crate::RawGait>();
-        assert!(f.contains(&"duty-factor") && f.contains(&"speed-mm-s"), "{f:?}");
+        let f = fields_of::<Gait>();
+        assert_eq!(f, ["duty-factor", "speed-mm-s", "stroke-mm"]);
     }
 
     #[test]
     fn every_unknown_key_is_named_with_its_table() {
         let src = "[gait]\nduty-facter = 0.8\nspeed-mm-s = 9.0\nstrok-mm = 500.0\n[[cell]]\nlegg = 2\n";
-        let gait = fields_of::<crate::RawGait>();
-        let e = unknown_keys(
-            src,
-            "s.toml",
-            &[("", &["gait", "cell"]), ("gait", gait), ("cell", &["leg"])],
-        );
+        let gait = fields_of::<Gait>();
+        let e = unknown_keys(src, "s.toml", &[("", &["gait", "cell"]), ("gait", gait), ("cell", &["leg"])]);
         let t: Vec<String> = e.iter().map(|e| e.to_string()).collect();
         assert_eq!(e.len(), 3, "{t:?}");
-        assert!(
-            t[0].starts_with("s.toml:2:1: key `gait.duty-facter`: unknown key"),
-            "{t:?}"
-        );
-        assert!(t[1].starts_with("s.toml:4:1: key `gait.strok-mm`"), "{t:?}");
-        assert!(
-            t[2].starts_with("s.toml:6:1: key `cell.legg`: unknown key; `cell` takes leg"),
-            "{t:?}"
-        );
+        assert!(t[0].starts_with("s.toml:2:1: gait.duty-facter: unknown key"), "{t:?}");
+        assert!(t[1].starts_with("s.toml:4:1: gait.strok-mm"), "{t:?}");
+        assert!(t[2].starts_with("s.toml:6:1: cell.legg: unknown key; `cell` takes leg"), "{t:?}");
+        assert!(check_keys(src, "s.toml", &[("gait", gait)]).is_err());
     }
 }
