@@ -162,6 +162,21 @@ pub fn run(args: &TopArgs) -> anyhow::Result<()> {
                 }
             }
         }
+        // The servo bridge's bus cycles (a hardware description's buses), beside its loop.
+        if let Some((h, _)) = &health[process::SERVO_BRIDGE as usize] {
+            if h.bus_cycle_max_ns > 0 {
+                let _ = writeln!(
+                    s,
+                    "bus cycles: p50 {:.1} us  p99 {:.1} us  max {:.1} us  over the period {}  skipped setpoints {}  IPC errors {}",
+                    h.bus_cycle_p50_ns as f64 / 1e3,
+                    h.bus_cycle_p99_ns as f64 / 1e3,
+                    h.bus_cycle_max_ns as f64 / 1e3,
+                    h.bus_cycle_overruns,
+                    h.skipped_setpoints,
+                    h.ipc_errors
+                );
+            }
+        }
         let _ = writeln!(s, "{:<16} {:>9} {:>12}", "topic", "rate/s", "last sample");
         for (name, r) in [("setpoints", &r_sp), ("gait_events", &r_ev), ("health", &r_health)] {
             let _ = writeln!(s, "{:<16} {:>9.1} {:>12}", name, r.hz, r.age());

@@ -775,3 +775,38 @@ fn after_a_stall_the_bridge_drives_the_newest_setpoint_and_counts_the_skipped() 
     assert_eq!(after.seq, before.seq + 1, "one cycle for the ten: the backlog was not driven");
     assert_eq!(s.health_of(process::SERVO_BRIDGE).unwrap().skipped_setpoints, 9);
 }
+
+#[test]
+fn an_ipc_failure_in_the_bridge_loop_is_a_safe_hold_not_an_exit() {
+    let instance = inst("f-ipc");
+    let (_svc, watch) = bridge_alone(&instance, &["--fault-ipc-after", "10"]);
+    let pose = wavecrab_gait::engine::initial_pose(wavecrab_gait::GaitParams::section7());
+    let stack = Stack::open_with(&instance, "fault-injector", false).unwrap();
+    let pub_sp = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut sp = Setpoints { version: VERSION, legs: 4, run_id: 11, ..Setpoints::default() };
+    for tick in 1..=20 {
+        sp.tick = tick;
+        sp.t_s = tick as f64 * 0.002;
+        for i in 0..4 {
+            sp.foot_mm[i] = pose[i].into();
+        }
+        pub_sp.send(&sp).unwrap();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    // The tenth feedback publish fails: the bridge holds, names why, and counts it.
+    let s = watch.wait_for("the safe hold", Duration::from_secs(10), |s| {
+        bridge_state(s) == Some((state::FAULT, reason::IPC_FAILED))
+    });
+    assert_eq!(s.health_of(process::SERVO_BRIDGE).unwrap().ipc_errors, 1);
+    let seen = s.feedback;
+    // It is still running, and its buses keep cycling at the held pose (hold reports).
+    let s = watch.wait_for("hold reports go on", Duration::from_secs(10), |s| {
+        s.feedback > seen + 5 && s.last_feedback.is_some_and(|f| f.holding == 1)
+    });
+    let fb = s.last_feedback.unwrap();
+    for i in 0..4 {
+        assert!((wavecrab_gait::Vec3::from(fb.foot_mm[i]) - pose[i]).norm() < 1e-6, "leg {} held", i + 1);
+    }
+    assert!(common::pid_of(&instance, "wavecrab-servo-bridge").is_some(), "the bridge did not exit");
+}

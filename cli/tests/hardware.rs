@@ -485,3 +485,103 @@ fn sigterm_puts_each_can_bus_in_its_safe_state_and_the_log_shows_the_frames() {
         }
     }
 }
+
+/// The bridge's health samples until `done` holds (or 20 s pass: a failure).
+fn bridge_health_until(
+    instance: &str,
+    what: &str,
+    done: impl Fn(&wavecrab_messages::Health) -> bool,
+) -> wavecrab_messages::Health {
+    use std::time::{Duration, Instant};
+    use wavecrab_messages::{process, Health, Topic};
+    let stack = wavecrab_messages::ipc::Stack::open_with(instance, "health-watch", false).unwrap();
+    let sub = stack.polled_subscriber::<Health>(Topic::Health).unwrap();
+    let t0 = Instant::now();
+    let mut last = None;
+    while t0.elapsed() < Duration::from_secs(20) {
+        while let Some(h) = sub.try_recv().unwrap() {
+            if h.process == process::SERVO_BRIDGE {
+                if done(&h) {
+                    return h;
+                }
+                last = Some(h);
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    panic!("{what}: not within 20 s; last health {last:?}");
+}
+
+#[test]
+fn late_answers_or_a_chattering_bus_never_stretch_a_bus_cycle_past_its_deadline() {
+    use std::io::Write;
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use std::sync::Arc;
+    use wavecrab_emulator::{DynamixelBus, EmuServo, Ideal};
+    use wavecrab_messages::{reason, state};
+    use wavecrab_servo::fault::{Fault, FaultKind};
+    for case in ["late answers", "garbage"] {
+        let (master, port) = pty();
+        let servos = (0..4)
+            .flat_map(|leg| (0..3).map(move |axis| EmuServo::new((leg * 3 + axis + 1) as u8, leg, axis)))
+            .collect();
+        // Late answers: after bring-up (8 answers each) and the watchdog's arming (1), servo 1
+        // answers 3 ms late, and the others of a sync read answer in turn after it: every
+        // answer comes after the cycle's deadline, well within the answer timeout.
+        let faults = match case {
+            "late answers" => vec![Fault { device: 1, kind: FaultKind::DelayReply(3000), after: 9, count: 0 }],
+            _ => Vec::new(),
+        };
+        let chatter = master.try_clone().unwrap();
+        let bus = DynamixelBus::new(servos, Box::new(Ideal::new(&[[0.0; 3]; 4])), faults);
+        let stop = Arc::new(AtomicBool::new(false));
+        let st = stop.clone();
+        let emulator = std::thread::spawn(move || bus.serve(master, st));
+        let dir = wavecrab_testkit::scratch();
+        // Long answer timeouts (a loaded machine's bring-up): the cycle's deadline, 80 % of the
+        // 2 ms period, is what bounds a cycle.
+        let text = std::fs::read_to_string(hardware("rimho-dynamixel"))
+            .unwrap()
+            .replacen("port = \"/dev/ttyUSB0\"", &format!("port = \"{port}\""), 1)
+            .replacen("timeout-us = 1500", "timeout-us = 50000", 1);
+        let hw = wavecrab_testkit::write(dir.path(), "pty.toml", &text);
+        let instance = inst(&format!("deadline-{}", case.len()));
+        let mut bridge = std::process::Command::new(service_exe("servo-bridge"))
+            .args(["--instance", &instance, "--priority", "0", "--no-mlock", "--scenario"])
+            .arg(scenario("o-type"))
+            .arg("--hardware")
+            .arg(&hw)
+            .stdin(std::process::Stdio::null())
+            .spawn()
+            .unwrap();
+        wait_up(&mut bridge, &instance);
+        let chattering = Arc::new(AtomicBool::new(case == "garbage"));
+        let ch = chattering.clone();
+        let garbage = std::thread::spawn(move || {
+            let mut chatter = chatter;
+            while ch.load(Ordering::Relaxed) {
+                let _ = chatter.write_all(&[0x5A; 32]);
+                std::thread::sleep(std::time::Duration::from_micros(200));
+            }
+        });
+        // The servos fail every cycle: a safe hold after max-failures (5) cycles, and the
+        // buses keep cycling (hold reports every 20 ms) within their deadline.
+        let h = bridge_health_until(&instance, case, |h| {
+            h.state == state::FAULT && h.reason == reason::SAFE_HOLD && h.bus_errors >= 12 * 20
+        });
+        chattering.store(false, Ordering::Relaxed);
+        garbage.join().unwrap();
+        let _ = terminate(&mut bridge);
+        stop.store(true, Ordering::Relaxed);
+        let _ = emulator.join().unwrap();
+        // 1.6 ms of waits at most; a generous 10 ms for a loaded machine's scheduling, far
+        // below a drain that never ends while the bus chatters. (Without the deadline the
+        // late answers would all be taken, 3.5 ms into the cycle, and no safe hold come.)
+        assert!(
+            h.bus_cycle_max_ns < 10_000_000,
+            "{case}: bus cycles up to {} us (p99 {} us)",
+            h.bus_cycle_max_ns / 1000,
+            h.bus_cycle_p99_ns / 1000
+        );
+    }
+}

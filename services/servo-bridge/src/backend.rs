@@ -67,6 +67,11 @@ pub trait Backend {
     fn sensor(&self) -> (SensorModel, f64) {
         (SensorModel::IDEAL, 0.0)
     }
+    /// How long its bus cycles take (real buses: each cycle, all buses; the overruns, cycles
+    /// longer than the loop period, in `deadline_misses`); none without buses.
+    fn cycle_time(&self) -> Option<&wavecrab_rt::Lateness> {
+        None
+    }
     /// Leaves the actuators in their configured safe state as the bridge stops: one line per
     /// bus, what it was left in or why it could not be.
     fn stop(&mut self) -> Vec<Result<String, String>> {

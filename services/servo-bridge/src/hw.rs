@@ -147,6 +147,10 @@ pub struct HardwareBackend {
     /// Ticks carried out (cycles with time passing): places each reading on the declared
     /// sensor's sample grid.
     ticks: u64,
+    /// Duration of each cycle of all buses, ns; `deadline_misses` counts the cycles longer
+    /// than the loop period.
+    cycle_time: wavecrab_rt::Lateness,
+    period_ns: u64,
 }
 
 impl HardwareBackend {
@@ -164,6 +168,8 @@ impl HardwareBackend {
             clock: clock.clone(),
             safe_hold: false,
             ticks: 0,
+            cycle_time: wavecrab_rt::Lateness::new(),
+            period_ns: (1e9 / hw.loop_hz).round() as u64,
             hw: hw.clone(),
         };
         // One simulated robot behind every emulated CAN bus (they share it, in this thread).
@@ -196,7 +202,10 @@ impl HardwareBackend {
                             .open_native()
                             .map_err(|e| bus_err(&b.name, format!("cannot open {port}: {e}")))?
                     };
-                    Box::new(DxlBus::open(b, slots, p, timeout))
+                    // A real bus's cycle ends within the period less the margin max-bus-load
+                    // leaves; an emulated one follows simulated time.
+                    let budget = (!b.emulate).then(|| Duration::from_secs_f64(hw.max_bus_load / hw.loop_hz));
+                    Box::new(DxlBus::open(b, slots, p, timeout, budget))
                 }
                 Link::Canopen { can, .. } | Link::Mit { can, .. } => {
                     let t: Box<dyn CanTransport> = if b.emulate {
@@ -331,6 +340,10 @@ impl Backend for HardwareBackend {
         "hardware"
     }
 
+    fn cycle_time(&self) -> Option<&wavecrab_rt::Lateness> {
+        Some(&self.cycle_time)
+    }
+
     fn stop(&mut self) -> Vec<Result<String, String>> {
         let mut out = Vec::new();
         for b in self.buses.iter_mut() {
@@ -378,6 +391,7 @@ impl Backend for HardwareBackend {
             }
         }
         let mut first_err: Option<(usize, Failure)> = None;
+        let t0_ns = wavecrab_rt::now_ns();
         for (k, b) in self.buses.iter_mut().enumerate() {
             let r = b.command(&self.targets, &mut self.present, &mut self.load);
             if let (Err(f), None) = (r, &first_err) {
@@ -389,6 +403,11 @@ impl Backend for HardwareBackend {
             if let (Err(f), None) = (b.collect(&mut self.present, &mut self.load, &mut self.fault), &first_err) {
                 first_err = Some((k, f));
             }
+        }
+        let took_ns = wavecrab_rt::now_ns() - t0_ns;
+        self.cycle_time.record(took_ns);
+        if took_ns > self.period_ns {
+            self.cycle_time.deadline_misses += 1;
         }
         let legs = self.hw.legs.len();
         out.legs = legs as u32;

@@ -64,6 +64,10 @@ struct Args {
     /// Fake contact sensor: the sensor of this leg (1-based) is stuck reading loaded (0: none).
     #[arg(long, default_value_t = 0)]
     contact_stuck_leg: u32,
+    /// Scripted fault (for tests): the feedback publish after this many followed setpoints
+    /// fails as a broken IPC would (0: none).
+    #[arg(long, default_value_t = 0, hide = true)]
+    fault_ipc_after: u64,
     /// Fake contact sensor: noise seed.
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -283,6 +287,19 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut last_health = Instant::now() - Duration::from_secs(1);
     let mut loaded = [true; MAX_LEGS];
     let mut reconnect_max_ns = 0u64;
+    // An IPC call that fails inside the loop yields `$otherwise` and latches the safe hold.
+    macro_rules! ipc {
+        ($call:expr, $otherwise:expr) => {
+            match $call {
+                Ok(v) => v,
+                Err(e) => {
+                    bridge.ipc_failed(&e);
+                    $otherwise
+                }
+            }
+        };
+    }
+    let mut followed = 0u64;
     while !wavecrab_rt::terminated(&stop) {
         heartbeat.beat();
         if last_health.elapsed() >= Duration::from_millis(100) {
@@ -300,18 +317,26 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             };
             health.bus_errors = backend.bus_errors();
             health.skipped_setpoints = bridge.skipped;
+            health.ipc_errors = bridge.ipc_errors;
+            if let Some(c) = backend.cycle_time() {
+                let p = c.percentiles();
+                health.bus_cycle_p50_ns = p.p50_ns;
+                health.bus_cycle_p99_ns = p.p99_ns;
+                health.bus_cycle_max_ns = p.max_ns;
+                health.bus_cycle_overruns = c.deadline_misses;
+            }
             health.loop_allocations = wavecrab_rt::alloc_count::allocations();
             health.reconnect_allocations = wavecrab_rt::alloc_count::housekeeping_allocations();
             health.reconnect_max_ns = reconnect_max_ns;
-            health_pub.send(&health)?;
+            ipc!(health_pub.send(&health), ());
             last_health = Instant::now();
         }
-        while let Some(h) = health_sub.try_recv()? {
+        while let Some(h) = ipc!(health_sub.try_recv(), None) {
             if h.version == VERSION && h.process == process::COORDINATOR {
                 coordinator_stopped = h.state == state::STOPPING;
             }
         }
-        while let Some(c) = config_sub.try_recv()? {
+        while let Some(c) = ipc!(config_sub.try_recv(), None) {
             if c.version == VERSION && c.tick_hz > 0.0 {
                 tick_s = 1.0 / c.tick_hz;
                 bridge.realtime = c.lockstep == 0;
@@ -347,18 +372,21 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             if let (Some(d), false) = (deadman, bridge.holding) {
                 timeout = timeout.min(d.saturating_sub(last_fresh.elapsed()).max(Duration::from_micros(100)));
             }
-            setpoints_sub.wait(timeout)?;
+            if let Err(e) = setpoints_sub.wait(timeout) {
+                bridge.ipc_failed(&e);
+                std::thread::sleep(Duration::from_millis(1)); // it fails at once: do not spin
+            }
         }
         // Connect to peers that joined or restarted before handling anything (allocates,
         // counted apart from the loop's own allocations).
-        let took_ns = reconnect(&[&setpoints_sub, &config_sub, &health_sub, &feedback_pub, &health_pub])?;
+        let took_ns = ipc!(reconnect(&[&setpoints_sub, &config_sub, &health_sub, &feedback_pub, &health_pub]), 0);
         reconnect_max_ns = reconnect_max_ns.max(took_ns);
-        while let Some(mut sp) = setpoints_sub.try_recv()? {
+        while let Some(mut sp) = ipc!(setpoints_sub.try_recv(), None) {
             if bridge.realtime {
                 // In real time only the newest setpoint counts: after a stall the backlog is
                 // skipped (and counted), never driven back to back. Lockstep answers every
                 // tick.
-                while let Some(newer) = setpoints_sub.try_recv()? {
+                while let Some(newer) = ipc!(setpoints_sub.try_recv(), None) {
                     bridge.skipped += 1;
                     sp = newer;
                 }
@@ -371,7 +399,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 // Nothing is followed until the bridge is restarted (safe hold) or the
                 // coordinator runs within the bus budget.
                 bridge.holding = true;
-                bridge.reason = if bridge.safe_hold { reason::SAFE_HOLD } else { reason::OVER_BUDGET };
+                bridge.reason = match (bridge.safe_hold, bridge.ipc_errors) {
+                    (true, 0) => reason::SAFE_HOLD,
+                    (true, _) => reason::IPC_FAILED,
+                    (false, _) => reason::OVER_BUDGET,
+                };
                 continue;
             }
             if sp.run_id == bridge.run_id && sp.tick == bridge.last_tick && bridge.ever {
@@ -387,7 +419,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                     bridge.holding = false;
                     bridge.reason = reason::NONE;
                 }
-                feedback_pub.send(&last_fb)?;
+                ipc!(feedback_pub.send(&last_fb), ());
                 last_fresh = Instant::now();
                 continue;
             }
@@ -408,7 +440,14 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 }
             }
             fb.sample_tick = sp.tick.saturating_sub(backend.sample_lag());
-            feedback_pub.send(&fb)?;
+            followed += 1;
+            let sent = if args.fault_ipc_after > 0 && followed == args.fault_ipc_after {
+                let what = "scripted fault (--fault-ipc-after)".to_owned();
+                Err(wavecrab_messages::ipc::IpcError { service: feedback_pub.name().to_owned(), what })
+            } else {
+                feedback_pub.send(&fb)
+            };
+            ipc!(sent, ());
             last_fb = fb;
             bridge.last_tick = sp.tick;
             bridge.last_t = sp.t_s;
@@ -455,7 +494,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             for i in 0..legs {
                 loaded[i] = fb.contact_force_n[i] > args.force_threshold_n;
             }
-            feedback_pub.send(&fb)?;
+            ipc!(feedback_pub.send(&fb), ());
         }
         heartbeat.set_reason(bridge.reason);
     }
@@ -502,6 +541,8 @@ struct Bridge {
     rejected: u64,
     /// Setpoints skipped in real time for a newer one.
     skipped: u64,
+    /// IPC failures inside the loop; the first latches the safe hold.
+    ipc_errors: u64,
     /// The coordinator runs on the wall clock (not lockstep): only the newest setpoint
     /// counts.
     realtime: bool,
@@ -520,6 +561,7 @@ impl Bridge {
             run_id: 0,
             ever: false,
             skipped: 0,
+            ipc_errors: 0,
             realtime: false,
             last_tick: 0,
             last_t: 0.0,
@@ -529,11 +571,26 @@ impl Bridge {
     }
 
     /// A backend error: a safe hold latches until the bridge is restarted.
+    /// An IPC call failed inside the loop: counted, and the legs go to the safe hold (the
+    /// buses keep cycling at the held targets) instead of the process ending with the
+    /// torque on. Logged once.
+    fn ipc_failed(&mut self, e: &wavecrab_messages::ipc::IpcError) {
+        if self.ipc_errors == 0 {
+            tracing::error!("{e}: safe hold, the legs hold until the bridge is restarted");
+        }
+        self.ipc_errors += 1;
+        self.safe_hold = true;
+        self.holding = true;
+        self.reason = reason::IPC_FAILED;
+    }
+
     fn fault(&mut self, e: &backend::BackendError, health: &mut Health) {
         if e.safe_hold {
             self.safe_hold = true;
             self.holding = true;
-            self.reason = reason::SAFE_HOLD;
+            if self.reason != reason::IPC_FAILED {
+                self.reason = reason::SAFE_HOLD;
+            }
             health.fault_bus = e.bus;
             health.fault_device = e.device;
         } else if !self.safe_hold {

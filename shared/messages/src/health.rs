@@ -68,6 +68,9 @@ pub mod reason {
     /// Servo bridge: the coordinator it followed ended its run (a normal stop); the legs
     /// hold where it left them.
     pub const COORDINATOR_STOPPED: u8 = 9;
+    /// Servo bridge: a publish, receive or connection update failed inside its loop; the
+    /// bridge holds the legs (its buses keep cycling) until it is restarted.
+    pub const IPC_FAILED: u8 = 10;
 
     /// Whether a reason code is a fault (logged as a warning) rather than a normal state.
     pub fn is_fault(code: u8) -> bool {
@@ -87,6 +90,7 @@ pub mod reason {
             SAFE_HOLD => "safe hold: a bus device failed",
             OVER_BUDGET => "the loop rate is over the bus budget",
             COORDINATOR_STOPPED => "holding: the coordinator ended its run",
+            IPC_FAILED => "safe hold: inter-process communication failed",
             _ => "unknown",
         }
     }
@@ -139,6 +143,17 @@ pub struct Health {
     pub fault_bus: u8,
     /// Servo bridge: that device's ID (servo ID, CANopen node, motor ID).
     pub fault_device: u16,
+    /// Servo bridge: duration of its bus cycles (all buses of a hardware description), ns:
+    /// median, 99th percentile and largest; 0 without buses.
+    pub bus_cycle_p50_ns: u64,
+    /// 99th percentile, ns.
+    pub bus_cycle_p99_ns: u64,
+    /// Largest, ns.
+    pub bus_cycle_max_ns: u64,
+    /// Bus cycles longer than the hardware's loop period.
+    pub bus_cycle_overruns: u64,
+    /// Servo bridge: publishes, receives and connection updates that failed inside its loop.
+    pub ipc_errors: u64,
     /// Servo bridge: setpoints skipped in real time for a newer one that was already there
     /// (after a stall the newest is driven, never the backlog back to back).
     pub skipped_setpoints: u64,

@@ -211,6 +211,18 @@ impl Packet {
         Ok(self)
     }
 
+    /// A sync write of one byte, the same `value` to each of `ids`, at `address`.
+    pub fn sync_write_u8(&mut self, address: u16, ids: &[u8], value: u8) -> Result<&Self, PacketError> {
+        self.start(BROADCAST_ID, inst::SYNC_WRITE);
+        self.param(&address.to_le_bytes())?;
+        self.param(&1u16.to_le_bytes())?;
+        for id in ids {
+            self.param(&[*id, value])?;
+        }
+        self.finish()?;
+        Ok(self)
+    }
+
     /// A sync read of `len` bytes at `address` from each of `ids` (they answer in order).
     pub fn sync_read(&mut self, address: u16, len: u16, ids: &[u8]) -> Result<&Self, PacketError> {
         self.start(BROADCAST_ID, inst::SYNC_READ);

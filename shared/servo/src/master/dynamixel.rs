@@ -30,11 +30,22 @@ pub struct DxlBus {
     /// Bus Watchdog, units of 20 ms, and whether it is set (at the first cycle).
     watchdog_units: u8,
     armed: bool,
+    /// How long one cycle may take, waits, retries and the drain of late answers included
+    /// (the control period less a margin); none on an emulated bus (it follows simulated
+    /// time).
+    cycle_budget: Option<Duration>,
 }
 
 impl DxlBus {
-    /// A master for the servos in `slots` on `port`, answering within `timeout`.
-    pub fn open(b: &Bus, slots: Vec<Slot>, port: serialport::TTYPort, timeout: Duration) -> Self {
+    /// A master for the servos in `slots` on `port`, answering within `timeout`, each
+    /// cycle ending within `cycle_budget`.
+    pub fn open(
+        b: &Bus,
+        slots: Vec<Slot>,
+        port: serialport::TTYPort,
+        timeout: Duration,
+        cycle_budget: Option<Duration>,
+    ) -> Self {
         let watchdog_ms = match b.link {
             crate::hardware::Link::Dynamixel { watchdog_ms, .. } => watchdog_ms,
             _ => 100,
@@ -59,6 +70,7 @@ impl DxlBus {
             // An emulated bus lives and dies with the bridge (and in lockstep its cycles
             // follow simulated time, not the wall clock): its servos are not told to watch.
             armed: b.emulate,
+            cycle_budget,
         }
     }
 
@@ -169,10 +181,12 @@ impl DxlBus {
     /// cycle with failures, answers may still be on their way (a servo that answers late
     /// delays the ones after it): it waits until the bus has been quiet for a timeout, so
     /// that a late answer is never taken for this cycle's.
-    fn drain(&mut self) {
+    /// Within `until` at the latest: a bus that keeps chattering never holds the cycle.
+    fn drain(&mut self, until: Option<Instant>) {
         self.parser.reset();
         let quiet = if self.unsettled { self.timeout } else { Duration::ZERO };
-        while let Some(b) = self.next_byte(Instant::now() + quiet) {
+        let cap = |t: Instant| until.map_or(t, |u| t.min(u));
+        while let Some(b) = self.next_byte(cap(Instant::now() + quiet)) {
             if let Some(Ok(())) = self.parser.push(b, &mut self.rx) {
                 self.count_late();
             }
@@ -200,19 +214,22 @@ impl DxlBus {
         present: &mut [[f64; AXES]; MAX_LEGS],
         load: &mut [[f64; AXES]; MAX_LEGS],
     ) -> Result<(), Failure> {
-        self.drain();
+        // The cycle's deadline bounds every wait below: the drain gets a quarter of the
+        // budget, the answers and the retries what is left.
+        let start = Instant::now();
+        let end = self.cycle_budget.map(|b| start + b);
+        let cap = |t: Instant| end.map_or(t, |e| t.min(e));
+        self.drain(self.cycle_budget.map(|b| start + b / 4));
         if !self.armed {
             // From the first cycle on, the servos watch the master: without an instruction
             // packet for the watchdog time each stops where it is (the master died, the
             // cable broke). Armed here, not at bring-up, so that the process's start-up
-            // between the two never trips it.
-            for k in 0..self.ids.len() {
-                let id = self.ids[k];
-                self.pkt.write(id, addr::BUS_WATCHDOG, &[self.watchdog_units]).expect("fits");
-                if let Err(e) = self.transact(id) {
-                    self.bus.link_error = Some(format!("cannot set the Bus Watchdog: {e}"));
-                    return Err(Failure::Link);
-                }
+            // between the two never trips it. One sync write (no answers), so that arming
+            // costs the cycle one packet's time.
+            self.pkt.sync_write_u8(addr::BUS_WATCHDOG, &self.ids, self.watchdog_units).expect("fits");
+            if let Err(e) = self.send() {
+                self.bus.link_error = Some(format!("cannot set the Bus Watchdog: {e}"));
+                return Err(Failure::Link);
             }
             self.armed = true;
         }
@@ -231,7 +248,7 @@ impl DxlBus {
         }
         self.got.iter_mut().for_each(|g| *g = false);
         let mut next = 0;
-        let deadline = Instant::now() + self.timeout;
+        let deadline = cap(Instant::now() + self.timeout);
         while next < self.ids.len() {
             let Some(b) = self.next_byte(deadline) else {
                 break;
@@ -279,8 +296,11 @@ impl DxlBus {
             }
             self.unsettled = true;
             let id = self.ids[k];
-            self.pkt.read(id, addr::PRESENT_CURRENT, crate::budget::DYNAMIXEL_READ_LEN as u16);
-            let ok = self.send().is_ok() && self.read_one(id, k, present, load);
+            // No time left in the cycle: no retry, the failure stands.
+            let ok = end.is_none_or(|e| Instant::now() < e) && {
+                self.pkt.read(id, addr::PRESENT_CURRENT, crate::budget::DYNAMIXEL_READ_LEN as u16);
+                self.send().is_ok() && self.read_one(id, k, present, load, cap(Instant::now() + self.timeout))
+            };
             if ok {
                 self.bus.stats[k].in_a_row = 0;
             } else {
@@ -299,8 +319,8 @@ impl DxlBus {
         k: usize,
         present: &mut [[f64; AXES]; MAX_LEGS],
         load: &mut [[f64; AXES]; MAX_LEGS],
+        deadline: Instant,
     ) -> bool {
-        let deadline = Instant::now() + self.timeout;
         self.parser.reset();
         while let Some(b) = self.next_byte(deadline) {
             match self.parser.push(b, &mut self.rx) {
@@ -339,7 +359,7 @@ impl BusMaster for DxlBus {
         self.cycle(targets, present, load)
     }
     fn stop(&mut self, state: SafeState, hold: &Axes) -> Result<(), String> {
-        self.drain();
+        self.drain(Some(Instant::now() + self.timeout * 4));
         let slots = self.bus.slots.clone();
         for s in &slots {
             match state {
