@@ -21,6 +21,14 @@ pub struct Cia402Drive {
     syncs: u64,
     od: Vec<(u16, u8, u32)>,
     booted: bool,
+    /// Heartbeat consumer (0x1016 sub 1): the producer's node and its time, ms (0: off).
+    consumer: (u8, u16),
+    /// Abort connection option code (0x6007); 1 (fault) until written, as CiA 402 defaults.
+    abort_option: u32,
+    /// When the watched producer's last heartbeat came (monitoring starts at the first).
+    producer_seen: Option<std::time::Instant>,
+    /// The producer's loss has been acted on (until its heartbeat comes back).
+    producer_lost: bool,
 }
 
 impl Cia402Drive {
@@ -40,6 +48,10 @@ impl Cia402Drive {
             syncs: 0,
             od: Vec::new(),
             booted: false,
+            consumer: (0, 0),
+            abort_option: 1,
+            producer_seen: None,
+            producer_lost: false,
         }
     }
 
@@ -91,6 +103,8 @@ impl Cia402Drive {
             0x20 => {
                 match index {
                     od::PRODUCER_HEARTBEAT => self.heartbeat_ms = value as u16,
+                    od::CONSUMER_HEARTBEAT if sub == 1 => self.consumer = ((value >> 16) as u8 & 0x7F, value as u16),
+                    od::ABORT_CONNECTION => self.abort_option = value & 0xFFFF,
                     od::MODES_OF_OPERATION => self.mode = value as u8,
                     od::CONTROLWORD => self.on_controlword(value as u16),
                     _ => {}
@@ -164,8 +178,34 @@ impl Cia402Drive {
 }
 
 impl CanDevice for Cia402Drive {
+    /// The heartbeat consumer (CiA 301): once the producer has been heard, no heartbeat for
+    /// the consumer time is a heartbeat event: an EMCY (0x8130, heartbeat error) and the
+    /// abort connection option's reaction (CiA 402, 0x6007).
+    fn poll(&mut self, now: std::time::Instant, out: &mut Outbox) {
+        let (_, time_ms) = self.consumer;
+        let Some(seen) = self.producer_seen else { return };
+        if time_ms == 0 || self.producer_lost || now.duration_since(seen).as_millis() <= time_ms as u128 {
+            return;
+        }
+        self.producer_lost = true;
+        out.send(canopen::Emcy { node: self.node, code: 0x8130, register: 0x11, vendor: [0; 5] }.frame());
+        self.state = match (self.abort_option, self.state) {
+            (1, _) => DriveState::Fault,
+            (2, _) => DriveState::SwitchOnDisabled,
+            (3, DriveState::OperationEnabled) => DriveState::QuickStopActive,
+            (3, s) if s != DriveState::Fault => DriveState::SwitchOnDisabled,
+            (_, s) => s,
+        };
+        // The mechanism stays where it is: the drive holds (quick stop) or lets go.
+    }
+
     fn on_frame(&mut self, f: &Frame, out: &mut Outbox) {
         probe();
+        let (producer, time_ms) = self.consumer;
+        if time_ms > 0 && f.id == cob::HEARTBEAT + producer as u16 {
+            self.producer_seen = Some(std::time::Instant::now());
+            self.producer_lost = false;
+        }
         if !self.booted {
             self.booted = true;
             out.send(canopen::heartbeat(self.node, nmt_state::BOOT_UP));

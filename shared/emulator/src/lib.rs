@@ -48,12 +48,16 @@ pub fn serve_can(
 ) -> Result<(), TransportError> {
     let mut out = Outbox::default();
     while !stop.load(Ordering::Relaxed) {
-        let Some(f) = t.recv(Duration::from_millis(20))? else {
-            continue;
-        };
-        out.host_frame();
+        let got = t.recv(Duration::from_millis(2))?;
+        if let Some(f) = got {
+            out.host_frame();
+            for d in devices.iter_mut() {
+                d.on_frame(&f, &mut out);
+            }
+        }
+        let now = std::time::Instant::now();
         for d in devices.iter_mut() {
-            d.on_frame(&f, &mut out);
+            d.poll(now, &mut out);
         }
         while let Some(g) = out.pop() {
             t.send(&g)?;

@@ -4,7 +4,7 @@ use std::cell::RefCell;
 use std::rc::Rc;
 
 use wavecrab_servo::can::{CanDevice, Frame, Outbox};
-use wavecrab_servo::canopen::{self, nmt, DriveState, SdoReply};
+use wavecrab_servo::canopen::{self, nmt, nmt_state, DriveState, SdoReply};
 use wavecrab_servo::dynamixel::{addr, Packet, Parser, Received};
 
 use std::time::{Duration, Instant};
@@ -157,4 +157,106 @@ fn the_bus_watchdog_stops_a_servo_whose_master_went_silent_as_the_x_series_manua
     assert_eq!(statuses(&out), vec![(1, 0), (1, 0)]);
     assert_eq!(bus.servos()[0].goal(), 30);
     assert_eq!(bus.servos()[0].bus_watchdog(), 0);
+}
+
+#[test]
+fn a_cia_402_drive_that_loses_the_masters_heartbeat_quick_stops_and_sends_an_emcy() {
+    let mech: Rc<RefCell<dyn Mechanism>> = Rc::new(RefCell::new(Ideal::new(&[[5.0; 3]])));
+    let actuator = Actuator { leg: 0, axis: 0, mech: mech.clone() };
+    let mut d = Cia402Drive::new(4, actuator, 0.002, Vec::new());
+    let mut out = Outbox::default();
+    let drain = |out: &mut Outbox| {
+        let mut v = Vec::new();
+        while let Some(g) = out.pop() {
+            v.push(g);
+        }
+        v
+    };
+    d.on_frame(&canopen::nmt(nmt::PRE_OPERATIONAL, 0), &mut out);
+    // The master's bring-up: the usual writes, then consume node 127's heartbeat (300 ms)
+    // and quick stop on its loss.
+    for (i, s, v, n) in canopen::bring_up_writes(4, 100).into_iter().chain(canopen::watch_master_writes(127, 300)) {
+        d.on_frame(&canopen::sdo_write(4, i, s, v, n), &mut out);
+        let r = drain(&mut out);
+        assert_eq!(canopen::parse_sdo(4, r.last().unwrap()), Some(SdoReply::Written { index: i, sub: s }), "{i:#x}");
+    }
+    d.on_frame(&canopen::nmt(nmt::START, 4), &mut out);
+    let state = |d: &mut Cia402Drive, out: &mut Outbox| {
+        d.on_frame(&canopen::sync(), out);
+        let v = drain(out);
+        DriveState::from_statusword(v.iter().find_map(|f| canopen::parse_tpdo1(4, f)).unwrap().statusword)
+    };
+    let mut s = state(&mut d, &mut out);
+    for _ in 0..4 {
+        d.on_frame(&canopen::rpdo1(4, s.towards_enabled(), 5), &mut out);
+        s = state(&mut d, &mut out);
+    }
+    assert_eq!(s, DriveState::OperationEnabled);
+    // No heartbeat heard yet: not monitored.
+    let t0 = Instant::now();
+    d.poll(t0 + Duration::from_secs(5), &mut out);
+    assert!(drain(&mut out).is_empty());
+    // The master's heartbeat, then silence: within 300 ms nothing; after it, an EMCY
+    // (0x8130, heartbeat error) and "quick stop active", once.
+    d.on_frame(&canopen::heartbeat(127, nmt_state::OPERATIONAL), &mut out);
+    let heard = Instant::now();
+    d.poll(heard + Duration::from_millis(250), &mut out);
+    assert!(drain(&mut out).is_empty());
+    d.poll(heard + Duration::from_millis(350), &mut out);
+    let emcy: Vec<_> = drain(&mut out).iter().filter_map(canopen::parse_emcy).collect();
+    assert_eq!(emcy.iter().map(|e| (e.node, e.code)).collect::<Vec<_>>(), vec![(4, 0x8130)]);
+    d.poll(heard + Duration::from_millis(400), &mut out);
+    assert!(drain(&mut out).is_empty(), "the loss is signalled once");
+    assert_eq!(state(&mut d, &mut out), DriveState::QuickStopActive);
+    // A drive that was not asked to watch the master never stops for it.
+    let actuator = Actuator { leg: 0, axis: 1, mech };
+    let mut free = Cia402Drive::new(5, actuator, 0.002, Vec::new());
+    free.on_frame(&canopen::heartbeat(127, nmt_state::OPERATIONAL), &mut out);
+    free.poll(Instant::now() + Duration::from_secs(5), &mut out);
+    assert!(drain(&mut out).iter().all(|f| canopen::parse_emcy(f).is_none()));
+}
+
+#[test]
+fn a_real_canopen_bus_has_its_drives_watch_the_master_and_an_emulated_one_does_not() {
+    use wavecrab_servo::can::MemoryBus;
+    use wavecrab_servo::hardware::Hardware;
+    use wavecrab_servo::master::{Axes, BusMaster, CanBus, Slot};
+    let src = std::fs::read_to_string(
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../deploy/hardware/revolute-canopen.toml"),
+    )
+    .unwrap();
+    let hw = Hardware::from_toml_str(&src, "revolute-canopen.toml", std::path::Path::new(".")).unwrap();
+    for emulate in [false, true] {
+        let mut bus = hw.buses[0].clone();
+        bus.emulate = emulate;
+        let mech: Rc<RefCell<dyn Mechanism>> = Rc::new(RefCell::new(Ideal::new(&[[0.0; 3]; 4])));
+        let mut t = MemoryBus::new("can0");
+        let slots: Vec<Slot> = (0..3).map(|axis| Slot { id: axis as u8 + 1, leg: 0, axis }).collect();
+        for s in &slots {
+            let actuator = Actuator { leg: s.leg, axis: s.axis, mech: mech.clone() };
+            t.attach(Box::new(Cia402Drive::new(s.id, actuator, 0.002, Vec::new())));
+        }
+        let mut master = CanBus::open(&bus, slots, Box::new(t), hw.loop_hz).unwrap();
+        let (mut present, mut load): (Axes, Axes) = Default::default();
+        let mut fault = [0u32; 8];
+        master.bring_up(&mut present).unwrap();
+        for _ in 0..60 {
+            master.command(&present.clone(), &mut present, &mut load).unwrap();
+            master.collect(&mut present, &mut load, &mut fault).unwrap();
+        }
+        assert_eq!(fault[0], 0, "enabled");
+        // The master goes silent for longer than heartbeat-timeout-ms (300 ms); its next
+        // cycle reads what the drives sent meanwhile.
+        std::thread::sleep(Duration::from_millis(400));
+        let _ = master.command(&present.clone(), &mut present, &mut load);
+        let _ = master.collect(&mut present, &mut load, &mut fault);
+        let emcy: Vec<u16> = master.stats().iter().map(|s| s.last_emcy).collect();
+        if emulate {
+            assert_eq!(emcy, [0, 0, 0], "emulated drives follow simulated time: not watching");
+        } else {
+            // (The quick stop itself: the drive test above. This master came back, and its
+            // next RPDO enables the drives again, as option code 6 allows.)
+            assert_eq!(emcy, [0x8130; 3], "each drive signalled the lost master");
+        }
+    }
 }

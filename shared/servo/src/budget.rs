@@ -32,10 +32,11 @@ pub fn dynamixel(servos: usize, baud: u32, parity: bool, stop_bits: u32, return_
 }
 
 /// A CANopen bus in cyclic synchronous position: one SYNC, an RPDO1 (6 bytes) and a TPDO1
-/// (8 bytes) per drive, and each drive's heartbeat (1 byte) once per `heartbeat_s`.
+/// (8 bytes) per drive, and each drive's heartbeat and the master's (1 byte) once per
+/// `heartbeat_s`.
 pub fn canopen(drives: usize, bitrate: u32, period_s: f64, heartbeat_s: f64) -> Load {
     let per_drive = frame_bits_worst(6) + frame_bits_worst(8);
-    let heartbeats = drives as f64 * frame_bits_worst(1) as f64 * (period_s / heartbeat_s).min(1.0);
+    let heartbeats = (drives + 1) as f64 * frame_bits_worst(1) as f64 * (period_s / heartbeat_s).min(1.0);
     let bits = (frame_bits_worst(0) + drives as u32 * per_drive) as f64 + heartbeats;
     Load { frames: 1 + 2 * drives as u32, bits, busy_s: bits / bitrate as f64 }
 }
@@ -74,9 +75,9 @@ mod tests {
     #[test]
     fn a_canopen_cycle_counts_worst_case_frames() {
         // SYNC 55 bits; per drive 115 + 135 = 250 bits; heartbeats of 65 bits every 100 ms
-        // at 500 Hz add 65/50 bits per drive.
+        // at 500 Hz add 65/50 bits per drive, and as much for the master's own.
         let l = canopen(6, 1_000_000, 0.002, 0.1);
-        assert!((l.bits - (55.0 + 6.0 * 250.0 + 6.0 * 65.0 / 50.0)).abs() < 1e-9);
+        assert!((l.bits - (55.0 + 6.0 * 250.0 + 7.0 * 65.0 / 50.0)).abs() < 1e-9);
         assert_eq!(l.frames, 13);
     }
 

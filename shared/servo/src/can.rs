@@ -103,6 +103,9 @@ pub trait CanTransport {
 pub trait CanDevice {
     /// Handles one frame from the host.
     fn on_frame(&mut self, f: &Frame, out: &mut Outbox);
+    /// Called between frames, with the time, for what a device does by its own clock (a
+    /// heartbeat consumer's timeout).
+    fn poll(&mut self, _now: std::time::Instant, _out: &mut Outbox) {}
 }
 
 /// Where an emulated device puts the frames it sends.
@@ -180,6 +183,11 @@ impl CanTransport for MemoryBus {
     }
 
     fn recv(&mut self, _timeout: Duration) -> Result<Option<Frame>, TransportError> {
+        // The devices' own clocks run between frames (a heartbeat consumer's timeout).
+        let now = std::time::Instant::now();
+        for d in &mut self.devices {
+            d.poll(now, &mut self.out);
+        }
         Ok(self.out.now.pop_front())
     }
 }

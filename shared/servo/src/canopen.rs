@@ -58,6 +58,14 @@ pub mod nmt_state {
 pub mod od {
     /// Producer heartbeat time, ms (u16).
     pub const PRODUCER_HEARTBEAT: u16 = 0x1017;
+    /// Consumer heartbeat time, sub 1 (u32): bits 16-23 the producer's node ID, bits 0-15
+    /// the time in ms (0: not monitored). Monitoring starts at the first heartbeat received.
+    pub const CONSUMER_HEARTBEAT: u16 = 0x1016;
+    /// Abort connection option code (i16): what the drive does when it loses the master
+    /// (heartbeat): 0 nothing, 1 fault, 2 disable voltage, 3 quick stop.
+    pub const ABORT_CONNECTION: u16 = 0x6007;
+    /// Abort connection option: quick stop.
+    pub const ABORT_QUICK_STOP: u32 = 3;
     /// RPDO1 communication parameter.
     pub const RPDO1_COMM: u16 = 0x1400;
     /// RPDO1 mapping.
@@ -402,6 +410,15 @@ pub fn bring_up_writes(node: u8, heartbeat_ms: u16) -> [(u16, u8, u32, u8); 14] 
         (od::TPDO1_MAP, 2, 0x6064_0020, 4),
         (od::TPDO1_MAP, 3, 0x6077_0010, 4),
         (od::TPDO1_COMM, 2, 1, 1),
+    ]
+}
+
+/// The SDO writes that make a drive watch the master: consume its heartbeat (node
+/// `master`, lost after `timeout_ms`) and quick stop when it is lost.
+pub fn watch_master_writes(master: u8, timeout_ms: u16) -> [(u16, u8, u32, u8); 2] {
+    [
+        (od::CONSUMER_HEARTBEAT, 1, (master as u32) << 16 | timeout_ms as u32, 4),
+        (od::ABORT_CONNECTION, 0, od::ABORT_QUICK_STOP, 2),
     ]
 }
 

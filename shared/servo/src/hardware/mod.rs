@@ -130,8 +130,12 @@ pub enum Link {
         can: CanLink,
         /// Heartbeat period asked of each drive, ms.
         heartbeat_ms: u16,
-        /// A drive with no heartbeat for this long is lost, ms.
+        /// A drive with no heartbeat for this long is lost, ms; the drives also consume the
+        /// master's heartbeat (0x1016) with this time, and quick stop on its loss (0x6007).
         heartbeat_timeout_ms: u32,
+        /// The master's own node ID, under which it produces its heartbeat every
+        /// `heartbeat_ms`.
+        master_node: u8,
     },
     /// MIT-protocol motors.
     Mit {

@@ -63,6 +63,7 @@ struct RawBus {
     max_failures: Option<Spanned<i64>>,
     watchdog_ms: Option<Spanned<i64>>,
     safe_state: Option<Spanned<String>>,
+    master_node: Option<Spanned<i64>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -310,7 +311,8 @@ fn validate_bus(
             let heartbeat_timeout_ms = v
                 .int(&b.heartbeat_timeout_ms, &key("heartbeat-timeout-ms"), heartbeat_ms as i64 + 1, 60_000)
                 .unwrap_or(3 * heartbeat_ms as i64) as u32;
-            Link::Canopen { can, heartbeat_ms, heartbeat_timeout_ms }
+            let master_node = v.int(&b.master_node, &key("master-node"), 1, 127).unwrap_or(127) as u8;
+            Link::Canopen { can, heartbeat_ms, heartbeat_timeout_ms, master_node }
         }
         "mit" => {
             let can = can(v);
@@ -408,6 +410,11 @@ fn validate_leg(k: usize, l: &Spanned<RawLeg>, buses: &[Bus], legs: &[LegHw], v:
         if let Link::Mit { master_id, .. } = buses[bus].link {
             if id == master_id as i64 {
                 v.err(l.ids.span(), &key("ids"), format!("ID {id} is the bus's master-id"));
+            }
+        }
+        if let Link::Canopen { master_node, .. } = buses[bus].link {
+            if id == master_node as i64 {
+                v.err(l.ids.span(), &key("ids"), format!("node {id} is the bus's master-node"));
             }
         }
         ids[a] = id.clamp(0, 255) as u8;

@@ -64,7 +64,7 @@ max-rad = [1, 1, 1]
     #[test]
     fn an_over_full_bus_is_refused_with_its_numbers() {
         let e = load(&format!("{CAN12}{}", legs(4, "can0"))).unwrap_err();
-        // 12 drives: SYNC 55 + 12 * (115 + 135) + heartbeats 12 * 65 / 50 = 3070.6 bits.
+        // 12 drives: SYNC 55 + 12 * (115 + 135) + heartbeats (12 + 1) * 65 / 50 = 3071.9 bits.
         assert!(
             e.contains("hw.toml:4:1: bus[1]: 12 drives on can0 need 3.07 ms per cycle at 1 Mbit/s")
                 && e.contains("the 500 Hz loop allows 2.00 ms (100 % of its 2.00 ms period)"),

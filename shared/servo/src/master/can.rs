@@ -30,6 +30,13 @@ enum CanKind {
         not_enabled: Vec<u32>,
         timeout_cycles: u32,
         heartbeat_ms: u16,
+        /// The master's heartbeat: its node, the drives' consumer time (ms; 0 on an emulated
+        /// bus, whose drives live and die with the bridge and follow simulated time), and
+        /// the cycles between two of its heartbeats and since the last one.
+        master_node: u8,
+        watch_ms: u16,
+        heartbeat_every: u32,
+        since_own_heartbeat: u32,
     },
     Mit {
         master: u16,
@@ -44,8 +51,12 @@ impl CanBus {
     pub fn open(b: &Bus, slots: Vec<Slot>, t: Box<dyn CanTransport>, loop_hz: f64) -> Result<Self, String> {
         let n = slots.len();
         let kind = match &b.link {
-            Link::Canopen { heartbeat_timeout_ms, heartbeat_ms, .. } => CanKind::Canopen {
+            Link::Canopen { heartbeat_timeout_ms, heartbeat_ms, master_node, .. } => CanKind::Canopen {
                 heartbeat_ms: *heartbeat_ms,
+                master_node: *master_node,
+                watch_ms: if b.emulate { 0 } else { (*heartbeat_timeout_ms).min(u16::MAX as u32) as u16 },
+                heartbeat_every: ((*heartbeat_ms as f64 * 1e-3 * loop_hz).round() as u32).max(1),
+                since_own_heartbeat: u32::MAX,
                 state: vec![DriveState::NotReadyToSwitchOn; n],
                 since_heartbeat: vec![0; n],
                 not_enabled: vec![0; n],
@@ -98,11 +109,20 @@ impl CanBus {
         let slots = self.bus.slots.clone();
         match &self.kind {
             CanKind::Canopen { .. } => {
-                let CanKind::Canopen { heartbeat_ms: hb, .. } = self.kind else { unreachable!() };
+                let CanKind::Canopen { heartbeat_ms: hb, master_node, watch_ms, .. } = self.kind else {
+                    unreachable!()
+                };
                 self.t.send(&canopen::nmt(canopen::nmt::PRE_OPERATIONAL, 0)).map_err(|e| bus_err(&self.bus.name, e))?;
                 for s in &slots {
                     for (i, sub, v, n) in canopen::bring_up_writes(s.id, hb) {
                         self.sdo(s.id, canopen::sdo_write(s.id, i, sub, v, n))?;
+                    }
+                    // Each drive watches the master: it consumes the master's heartbeat and
+                    // quick stops when it is lost (the bridge died, the cable broke).
+                    if watch_ms > 0 {
+                        for (i, sub, v, n) in canopen::watch_master_writes(master_node, watch_ms) {
+                            self.sdo(s.id, canopen::sdo_write(s.id, i, sub, v, n))?;
+                        }
                     }
                     match self.sdo(s.id, canopen::sdo_read(s.id, canopen::od::POSITION_ACTUAL, 0))? {
                         SdoReply::Read { value, .. } => present[s.leg][s.axis] = value as i32 as f64,
@@ -182,6 +202,15 @@ impl CanBus {
             self.other(&f);
         }
         self.got.iter_mut().for_each(|g| *g = false);
+        // The master's own heartbeat, every heartbeat-ms (from the first cycle on).
+        if let CanKind::Canopen { master_node, heartbeat_every, since_own_heartbeat, .. } = &mut self.kind {
+            *since_own_heartbeat = since_own_heartbeat.saturating_add(1);
+            if *since_own_heartbeat >= *heartbeat_every {
+                *since_own_heartbeat = 0;
+                let f = canopen::heartbeat(*master_node, canopen::nmt_state::OPERATIONAL);
+                self.t.send(&f).map_err(|e| self.link_failed(e))?;
+            }
+        }
         match &self.kind {
             CanKind::Canopen { state, .. } => {
                 let mut failed = None;
