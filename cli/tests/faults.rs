@@ -717,16 +717,42 @@ fn a_bouncing_sensor_changes_nothing_and_a_stuck_one_is_found_and_worked_around(
     assert!(lift_after, "the other legs walk on after it: {stuck}");
 }
 
+/// A coordinator of this test's own that stands in the Section 7 initial pose: each
+/// [`Stand::send`] publishes the setpoints of one tick (500 Hz gait time).
+struct Stand {
+    stack: Stack,
+    publisher: wavecrab_messages::ipc::Pub<Setpoints>,
+    pose: Vec<wavecrab_gait::Vec3>,
+    run_id: u64,
+}
+
+impl Stand {
+    fn new(instance: &str, run_id: u64) -> Self {
+        let pose = wavecrab_gait::engine::initial_pose(wavecrab_gait::GaitParams::section7());
+        let stack = Stack::open_with(instance, "fault-injector", false).unwrap();
+        let publisher = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+        Self { pose: pose[..4].to_vec(), publisher, stack, run_id }
+    }
+
+    fn send(&self, tick: u64) {
+        let mut sp = Setpoints { version: VERSION, legs: 4, run_id: self.run_id, tick, ..Setpoints::default() };
+        sp.t_s = tick as f64 * 0.002;
+        for i in 0..4 {
+            sp.foot_mm[i] = self.pose[i].into();
+        }
+        self.publisher.send(&sp).unwrap();
+    }
+}
+
 #[test]
 fn after_a_stall_the_bridge_drives_the_newest_setpoint_and_counts_the_skipped() {
     let instance = inst("f-newest");
     // A ten-second dead-man: the stall below must not read as a lost coordinator.
     let (_svc, watch) = bridge_alone(&instance, &["--deadman-periods", "5000"]);
-    let pose = wavecrab_gait::engine::initial_pose(wavecrab_gait::GaitParams::section7());
-    let stack = Stack::open_with(&instance, "fault-injector", false).unwrap();
-    let pub_sp = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
-    let pub_cfg = stack.publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config).unwrap();
-    std::thread::sleep(Duration::from_millis(300));
+    let stand = Stand::new(&instance, 9);
+    let pub_cfg = stand.stack.publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config).unwrap();
+    std::thread::sleep(Duration::from_millis(100));
     // A coordinator at 500 Hz in real time.
     let cfg = wavecrab_messages::CoordinatorConfig {
         version: VERSION,
@@ -737,17 +763,8 @@ fn after_a_stall_the_bridge_drives_the_newest_setpoint_and_counts_the_skipped() 
         ..Default::default()
     };
     pub_cfg.send(&cfg).unwrap();
-    let mut sp = Setpoints { version: VERSION, legs: 4, run_id: 9, ..Setpoints::default() };
-    let mut send = |tick: u64| {
-        sp.tick = tick;
-        sp.t_s = tick as f64 * 0.002;
-        for i in 0..4 {
-            sp.foot_mm[i] = pose[i].into();
-        }
-        pub_sp.send(&sp).unwrap();
-    };
     for tick in 1..=20 {
-        send(tick);
+        stand.send(tick);
         std::thread::sleep(Duration::from_millis(5));
     }
     let before = watch
@@ -762,7 +779,7 @@ fn after_a_stall_the_bridge_drives_the_newest_setpoint_and_counts_the_skipped() 
     assert_eq!(unsafe { libc::kill(pid, libc::SIGSTOP) }, 0);
     std::thread::sleep(Duration::from_millis(100));
     for tick in 21..=30 {
-        send(tick);
+        stand.send(tick);
     }
     std::thread::sleep(Duration::from_millis(100));
     // SAFETY: as above.
@@ -780,18 +797,9 @@ fn after_a_stall_the_bridge_drives_the_newest_setpoint_and_counts_the_skipped() 
 fn an_ipc_failure_in_the_bridge_loop_is_a_safe_hold_not_an_exit() {
     let instance = inst("f-ipc");
     let (_svc, watch) = bridge_alone(&instance, &["--fault-ipc-after", "10"]);
-    let pose = wavecrab_gait::engine::initial_pose(wavecrab_gait::GaitParams::section7());
-    let stack = Stack::open_with(&instance, "fault-injector", false).unwrap();
-    let pub_sp = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
-    std::thread::sleep(Duration::from_millis(300));
-    let mut sp = Setpoints { version: VERSION, legs: 4, run_id: 11, ..Setpoints::default() };
+    let stand = Stand::new(&instance, 11);
     for tick in 1..=20 {
-        sp.tick = tick;
-        sp.t_s = tick as f64 * 0.002;
-        for i in 0..4 {
-            sp.foot_mm[i] = pose[i].into();
-        }
-        pub_sp.send(&sp).unwrap();
+        stand.send(tick);
         std::thread::sleep(Duration::from_millis(5));
     }
     // The tenth feedback publish fails: the bridge holds, names why, and counts it.
@@ -806,7 +814,7 @@ fn an_ipc_failure_in_the_bridge_loop_is_a_safe_hold_not_an_exit() {
     });
     let fb = s.last_feedback.unwrap();
     for i in 0..4 {
-        assert!((wavecrab_gait::Vec3::from(fb.foot_mm[i]) - pose[i]).norm() < 1e-6, "leg {} held", i + 1);
+        assert!((wavecrab_gait::Vec3::from(fb.foot_mm[i]) - stand.pose[i]).norm() < 1e-6, "leg {} held", i + 1);
     }
     assert!(common::pid_of(&instance, "wavecrab-servo-bridge").is_some(), "the bridge did not exit");
 }

@@ -123,8 +123,17 @@ after = 2000
     let fb: Vec<Value> = r.of("feedback").map(|m| serde_json::from_slice(&m.data).unwrap()).collect();
     let first_hold = fb.iter().rposition(|m| m["holding"] == 0).expect("it walked before");
     assert!(fb.len() > first_hold + 1, "holding feedback after the safe hold");
-    let held = &fb[first_hold + 1]["foot_mm"];
-    assert!(fb[first_hold + 1..].iter().all(|m| m["holding"] == 1 && &m["foot_mm"] == held));
+    // The feet end the step they were commanded before it (one tick's motion, a tenth of a
+    // millimetre: a loaded machine may read them before it ends), then stay.
+    let feet = |m: &Value| -> Vec<f64> {
+        m["foot_mm"].as_array().unwrap().iter().flat_map(|p| ["x", "y", "z"].map(|k| p[k].as_f64().unwrap())).collect()
+    };
+    let held = feet(&fb[first_hold + 1]);
+    for m in &fb[first_hold + 1..] {
+        assert_eq!(m["holding"], 1, "no setpoint followed after the safe hold");
+        let off = feet(m).iter().zip(&held).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(off < 0.2, "the feet held: {off} mm from the first held sample");
+    }
 }
 
 #[test]
@@ -319,53 +328,95 @@ fn pty() -> (std::fs::File, String) {
     (f, format!("/dev/pts/{n}"))
 }
 
-#[test]
-fn dynamixel_servos_stop_by_their_bus_watchdog_when_the_bridge_is_killed() {
-    use std::sync::atomic::{AtomicBool, Ordering};
-    use std::sync::Arc;
-    use std::time::{Duration, Instant};
-    use wavecrab_emulator::{DynamixelBus, EmuServo, Ideal};
-    // The servos live outside the bridge (a pty, as a USB-RS485 adapter is a tty), so that
-    // killing the bridge leaves them running, as on the robot. The pty comes from the ptmx of
-    // the mounted /dev/pts, so that its slave is there by path for the bridge to open.
-    let (master, port) = pty();
-    let servos =
-        (0..4).flat_map(|leg| (0..3).map(move |axis| EmuServo::new((leg * 3 + axis + 1) as u8, leg, axis))).collect();
-    let bus = DynamixelBus::new(servos, Box::new(Ideal::new(&[[0.0; 3]; 4])), Vec::new());
-    let stop = Arc::new(AtomicBool::new(false));
-    let st = stop.clone();
-    let emulator = std::thread::spawn(move || bus.serve(master, st));
-    // The shipped description on that port, with room for a loaded machine's replies.
-    let dir = wavecrab_testkit::scratch();
-    let text = std::fs::read_to_string(hardware("rimho-dynamixel"))
-        .unwrap()
-        .replacen("port = \"/dev/ttyUSB0\"", &format!("port = \"{port}\""), 1)
-        .replacen("timeout-us = 1500", "timeout-us = 50000", 1);
-    let hw = wavecrab_testkit::write(dir.path(), "pty.toml", &text);
-    let instance = inst("watchdog");
-    let mut bridge = std::process::Command::new(service_exe("servo-bridge"))
-        .args(["--instance", &instance, "--priority", "0", "--no-mlock", "--scenario"])
+/// The servo bridge alone on `hw` (O-type's gait), not real-time, its standard error piped.
+fn spawn_bridge(instance: &str, hw: &Path, extra: &[&str]) -> std::process::Child {
+    std::process::Command::new(service_exe("servo-bridge"))
+        .args(["--instance", instance, "--priority", "0", "--no-mlock", "--scenario"])
         .arg(scenario("o-type"))
         .arg("--hardware")
-        .arg(&hw)
+        .arg(hw)
+        .args(extra)
         .stdin(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
         .spawn()
-        .unwrap();
-    // Brought up (torque on, watchdog set) once its IPC node is open; then it holds,
-    // cycling the bus every 20 ms.
-    let t0 = Instant::now();
-    while wavecrab_messages::ipc::nodes_of(&instance).is_empty() {
-        assert!(bridge.try_wait().unwrap().is_none(), "the bridge exited during bring-up");
-        assert!(t0.elapsed() < Duration::from_secs(30), "the bridge did not come up");
-        std::thread::sleep(Duration::from_millis(20));
+        .unwrap()
+}
+
+/// Twelve emulated Dynamixel servos outside the bridge, on a pty of their own (as a
+/// USB-RS485 adapter is a tty), so that what happens to the bridge leaves them running, as
+/// on the robot; and the bridge driving them through the shipped description.
+struct PtyRig {
+    bridge: std::process::Child,
+    instance: String,
+    /// The pty's master end, for a test that writes on the line itself.
+    line: std::fs::File,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    emulator: std::thread::JoinHandle<wavecrab_emulator::DynamixelBus>,
+    /// The bridge's standard error, read as it comes (a full pipe would stall the bridge).
+    stderr: Option<std::thread::JoinHandle<String>>,
+    _dir: wavecrab_testkit::TempDir,
+}
+
+impl PtyRig {
+    /// The servos with `faults`, the description with `bus_extra` in its bus table (and
+    /// answer timeouts with room for a loaded machine), the bridge brought up.
+    fn start(name: &str, faults: Vec<wavecrab_servo::fault::Fault>, bus_extra: &str) -> Self {
+        use std::sync::atomic::AtomicBool;
+        use std::sync::Arc;
+        use wavecrab_emulator::{DynamixelBus, EmuServo, Ideal};
+        // The pty comes from the ptmx of the mounted /dev/pts, so that its slave is there by
+        // path for the bridge to open.
+        let (master, port) = pty();
+        let line = master.try_clone().unwrap();
+        let servos = (0..4)
+            .flat_map(|leg| (0..3).map(move |axis| EmuServo::new((leg * 3 + axis + 1) as u8, leg, axis)))
+            .collect();
+        let bus = DynamixelBus::new(servos, Box::new(Ideal::new(&[[0.0; 3]; 4])), faults);
+        let stop = Arc::new(AtomicBool::new(false));
+        let st = stop.clone();
+        let emulator = std::thread::spawn(move || bus.serve(master, st));
+        let dir = wavecrab_testkit::scratch();
+        let text = std::fs::read_to_string(hardware("rimho-dynamixel"))
+            .unwrap()
+            .replacen("port = \"/dev/ttyUSB0\"", &format!("port = \"{port}\""), 1)
+            .replacen("timeout-us = 1500", &format!("timeout-us = 50000\n{bus_extra}"), 1);
+        let hw = wavecrab_testkit::write(dir.path(), "pty.toml", &text);
+        let instance = inst(name);
+        let mut bridge = spawn_bridge(&instance, &hw, &[]);
+        // Brought up (torque on) once its IPC node is open; then it holds, cycling the bus
+        // every 20 ms.
+        let mut pipe = bridge.stderr.take().unwrap();
+        let stderr = Some(std::thread::spawn(move || {
+            let mut err = String::new();
+            let _ = std::io::Read::read_to_string(&mut pipe, &mut err);
+            err
+        }));
+        wait_up(&mut bridge, &instance);
+        Self { bridge, instance, line, stop, emulator, stderr, _dir: dir }
     }
-    std::thread::sleep(Duration::from_millis(500));
+
+    /// The bridge's standard error, once it has exited.
+    fn stderr(&mut self) -> String {
+        self.stderr.take().unwrap().join().unwrap()
+    }
+
+    /// Stops the servos and gives them back, their control tables as they ended.
+    fn servos(self) -> wavecrab_emulator::DynamixelBus {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        self.emulator.join().unwrap()
+    }
+}
+
+#[test]
+fn dynamixel_servos_stop_by_their_bus_watchdog_when_the_bridge_is_killed() {
+    use std::time::{Duration, Instant};
+    let mut rig = PtyRig::start("watchdog", Vec::new(), "");
+    std::thread::sleep(Duration::from_millis(200));
     let killed = Instant::now();
-    bridge.kill().unwrap();
-    let _ = bridge.wait();
+    rig.bridge.kill().unwrap();
+    let _ = rig.bridge.wait();
     std::thread::sleep(Duration::from_millis(500));
-    stop.store(true, Ordering::Relaxed);
-    let bus = emulator.join().unwrap();
+    let bus = rig.servos();
     for s in bus.servos() {
         // 100 ms (watchdog-ms, the description's default) after the last instruction, checked
         // at every read of the port (a millisecond here); the bridge's last cycle came at most
@@ -400,41 +451,12 @@ fn wait_up(bridge: &mut std::process::Child, instance: &str) {
 
 #[test]
 fn sigterm_leaves_dynamixel_servos_with_their_torque_off_when_so_configured() {
-    use std::sync::atomic::{AtomicBool, Ordering};
-    use std::sync::Arc;
-    use wavecrab_emulator::{DynamixelBus, EmuServo, Ideal};
-    let (master, port) = pty();
-    let servos =
-        (0..4).flat_map(|leg| (0..3).map(move |axis| EmuServo::new((leg * 3 + axis + 1) as u8, leg, axis))).collect();
-    let bus = DynamixelBus::new(servos, Box::new(Ideal::new(&[[0.0; 3]; 4])), Vec::new());
-    let stop = Arc::new(AtomicBool::new(false));
-    let st = stop.clone();
-    let emulator = std::thread::spawn(move || bus.serve(master, st));
-    let dir = wavecrab_testkit::scratch();
-    let text = std::fs::read_to_string(hardware("rimho-dynamixel"))
-        .unwrap()
-        .replacen("port = \"/dev/ttyUSB0\"", &format!("port = \"{port}\""), 1)
-        .replacen("timeout-us = 1500", "timeout-us = 50000\nsafe-state = \"torque-off\"", 1);
-    let hw = wavecrab_testkit::write(dir.path(), "pty.toml", &text);
-    let instance = inst("sigterm-dxl");
-    let mut bridge = std::process::Command::new(service_exe("servo-bridge"))
-        .args(["--instance", &instance, "--priority", "0", "--no-mlock", "--scenario"])
-        .arg(scenario("o-type"))
-        .arg("--hardware")
-        .arg(&hw)
-        .stdin(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    wait_up(&mut bridge, &instance);
-    let status = terminate(&mut bridge);
-    let mut err = String::new();
-    std::io::Read::read_to_string(&mut bridge.stderr.take().unwrap(), &mut err).unwrap();
-    stop.store(true, Ordering::Relaxed);
-    let bus = emulator.join().unwrap();
+    let mut rig = PtyRig::start("sigterm-dxl", Vec::new(), "safe-state = \"torque-off\"");
+    let status = terminate(&mut rig.bridge);
+    let err = rig.stderr();
     assert!(status.success(), "a SIGTERM is a normal stop: {err}");
     assert!(err.contains("bus `rs485`: 12 devices left in safe state torque-off"), "{err}");
-    for s in bus.servos() {
+    for s in rig.servos().servos() {
         assert!(!s.torque_on(), "servo {}: torque off after the bridge's SIGTERM", s.id);
     }
 }
@@ -454,15 +476,7 @@ fn sigterm_puts_each_can_bus_in_its_safe_state_and_the_log_shows_the_frames() {
             .replace("timeout-us = 1000", "timeout-us = 20000");
         let hw = wavecrab_testkit::write(dir.path(), "hw.toml", &text);
         let instance = inst(&format!("sigterm-{name}"));
-        let mut bridge = std::process::Command::new(service_exe("servo-bridge"))
-            .args(["--instance", &instance, "--priority", "0", "--no-mlock", "--emulate", "--scenario"])
-            .arg(scenario("o-type"))
-            .arg("--hardware")
-            .arg(&hw)
-            .stdin(std::process::Stdio::null())
-            .stderr(std::process::Stdio::piped())
-            .spawn()
-            .unwrap();
+        let mut bridge = spawn_bridge(&instance, &hw, &["--emulate"]);
         wait_up(&mut bridge, &instance);
         let status = terminate(&mut bridge);
         let mut err = String::new();
@@ -517,63 +531,38 @@ fn late_answers_or_a_chattering_bus_never_stretch_a_bus_cycle_past_its_deadline(
     use std::io::Write;
     use std::sync::atomic::{AtomicBool, Ordering};
     use std::sync::Arc;
-    use wavecrab_emulator::{DynamixelBus, EmuServo, Ideal};
     use wavecrab_messages::{reason, state};
     use wavecrab_servo::fault::{Fault, FaultKind};
     for case in ["late answers", "garbage"] {
-        let (master, port) = pty();
-        let servos = (0..4)
-            .flat_map(|leg| (0..3).map(move |axis| EmuServo::new((leg * 3 + axis + 1) as u8, leg, axis)))
-            .collect();
-        // Late answers: after bring-up (8 answers each) and the watchdog's arming (1), servo 1
-        // answers 3 ms late, and the others of a sync read answer in turn after it: every
-        // answer comes after the cycle's deadline, well within the answer timeout.
+        // Late answers: after bring-up (8 answers each) and the watchdog's arming (1), servo
+        // 1 answers 3 ms late, and the others of a sync read answer in turn after it: every
+        // answer comes after the cycle's deadline (80 % of the 2 ms period), well within the
+        // answer timeout.
         let faults = match case {
             "late answers" => vec![Fault { device: 1, kind: FaultKind::DelayReply(3000), after: 9, count: 0 }],
             _ => Vec::new(),
         };
-        let chatter = master.try_clone().unwrap();
-        let bus = DynamixelBus::new(servos, Box::new(Ideal::new(&[[0.0; 3]; 4])), faults);
-        let stop = Arc::new(AtomicBool::new(false));
-        let st = stop.clone();
-        let emulator = std::thread::spawn(move || bus.serve(master, st));
-        let dir = wavecrab_testkit::scratch();
-        // Long answer timeouts (a loaded machine's bring-up): the cycle's deadline, 80 % of the
-        // 2 ms period, is what bounds a cycle.
-        let text = std::fs::read_to_string(hardware("rimho-dynamixel"))
-            .unwrap()
-            .replacen("port = \"/dev/ttyUSB0\"", &format!("port = \"{port}\""), 1)
-            .replacen("timeout-us = 1500", "timeout-us = 50000", 1);
-        let hw = wavecrab_testkit::write(dir.path(), "pty.toml", &text);
-        let instance = inst(&format!("deadline-{}", case.len()));
-        let mut bridge = std::process::Command::new(service_exe("servo-bridge"))
-            .args(["--instance", &instance, "--priority", "0", "--no-mlock", "--scenario"])
-            .arg(scenario("o-type"))
-            .arg("--hardware")
-            .arg(&hw)
-            .stdin(std::process::Stdio::null())
-            .spawn()
-            .unwrap();
-        wait_up(&mut bridge, &instance);
+        let mut rig = PtyRig::start(&format!("deadline-{}", case.len()), faults, "");
+        // Garbage: bytes on the line all the time, no packet in them.
         let chattering = Arc::new(AtomicBool::new(case == "garbage"));
         let ch = chattering.clone();
+        let mut line = rig.line.try_clone().unwrap();
         let garbage = std::thread::spawn(move || {
-            let mut chatter = chatter;
             while ch.load(Ordering::Relaxed) {
-                let _ = chatter.write_all(&[0x5A; 32]);
+                let _ = line.write_all(&[0x5A; 32]);
                 std::thread::sleep(std::time::Duration::from_micros(200));
             }
         });
         // The servos fail every cycle: a safe hold after max-failures (5) cycles, and the
         // buses keep cycling (hold reports every 20 ms) within their deadline.
-        let h = bridge_health_until(&instance, case, |h| {
+        let h = bridge_health_until(&rig.instance, case, |h| {
             h.state == state::FAULT && h.reason == reason::SAFE_HOLD && h.bus_errors >= 12 * 20
         });
         chattering.store(false, Ordering::Relaxed);
         garbage.join().unwrap();
-        let _ = terminate(&mut bridge);
-        stop.store(true, Ordering::Relaxed);
-        let _ = emulator.join().unwrap();
+        let _ = terminate(&mut rig.bridge);
+        let _ = rig.stderr();
+        let _ = rig.servos();
         // 1.6 ms of waits at most; a generous 10 ms for a loaded machine's scheduling, far
         // below a drain that never ends while the bus chatters. (Without the deadline the
         // late answers would all be taken, 3.5 ms into the cycle, and no safe hold come.)

@@ -45,8 +45,10 @@ impl Clock {
     }
 }
 
-/// Shortest answer timeout of an emulated bus.
-const EMULATED_TIMEOUT: Duration = Duration::from_millis(100);
+/// Shortest answer timeout of an emulated bus: its servos are a thread of this process,
+/// which a loaded machine (a CI runner running several stacks at once) can leave unscheduled
+/// for more than 100 ms; an emulated bus is for simulation, where a stall is not a fault.
+const EMULATED_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// How far an emulated robot's loaded foot is commanded up before it leaves the ground, mm.
 const LIFT_THRESHOLD_MM: f64 = 0.05;
