@@ -53,6 +53,16 @@ impl Services {
         self.children.insert(service, child);
     }
 
+    /// Starts the whole stack: the logger first, and the others once it reports (its
+    /// subscribers exist), so that it records each run from its first tick.
+    fn start_all(&mut self, watch: &Watch) {
+        self.start("logger");
+        watch.wait_for("the logger is up", Duration::from_secs(30), |s| s.health_of(process::LOGGER).is_some());
+        for s in SERVICES.iter().filter(|s| **s != "logger") {
+            self.start(s);
+        }
+    }
+
     fn signal(&mut self, service: &str, sig: i32) {
         let pid = self.children[service].id() as i32;
         // SAFETY: kill() with the pid of our own child and a valid signal.
@@ -303,9 +313,7 @@ fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_a
         ],
     );
     let watch = Watch::new(&instance);
-    for s in SERVICES {
-        svc.start(s);
-    }
+    svc.start_all(&watch);
     let t = Duration::from_secs(30);
     watch.walking("the stack starts", 2500, t);
 
@@ -425,9 +433,7 @@ fn lockstep_kill_9_of_each_process_then_the_walk_goes_on() {
         ],
     );
     let watch = Watch::new(&instance);
-    for s in SERVICES {
-        svc.start(s);
-    }
+    svc.start_all(&watch);
     let t = Duration::from_secs(60);
     watch.walking("the lockstep stack starts", 5000, t);
     for dead in ["servo-bridge", "contact-monitor", "logger", "coordinator"] {
@@ -663,9 +669,7 @@ fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json:
         ],
     );
     let watch = Watch::new(&instance);
-    for s in SERVICES {
-        svc.start(s);
-    }
+    svc.start_all(&watch);
     let start = Instant::now();
     while svc.children.get_mut("coordinator").unwrap().try_wait().unwrap().is_none() {
         assert!(start.elapsed() < Duration::from_secs(120), "the walk ends");
