@@ -580,12 +580,12 @@ mod tests {
 
     #[test]
     fn a_late_dynamixel_reply_is_counted_as_missed_then_late() {
-        // Servo 3 answers its 21st packet 150 ms late (emulated buses wait 100 ms), and the
+        // Servo 3 answers its 21st packet 750 ms late (emulated buses wait 500 ms), and the
         // servos after it on the bus answer after it: the sync read misses servos 3 to 12, each
         // retry takes that servo's late answer, and the retries' own answers come in the next
         // cycle and are counted late there.
         let mut hw = hardware("rimho-dynamixel");
-        hw.buses[0].faults = vec![Fault { device: 3, kind: FaultKind::DelayReply(150_000), after: 20, count: 1 }];
+        hw.buses[0].faults = vec![Fault { device: 3, kind: FaultKind::DelayReply(750_000), after: 20, count: 1 }];
         let mut b = open(hw).unwrap();
         walk(&mut b, 30).unwrap();
         let r = b.report();
