@@ -172,11 +172,12 @@ fn mit_motors_on_can_walk_o_type_with_the_fake_controls() {
 #[test]
 fn the_bus_budget_refuses_the_over_full_example_and_accepts_the_shipped_descriptions() {
     let check = |name: &str| {
+        let file = if name.ends_with(".toml") { PathBuf::from(name) } else { hardware(name) };
         std::process::Command::new(service_exe("servo-bridge"))
             .args(["--check-hardware", "--scenario"])
             .arg(scenario("o-type"))
             .arg("--hardware")
-            .arg(hardware(name))
+            .arg(file)
             .output()
             .unwrap()
     };
@@ -186,6 +187,22 @@ fn the_bus_budget_refuses_the_over_full_example_and_accepts_the_shipped_descript
         let out = String::from_utf8_lossy(&o.stdout);
         assert!(out.contains("fits the scenario's gait"), "{out}");
     }
+    // A cycle in which one servo fails (its answer waited for, then its retry's) must fit too.
+    let dir = wavecrab_testkit::scratch();
+    let slow =
+        std::fs::read_to_string(hardware("rimho-dynamixel")).unwrap().replace("timeout-us = 300", "timeout-us = 1500");
+    let o = check(wavecrab_testkit::write(dir.path(), "slow.toml", &slow).to_str().unwrap());
+    assert_eq!(o.status.code(), Some(2));
+    let e = stderr(&o);
+    assert!(
+        e.contains(
+            "slow.toml:13:1: bus[1]: 12 servos on /dev/ttyUSB0: a cycle in which one of them fails needs 3.97 ms"
+        ) && e.contains("2 x timeout-us 1500 us for its missed answer and its one retry")
+            && e.contains(
+                "the 500 Hz loop allows 1.60 ms (80 % of its 2.00 ms period): timeout-us can be at most 316 us"
+            ),
+        "{e}"
+    );
     let o = check("over-full-can");
     assert_eq!(o.status.code(), Some(2));
     let e = stderr(&o);
@@ -358,8 +375,9 @@ struct PtyRig {
 }
 
 impl PtyRig {
-    /// The servos with `faults`, the description with `bus_extra` in its bus table (and
-    /// answer timeouts with room for a loaded machine), the bridge brought up.
+    /// The servos with `faults`, the description with `bus_extra` in its bus table (its
+    /// answer timeout as shipped: a loaded machine may make a cycle fail, never the bring-up
+    /// or the shutdown, which wait longer), the bridge brought up.
     fn start(name: &str, faults: Vec<wavecrab_servo::fault::Fault>, bus_extra: &str) -> Self {
         use std::sync::atomic::AtomicBool;
         use std::sync::Arc;
@@ -379,7 +397,7 @@ impl PtyRig {
         let text = std::fs::read_to_string(hardware("rimho-dynamixel"))
             .unwrap()
             .replacen("port = \"/dev/ttyUSB0\"", &format!("port = \"{port}\""), 1)
-            .replacen("timeout-us = 1500", &format!("timeout-us = 50000\n{bus_extra}"), 1);
+            .replacen("max-failures = 5\n", &format!("max-failures = 5\n{bus_extra}\n"), 1);
         let hw = wavecrab_testkit::write(dir.path(), "pty.toml", &text);
         let instance = inst(name);
         let mut bridge = spawn_bridge(&instance, &hw, &[]);
@@ -470,10 +488,11 @@ fn sigterm_puts_each_can_bus_in_its_safe_state_and_the_log_shows_the_frames() {
         ("revolute-mit", "torque-off", "#FFFFFFFFFFFFFFFD", None),
     ] {
         let dir = wavecrab_testkit::scratch();
-        let text = std::fs::read_to_string(hardware(name))
-            .unwrap()
-            .replacen("[[bus]]\n", &format!("[[bus]]\nsafe-state = \"{state}\"\nlog = \"can0.log\"\n"), 1)
-            .replace("timeout-us = 1000", "timeout-us = 20000");
+        let text = std::fs::read_to_string(hardware(name)).unwrap().replacen(
+            "[[bus]]\n",
+            &format!("[[bus]]\nsafe-state = \"{state}\"\nlog = \"can0.log\"\n"),
+            1,
+        );
         let hw = wavecrab_testkit::write(dir.path(), "hw.toml", &text);
         let instance = inst(&format!("sigterm-{name}"));
         let mut bridge = spawn_bridge(&instance, &hw, &["--emulate"]);
@@ -536,8 +555,7 @@ fn late_answers_or_a_chattering_bus_never_stretch_a_bus_cycle_past_its_deadline(
     for case in ["late answers", "garbage"] {
         // Late answers: after bring-up (8 answers each) and the watchdog's arming (1), servo
         // 1 answers 3 ms late, and the others of a sync read answer in turn after it: every
-        // answer comes after the cycle's deadline (80 % of the 2 ms period), well within the
-        // answer timeout.
+        // answer comes after the cycle's deadline (80 % of the 2 ms period) and its timeout.
         let faults = match case {
             "late answers" => vec![Fault { device: 1, kind: FaultKind::DelayReply(3000), after: 9, count: 0 }],
             _ => Vec::new(),
@@ -563,14 +581,170 @@ fn late_answers_or_a_chattering_bus_never_stretch_a_bus_cycle_past_its_deadline(
         let _ = terminate(&mut rig.bridge);
         let _ = rig.stderr();
         let _ = rig.servos();
-        // 1.6 ms of waits at most; a generous 10 ms for a loaded machine's scheduling, far
-        // below a drain that never ends while the bus chatters. (Without the deadline the
-        // late answers would all be taken, 3.5 ms into the cycle, and no safe hold come.)
+        // 1.6 ms of waits at most. Without the deadline every servo's wait and its retry's
+        // would take a timeout each (12 x 2 x 300 us = 7.2 ms), and a drain would never end
+        // while the bus chatters; a loaded machine's scheduling may stretch a rare cycle more
+        // than a typical one.
         assert!(
-            h.bus_cycle_max_ns < 10_000_000,
+            h.bus_cycle_p99_ns < 4_000_000 && h.bus_cycle_max_ns < 10_000_000,
             "{case}: bus cycles up to {} us (p99 {} us)",
             h.bus_cycle_max_ns / 1000,
             h.bus_cycle_p99_ns / 1000
         );
+    }
+}
+
+/// Emulated CAN devices outside the bridge: each bus of a shipped description behind a
+/// serial-line CAN adapter on a pty of its own (the bridge reaches it as it would a USB-CAN
+/// adapter's tty), so that what happens to the bridge leaves them running, as on the robot.
+struct CanRig<S> {
+    bridge: std::process::Child,
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    /// Per bus: its name and its devices' state as they ended.
+    buses: Vec<(&'static str, std::thread::JoinHandle<Vec<S>>)>,
+    dir: wavecrab_testkit::TempDir,
+}
+
+impl<S: Send + 'static> CanRig<S> {
+    /// The devices `make` builds (from an ID, the actuator it moves and its bus's link), summed up by
+    /// `summary` when they stop; the bridge on `name`'s description with its buses on the
+    /// adapters, brought up.
+    fn start<D: wavecrab_servo::can::CanDevice + 'static>(
+        name: &str,
+        make: fn(u8, wavecrab_emulator::Actuator, &wavecrab_servo::hardware::Link) -> D,
+        summary: fn(&D) -> S,
+    ) -> Self {
+        use std::cell::RefCell;
+        use std::rc::Rc;
+        use std::sync::atomic::AtomicBool;
+        use std::sync::Arc;
+        let dir = wavecrab_testkit::scratch();
+        let mut text = std::fs::read_to_string(hardware(name)).unwrap();
+        let mut masters = Vec::new();
+        for bus in ["can0", "can1"] {
+            let (master, tty) = pty();
+            let line = format!("interface = \"{bus}\"\n");
+            assert!(text.contains(&line), "{name} has bus {bus}");
+            text = text.replacen(&line, &format!("{line}slcan = \"{tty}\"\n"), 1);
+            masters.push((bus, master));
+        }
+        let hw = wavecrab_testkit::write(dir.path(), "hw.toml", &text);
+        let desc = wavecrab_servo::hardware::Hardware::load(&hw).unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        let mut buses = Vec::new();
+        for (k, (bus, master)) in masters.into_iter().enumerate() {
+            let slots: Vec<(u8, usize, usize)> = (desc.legs.iter().enumerate())
+                .filter(|(_, l)| l.bus == k)
+                .flat_map(|(i, l)| (0..3).map(move |a| (l.ids[a], i, a)))
+                .collect();
+            let log = dir.path().join(format!("emulator-{bus}.log"));
+            let link = desc.buses[k].link.clone();
+            let st = stop.clone();
+            buses.push((
+                bus,
+                std::thread::spawn(move || {
+                    let mech: Rc<RefCell<dyn wavecrab_emulator::Mechanism>> =
+                        Rc::new(RefCell::new(wavecrab_emulator::Ideal::new(&[[0.0; 3]; 4])));
+                    let mut devices: Vec<D> = slots
+                        .iter()
+                        .map(|&(id, leg, axis)| {
+                            make(id, wavecrab_emulator::Actuator { leg, axis, mech: mech.clone() }, &link)
+                        })
+                        .collect();
+                    let adapter = wavecrab_emulator::SlcanAdapter::new(master, bus);
+                    let mut t = wavecrab_servo::can::Logged::new(adapter, &log).unwrap();
+                    wavecrab_emulator::serve_can(&mut t, &mut devices, &st).unwrap();
+                    devices.iter().map(summary).collect()
+                }),
+            ));
+        }
+        let instance = inst(&format!("slcan-{name}"));
+        let mut bridge = spawn_bridge(&instance, &hw, &[]);
+        wait_up(&mut bridge, &instance);
+        Self { bridge, stop, buses, dir }
+    }
+
+    /// Kills the bridge (SIGKILL: nothing it could send on its way out), waits `after`, and
+    /// gives back the instant of the kill, each bus's devices' state and the directory of the
+    /// emulator's logs (`emulator-BUS.log`).
+    #[allow(clippy::type_complexity)]
+    fn kill_bridge(
+        mut self,
+        after: std::time::Duration,
+    ) -> (std::time::Instant, Vec<(&'static str, Vec<S>)>, wavecrab_testkit::TempDir) {
+        let killed = std::time::Instant::now();
+        self.bridge.kill().unwrap();
+        let _ = self.bridge.wait();
+        std::thread::sleep(after);
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        let ends = self.buses.into_iter().map(|(name, b)| (name, b.join().unwrap())).collect();
+        (killed, ends, self.dir)
+    }
+}
+
+#[test]
+fn cia_402_drives_quick_stop_with_an_emcy_when_the_bridge_is_killed() {
+    use std::time::{Duration, Instant};
+    use wavecrab_emulator::Cia402Drive;
+    use wavecrab_servo::canopen::DriveState;
+    type End = (u8, DriveState, Option<Instant>, Option<Instant>);
+    let rig = CanRig::start(
+        "revolute-canopen",
+        |id, a, _| Cia402Drive::new(id, a, 0.002, Vec::new()),
+        |d: &Cia402Drive| -> End { (d.node(), d.state(), d.producer_seen(), d.producer_lost()) },
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let (killed, buses, dir) = rig.kill_bridge(Duration::from_millis(1000));
+    assert_eq!(buses.iter().map(|b| b.1.len()).sum::<usize>(), 12);
+    // The description's heartbeat-timeout-ms, which the bridge wrote into each drive's 0x1016.
+    let timeout = Duration::from_millis(300);
+    for (bus, drives) in buses {
+        let log = std::fs::read_to_string(dir.path().join(format!("emulator-{bus}.log"))).unwrap();
+        for (node, state, seen, lost) in drives {
+            let seen = seen.unwrap_or_else(|| panic!("{bus}: drive {node} never watched the master's heartbeat"));
+            let lost = lost.unwrap_or_else(|| panic!("{bus}: drive {node} did not notice the lost master"));
+            assert!(seen < killed && lost > killed, "{bus}: drive {node} lost the master while it was alive");
+            // Checked every 2 ms by the emulator's thread, which a loaded machine may run late.
+            let after = lost.duration_since(seen);
+            assert!(
+                after > timeout && after <= timeout + Duration::from_millis(250),
+                "{bus}: drive {node} lost the master {after:?} after its last heartbeat"
+            );
+            assert_eq!(state, DriveState::QuickStopActive, "{bus}: drive {node}: its abort-connection option");
+            // Its EMCY (0x80 + node): 0x8130, heartbeat or life guard error.
+            let emcy = format!(" {bus} {:03X}#3081110000000000 T", 0x80 + node as u16);
+            assert!(log.lines().any(|l| l.ends_with(&emcy)), "{bus}: no {emcy} in\n{log}");
+        }
+    }
+}
+
+#[test]
+fn mit_motors_go_limp_by_their_can_timeout_when_the_bridge_is_killed() {
+    use std::time::{Duration, Instant};
+    use wavecrab_emulator::MitMotor;
+    type End = (u8, bool, Option<Instant>);
+    // The shipped model's can-timeout-ms, as set in the motors' firmware.
+    let timeout = Duration::from_millis(100);
+    let rig = CanRig::start(
+        "revolute-mit",
+        |id, a, link| match link {
+            wavecrab_servo::hardware::Link::Mit { master_id, ranges, can_timeout_ms, .. } => {
+                MitMotor::new(id, *master_id, a, *ranges, Vec::new())
+                    .with_can_timeout(Duration::from_millis(*can_timeout_ms as u64))
+            }
+            _ => unreachable!("an MIT description"),
+        },
+        |m: &MitMotor| -> End { (m.id(), m.enabled(), m.limp_since()) },
+    );
+    std::thread::sleep(Duration::from_millis(300));
+    let (killed, buses, _dir) = rig.kill_bridge(Duration::from_millis(600));
+    assert_eq!(buses.iter().map(|b| b.1.len()).sum::<usize>(), 12);
+    for (id, enabled, limp) in buses.into_iter().flat_map(|b| b.1) {
+        assert!(enabled, "motor {id}: a killed bridge sends no exit-motor-mode");
+        let limp = limp.unwrap_or_else(|| panic!("motor {id} kept its last command"));
+        assert!(limp > killed, "motor {id}: went limp while the bridge was alive");
+        // The bridge commanded it at most one hold cycle (20 ms) before the kill.
+        let after = limp.duration_since(killed);
+        assert!(after <= timeout + Duration::from_millis(250), "motor {id}: limp {after:?} after the kill");
     }
 }

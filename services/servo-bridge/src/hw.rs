@@ -23,6 +23,7 @@ use wavecrab_servo::canopen;
 use wavecrab_servo::hardware::{Bus, CanLink, Hardware, LegHw, Link, SafeState};
 use wavecrab_servo::kinematics::AXES;
 use wavecrab_servo::master::{bus_err, BusMaster, CanBus, DeviceStats, DxlBus, Failure, Slot};
+use wavecrab_servo::slcan::Slcan;
 
 use crate::backend::{Backend, BackendError, Fake};
 
@@ -244,12 +245,26 @@ impl HardwareBackend {
                         };
                         let rp = Replay::open(r, &can.interface, sent).map_err(|e| bus_err(&b.name, e))?;
                         Box::new(rp)
+                    } else if let Some(tty) = &can.slcan {
+                        let s = Slcan::open(tty, can.bitrate, &can.interface).map_err(|e| {
+                            bus_err(&b.name, format!("cannot open the serial-line CAN adapter on {tty}: {e}"))
+                        })?;
+                        wrap_log(s, can)?
                     } else {
                         let s = SocketCan::open(&can.interface).map_err(|e| {
                             bus_err(&b.name, format!("cannot open CAN interface {}: {e}", can.interface))
                         })?;
                         wrap_log(s, can)?
                     };
+                    if let Link::Mit { can_timeout_ms: 0, .. } = &b.link {
+                        if !b.emulate {
+                            tracing::warn!(
+                                "bus `{}`: its motors have no CAN timeout (can-timeout-ms = 0 in their model): should \
+                                 the bridge die, they keep their last command; set one in their firmware and here",
+                                b.name
+                            );
+                        }
+                    }
                     Box::new(CanBus::open(b, slots, t, hw.loop_hz)?)
                 }
             };
@@ -279,6 +294,10 @@ impl HardwareBackend {
                         sl.id, st.bad_crc, st.no_reply, st.late, st.short, st.status_errors, st.emcy
                     );
                 }
+            }
+            let refused = b.refused();
+            if refused > 0 {
+                s += &format!("bus `{name}`: its adapter refused to send {refused} frames\n");
             }
             let lost = b.log_dropped();
             if lost > 0 {

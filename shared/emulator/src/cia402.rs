@@ -27,8 +27,8 @@ pub struct Cia402Drive {
     abort_option: u32,
     /// When the watched producer's last heartbeat came (monitoring starts at the first).
     producer_seen: Option<std::time::Instant>,
-    /// The producer's loss has been acted on (until its heartbeat comes back).
-    producer_lost: bool,
+    /// When the producer's loss was acted on (until its heartbeat comes back).
+    producer_lost: Option<std::time::Instant>,
 }
 
 impl Cia402Drive {
@@ -51,8 +51,29 @@ impl Cia402Drive {
             consumer: (0, 0),
             abort_option: 1,
             producer_seen: None,
-            producer_lost: false,
+            producer_lost: None,
         }
+    }
+
+    /// The drive's node ID.
+    pub fn node(&self) -> u8 {
+        self.node
+    }
+
+    /// Its CiA 402 state.
+    pub fn state(&self) -> DriveState {
+        self.state
+    }
+
+    /// When it last saw the heartbeat of the producer it consumes (0x1016), if it watches one.
+    pub fn producer_seen(&self) -> Option<std::time::Instant> {
+        self.producer_seen
+    }
+
+    /// When it acted on the loss of the producer it consumes (its abort-connection option,
+    /// 0x6007), if it has.
+    pub fn producer_lost(&self) -> Option<std::time::Instant> {
+        self.producer_lost
     }
 
     fn silent(&self) -> bool {
@@ -184,10 +205,10 @@ impl CanDevice for Cia402Drive {
     fn poll(&mut self, now: std::time::Instant, out: &mut Outbox) {
         let (_, time_ms) = self.consumer;
         let Some(seen) = self.producer_seen else { return };
-        if time_ms == 0 || self.producer_lost || now.duration_since(seen).as_millis() <= time_ms as u128 {
+        if time_ms == 0 || self.producer_lost.is_some() || now.duration_since(seen).as_millis() <= time_ms as u128 {
             return;
         }
-        self.producer_lost = true;
+        self.producer_lost = Some(now);
         out.send(canopen::Emcy { node: self.node, code: 0x8130, register: 0x11, vendor: [0; 5] }.frame());
         self.state = match (self.abort_option, self.state) {
             (1, _) => DriveState::Fault,
@@ -204,7 +225,7 @@ impl CanDevice for Cia402Drive {
         let (producer, time_ms) = self.consumer;
         if time_ms > 0 && f.id == cob::HEARTBEAT + producer as u16 {
             self.producer_seen = Some(std::time::Instant::now());
-            self.producer_lost = false;
+            self.producer_lost = None;
         }
         if !self.booted {
             self.booted = true;

@@ -9,12 +9,14 @@
 mod cia402;
 mod dynamixel;
 mod mit;
+mod slcan;
 #[cfg(test)]
 mod tests;
 
 pub use cia402::Cia402Drive;
 pub use dynamixel::{DynamixelBus, EmuServo};
 pub use mit::MitMotor;
+pub use slcan::SlcanAdapter;
 pub use wavecrab_servo::fault::{Fault, FaultKind};
 
 use std::cell::RefCell;
@@ -39,11 +41,11 @@ fn probe() {
     let _ = WIRE_NS.compare_exchange(0, mono_ns(), Ordering::AcqRel, Ordering::Relaxed);
 }
 
-/// Serves emulated devices on a real transport (the far end of a SocketCAN interface)
-/// until `stop`.
-pub fn serve_can(
+/// Serves emulated devices on a real transport (the far end of a SocketCAN interface or of
+/// a serial-line adapter's tty) until `stop`.
+pub fn serve_can<D: CanDevice>(
     t: &mut dyn CanTransport,
-    devices: &mut [Box<dyn CanDevice>],
+    devices: &mut [D],
     stop: &AtomicBool,
 ) -> Result<(), TransportError> {
     let mut out = Outbox::default();

@@ -31,6 +31,13 @@ pub fn dynamixel(servos: usize, baud: u32, parity: bool, stop_bits: u32, return_
     Load { frames: 2 + servos as u32, bits, busy_s: bits / baud as f64 + servos as f64 * return_delay_s }
 }
 
+/// The wire time of one Dynamixel servo read again alone after it failed in a cycle: a read
+/// instruction and its status packet, s.
+pub fn dynamixel_retry_s(baud: u32, parity: bool, stop_bits: u32, return_delay_s: f64) -> f64 {
+    let bytes = dynamixel::read_bytes() + dynamixel::status_bytes(DYNAMIXEL_READ_LEN);
+    (bytes as u32 * (1 + 8 + u32::from(parity) + stop_bits)) as f64 / baud as f64 + return_delay_s
+}
+
 /// A CANopen bus in cyclic synchronous position: one SYNC, an RPDO1 (6 bytes) and a TPDO1
 /// (8 bytes) per drive, and each drive's heartbeat and the master's (1 byte) once per
 /// `heartbeat_s`.

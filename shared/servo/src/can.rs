@@ -97,6 +97,10 @@ pub trait CanTransport {
     fn log_dropped(&self) -> u64 {
         0
     }
+    /// Frames the adapter refused to send (a serial-line adapter's BELL; 0 for the others).
+    fn refused(&self) -> u64 {
+        0
+    }
 }
 
 /// A device on an in-memory bus: sees every frame the host sends and answers into `out`.
@@ -106,6 +110,15 @@ pub trait CanDevice {
     /// Called between frames, with the time, for what a device does by its own clock (a
     /// heartbeat consumer's timeout).
     fn poll(&mut self, _now: std::time::Instant, _out: &mut Outbox) {}
+}
+
+impl<T: CanDevice + ?Sized> CanDevice for Box<T> {
+    fn on_frame(&mut self, f: &Frame, out: &mut Outbox) {
+        (**self).on_frame(f, out)
+    }
+    fn poll(&mut self, now: std::time::Instant, out: &mut Outbox) {
+        (**self).poll(now, out)
+    }
 }
 
 /// Where an emulated device puts the frames it sends.
@@ -347,6 +360,10 @@ impl<T: CanTransport> CanTransport for Logged<T> {
     /// Frames that could not be logged (the writer fell behind).
     fn log_dropped(&self) -> u64 {
         self.dropped
+    }
+
+    fn refused(&self) -> u64 {
+        self.inner.refused()
     }
 }
 

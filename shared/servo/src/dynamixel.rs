@@ -399,6 +399,12 @@ pub fn sync_read_bytes(servos: usize) -> usize {
     14 + servos
 }
 
+/// Bytes on the wire of a read instruction to one servo.
+pub fn read_bytes() -> usize {
+    // header 4, id 1, length 2, instruction 1, address 2, data length 2, CRC 2.
+    14
+}
+
 /// Bytes on the wire of one status packet carrying `data_len` bytes.
 pub fn status_bytes(data_len: usize) -> usize {
     // header 4, id 1, length 2, instruction 1, error 1, CRC 2.

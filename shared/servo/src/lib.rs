@@ -15,3 +15,5 @@ pub mod hardware;
 pub mod kinematics;
 pub mod master;
 pub mod mit;
+pub mod serial;
+pub mod slcan;

@@ -149,6 +149,9 @@ pub enum Link {
         kp: f64,
         /// Damping sent with each command.
         kd: f64,
+        /// The motors' CAN timeout, ms (0: none), as set in their firmware: a motor that
+        /// receives no command for this long zeroes its gains and torque (goes limp).
+        can_timeout_ms: u32,
     },
 }
 
@@ -163,6 +166,9 @@ pub struct CanLink {
     pub log: Option<PathBuf>,
     /// Read the bus from this `candump -l` log instead of an interface.
     pub replay: Option<PathBuf>,
+    /// Reach the bus through a serial-line (SLCAN) adapter on this tty instead of a SocketCAN
+    /// interface.
+    pub slcan: Option<String>,
 }
 
 /// One leg's hardware.
@@ -223,14 +229,15 @@ impl Hardware {
         }
     }
 
-    /// Why bus `k` cannot carry the loop rate, with the numbers; `None` when it can.
+    /// Why bus `k` cannot carry the loop rate, with the numbers; `None` when it can. A cycle
+    /// must fit in `max-bus-load` of the period twice over: as it is meant to run, and in the
+    /// worst case the bridge is built to ride through, one device failing in it (on
+    /// Dynamixel: a whole `timeout-us` waited for its missing answer, and one retry of it,
+    /// which may time out too).
     pub fn over_budget(&self, k: usize) -> Option<String> {
         let l = self.load_of(k);
         let period_s = 1.0 / self.loop_hz;
         let allowed = period_s * self.max_bus_load;
-        if l.busy_s <= allowed {
-            return None;
-        }
         let b = &self.buses[k];
         let (what, rate) = match &b.link {
             Link::Dynamixel { baud, .. } => ("servos", budget::rate_text(*baud, "baud")),
@@ -242,16 +249,40 @@ impl Hardware {
             Link::Canopen { can, .. } | Link::Mit { can, .. } => can.interface.clone(),
             _ => b.name.clone(),
         };
-        Some(format!(
-            "{} {what} on {on} need {:.2} ms per cycle at {rate} ({} frames, {:.0} bits); the {} Hz loop allows {:.2} ms ({:.0} % of its {:.2} ms period)",
-            self.devices_on(k),
-            l.busy_s * 1e3,
-            l.frames,
-            l.bits,
+        let loop_allows = format!(
+            "the {} Hz loop allows {:.2} ms ({:.0} % of its {:.2} ms period)",
             self.loop_hz,
             allowed * 1e3,
             self.max_bus_load * 100.0,
             period_s * 1e3
+        );
+        let n = self.devices_on(k);
+        if l.busy_s > allowed {
+            return Some(format!(
+                "{n} {what} on {on} need {:.2} ms per cycle at {rate} ({} frames, {:.0} bits); {loop_allows}",
+                l.busy_s * 1e3,
+                l.frames,
+                l.bits,
+            ));
+        }
+        // CAN cycles wait once per cycle (CANopen: one window after the SYNC) or per device
+        // without retries (MIT); their worst case is not checked yet.
+        let Link::Dynamixel { baud, parity, stop_bits, return_delay_us, .. } = &b.link else { return None };
+        let (waits, why) = (2.0, "its missed answer and its one retry");
+        let retry_s = budget::dynamixel_retry_s(*baud, *parity, *stop_bits, *return_delay_us as f64 * 1e-6);
+        let worst = l.busy_s + waits * b.timeout_s + retry_s;
+        if worst <= allowed {
+            return None;
+        }
+        let most_us = ((allowed - l.busy_s - retry_s) / waits * 1e6).floor().max(0.0);
+        Some(format!(
+            "{n} {what} on {on}: a cycle in which one of them fails needs {:.2} ms ({:.2} ms on the wire at {rate}, \
+             {waits} x timeout-us {:.0} us for {why}, {:.3} ms for the retry's exchange); {loop_allows}: timeout-us \
+             can be at most {most_us:.0} us here",
+            worst * 1e3,
+            l.busy_s * 1e3,
+            b.timeout_s * 1e6,
+            retry_s * 1e3,
         ))
     }
 }

@@ -52,6 +52,7 @@ struct RawBus {
     bitrate: Option<Spanned<i64>>,
     log: Option<Spanned<String>>,
     replay: Option<Spanned<String>>,
+    slcan: Option<Spanned<String>>,
     heartbeat_ms: Option<Spanned<i64>>,
     heartbeat_timeout_ms: Option<Spanned<i64>>,
     master_id: Option<Spanned<i64>>,
@@ -103,6 +104,7 @@ struct RawModel {
     kp_max: Spanned<f64>,
     kd_max: Spanned<f64>,
     t_max: Spanned<f64>,
+    can_timeout_ms: Option<Spanned<i64>>,
 }
 
 #[derive(Debug, Default, Deserialize)]
@@ -208,8 +210,8 @@ impl Hardware {
 }
 
 /// The `[[motor-model]]` tables (MIT motors): name and ranges.
-fn validate_models(raw: &[Spanned<RawModel>], v: &mut V) -> Vec<(String, Ranges)> {
-    let mut models: Vec<(String, Ranges)> = Vec::new();
+fn validate_models(raw: &[Spanned<RawModel>], v: &mut V) -> Vec<(String, Ranges, u32)> {
+    let mut models: Vec<(String, Ranges, u32)> = Vec::new();
     for (k, m) in raw.iter().enumerate() {
         let m = m.get_ref();
         let key = |f: &str| format!("motor-model[{}].{f}", k + 1);
@@ -226,7 +228,14 @@ fn validate_models(raw: &[Spanned<RawModel>], v: &mut V) -> Vec<(String, Ranges)
             kd_max: pos(&m.kd_max, "kd-max", v),
             t_max: pos(&m.t_max, "t-max", v),
         };
-        models.push((m.name.get_ref().clone(), r));
+        // The firmware's CAN timeout (set in its own setup menu, not over CAN): 0 is none.
+        // The bridge commands a holding motor every 20 ms, so a shorter one would let a
+        // holding motor go limp.
+        let can_timeout_ms = match &m.can_timeout_ms {
+            Some(t) if *t.get_ref() == 0 => 0,
+            _ => v.int(&m.can_timeout_ms, &key("can-timeout-ms"), 40, 60_000).unwrap_or(0) as u32,
+        };
+        models.push((m.name.get_ref().clone(), r, can_timeout_ms));
     }
     models
 }
@@ -236,7 +245,7 @@ fn validate_bus(
     k: usize,
     b: &Spanned<RawBus>,
     buses: &[Bus],
-    models: &[(String, Ranges)],
+    models: &[(String, Ranges, u32)],
     base: &Path,
     v: &mut V,
 ) -> Option<Bus> {
@@ -256,7 +265,7 @@ fn validate_bus(
             }
             Some(i) => i.get_ref().clone(),
             None => {
-                if !b.emulate && b.replay.is_none() {
+                if !b.emulate && b.replay.is_none() && b.slcan.is_none() {
                     v.err(
                         Some(span.clone()),
                         &key("interface"),
@@ -267,11 +276,40 @@ fn validate_bus(
             }
         };
         let bitrate = v.int(&b.bitrate, &key("bitrate"), 10_000, 1_000_000).unwrap_or(1_000_000) as u32;
+        let slcan = match &b.slcan {
+            Some(d) if d.get_ref().is_empty() => {
+                v.err(d.span(), &key("slcan"), "must be the adapter's tty (e.g. \"/dev/ttyACM0\")".into());
+                None
+            }
+            Some(d) if b.replay.is_some() => {
+                v.err(
+                    d.span(),
+                    &key("slcan"),
+                    "a replayed bus reads its log, not an adapter: set one of the two".into(),
+                );
+                None
+            }
+            Some(d) => {
+                if crate::slcan::bitrate_code(bitrate).is_none() {
+                    v.err(
+                        b.bitrate.as_ref().map(|x| x.span()).unwrap_or(d.span()),
+                        &key("bitrate"),
+                        format!(
+                            "a serial-line adapter runs at a standard bit rate ({}), got {bitrate}",
+                            crate::slcan::BITRATES.map(|r| r.to_string()).join(", ")
+                        ),
+                    );
+                }
+                Some(d.get_ref().clone())
+            }
+            None => None,
+        };
         CanLink {
             interface,
             bitrate,
             log: b.log.as_ref().map(|p| base.join(p.get_ref())),
             replay: b.replay.as_ref().map(|p| base.join(p.get_ref())),
+            slcan,
         }
     };
     let link = match b.protocol.get_ref().as_str() {
@@ -317,17 +355,17 @@ fn validate_bus(
         "mit" => {
             let can = can(v);
             let master_id = v.int(&b.master_id, &key("master-id"), 0, 0x7FF).unwrap_or(0) as u16;
-            let ranges = match &b.model {
+            let (ranges, can_timeout_ms) = match &b.model {
                 Some(m) => match models.iter().find(|x| &x.0 == m.get_ref()) {
-                    Some(x) => x.1,
+                    Some(x) => (x.1, x.2),
                     None => {
                         v.err(m.span(), &key("model"), format!("no [[motor-model]] is named `{}`", m.get_ref()));
-                        AK80_6
+                        (AK80_6, 0)
                     }
                 },
                 None => {
                     v.err(Some(span.clone()), &key("model"), "an MIT bus needs its motor model".into());
-                    AK80_6
+                    (AK80_6, 0)
                 }
             };
             let gain = |x: &Option<Spanned<f64>>, f: &str, max: f64, v: &mut V| -> f64 {
@@ -349,7 +387,7 @@ fn validate_bus(
             };
             let kp = gain(&b.kp, "kp", ranges.kp_max, v);
             let kd = gain(&b.kd, "kd", ranges.kd_max, v);
-            Link::Mit { can, master_id, ranges, kp, kd }
+            Link::Mit { can, master_id, ranges, kp, kd, can_timeout_ms }
         }
         other => {
             v.err(

@@ -102,4 +102,38 @@ max-rad = [1, 1, 1]
         let e = load(&src).unwrap_err();
         assert!(e.contains("bus[1].safe-state: quick-stop is a CiA 402 state"), "{e}");
     }
+
+    #[test]
+    fn a_can_bus_behind_a_serial_line_adapter_needs_a_standard_bit_rate() {
+        let src = format!("{CAN12}slcan = \"/dev/ttyACM0\"\n{}", legs(1, "can0"));
+        let hw = load(&src).unwrap();
+        let Link::Canopen { can, .. } = &hw.buses[0].link else { panic!("canopen") };
+        assert_eq!(can.slcan.as_deref(), Some("/dev/ttyACM0"));
+        let src = format!("{}slcan = \"/dev/ttyACM0\"\n{}", CAN12.replace("1000000", "83333"), legs(1, "can0"));
+        let e = load(&src).unwrap_err();
+        assert!(e.contains("hw.toml:8:11: bus[1].bitrate: a serial-line adapter runs at a standard bit rate"), "{e}");
+        let src = format!("{CAN12}slcan = \"/dev/ttyACM0\"\nreplay = \"can0.log\"\n{}", legs(1, "can0"));
+        let e = load(&src).unwrap_err();
+        assert!(e.contains("hw.toml:9:9: bus[1].slcan: a replayed bus reads its log"), "{e}");
+    }
+
+    #[test]
+    fn an_mit_motor_models_can_timeout_must_outlast_the_bridges_hold_cycle() {
+        let model =
+            "[[motor-model]]\nname = \"M\"\np-max-rad = 12.5\nv-max-rad-s = 50\nkp-max = 500\nkd-max = 5\nt-max = 18\n";
+        let mit = CAN12.replace("protocol = \"canopen\"", "protocol = \"mit\"\nmodel = \"M\"\nkp = 1.0\nkd = 0.1");
+        let with = |t: &str| format!("{mit}{}{model}{t}", legs(1, "can0"));
+        let timeout = |hw: &Hardware| match hw.buses[0].link {
+            Link::Mit { can_timeout_ms, .. } => can_timeout_ms,
+            _ => panic!("mit"),
+        };
+        assert_eq!(timeout(&load(&with("")).unwrap()), 0, "none unless declared");
+        assert_eq!(timeout(&load(&with("can-timeout-ms = 100\n")).unwrap()), 100);
+        assert_eq!(timeout(&load(&with("can-timeout-ms = 0\n")).unwrap()), 0);
+        let src = with("can-timeout-ms = 20\n");
+        let line = src.lines().position(|l| l.starts_with("can-timeout-ms")).unwrap() + 1;
+        let e = load(&src).unwrap_err();
+        let want = format!("hw.toml:{line}:18: motor-model[1].can-timeout-ms: must be from 40 to 60000, got 20");
+        assert!(e.contains(&want), "{e}");
+    }
 }

@@ -37,6 +37,9 @@ enum CanKind {
         watch_ms: u16,
         heartbeat_every: u32,
         since_own_heartbeat: u32,
+        /// When the last one was sent: on a bus whose drives watch it, it is clocked by
+        /// time, not by cycles (a holding bridge cycles every 20 ms, not at loop-hz).
+        own_heartbeat_at: Option<Instant>,
     },
     Mit {
         master: u16,
@@ -57,6 +60,7 @@ impl CanBus {
                 watch_ms: if b.emulate { 0 } else { (*heartbeat_timeout_ms).min(u16::MAX as u32) as u16 },
                 heartbeat_every: ((*heartbeat_ms as f64 * 1e-3 * loop_hz).round() as u32).max(1),
                 since_own_heartbeat: u32::MAX,
+                own_heartbeat_at: None,
                 state: vec![DriveState::NotReadyToSwitchOn; n],
                 since_heartbeat: vec![0; n],
                 not_enabled: vec![0; n],
@@ -88,7 +92,7 @@ impl CanBus {
 
     fn sdo(&mut self, node: u8, f: Frame) -> Result<SdoReply, String> {
         self.t.send(&f).map_err(|e| bus_err(&self.bus.name, e))?;
-        let deadline = Instant::now() + self.timeout * 10;
+        let deadline = Instant::now() + (self.timeout * 10).max(super::SETUP_WAIT);
         while Instant::now() < deadline {
             if let Some(g) = self.t.recv(self.timeout).map_err(|e| bus_err(&self.bus.name, e))? {
                 if let Some(r) = canopen::parse_sdo(node, &g) {
@@ -137,7 +141,7 @@ impl CanBus {
                 let (master, ranges) = (*master, *ranges);
                 for s in &slots {
                     self.t.send(&mit::enter_motor_mode(s.id)).map_err(|e| bus_err(&self.bus.name, e))?;
-                    let deadline = Instant::now() + self.timeout * 10;
+                    let deadline = Instant::now() + (self.timeout * 10).max(super::SETUP_WAIT);
                     let mut found = false;
                     while !found && Instant::now() < deadline {
                         match self.t.recv(self.timeout).map_err(|e| bus_err(&self.bus.name, e))? {
@@ -203,10 +207,26 @@ impl CanBus {
         }
         self.got.iter_mut().for_each(|g| *g = false);
         // The master's own heartbeat, every heartbeat-ms (from the first cycle on).
-        if let CanKind::Canopen { master_node, heartbeat_every, since_own_heartbeat, .. } = &mut self.kind {
+        if let CanKind::Canopen {
+            master_node,
+            heartbeat_every,
+            since_own_heartbeat,
+            own_heartbeat_at,
+            watch_ms,
+            heartbeat_ms,
+            ..
+        } = &mut self.kind
+        {
             *since_own_heartbeat = since_own_heartbeat.saturating_add(1);
-            if *since_own_heartbeat >= *heartbeat_every {
+            let now = Instant::now();
+            let due = match (*watch_ms, *own_heartbeat_at) {
+                (0, _) => *since_own_heartbeat >= *heartbeat_every,
+                (_, None) => true,
+                (_, Some(t)) => now.duration_since(t) >= Duration::from_millis(*heartbeat_ms as u64),
+            };
+            if due {
                 *since_own_heartbeat = 0;
+                *own_heartbeat_at = Some(now);
                 let f = canopen::heartbeat(*master_node, canopen::nmt_state::OPERATIONAL);
                 self.t.send(&f).map_err(|e| self.link_failed(e))?;
             }
@@ -353,6 +373,9 @@ impl BusMaster for CanBus {
     fn log_dropped(&self) -> u64 {
         self.t.log_dropped()
     }
+    fn refused(&self) -> u64 {
+        self.t.refused()
+    }
     fn stop(&mut self, state: SafeState, hold: &Axes) -> Result<(), String> {
         let name = self.bus.name.clone();
         let slots = self.bus.slots.clone();
@@ -376,7 +399,7 @@ impl BusMaster for CanBus {
                     SafeState::QuickStop => matches!(d, DriveState::QuickStopActive | DriveState::SwitchOnDisabled),
                 };
                 let mut reached = vec![false; slots.len()];
-                let deadline = Instant::now() + self.timeout * 10;
+                let deadline = Instant::now() + (self.timeout * 10).max(super::SETUP_WAIT);
                 while reached.iter().any(|r| !r) {
                     let wait = deadline.saturating_duration_since(Instant::now());
                     let Some(f) = self.t.recv(wait).map_err(|e| bus_err(&name, e))? else { break };

@@ -78,22 +78,10 @@ impl DxlBus {
         self.port.write_all(self.pkt.bytes())
     }
 
-    /// Waits until bytes can be read or `deadline` passes, to the microsecond (a timed-out read of the serial
-    /// port would build an error message: allocate).
+    /// Waits until bytes can be read or `deadline` passes.
     fn readable_before(&self, deadline: Instant) -> bool {
         use std::os::fd::AsRawFd;
-        let left = deadline.saturating_duration_since(Instant::now());
-        let mut fd = libc::pollfd { fd: self.port.as_raw_fd(), events: libc::POLLIN, revents: 0 };
-        // ppoll, not poll: a timeout of microseconds (poll rounds up to whole milliseconds,
-        // which at 500 Hz is half a period).
-        let ts = libc::timespec {
-            tv_sec: left.as_secs().min(i32::MAX as u64) as libc::time_t,
-            tv_nsec: left.subsec_nanos() as libc::c_long,
-        };
-        // SAFETY: one valid pollfd for the port's open descriptor and a valid timespec, both
-        // for the call only; no signal mask is passed.
-        let n = unsafe { libc::ppoll(&mut fd, 1, &ts, std::ptr::null()) };
-        n > 0 && fd.revents & libc::POLLIN != 0
+        crate::serial::readable_before(self.port.as_raw_fd(), deadline)
     }
 
     /// The next byte from the port, waiting until `deadline` for one. Bytes read past a
@@ -127,7 +115,7 @@ impl DxlBus {
     fn transact(&mut self, id: u8) -> Result<(), String> {
         self.parser.reset();
         self.send().map_err(|e| bus_err(&self.bus.name, e))?;
-        let deadline = Instant::now() + self.timeout * 4;
+        let deadline = Instant::now() + (self.timeout * 4).max(super::SETUP_WAIT);
         while let Some(b) = self.next_byte(deadline) {
             match self.parser.push(b, &mut self.rx) {
                 Some(Ok(())) if self.rx.id == id => {

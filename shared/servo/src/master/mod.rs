@@ -11,6 +11,11 @@ use wavecrab_gait::MAX_LEGS;
 
 use crate::kinematics::AXES;
 
+/// How long bring-up and shutdown wait for a device's answer at the least, whatever the
+/// bus's `timeout-us`: they run outside the control loop, and a device slow to answer then
+/// is not a failed cycle (a loaded machine may leave an emulator unscheduled for a while).
+pub const SETUP_WAIT: std::time::Duration = std::time::Duration::from_millis(100);
+
 /// One value per actuator of every leg (counts, or the protocol's units).
 pub type Axes = [[f64; AXES]; MAX_LEGS];
 
@@ -117,6 +122,10 @@ pub trait BusMaster {
     }
     /// Frames missing from the bus's candump log.
     fn log_dropped(&self) -> u64 {
+        0
+    }
+    /// Frames the bus's adapter refused to send.
+    fn refused(&self) -> u64 {
         0
     }
     /// Leaves every device in `state` as the bridge stops, `hold` being the actuator values
