@@ -822,3 +822,63 @@ fn an_ipc_failure_in_the_bridge_loop_is_a_safe_hold_not_an_exit() {
     }
     assert!(common::pid_of(&instance, "wavecrab-servo-bridge").is_some(), "the bridge did not exit");
 }
+
+#[test]
+fn an_ipc_failure_in_the_coordinator_or_the_monitor_stops_the_gait_and_neither_exits() {
+    // Real time at 5x the wall clock (a 0.4 ms period): tick 1000 is 2 s of gait time.
+    for (who, process, code) in [
+        ("coordinator", process::COORDINATOR, "wavecrab-coordinator"),
+        ("contact-monitor", process::CONTACT_MONITOR, "wavecrab-contact-monitor"),
+    ] {
+        let instance = inst(&format!("f-ipc-{}", who.len()));
+        let scen = scenario("flat").display().to_string();
+        let rec = tmp(&format!("{instance}.mcap"));
+        let fault = args(&["--fault-ipc-after", "1000"]);
+        let with = |service: &str, mut a: Vec<String>| {
+            if service == who {
+                a.extend(fault.clone());
+                a
+            } else {
+                a
+            }
+        };
+        let coordinator = args(&["--scenario", &scen, "--time-scale", "5", "--priority", "0", "--no-mlock"]);
+        let mut svc = Services::new(
+            &instance,
+            &[
+                logger(rec.as_path(), &scen),
+                ("servo-bridge", vec!["--scenario".into(), scen.clone()]),
+                ("contact-monitor", with("contact-monitor", vec![])),
+                ("coordinator", with("coordinator", coordinator)),
+            ],
+        );
+        let watch = Watch::new(&instance);
+        svc.start_all(&watch);
+        let t = Duration::from_secs(30);
+        // The failing process reports why and counts the failure...
+        let s = watch.wait_for(&format!("{who}: the IPC failure"), t, |s| {
+            s.health_of(process).is_some_and(|h| h.state == state::FAULT && h.reason == reason::IPC_FAILED)
+        });
+        assert_eq!(s.health_of(process).unwrap().ipc_errors, 1, "{who}");
+        // ...and the gait stops (the coordinator stops it itself; a monitor that sends no
+        // more contact batches trips the coordinator's feedback watch), at a four-leg stance.
+        // (Mode 3: halted, as by an operator's stop.)
+        let s = watch.wait_for(&format!("{who}: the gait stops"), t, |s| s.setpoints.is_some_and(|p| p.mode == 3));
+        let sp = s.setpoints.unwrap();
+        assert!((0..4).all(|i| sp.leg_state[i] == 0), "{who}: stopped with every foot on the ground: {sp:?}");
+        if who == "contact-monitor" {
+            watch.wait_for("the coordinator names the lost feedback", t, |s| {
+                coordinator_state(s) == Some((state::HOLDING, reason::NO_FEEDBACK))
+            });
+        }
+        // It stays stopped, and no process exited.
+        std::thread::sleep(Duration::from_millis(500));
+        let s = watch.now();
+        assert_eq!(s.setpoints.map(|p| p.mode), Some(3), "{who}: still stopped");
+        for exe in [code, "wavecrab-coordinator", "wavecrab-servo-bridge", "wavecrab-contact-monitor"] {
+            assert!(common::pid_of(&instance, exe).is_some(), "{who}: {exe} did not exit");
+        }
+        assert_ne!(bridge_state(&s).map(|b| b.0), Some(state::FAULT), "{who}: the bridge did not fault");
+        drop(svc);
+    }
+}

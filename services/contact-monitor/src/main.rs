@@ -27,6 +27,9 @@ struct Args {
     /// Tracking error that means a foot landed, mm (0: off).
     #[arg(long, default_value_t = 2.0)]
     tracking_mm: f64,
+    /// Test aid: report the publish of this contact batch (counted from 1) as failed (0: never).
+    #[arg(long, default_value_t = 0, hide = true)]
+    fault_ipc_after: u64,
 }
 
 // Counts the loop's heap allocations after warm-up (reported on the health topic; must be 0).
@@ -86,6 +89,28 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         return Ok(code);
     }
     let (heartbeat, supervisor) = wavecrab_service::supervise("contact-monitor", &stop)?;
+    // An IPC call of the loop failed: counted, and no contact batch is sent from then on (a
+    // lost batch could hide a touch-down), so the coordinator's feedback watch stops the gait
+    // at the next four-leg stance. The process goes on, reporting why, until restarted.
+    let mut ipc_failed = false;
+    macro_rules! ipc {
+        ($call:expr, $otherwise:expr) => {
+            match $call {
+                Ok(v) => v,
+                Err(e) => {
+                    if !ipc_failed {
+                        tracing::error!("{e}: no more contact batches; the coordinator stops the gait");
+                    }
+                    ipc_failed = true;
+                    health.ipc_errors += 1;
+                    health.state = state::FAULT;
+                    health.reason = reason::IPC_FAILED;
+                    heartbeat.set_reason(reason::IPC_FAILED);
+                    $otherwise
+                }
+            }
+        };
+    }
     while !wavecrab_rt::terminated(&stop) {
         heartbeat.beat();
         if last_health.elapsed() >= Duration::from_millis(100) {
@@ -93,17 +118,18 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             health.loop_allocations = wavecrab_rt::alloc_count::allocations();
             health.reconnect_allocations = wavecrab_rt::alloc_count::housekeeping_allocations();
             health.reconnect_max_ns = reconnect_max_ns;
-            health_pub.send(&health)?;
+            ipc!(health_pub.send(&health), ());
             last_health = Instant::now();
         }
-        feedback_sub.wait(Duration::from_millis(20))?;
+        // A wait that fails must not leave the loop spinning at its priority.
+        ipc!(feedback_sub.wait(Duration::from_millis(20)), std::thread::sleep(Duration::from_millis(20)));
         // Connect to peers that joined or restarted first (allocates, counted apart).
-        let took_ns = reconnect(&[&feedback_sub, &setpoints_sub, &contacts_pub, &health_pub])?;
+        let took_ns = ipc!(reconnect(&[&feedback_sub, &setpoints_sub, &contacts_pub, &health_pub]), 0);
         reconnect_max_ns = reconnect_max_ns.max(took_ns);
-        while let Some(sp) = setpoints_sub.try_recv()? {
+        while let Some(sp) = ipc!(setpoints_sub.try_recv(), None) {
             mon.setpoints(&sp);
         }
-        while let Some(fb) = feedback_sub.try_recv()? {
+        while let Some(fb) = ipc!(feedback_sub.try_recv(), None) {
             if fb.version != VERSION {
                 invalid += 1;
                 continue;
@@ -111,7 +137,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             if fb.tick == last_batch.tick && fb.run_id == last_batch.run_id && health.iterations > 0 {
                 // The same feedback again (the bridge answered a re-sent tick): answer with
                 // the same batch, without counting the sample twice.
-                contacts_pub.send(&last_batch)?;
+                if !ipc_failed {
+                    ipc!(contacts_pub.send(&last_batch), ());
+                }
                 continue;
             }
             if fb.holding != 0 {
@@ -120,7 +148,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 continue;
             }
             // The setpoints of this tick normally arrived before its feedback.
-            while let Some(sp) = setpoints_sub.try_recv()? {
+            while let Some(sp) = ipc!(setpoints_sub.try_recv(), None) {
                 mon.setpoints(&sp);
             }
             let mut batch = mon.feedback(&fb);
@@ -128,9 +156,17 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             batch.source_id = source_id;
             batch_seq += 1;
             batch.seq = batch_seq;
-            contacts_pub.send(&batch)?;
+            let sent = if args.fault_ipc_after > 0 && batch_seq == args.fault_ipc_after {
+                let what = "scripted fault (--fault-ipc-after)".to_owned();
+                Err(wavecrab_messages::ipc::IpcError { service: contacts_pub.name().to_owned(), what })
+            } else if ipc_failed {
+                Ok(())
+            } else {
+                contacts_pub.send(&batch)
+            };
+            ipc!(sent, ());
             last_batch = batch;
-            if mon.det.stuck_legs != 0 {
+            if mon.det.stuck_legs != 0 && !ipc_failed {
                 health.reason = reason::SENSOR_STUCK;
                 heartbeat.set_reason(reason::SENSOR_STUCK);
             }

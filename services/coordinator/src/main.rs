@@ -59,6 +59,9 @@ struct Args {
     /// Stop after this many ticks (0: run until terminated).
     #[arg(long, default_value_t = 0)]
     max_ticks: u64,
+    /// Test aid: report the setpoints publish of this tick as failed (0: never).
+    #[arg(long, default_value_t = 0, hide = true)]
+    fault_ipc_after: u64,
     #[command(flatten)]
     rt: wavecrab_service::RtArgs,
     /// With no feedback answered by the contact monitor for this many periods, stop the
@@ -299,6 +302,23 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         args.feedback_timeout_periods.max((0.1 * args.tick_hz * args.time_scale).ceil() as u64);
     let mut fault_stopped = false;
     let mut operator_stopped = false;
+    // An IPC call of the loop failed (counted): the gait stops at the next four-leg stance and
+    // stays stopped until the coordinator is restarted; the loop goes on (the bridge keeps
+    // its setpoints, or holds by its dead-man when they stop coming).
+    let mut ipc_errors = 0u64;
+    let mut ipc_failed = false;
+    let mut ipc_stopped = false;
+    macro_rules! ipc {
+        ($call:expr) => {
+            if let Err(e) = $call {
+                if !ipc_failed {
+                    tracing::error!("{e}: the gait stops at the next four-leg stance");
+                }
+                ipc_failed = true;
+                ipc_errors += 1;
+            }
+        };
+    }
     // Housekeeping, before a tick's work: connect to peers that joined or restarted (this
     // maps their shared memory and allocates, counted apart), so that the tick's sends and
     // receives find nothing new to connect.
@@ -306,14 +326,17 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     // The contact batches that came in, into this tick's inputs.
     macro_rules! take_contacts {
         ($n:ident) => {
-            drain(&contacts_sub, run_id, &mut inputs, &mut $n, &mut last_batch, &mut dropped)?
+            ipc!(drain(&contacts_sub, run_id, &mut inputs, &mut $n, &mut last_batch, &mut dropped))
         };
     }
     macro_rules! housekeep {
         () => {{
             let ports: [&dyn Port; 6] =
                 [&setpoints_pub, &events_pub, &health_pub, &config_pub, &contacts_sub, &feedback_sub];
-            reconnect_max_ns = reconnect_max_ns.max(reconnect(&ports)?);
+            match reconnect(&ports) {
+                Ok(ns) => reconnect_max_ns = reconnect_max_ns.max(ns),
+                Err(e) => ipc!(Err::<(), _>(e)),
+            }
         }};
     }
     let result = loop {
@@ -343,7 +366,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                     // out a tick once and answers a re-sent one with the same feedback; a
                     // recording holds the repeat, which replay takes as one sample.
                     housekeep!();
-                    setpoints_pub.send(&last_sent)?;
+                    ipc!(setpoints_pub.send(&last_sent));
                 }
                 if waited > 1_500_000 {
                     break;
@@ -394,7 +417,20 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             applied.1[n_applied] = value;
             n_applied += 1;
         }
-        if watch_feedback {
+        if ipc_failed && !ipc_stopped && n_applied + 2 <= applied.0.len() {
+            // Recorded like the feedback watch's stop (replay sees it); never lifted.
+            ipc_stopped = true;
+            fault_stopped = true;
+            walk.engine_mut().assume_ground(true);
+            walk.engine_mut().request_stop();
+            applied.0[n_applied] = command_kind::ASSUME_GROUND;
+            applied.1[n_applied] = 1.0;
+            applied.0[n_applied + 1] = command_kind::STOP;
+            n_applied += 2;
+            health.reason = reason::IPC_FAILED;
+            heartbeat.set_reason(reason::IPC_FAILED);
+        }
+        if watch_feedback && !ipc_stopped {
             // No feedback answered for the timeout: the bridge or the monitor is gone or
             // hung. Stop at the next four-leg stance (recorded as a stop: replay sees it).
             // It walks blind to that stance: transfers end in on-time touch-downs. Both the
@@ -436,7 +472,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         sp.contacts_through_tick = last_batch;
         sp.commands_applied = applied.0;
         sp.command_values = applied.1;
-        setpoints_pub.send(&sp)?;
+        if args.fault_ipc_after > 0 && tick == args.fault_ipc_after {
+            let what = "scripted fault (--fault-ipc-after)".to_owned();
+            ipc!(Err::<(), _>(wavecrab_messages::ipc::IpcError { service: setpoints_pub.name().to_owned(), what }));
+        } else {
+            ipc!(setpoints_pub.send(&sp));
+        }
         last_sent = sp;
         if end_tick.is_none()
             && (args.end_cycles.is_some_and(|c| out.gait_time > c)
@@ -456,10 +497,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             let mut m = GaitEvent::from_event(tick, e);
             m.seq = event_seq;
             m.run_id = run_id;
-            events_pub.send(&m)?;
+            ipc!(events_pub.send(&m));
         }
         if tick.is_multiple_of(config_every) {
-            config_pub.send(&config)?;
+            ipc!(config_pub.send(&config));
         }
         if tick.is_multiple_of(health_every) {
             health.tick = tick;
@@ -469,12 +510,15 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             health.loop_allocations = alloc_count::allocations();
             health.reconnect_allocations = alloc_count::housekeeping_allocations();
             health.reconnect_max_ns = reconnect_max_ns;
-            health.state = if fault_stopped || walk.output().mode == wavecrab_gait::GaitMode::Halted {
+            health.ipc_errors = ipc_errors;
+            health.state = if ipc_stopped {
+                state::FAULT
+            } else if fault_stopped || walk.output().mode == wavecrab_gait::GaitMode::Halted {
                 state::HOLDING
             } else {
                 state::RUNNING
             };
-            health_pub.send(&health)?;
+            ipc!(health_pub.send(&health));
         }
     };
     alloc_count::stop_counting();

@@ -200,6 +200,14 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                         l.busy_s / period_s * 100.0,
                         hw.max_bus_load * 100.0
                     );
+                    let (lo_s, hi_s) = hw.timeout_range_s(k);
+                    println!(
+                        "bus `{}`: answer timeout {:.0} us (a cycle with one failing device fits with {:.0} to {:.0} us)",
+                        hw.buses[k].name,
+                        hw.buses[k].timeout_s * 1e6,
+                        (lo_s * 1e6).ceil(),
+                        (hi_s * 1e6).floor()
+                    );
                 }
                 println!("{}: fits the scenario's gait", path.display());
                 return Ok(ExitCode::SUCCESS);

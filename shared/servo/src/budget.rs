@@ -48,6 +48,12 @@ pub fn canopen(drives: usize, bitrate: u32, period_s: f64, heartbeat_s: f64) -> 
     Load { frames: 1 + 2 * drives as u32, bits, busy_s: bits / bitrate as f64 }
 }
 
+/// The wire time of the answers a CAN cycle waits for in one window, s: a TPDO1 (8 bytes)
+/// per CANopen drive after the SYNC, or a reply (6 bytes) per MIT motor after the commands.
+pub fn can_answers_s(devices: usize, answer_len: usize, bitrate: u32) -> f64 {
+    (devices as u32 * frame_bits_worst(answer_len)) as f64 / bitrate as f64
+}
+
 /// A bus of MIT-protocol motors: a command (8 bytes) and a reply (6 bytes) per motor.
 pub fn mit(motors: usize, bitrate: u32) -> Load {
     let bits = (motors as u32 * (frame_bits_worst(8) + frame_bits_worst(6))) as f64;

@@ -233,7 +233,7 @@ impl Hardware {
     /// must fit in `max-bus-load` of the period twice over: as it is meant to run, and in the
     /// worst case the bridge is built to ride through, one device failing in it (on
     /// Dynamixel: a whole `timeout-us` waited for its missing answer, and one retry of it,
-    /// which may time out too).
+    /// which may time out too; on CAN: the whole answer window of `timeout-us`).
     pub fn over_budget(&self, k: usize) -> Option<String> {
         let l = self.load_of(k);
         let period_s = 1.0 / self.loop_hz;
@@ -265,24 +265,64 @@ impl Hardware {
                 l.bits,
             ));
         }
-        // CAN cycles wait once per cycle (CANopen: one window after the SYNC) or per device
-        // without retries (MIT); their worst case is not checked yet.
-        let Link::Dynamixel { baud, parity, stop_bits, return_delay_us, .. } = &b.link else { return None };
-        let (waits, why) = (2.0, "its missed answer and its one retry");
-        let retry_s = budget::dynamixel_retry_s(*baud, *parity, *stop_bits, *return_delay_us as f64 * 1e-6);
-        let worst = l.busy_s + waits * b.timeout_s + retry_s;
-        if worst <= allowed {
+        let (lo_s, hi_s) = self.timeout_range_s(k);
+        if b.timeout_s >= lo_s && b.timeout_s <= hi_s {
             return None;
         }
-        let most_us = ((allowed - l.busy_s - retry_s) / waits * 1e6).floor().max(0.0);
-        Some(format!(
-            "{n} {what} on {on}: a cycle in which one of them fails needs {:.2} ms ({:.2} ms on the wire at {rate}, \
-             {waits} x timeout-us {:.0} us for {why}, {:.3} ms for the retry's exchange); {loop_allows}: timeout-us \
-             can be at most {most_us:.0} us here",
-            worst * 1e3,
-            l.busy_s * 1e3,
-            b.timeout_s * 1e6,
-            retry_s * 1e3,
-        ))
+        let range = if lo_s > 0.0 {
+            format!("from {:.0} (the answers' wire time) to {:.0} us", (lo_s * 1e6).ceil(), (hi_s * 1e6).floor())
+        } else {
+            format!("at most {:.0} us", (hi_s * 1e6).floor().max(0.0))
+        };
+        let t_us = b.timeout_s * 1e6;
+        Some(match &b.link {
+            Link::Dynamixel { baud, parity, stop_bits, return_delay_us, .. } => {
+                let retry_s = budget::dynamixel_retry_s(*baud, *parity, *stop_bits, *return_delay_us as f64 * 1e-6);
+                format!(
+                    "{n} {what} on {on}: a cycle in which one of them fails needs {:.2} ms ({:.2} ms on the wire at \
+                     {rate}, 2 x timeout-us {t_us:.0} us for its missed answer and its one retry, {:.3} ms for the \
+                     retry's exchange); {loop_allows}: timeout-us can be {range} here",
+                    (l.busy_s + 2.0 * b.timeout_s + retry_s) * 1e3,
+                    l.busy_s * 1e3,
+                    retry_s * 1e3,
+                )
+            }
+            _ if b.timeout_s < lo_s => format!(
+                "{n} {what} on {on}: timeout-us {t_us:.0} us is shorter than their answers take on the wire at {rate} \
+                 ({:.0} us): no cycle could complete",
+                lo_s * 1e6
+            ),
+            _ => {
+                let sent_s = allowed - hi_s;
+                format!(
+                    "{n} {what} on {on}: a cycle in which one of them fails needs {:.2} ms ({:.2} ms of frames sent at \
+                     {rate}, then the whole timeout-us {t_us:.0} us waited for the answers); {loop_allows}: timeout-us \
+                     can be {range} here",
+                    (sent_s + b.timeout_s) * 1e3,
+                    sent_s * 1e3,
+                )
+            }
+        })
+    }
+
+    /// The answer timeouts bus `k` can have, s: the least a cycle needs (a CAN bus waits for
+    /// every answer in one window, which must hold their wire time) and the most with which a
+    /// cycle where one device fails still fits in `max-bus-load` of the period (Dynamixel: its
+    /// missed answer and its one retry each wait a timeout; CAN: the whole window is waited).
+    pub fn timeout_range_s(&self, k: usize) -> (f64, f64) {
+        let l = self.load_of(k);
+        let allowed = self.max_bus_load / self.loop_hz;
+        let n = self.devices_on(k);
+        match &self.buses[k].link {
+            Link::Dynamixel { baud, parity, stop_bits, return_delay_us, .. } => {
+                let retry_s = budget::dynamixel_retry_s(*baud, *parity, *stop_bits, *return_delay_us as f64 * 1e-6);
+                (0.0, (allowed - l.busy_s - retry_s) / 2.0)
+            }
+            Link::Canopen { can, .. } | Link::Mit { can, .. } => {
+                let len = if matches!(self.buses[k].link, Link::Canopen { .. }) { 8 } else { 6 };
+                let answers_s = budget::can_answers_s(n, len, can.bitrate);
+                (answers_s, allowed - (l.busy_s - answers_s))
+            }
+        }
     }
 }

@@ -182,7 +182,7 @@ impl Hardware {
             }
         }
         let sensor = validate_sensor(&raw.sensor, src, file, &mut v);
-        let hw = Hardware {
+        let mut hw = Hardware {
             sensor,
             name: raw.name.unwrap_or_else(|| {
                 Path::new(file).file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
@@ -194,6 +194,18 @@ impl Hardware {
             legs,
         };
         let _ = raw.description;
+        if v.errors.is_empty() {
+            // No timeout-us: the longest that fits (a cycle with one failing device still in
+            // budget), 2 ms at most.
+            for (k, b) in raw.bus.iter().enumerate() {
+                if b.get_ref().timeout_us.is_none() {
+                    let (lo, hi) = hw.timeout_range_s(k);
+                    if hi >= lo {
+                        hw.buses[k].timeout_s = hi.min(2e-3);
+                    }
+                }
+            }
+        }
         if v.errors.is_empty() {
             for (k, b) in raw.bus.iter().enumerate() {
                 if let Some(e) = hw.over_budget(k) {
@@ -255,6 +267,7 @@ fn validate_bus(
     if buses.iter().any(|x: &Bus| &x.name == b.name.get_ref()) {
         v.err(b.name.span(), &key("name"), format!("`{}` names two buses", b.name.get_ref()));
     }
+    // Without it, the longest that fits the bus budget, once the whole description is read.
     let timeout_us = v.int(&b.timeout_us, &key("timeout-us"), 10, 1_000_000).unwrap_or(2000);
     let max_failures = v.int(&b.max_failures, &key("max-failures"), 1, 1000).unwrap_or(5) as u32;
     let can = |v: &mut V| -> CanLink {

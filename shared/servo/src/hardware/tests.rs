@@ -136,4 +136,27 @@ max-rad = [1, 1, 1]
         let want = format!("hw.toml:{line}:18: motor-model[1].can-timeout-ms: must be from 40 to 60000, got 20");
         assert!(e.contains(&want), "{e}");
     }
+
+    #[test]
+    fn a_can_answer_window_must_hold_the_answers_and_fit_the_period_with_them() {
+        // One leg: three drives at 1 Mbit/s, the whole 2 ms period allowed. The three TPDOs take
+        // 405 us on the wire at worst-case stuffing; the SYNC, RPDOs and heartbeats 405.2 us.
+        let hw = load(&format!("{CAN12}{}", legs(1, "can0"))).unwrap();
+        let (lo, hi) = hw.timeout_range_s(0);
+        assert!((lo - 405e-6).abs() < 1e-9 && (hi - (2e-3 - 405.2e-6)).abs() < 1e-9, "{lo} {hi}");
+        assert_eq!(hw.buses[0].timeout_s, hi, "without timeout-us: the longest that fits");
+        let with = |us: u32| format!("{CAN12}timeout-us = {us}\n{}", legs(1, "can0"));
+        assert_eq!(load(&with(1500)).unwrap().buses[0].timeout_s, 1.5e-3);
+        let e = load(&with(1700)).unwrap_err();
+        assert!(
+            e.contains("hw.toml:4:1: bus[1]: 3 drives on can0: a cycle in which one of them fails needs 2.11 ms")
+                && e.contains("timeout-us can be from 405 (the answers' wire time) to 1594 us here"),
+            "{e}"
+        );
+        let e = load(&with(300)).unwrap_err();
+        assert!(
+            e.contains("timeout-us 300 us is shorter than their answers take on the wire at 1 Mbit/s (405 us)"),
+            "{e}"
+        );
+    }
 }
