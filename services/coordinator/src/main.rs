@@ -417,9 +417,22 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             applied.1[n_applied] = value;
             n_applied += 1;
         }
-        if ipc_failed && !ipc_stopped && n_applied + 2 <= applied.0.len() {
-            // Recorded like the feedback watch's stop (replay sees it); never lifted.
-            ipc_stopped = true;
+        // No feedback answered for the timeout (the bridge or the monitor is gone or hung), or
+        // an IPC failure of this loop: stop at the next four-leg stance, walking blind to it
+        // (transfers end in on-time touch-downs). The stop and the blind mode are recorded as
+        // engine inputs (replay sees them). A returning feedback lifts the first, never the
+        // second.
+        let silent = watch_feedback && tick.saturating_sub(last_batch) > feedback_timeout_ticks;
+        let stop_for = if ipc_failed && !ipc_stopped {
+            Some(reason::IPC_FAILED)
+        } else if silent && !fault_stopped {
+            Some(reason::NO_FEEDBACK)
+        } else {
+            None
+        };
+        let room = n_applied + 2 <= applied.0.len();
+        if let (Some(why), true) = (stop_for, room) {
+            ipc_stopped |= why == reason::IPC_FAILED;
             fault_stopped = true;
             walk.engine_mut().assume_ground(true);
             walk.engine_mut().request_stop();
@@ -427,39 +440,21 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             applied.1[n_applied] = 1.0;
             applied.0[n_applied + 1] = command_kind::STOP;
             n_applied += 2;
-            health.reason = reason::IPC_FAILED;
-            heartbeat.set_reason(reason::IPC_FAILED);
-        }
-        if watch_feedback && !ipc_stopped {
-            // No feedback answered for the timeout: the bridge or the monitor is gone or
-            // hung. Stop at the next four-leg stance (recorded as a stop: replay sees it).
-            // It walks blind to that stance: transfers end in on-time touch-downs. Both the
-            // stop and the blind mode are recorded as engine inputs (replay sees them).
-            let silent = tick.saturating_sub(last_batch) > feedback_timeout_ticks;
-            if silent && !fault_stopped && n_applied + 2 <= applied.0.len() {
-                fault_stopped = true;
-                walk.engine_mut().assume_ground(true);
-                walk.engine_mut().request_stop();
-                applied.0[n_applied] = command_kind::ASSUME_GROUND;
-                applied.1[n_applied] = 1.0;
-                applied.0[n_applied + 1] = command_kind::STOP;
-                n_applied += 2;
-                health.reason = reason::NO_FEEDBACK;
-                heartbeat.set_reason(reason::NO_FEEDBACK);
-            } else if !silent && fault_stopped && n_applied + 2 <= applied.0.len() {
-                fault_stopped = false;
-                walk.engine_mut().assume_ground(false);
-                applied.0[n_applied] = command_kind::ASSUME_GROUND;
-                applied.1[n_applied] = 0.0;
+            health.reason = why;
+            heartbeat.set_reason(why);
+        } else if stop_for.is_none() && watch_feedback && !silent && fault_stopped && !ipc_stopped && room {
+            fault_stopped = false;
+            walk.engine_mut().assume_ground(false);
+            applied.0[n_applied] = command_kind::ASSUME_GROUND;
+            applied.1[n_applied] = 0.0;
+            n_applied += 1;
+            if !operator_stopped {
+                walk.engine_mut().request_start();
+                applied.0[n_applied] = command_kind::START;
                 n_applied += 1;
-                if !operator_stopped {
-                    walk.engine_mut().request_start();
-                    applied.0[n_applied] = command_kind::START;
-                    n_applied += 1;
-                }
-                health.reason = reason::NONE;
-                heartbeat.set_reason(reason::NONE);
             }
+            health.reason = reason::NONE;
+            heartbeat.set_reason(reason::NONE);
         }
         let _ = n_applied;
         if tick == warmup_ticks {
