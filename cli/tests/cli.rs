@@ -185,6 +185,11 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
             names.push(format!("delivery.{t}.{m}"));
         }
     }
+    names.push("wire.fake_cycle".to_owned());
+    for b in ["dynamixel_pty", "canopen_memory", "mit_memory"] {
+        names.push(format!("wire.{b}"));
+        names.push(format!("bus_cycle.{b}"));
+    }
     let metrics = v["metrics"].as_object().unwrap();
     for n in &names {
         let m = &metrics.get(n).unwrap_or_else(|| panic!("metric {n} missing: {metrics:?}"));

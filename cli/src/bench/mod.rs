@@ -245,13 +245,20 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
             ),
             None => None,
         };
-        let ns = wavecrab_servo_bridge::bench::wire_latency_ns(hw, &scenario, args.tick_hz, wire_n)
+        let is_bus = hw.is_some();
+        let c = wavecrab_servo_bridge::bench::backend_cycles(hw, &scenario, args.tick_hz, wire_n)
             .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
-        let mut h = histogram();
-        for v in ns {
-            h.record(v.max(1)).expect("within bounds");
+        let stats = |ns: &[u64]| {
+            let mut h = histogram();
+            for &v in ns {
+                h.record(v.max(1)).expect("within bounds");
+            }
+            Stats::of(&h)
+        };
+        metrics.insert(format!("wire.{name}"), stats(&c.wire_ns));
+        if is_bus {
+            metrics.insert(format!("bus_cycle.{name}"), stats(&c.cycle_ns));
         }
-        metrics.insert(format!("wire.{name}"), Stats::of(&h));
     }
     let m = |k: &str| metrics.get(k).cloned().unwrap_or_default();
     let mut targets = Vec::new();

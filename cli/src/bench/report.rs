@@ -40,18 +40,23 @@ pub fn table(r: &Results) -> String {
         );
     }
     if let Some(base) = r.metrics.get("wire.fake_cycle") {
-        let _ = writeln!(s, "setpoint to wire, against the fake backend's cycle (same run):");
-        for (k, v) in r.metrics.iter().filter(|(k, _)| k.starts_with("wire.") && *k != "wire.fake_cycle") {
-            let _ = writeln!(
-                s,
-                "  {:<36} p50 {:>8.2} us ({:>6.2}x)  p99 {:>8.2} us ({:>6.2}x)  max {:>9.2} us",
-                &k[5..],
-                v.p50_us,
-                ratio(v.p50_us, base.p50_us),
-                v.p99_us,
-                ratio(v.p99_us, base.p99_us),
-                v.max_us
-            );
+        for (prefix, title) in [
+            ("wire.", "setpoint to wire, against the fake backend's cycle (same run):"),
+            ("bus_cycle.", "bus cycle (setpoints in to feedback out, buses emulated), against the same:"),
+        ] {
+            let _ = writeln!(s, "{title}");
+            for (k, v) in r.metrics.iter().filter(|(k, _)| k.starts_with(prefix) && *k != "wire.fake_cycle") {
+                let _ = writeln!(
+                    s,
+                    "  {:<36} p50 {:>8.2} us ({:>6.2}x)  p99 {:>8.2} us ({:>6.2}x)  max {:>9.2} us",
+                    &k[prefix.len()..],
+                    v.p50_us,
+                    ratio(v.p50_us, base.p50_us),
+                    v.p99_us,
+                    ratio(v.p99_us, base.p99_us),
+                    v.max_us
+                );
+            }
         }
     }
     let _ = writeln!(s, "targets:");

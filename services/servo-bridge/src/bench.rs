@@ -1,4 +1,5 @@
-//! Setpoint-in to frame-on-the-wire latency of each backend, for `wavecrab bench`.
+//! Setpoint-in to frame-on-the-wire latency, and the whole cycle, of each backend, for
+//! `wavecrab bench`.
 
 use wavecrab_emulator::{mono_ns, take_wire_probe};
 use wavecrab_gait::Vec3;
@@ -11,17 +12,25 @@ use crate::hw::HardwareBackend;
 
 const SENSOR: FakeSensor = FakeSensor::CLEAN;
 
+/// What [`backend_cycles`] measured, one value per cycle, ns.
+#[derive(Debug, Clone, Default)]
+pub struct Cycles {
+    /// With hardware (its buses emulated): from the call of the cycle to the emulated
+    /// devices' receipt of its first complete frame (pty or in-memory CAN bus). Without: the
+    /// fake backend's whole cycle (setpoints in, feedback out), the baseline.
+    pub wire_ns: Vec<u64>,
+    /// The whole cycle, setpoints in to feedback out (with hardware: every bus's exchange).
+    pub cycle_ns: Vec<u64>,
+}
+
 /// Runs `cycles` backend cycles at `tick_hz` with the feet swaying 0.5 mm about the start
-/// pose and returns one latency per cycle, ns. With `hardware` (its buses emulated): from
-/// the call of the cycle to the emulated devices' receipt of its first complete frame (pty
-/// or in-memory CAN bus). Without: the fake backend's whole cycle (setpoints in, feedback
-/// out), the baseline.
-pub fn wire_latency_ns(
+/// pose, with `hardware` (its buses emulated) or the fake backend.
+pub fn backend_cycles(
     hardware: Option<Hardware>,
     scenario: &Scenario,
     tick_hz: f64,
     cycles: usize,
-) -> Result<Vec<u64>, String> {
+) -> Result<Cycles, String> {
     let start = wavecrab_gait::engine::initial_pose(scenario.params);
     let legs = scenario.params.legs;
     let mut backend: Box<dyn Backend> = match hardware {
@@ -34,7 +43,7 @@ pub fn wire_latency_ns(
         }
     };
     let baseline = backend.measured_feet().is_none();
-    let mut out = Vec::with_capacity(cycles);
+    let mut out = Cycles { wire_ns: Vec::with_capacity(cycles), cycle_ns: Vec::with_capacity(cycles) };
     let mut fb = Feedback::default();
     let mut targets = [Vec3::zeros(); wavecrab_messages::MAX_LEGS];
     let dt = 1.0 / tick_hz;
@@ -46,10 +55,12 @@ pub fn wire_latency_ns(
         take_wire_probe();
         let t0 = mono_ns();
         backend.cycle(k as f64 * dt, dt, &targets[..legs], &mut fb).map_err(|e| e.to_string())?;
-        let t1 = if baseline { mono_ns() } else { take_wire_probe() };
+        let end = mono_ns();
+        let t1 = if baseline { end } else { take_wire_probe() };
         if t1 > t0 {
-            out.push(t1 - t0);
+            out.wire_ns.push(t1 - t0);
         }
+        out.cycle_ns.push(end - t0);
     }
     Ok(out)
 }
