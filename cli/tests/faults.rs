@@ -882,3 +882,50 @@ fn an_ipc_failure_in_the_coordinator_or_the_monitor_stops_the_gait_and_neither_e
         drop(svc);
     }
 }
+
+#[test]
+fn a_new_coordinator_starting_where_the_feet_stand_is_followed_though_a_held_target_was_below_ground() {
+    // A hole search ends with a foot's target below the ground it stands on (a rigid foot on
+    // flat ground stops there). When the bridge then holds and a new coordinator starts from
+    // the measured pose, that pose is where the legs are: it is followed, not refused as a
+    // start mismatch.
+    let instance = inst("f-below");
+    let (_svc, watch) = bridge_alone(&instance, &[]);
+    let mut deep = Stand::new(&instance, 21);
+    // A coordinator at 500 Hz in real time: a dead-man of 50 periods (100 ms).
+    let pub_cfg = deep.stack.publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config).unwrap();
+    std::thread::sleep(Duration::from_millis(100));
+    let cfg = wavecrab_messages::CoordinatorConfig {
+        version: VERSION,
+        legs: 4,
+        tick_hz: 500.0,
+        time_scale: 1.0,
+        run_id: 21,
+        ..Default::default()
+    };
+    pub_cfg.send(&cfg).unwrap();
+    for tick in 1..=60 {
+        if tick == 11 {
+            // Followed from the stand; then leg 1 is sent 20 mm into the ground.
+            deep.pose[0].z -= 20.0;
+        }
+        deep.send(tick);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let stand = Stand::new(&instance, 22);
+    let s = watch.wait_for("the dead-man hold", Duration::from_secs(10), |s| {
+        bridge_state(s) == Some((state::HOLDING, reason::NO_SETPOINTS))
+    });
+    let fb = s.last_feedback.unwrap();
+    let z = fb.foot_mm[0].z;
+    assert!((z - stand.pose[0].z).abs() < 0.5, "leg 1 stands on the ground ({z} mm), not at its target");
+    for tick in 1..=20 {
+        stand.send(tick);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    watch.wait_for("the new run is followed", Duration::from_secs(10), |s| {
+        bridge_state(s) == Some((state::RUNNING, reason::NONE))
+            && s.last_feedback.is_some_and(|f| f.run_id == 22 && f.holding == 0)
+    });
+    assert!(!watch.now().reasons.contains(&(process::SERVO_BRIDGE, reason::START_MISMATCH)));
+}

@@ -579,17 +579,20 @@ fn late_answers_or_a_chattering_bus_never_stretch_a_bus_cycle_past_its_deadline(
         chattering.store(false, Ordering::Relaxed);
         garbage.join().unwrap();
         let _ = terminate(&mut rig.bridge);
-        let _ = rig.stderr();
+        let err = rig.stderr();
         let _ = rig.servos();
+        // The safe hold came after max-failures failed cycles in a row, and names the servo.
+        assert!(err.contains("on bus `rs485`: 5 failed cycles in a row"), "{case}: {err}");
         // 1.6 ms of waits at most. Without the deadline every servo's wait and its retry's
         // would take a timeout each (12 x 2 x 300 us = 7.2 ms), and a drain would never end
         // while the bus chatters; a loaded machine's scheduling may stretch a rare cycle more
         // than a typical one.
         assert!(
-            h.bus_cycle_p99_ns < 4_000_000 && h.bus_cycle_max_ns < 10_000_000,
-            "{case}: bus cycles up to {} us (p99 {} us)",
-            h.bus_cycle_max_ns / 1000,
-            h.bus_cycle_p99_ns / 1000
+            h.bus_cycle_p50_ns < 2_000_000 && h.bus_cycle_p99_ns < 4_000_000 && h.bus_cycle_max_ns < 10_000_000,
+            "{case}: bus cycles p50 {} us, p99 {} us, max {} us",
+            h.bus_cycle_p50_ns / 1000,
+            h.bus_cycle_p99_ns / 1000,
+            h.bus_cycle_max_ns / 1000
         );
     }
 }

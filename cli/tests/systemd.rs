@@ -163,7 +163,8 @@ impl Container {
         while !pred(self) {
             if start.elapsed() > timeout {
                 let status = self.sh("systemctl --no-pager status 'wavecrab*' 2>&1 | tail -60").0;
-                let journal = self.sh("journalctl --no-pager -n 80 2>&1").0;
+                let journal =
+                    self.sh("journalctl --no-pager -n 300 2>&1 | grep -v -e runuser -e pam_unix | tail -120").0;
                 panic!("{what}: not within {timeout:?}\n--- status\n{status}\n--- journal\n{journal}");
             }
             std::thread::sleep(Duration::from_millis(200));
@@ -210,6 +211,12 @@ impl Drop for Container {
             std::thread::sleep(Duration::from_millis(100));
         }
         if let Ok(None) = self.nspawn.try_wait() {
+            // The container did not power off. Killing nspawn alone would leave it running,
+            // its services at their real-time priorities (they would starve whatever runs
+            // next): end its init first, and with it every process of its PID namespace.
+            // SAFETY: kill(2) with the pid of the container's init, found under this nspawn,
+            // which has not exited (so neither has the container it waits for).
+            unsafe { libc::kill(self.init, libc::SIGKILL) };
             let _ = self.nspawn.kill();
             let _ = self.nspawn.wait();
         }

@@ -439,7 +439,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             fb.run_id = sp.run_id;
             fb.holding = 0;
             fb.seq += 1;
-            if let Err(e) = backend.cycle(bridge.last_t, dt.max(0.0), &targets[..legs], &mut fb) {
+            let cycled = backend.cycle(bridge.last_t, dt.max(0.0), &targets[..legs], &mut fb);
+            bridge.report(&fb);
+            if let Err(e) = cycled {
                 bridge.fault(&e, &mut health);
                 tracing::error!("backend fault at tick {}: {e}", sp.tick);
                 if bridge.safe_hold {
@@ -494,7 +496,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             fb.run_id = bridge.run_id;
             fb.holding = 1;
             fb.seq += 1;
-            if let Err(e) = backend.cycle(bridge.last_t, dt, &bridge.held[..legs], &mut fb) {
+            let cycled = backend.cycle(bridge.last_t, dt, &bridge.held[..legs], &mut fb);
+            bridge.report(&fb);
+            if let Err(e) = cycled {
                 bridge.fault(&e, &mut health);
                 tracing::error!("backend fault while holding: {e}");
             }
@@ -534,6 +538,10 @@ struct Bridge {
     legs: usize,
     /// The last valid target of each leg: where the legs are held.
     held: [Vec3; MAX_LEGS],
+    /// Where the last feedback measured the feet: what a new coordinator starts from. It
+    /// differs from `held` where a foot cannot reach its target (one held below the ground
+    /// it stands on, as at the end of a hole search).
+    reported: [Vec3; MAX_LEGS],
     /// Holding (at start, after the dead-man tripped, or after a start mismatch).
     holding: bool,
     /// A bus device failed: hold until restarted.
@@ -563,6 +571,7 @@ impl Bridge {
         Self {
             legs,
             held,
+            reported: held,
             holding: true,
             safe_hold: false,
             over_budget: false,
@@ -606,9 +615,19 @@ impl Bridge {
         }
     }
 
-    /// How far `targets` are from the held pose, mm (the largest over the legs).
+    /// The feet as `fb` measured them.
+    fn report(&mut self, fb: &Feedback) {
+        for i in 0..self.legs {
+            self.reported[i] = fb.foot_mm[i].into();
+        }
+    }
+
+    /// How far `targets` are from the held pose, mm (the largest over the legs): per leg,
+    /// from its held target or from where its foot was last measured, whichever is nearer.
     fn off(&self, targets: &[Vec3; MAX_LEGS]) -> f64 {
-        (0..self.legs).map(|i| (targets[i] - self.held[i]).norm()).fold(0.0, f64::max)
+        (0..self.legs)
+            .map(|i| (targets[i] - self.held[i]).norm().min((targets[i] - self.reported[i]).norm()))
+            .fold(0.0, f64::max)
     }
 
     /// How far the valid targets of `sp` are from the held pose, mm (NaN or out-of-volume
