@@ -739,6 +739,23 @@ impl Stand {
         Self { pose: pose[..4].to_vec(), publisher, stack, run_id }
     }
 
+    /// Tells the bridge that its coordinator runs at 500 Hz in real time; keep the publisher
+    /// while the bridge is to hear it.
+    fn announce_real_time(&self) -> wavecrab_messages::ipc::Pub<wavecrab_messages::CoordinatorConfig> {
+        let pub_cfg = self.stack.publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config).unwrap();
+        std::thread::sleep(Duration::from_millis(100));
+        let cfg = wavecrab_messages::CoordinatorConfig {
+            version: VERSION,
+            legs: 4,
+            tick_hz: 500.0,
+            time_scale: 1.0,
+            run_id: self.run_id,
+            ..Default::default()
+        };
+        pub_cfg.send(&cfg).unwrap();
+        pub_cfg
+    }
+
     fn send(&self, tick: u64) {
         let mut sp = Setpoints { version: VERSION, legs: 4, run_id: self.run_id, tick, ..Setpoints::default() };
         sp.t_s = tick as f64 * 0.002;
@@ -755,18 +772,7 @@ fn after_a_stall_the_bridge_drives_the_newest_setpoint_and_counts_the_skipped() 
     // A ten-second dead-man: the stall below must not read as a lost coordinator.
     let (_svc, watch) = bridge_alone(&instance, &["--deadman-periods", "5000"]);
     let stand = Stand::new(&instance, 9);
-    let pub_cfg = stand.stack.publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config).unwrap();
-    std::thread::sleep(Duration::from_millis(100));
-    // A coordinator at 500 Hz in real time.
-    let cfg = wavecrab_messages::CoordinatorConfig {
-        version: VERSION,
-        legs: 4,
-        tick_hz: 500.0,
-        time_scale: 1.0,
-        run_id: 9,
-        ..Default::default()
-    };
-    pub_cfg.send(&cfg).unwrap();
+    let _cfg = stand.announce_real_time();
     for tick in 1..=20 {
         stand.send(tick);
         std::thread::sleep(Duration::from_millis(5));
@@ -892,18 +898,8 @@ fn a_new_coordinator_starting_where_the_feet_stand_is_followed_though_a_held_tar
     let instance = inst("f-below");
     let (_svc, watch) = bridge_alone(&instance, &[]);
     let mut deep = Stand::new(&instance, 21);
-    // A coordinator at 500 Hz in real time: a dead-man of 50 periods (100 ms).
-    let pub_cfg = deep.stack.publisher::<wavecrab_messages::CoordinatorConfig>(Topic::Config).unwrap();
-    std::thread::sleep(Duration::from_millis(100));
-    let cfg = wavecrab_messages::CoordinatorConfig {
-        version: VERSION,
-        legs: 4,
-        tick_hz: 500.0,
-        time_scale: 1.0,
-        run_id: 21,
-        ..Default::default()
-    };
-    pub_cfg.send(&cfg).unwrap();
+    // The bridge's dead-man: 50 periods (100 ms).
+    let _cfg = deep.announce_real_time();
     for tick in 1..=60 {
         if tick == 11 {
             // Followed from the stand; then leg 1 is sent 20 mm into the ground.
