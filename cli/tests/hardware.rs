@@ -602,6 +602,7 @@ fn late_answers_or_a_chattering_bus_never_stretch_a_bus_cycle_past_its_deadline(
 /// adapter's tty), so that what happens to the bridge leaves them running, as on the robot.
 struct CanRig<S> {
     bridge: std::process::Child,
+    instance: String,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     /// Per bus: its name and its devices' state as they ended.
     buses: Vec<(&'static str, std::thread::JoinHandle<Vec<S>>)>,
@@ -664,7 +665,7 @@ impl<S: Send + 'static> CanRig<S> {
         let instance = inst(&format!("slcan-{name}"));
         let mut bridge = spawn_bridge(&instance, &hw, &[]);
         wait_up(&mut bridge, &instance);
-        Self { bridge, stop, buses, dir }
+        Self { bridge, instance, stop, buses, dir }
     }
 
     /// Kills the bridge (SIGKILL: nothing it could send on its way out), waits `after`, and
@@ -693,7 +694,7 @@ fn cia_402_drives_quick_stop_with_an_emcy_when_the_bridge_is_killed() {
     type End = (u8, DriveState, Option<Instant>, Option<Instant>);
     let rig = CanRig::start(
         "revolute-canopen",
-        |id, a, _| Cia402Drive::new(id, a, 0.002, Vec::new()),
+        |id, a, _| Cia402Drive::new(id, a, 0.002, Vec::new()).with_own_clock(),
         |d: &Cia402Drive| -> End { (d.node(), d.state(), d.producer_seen(), d.producer_lost()) },
     );
     std::thread::sleep(Duration::from_millis(300));
@@ -750,4 +751,31 @@ fn mit_motors_go_limp_by_their_can_timeout_when_the_bridge_is_killed() {
         let after = limp.duration_since(killed);
         assert!(after <= timeout + Duration::from_millis(250), "motor {id}: limp {after:?} after the kill");
     }
+}
+
+#[test]
+fn a_holding_bridge_loses_a_silent_drive_within_its_heartbeat_timeout() {
+    use std::time::{Duration, Instant};
+    use wavecrab_emulator::Cia402Drive;
+    use wavecrab_messages::{reason, state};
+    use wavecrab_servo::fault::{Fault, FaultKind};
+    // Drive 4 of each bus stops its heartbeat after 25 SYNCs (half a second of a holding
+    // bridge's 20 ms cycles). The bridge counts 300 ms (heartbeat-timeout-ms) on the clock,
+    // not 150 of its 2 ms loop periods, which a holding bridge would take 3 s to run.
+    let rig = CanRig::start(
+        "revolute-canopen",
+        |id, a, _| {
+            let silent = Fault { device: 4, kind: FaultKind::HeartbeatLoss, after: 25, count: 0 };
+            Cia402Drive::new(id, a, 0.002, vec![silent]).with_own_clock()
+        },
+        |_: &Cia402Drive| (),
+    );
+    let up = Instant::now();
+    let h = bridge_health_until(&rig.instance, "the lost drive", |h| {
+        h.state == state::FAULT && h.reason == reason::SAFE_HOLD
+    });
+    let after = up.elapsed();
+    assert_eq!(h.fault_device, 4, "{h:?}");
+    assert!(after < Duration::from_millis(2500), "lost {after:?} after bring-up");
+    let _ = rig.kill_bridge(Duration::ZERO);
 }

@@ -27,6 +27,8 @@ pub struct Cia402Drive {
     abort_option: u32,
     /// When the watched producer's last heartbeat came (monitoring starts at the first).
     producer_seen: Option<std::time::Instant>,
+    /// Heartbeats by its own clock (when the last went), not by SYNCs.
+    own_clock: Option<Option<std::time::Instant>>,
     /// When the producer's loss was acted on (until its heartbeat comes back).
     producer_lost: Option<std::time::Instant>,
 }
@@ -52,7 +54,16 @@ impl Cia402Drive {
             abort_option: 1,
             producer_seen: None,
             producer_lost: None,
+            own_clock: None,
         }
+    }
+
+    /// The drive with its heartbeat produced by its own clock, every `heartbeat_ms` of wall
+    /// time, as a real drive does (by default it counts SYNC periods: a drive of an emulated
+    /// bus follows simulated time). For drives outside the bridge.
+    pub fn with_own_clock(mut self) -> Self {
+        self.own_clock = Some(None);
+        self
     }
 
     /// The drive's node ID.
@@ -188,7 +199,7 @@ impl Cia402Drive {
                 out.send(f);
             }
         }
-        if self.heartbeat_ms > 0 && !self.silent() {
+        if self.heartbeat_ms > 0 && !self.silent() && self.own_clock.is_none() {
             self.since_heartbeat_ms += self.period_ms;
             if self.since_heartbeat_ms >= self.heartbeat_ms as f64 {
                 self.since_heartbeat_ms = 0.0;
@@ -203,6 +214,13 @@ impl CanDevice for Cia402Drive {
     /// the consumer time is a heartbeat event: an EMCY (0x8130, heartbeat error) and the
     /// abort connection option's reaction (CiA 402, 0x6007).
     fn poll(&mut self, now: std::time::Instant, out: &mut Outbox) {
+        let silent = self.silent();
+        if let (Some(last), true) = (&mut self.own_clock, self.heartbeat_ms > 0 && !silent) {
+            if last.is_none_or(|t| now.duration_since(t).as_millis() >= self.heartbeat_ms as u128) {
+                *last = Some(now);
+                out.send(canopen::heartbeat(self.node, self.nmt));
+            }
+        }
         let (_, time_ms) = self.consumer;
         let Some(seen) = self.producer_seen else { return };
         if time_ms == 0 || self.producer_lost.is_some() || now.duration_since(seen).as_millis() <= time_ms as u128 {

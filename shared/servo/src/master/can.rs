@@ -26,6 +26,11 @@ enum CanKind {
         state: Vec<DriveState>,
         /// Cycles since each drive's last heartbeat.
         since_heartbeat: Vec<u32>,
+        /// When each drive's last heartbeat came: on a real bus a drive is lost by the clock
+        /// (a holding bridge cycles every 20 ms, not at loop-hz); an emulated one follows
+        /// simulated time, so there it is lost by cycles.
+        heartbeat_at: Vec<Option<Instant>>,
+        heartbeat_timeout: Duration,
         /// Cycles each drive has not been in "operation enabled".
         not_enabled: Vec<u32>,
         timeout_cycles: u32,
@@ -63,6 +68,8 @@ impl CanBus {
                 own_heartbeat_at: None,
                 state: vec![DriveState::NotReadyToSwitchOn; n],
                 since_heartbeat: vec![0; n],
+                heartbeat_at: vec![None; n],
+                heartbeat_timeout: Duration::from_millis(*heartbeat_timeout_ms as u64),
                 not_enabled: vec![0; n],
                 timeout_cycles: ((*heartbeat_timeout_ms as f64 * 1e-3 * loop_hz).ceil() as u32).max(2),
             },
@@ -167,12 +174,13 @@ impl CanBus {
 
     /// Handles one received frame outside the expected replies (heartbeat, EMCY, late).
     fn other(&mut self, f: &Frame) {
-        let CanKind::Canopen { since_heartbeat, .. } = &mut self.kind else {
+        let CanKind::Canopen { since_heartbeat, heartbeat_at, .. } = &mut self.kind else {
             return;
         };
         if (0x701..=0x77F).contains(&f.id) {
             if let Some(k) = self.bus.slots.iter().position(|s| s.id as u16 == f.id - 0x700) {
                 since_heartbeat[k] = 0;
+                heartbeat_at[k] = Some(Instant::now());
             }
         } else if let Some(e) = canopen::parse_emcy(f) {
             if let Some(k) = self.bus.slots.iter().position(|s| s.id == e.node) {
@@ -326,9 +334,26 @@ impl CanBus {
             if failed {
                 self.bus.stats[k].no_reply += 1;
             }
-            if let CanKind::Canopen { state, since_heartbeat, not_enabled, timeout_cycles, .. } = &mut self.kind {
+            if let CanKind::Canopen {
+                state,
+                since_heartbeat,
+                heartbeat_at,
+                heartbeat_timeout,
+                watch_ms,
+                not_enabled,
+                timeout_cycles,
+                ..
+            } = &mut self.kind
+            {
                 since_heartbeat[k] = since_heartbeat[k].saturating_add(1);
-                if since_heartbeat[k] > *timeout_cycles {
+                let lost = if *watch_ms == 0 {
+                    since_heartbeat[k] > *timeout_cycles
+                } else {
+                    // Counted from the first cycle when no heartbeat has come yet.
+                    let now = Instant::now();
+                    now.duration_since(*heartbeat_at[k].get_or_insert(now)) > *heartbeat_timeout
+                };
+                if lost {
                     return Err(Failure::Lost(k));
                 }
                 if state[k] == DriveState::OperationEnabled {
