@@ -359,11 +359,36 @@ fn spawn_bridge(instance: &str, hw: &Path, extra: &[&str]) -> std::process::Chil
         .unwrap()
 }
 
+/// A bridge process that is killed when dropped: a rig whose test fails leaves none behind.
+struct Killed(std::process::Child);
+
+impl std::ops::Deref for Killed {
+    type Target = std::process::Child;
+    fn deref(&self) -> &Self::Target {
+        &self.0
+    }
+}
+
+impl std::ops::DerefMut for Killed {
+    fn deref_mut(&mut self) -> &mut Self::Target {
+        &mut self.0
+    }
+}
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        if let Ok(None) = self.0.try_wait() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
 /// Twelve emulated Dynamixel servos outside the bridge, on a pty of their own (as a
 /// USB-RS485 adapter is a tty), so that what happens to the bridge leaves them running, as
 /// on the robot; and the bridge driving them through the shipped description.
 struct PtyRig {
-    bridge: std::process::Child,
+    bridge: Killed,
     instance: String,
     /// The pty's master end, for a test that writes on the line itself.
     line: std::fs::File,
@@ -410,7 +435,7 @@ impl PtyRig {
             err
         }));
         wait_up(&mut bridge, &instance);
-        Self { bridge, instance, line, stop, emulator, stderr, _dir: dir }
+        Self { bridge: Killed(bridge), instance, line, stop, emulator, stderr, _dir: dir }
     }
 
     /// The bridge's standard error, once it has exited.
@@ -601,7 +626,7 @@ fn late_answers_or_a_chattering_bus_never_stretch_a_bus_cycle_past_its_deadline(
 /// serial-line CAN adapter on a pty of its own (the bridge reaches it as it would a USB-CAN
 /// adapter's tty), so that what happens to the bridge leaves them running, as on the robot.
 struct CanRig<S> {
-    bridge: std::process::Child,
+    bridge: Killed,
     instance: String,
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
     /// Per bus: its name and its devices' state as they ended.
@@ -665,7 +690,7 @@ impl<S: Send + 'static> CanRig<S> {
         let instance = inst(&format!("slcan-{name}"));
         let mut bridge = spawn_bridge(&instance, &hw, &[]);
         wait_up(&mut bridge, &instance);
-        Self { bridge, instance, stop, buses, dir }
+        Self { bridge: Killed(bridge), instance, stop, buses, dir }
     }
 
     /// Kills the bridge (SIGKILL: nothing it could send on its way out), waits `after`, and
