@@ -36,10 +36,10 @@ pub mod timing;
 pub const MAX_LEGS: usize = 8;
 
 pub use engine::{
-    ContactReport, Core, Engine, EngineStats, Event, EventKind, GaitMode, LegState, StopReason, TickOutput,
+    ContactReport, Core, Engine, EngineStats, Event, EventKind, GaitMode, LegState, Plane, StopReason, TickOutput,
 };
 pub use gait::Gait;
 pub use geometry::{Vec2, Vec3};
-pub use params::{GaitParams, RawGait, SpeedError};
+pub use params::{BasePlane, GaitParams, RawGait, SpeedError};
 pub use reposition::{RepositionError, RepositionPlan, Walk};
 pub use sensor::SensorModel;

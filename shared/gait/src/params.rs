@@ -50,6 +50,29 @@ pub struct RawGait {
     /// A touch-down within this height of the planned end of a transfer is on time, mm
     /// (default 0.001).
     pub touchdown_tolerance_mm: Option<Spanned<f64>>,
+    /// Where the base plane is: `initial` (default: the plane of the starting supports, as
+    /// in the paper's Section 7) or `supports` (re-estimated from the support footholds at
+    /// every touch-down, with the body kept H0 above it: altitude control on real ground).
+    pub base_plane: Option<Spanned<BasePlane>>,
+}
+
+/// How the base plane is placed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BasePlane {
+    /// Fixed by the starting supports (the paper's Section 7).
+    #[default]
+    Initial,
+    /// The plane through the support footholds, re-estimated at every touch-down; the body
+    /// follows it at H0 (altitude control).
+    Supports,
+}
+
+impl BasePlane {
+    /// Whether this is the paper's fixed plane (the default; not written in reports).
+    pub fn is_initial(&self) -> bool {
+        *self == BasePlane::Initial
+    }
 }
 
 /// Validated gait parameters, in the units their names give (angles in radians).
@@ -91,6 +114,9 @@ pub struct GaitParams {
     pub stroke_step_mm: f64,
     /// Touch-down tolerance, mm.
     pub touchdown_tolerance_mm: f64,
+    /// Where the base plane is.
+    #[serde(skip_serializing_if = "BasePlane::is_initial")]
+    pub base_plane: BasePlane,
 }
 
 impl GaitParams {
@@ -292,6 +318,7 @@ impl GaitParams {
             vxy_max_mm_s: vxy_max,
             stroke_step_mm: d_r,
             touchdown_tolerance_mm: tol,
+            base_plane: raw.base_plane.as_ref().map_or(BasePlane::Initial, |b| *b.get_ref()),
         };
         let (m, leg, lifting) = crate::Gait::new(params).flat_min_lsm();
         if m <= 0.0 {

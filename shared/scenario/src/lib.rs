@@ -8,9 +8,12 @@
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
+pub mod ground;
+mod ground_parse;
 pub mod scenario;
 pub mod terrain;
 
+pub use ground::{Feature, Ground};
 pub use scenario::Scenario;
 pub use terrain::Terrain;
 

@@ -75,16 +75,28 @@ struct RawPlant {
 
 #[derive(Debug, Default, Deserialize)]
 #[serde(deny_unknown_fields, rename_all = "kebab-case")]
-struct RawTerrain {
-    cell_mm: Option<Spanned<f64>>,
+pub(crate) struct RawTerrain {
+    pub(crate) cell_mm: Option<Spanned<f64>>,
     #[serde(default)]
-    cell: Vec<RawCell>,
-    random: Option<RawRandom>,
+    pub(crate) cell: Vec<RawCell>,
+    pub(crate) random: Option<RawRandom>,
+    #[serde(default)]
+    pub(crate) stairs: Vec<crate::ground_parse::RawStairs>,
+    #[serde(default)]
+    pub(crate) ramp: Vec<crate::ground_parse::RawRamp>,
+    #[serde(default, rename = "box")]
+    pub(crate) boxes: Vec<crate::ground_parse::RawBox>,
+    #[serde(default)]
+    pub(crate) hole: Vec<crate::ground_parse::RawHole>,
+    #[serde(default)]
+    pub(crate) height_map: Vec<crate::ground_parse::RawHeightMap>,
+    #[serde(default)]
+    pub(crate) random_field: Vec<crate::ground_parse::RawRandomField>,
 }
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, rename_all = "kebab-case")]
-struct RawCell {
+pub(crate) struct RawCell {
     leg: Spanned<i64>,
     height_mm: Spanned<f64>,
     cycles: Option<Spanned<Vec<i64>>>,
@@ -92,7 +104,7 @@ struct RawCell {
 
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields, rename_all = "kebab-case")]
-struct RawRandom {
+pub(crate) struct RawRandom {
     seed: Spanned<i64>,
     probability: Spanned<f64>,
     hole_max_mm: Spanned<f64>,
@@ -150,6 +162,12 @@ impl Scenario {
                 ("terrain", fields_of::<RawTerrain>()),
                 ("terrain.cell", fields_of::<RawCell>()),
                 ("terrain.random", fields_of::<RawRandom>()),
+                ("terrain.stairs", fields_of::<crate::ground_parse::RawStairs>()),
+                ("terrain.ramp", fields_of::<crate::ground_parse::RawRamp>()),
+                ("terrain.box", fields_of::<crate::ground_parse::RawBox>()),
+                ("terrain.hole", fields_of::<crate::ground_parse::RawHole>()),
+                ("terrain.height-map", fields_of::<crate::ground_parse::RawHeightMap>()),
+                ("terrain.random-field", fields_of::<crate::ground_parse::RawRandomField>()),
             ],
         )?;
         let raw: RawScenario = toml::from_str(src).map_err(|e| ConfigErrors::from_toml(&e, src, file))?;
@@ -235,6 +253,40 @@ impl Scenario {
             };
             terrain.set(leg as usize - 1, ks.as_deref(), h);
         }
+        let cells_declared = raw
+            .terrain
+            .cell
+            .first()
+            .map(|c| c.leg.span())
+            .or_else(|| raw.terrain.random.as_ref().map(|r| r.seed.span()));
+        let mut spans = Vec::new();
+        terrain.ground = crate::ground_parse::ground(&raw.terrain, &mut e, cells_declared, &mut spans);
+        if let Ok(p) = &params {
+            // The robot starts standing on z = 0: no primitive may lift or lower a starting
+            // foothold.
+            let pose = wavecrab_gait::engine::initial_pose(*p);
+            for (i, foot) in pose.iter().enumerate().take(p.legs) {
+                if (foot.z + p.base_height_mm).abs() > 1e-9 {
+                    continue; // in the air at the start
+                }
+                for (f, (span, table)) in terrain.ground.features.iter().zip(&spans) {
+                    let h = f.height_mm(foot.x, foot.y);
+                    if h.abs() > 1e-9 {
+                        e.push(
+                            span.clone(),
+                            table,
+                            format!(
+                                "puts the ground under leg {}'s starting foothold ({:.1}, {:.1}) mm at {h:.3} mm; \
+                                 the robot starts standing on z = 0, so the terrain must be flat there",
+                                i + 1,
+                                foot.x,
+                                foot.y
+                            ),
+                        );
+                    }
+                }
+            }
+        }
         let params = match params {
             Ok(p) if e.list.is_empty() => p,
             Ok(_) => return Err(ConfigErrors(e.list)),
@@ -257,18 +309,18 @@ impl Scenario {
     }
 }
 
-struct Errs<'a> {
-    src: &'a str,
-    file: &'a str,
-    list: Vec<wavecrab_diag::ConfigError>,
+pub(crate) struct Errs<'a> {
+    pub(crate) src: &'a str,
+    pub(crate) file: &'a str,
+    pub(crate) list: Vec<wavecrab_diag::ConfigError>,
 }
 
 impl Errs<'_> {
-    fn push(&mut self, span: core::ops::Range<usize>, key: &str, message: String) {
+    pub(crate) fn push(&mut self, span: core::ops::Range<usize>, key: &str, message: String) {
         self.list.push(wavecrab_diag::at(self.src, self.file, Some(span), key, message));
     }
 
-    fn positive(&mut self, v: &Option<Spanned<f64>>, key: &str, default: f64) -> f64 {
+    pub(crate) fn positive(&mut self, v: &Option<Spanned<f64>>, key: &str, default: f64) -> f64 {
         match v {
             Some(x) if !(x.get_ref().is_finite() && *x.get_ref() > 0.0) => {
                 self.push(x.span(), key, format!("must be a positive finite number, got {}", x.get_ref()));
@@ -279,7 +331,7 @@ impl Errs<'_> {
         }
     }
 
-    fn non_negative(&mut self, v: &Spanned<f64>, key: &str) -> f64 {
+    pub(crate) fn non_negative(&mut self, v: &Spanned<f64>, key: &str) -> f64 {
         let x = *v.get_ref();
         if !(x.is_finite() && x >= 0.0) {
             self.push(v.span(), key, format!("must be zero or a positive finite number, got {x}"));
@@ -310,6 +362,40 @@ mod tests {
         let t = e.to_string();
         assert!(t.contains("s.toml:2:15: gait.duty-factor"), "{t}");
         assert!(t.contains("s.toml:4:7: terrain.cell.leg: must be a leg from 1 to 4, got 9"), "{t}");
+    }
+
+    #[test]
+    fn world_primitives_and_their_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("h.csv"), "# heights\n0, 1, 2\n3, 4, 5\n").unwrap();
+        let file = dir.path().join("s.toml").display().to_string();
+        let src = "[[terrain.stairs]]\nstart-mm = 700\nrise-mm = 10\ndepth-mm = 50\nsteps = 3\n\
+                   [[terrain.ramp]]\nstart-mm = 2000\nslope-deg = -12\nlength-mm = 100\ndirection-deg = 90\n\
+                   [[terrain.hole]]\ncentre-mm = [5000, 0]\nsize-mm = [100, 100]\ndepth-mm = 30\n\
+                   [[terrain.height-map]]\nfile = \"h.csv\"\ncell-mm = 10\norigin-mm = [8000, 0]\n";
+        let s = Scenario::from_toml_str(src, &file).unwrap();
+        let g = &s.terrain.ground;
+        assert_eq!(g.features.len(), 4);
+        assert_eq!(g.height_mm(760.0, 0.0), 20.0);
+        assert_eq!(g.height_mm(5000.0, 0.0), 30.0 - 30.0);
+        assert!((g.height_mm(8005.0, 5.0) - (30.0 + 2.0)).abs() < 1e-9, "{}", g.height_mm(8005.0, 5.0));
+        // Every mistake at once, each at its line and key; a file that is not a height map
+        // names its own line and column.
+        std::fs::write(dir.path().join("bad.csv"), "0,1\n2,oops\n").unwrap();
+        let bad = "[[terrain.stairs]]\nrise-mm = 10\ndepth-mm = 0\nsteps = 3\nstart-mm = 700\n\
+                   [[terrain.box]]\ncentre-mm = [600, 50]\nsize-mm = [100, 100]\nheight-mm = 20\n\
+                   [[terrain.height-map]]\nfile = \"bad.csv\"\ncell-mm = 10\n\
+                   [[terrain.cell]]\nleg = 1\nheight-mm = 5\n";
+        let t = Scenario::from_toml_str(bad, &file).unwrap_err().to_string();
+        assert!(t.contains("s.toml:3:12: terrain.stairs.depth-mm: must be a positive finite number"), "{t}");
+        assert!(
+            t.contains("s.toml:11:8: terrain.height-map.file:") && t.contains("bad.csv:2: column 2: `oops`"),
+            "{t}"
+        );
+        assert!(t.contains("s.toml:7:13: terrain.box: puts the ground under leg 1's starting foothold"), "{t}");
+        assert!(t.contains("s.toml:14:7: terrain: foothold cells"), "{t}");
+        let typo = Scenario::from_toml_str("[[terrain.stairs]]\nrise = 1\n", &file).unwrap_err().to_string();
+        assert!(typo.contains("s.toml:2:1: terrain.stairs.rise"), "{typo}");
     }
 
     #[test]

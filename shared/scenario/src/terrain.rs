@@ -4,11 +4,16 @@
 //! Leg i's k-th foothold (k = 1 is the one it reaches in cycle 1, k = 0 is the starting
 //! stance on the base plane) lies in a square cell of side `cell_mm` centred under the leg's
 //! FLP-R0; its ground is `height_mm` above the base plane (negative for a hole).
+//!
+//! A scenario declares either these cells or a world-frame [`Ground`] (stairs, ramps, boxes,
+//! holes, height maps), never both.
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 use wavecrab_gait::MAX_LEGS;
+
+use crate::ground::Ground;
 
 /// Footholds per leg the terrain describes; later ones lie on the base plane.
 pub const MAX_FOOTHOLDS: usize = 256;
@@ -21,12 +26,14 @@ pub struct Terrain {
     /// `heights_mm[leg][k]`: ground of leg's k-th foothold relative to the base plane, mm.
     #[serde(skip)]
     pub heights_mm: Box<[[f64; MAX_FOOTHOLDS]; MAX_LEGS]>,
+    /// The world-frame ground, when the scenario declares one (then there are no cells).
+    pub ground: Ground,
 }
 
 impl Terrain {
     /// Flat ground.
     pub fn flat(cell_mm: f64) -> Self {
-        Self { cell_mm, heights_mm: Box::new([[0.0; MAX_FOOTHOLDS]; MAX_LEGS]) }
+        Self { cell_mm, heights_mm: Box::new([[0.0; MAX_FOOTHOLDS]; MAX_LEGS]), ground: Ground::default() }
     }
 
     /// Height of leg `leg` (0-based)'s foothold `k`, mm above the base plane.

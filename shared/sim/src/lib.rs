@@ -1,11 +1,13 @@
 //! # wavecrab-sim
 //!
-//! The offline simulator: a simulated plant on a terrain of foothold cells, scenario files,
+//! The offline simulator: a simulated plant on a terrain (foothold cells or world-frame
+//! ground), scenario files,
 //! the lockstep runner that drives the gait engine with it, and plots of the result.
 
 #![forbid(unsafe_code)]
 #![warn(missing_docs)]
 
+pub mod measure;
 pub mod plant;
 #[cfg(feature = "plot")]
 pub mod plot;

@@ -50,6 +50,13 @@ pub struct Plant {
     foothold: [usize; MAX_LEGS],
     /// A loaded foot leaves the ground once its target is this far above where it stands, mm.
     lift_mm: f64,
+    /// The terrain is world-frame ground (stairs, ramps, ...), not foothold cells: the body's
+    /// pose is then tracked in the world and the feet meet the ground where they are.
+    world: bool,
+    /// Where the body is, in the world frame (the body frame at the start), mm.
+    body_mm: Vec3,
+    /// Where each loaded foot stands, world frame, mm.
+    anchor_mm: [Vec3; MAX_LEGS],
 }
 
 const EPS_MM: f64 = 1e-9;
@@ -72,11 +79,17 @@ impl Plant {
             stand_z_mm: [base_z_mm; MAX_LEGS],
             lift_mm: 1e-6,
             foothold: [0; MAX_LEGS],
+            world: false,
+            body_mm: Vec3::zeros(),
+            anchor_mm: [Vec3::zeros(); MAX_LEGS],
         };
+        p.world = p.terrain.ground.is_declared();
         for i in 0..gait.legs {
             p.cell_centre_mm[i] = gait.flp_r0_mm[i].xy();
             p.foot_mm[i] = start[i];
-            let on = (start[i].z - base_z_mm).abs() < 1e-6;
+            p.anchor_mm[i] = start[i];
+            let ground = if p.world { p.world_ground_z_mm(start[i].x, start[i].y) } else { base_z_mm };
+            let on = (start[i].z - ground).abs() < 1e-6;
             p.on_ground[i] = on;
             p.foothold[i] = if on { 0 } else { 1 };
         }
@@ -93,9 +106,35 @@ impl Plant {
         &self.on_ground[..self.legs]
     }
 
-    /// Height of the ground under foot `i` where it is now, mm (its foothold's cell inside
-    /// the cell, the base plane elsewhere).
+    /// Where the body is in the world frame (the body frame at the start), mm: what a
+    /// localization system on the robot would measure.
+    pub fn body_mm(&self) -> Vec3 {
+        self.body_mm
+    }
+
+    /// Where each loaded foot stands, world frame, mm (`None` for a foot in the air).
+    pub fn support_world_mm(&self, i: usize) -> Option<Vec3> {
+        self.on_ground[i].then(|| if self.world { self.anchor_mm[i] } else { self.body_mm + self.foot_mm[i] })
+    }
+
+    /// Whether the ground is world-frame (stairs, ramps, ...) rather than foothold cells.
+    pub fn is_world(&self) -> bool {
+        self.world
+    }
+
+    /// Height of the world-frame ground at world (x, y), mm (world z; the starting ground
+    /// is the initial base plane, z = -H0).
+    pub fn world_ground_z_mm(&self, x: f64, y: f64) -> f64 {
+        self.base_z_mm + self.terrain.ground.height_mm(x, y)
+    }
+
+    /// Height of the ground under foot `i` where it is now, mm in the body frame (on foothold
+    /// cells: its foothold's cell inside the cell, the base plane elsewhere).
     pub fn ground_z_mm(&self, i: usize) -> f64 {
+        if self.world {
+            let w = self.body_mm + self.foot_mm[i];
+            return self.world_ground_z_mm(w.x, w.y) - self.body_mm.z;
+        }
         let d = self.foot_mm[i].xy() - self.cell_centre_mm[i];
         if d.x.abs() <= self.half_cell_mm && d.y.abs() <= self.half_cell_mm {
             self.cell_z(i)
@@ -124,32 +163,14 @@ impl Plant {
     /// Moves every foot toward its setpoint over `(t0_s, t0_s + dt_s]` and returns the
     /// touch-downs in that interval.
     pub fn step(&mut self, t0_s: f64, dt_s: f64, setpoints: &[Vec3]) -> Contacts {
+        if self.world {
+            return self.step_world(t0_s, dt_s, setpoints);
+        }
         let mut out = Contacts::default();
-        let dxy = self.limits.vxy_max_mm_s * dt_s;
-        let dz = self.limits.vz_max_mm_s * dt_s;
         for i in 0..self.legs {
             let sp = setpoints[i];
             let old = self.foot_mm[i];
-            let d = sp - old;
-            let mut step = Vec3::new(d.x.clamp(-dxy, dxy), d.y.clamp(-dxy, dxy), d.z.clamp(-dz, dz));
-            if let (Some(a), true) = (self.limits.accel_max_mm_s2, dt_s > 0.0) {
-                // The axis velocity may change by at most a dt per tick; near the target it
-                // brakes so as to stop there: the largest speed v from which braking by a dt
-                // per tick covers at most the distance d left (v²/2a + v dt/2 = d).
-                for k in 0..3 {
-                    let v_prev = self.vel_mm_s[i][k];
-                    let dist = d[k].abs();
-                    let brake = a * (-dt_s / 2.0 + (dt_s * dt_s / 4.0 + 2.0 * dist / a).sqrt());
-                    let v_want = (step[k] / dt_s).clamp(-brake, brake);
-                    let v = v_want.clamp(v_prev - a * dt_s, v_prev + a * dt_s);
-                    // Never past the target.
-                    step[k] = if (v * dt_s).abs() > dist && v * d[k] > 0.0 { d[k] } else { v * dt_s };
-                }
-            }
-            if dt_s > 0.0 {
-                self.vel_mm_s[i] = step / dt_s;
-            }
-            let new = old + step;
+            let new = self.limited_move(i, sp, dt_s);
             if self.on_ground[i] {
                 // It lifts once its target is above the threshold (not the tick's step: the
                 // step is bounded by the speed limit and may be shorter than the threshold).
@@ -176,6 +197,134 @@ impl Plant {
             }
         }
         out
+    }
+
+    /// Where foot `i` moves toward `sp` in `dt_s`, under the axis speed and acceleration
+    /// limits (body frame); records its velocity.
+    fn limited_move(&mut self, i: usize, sp: Vec3, dt_s: f64) -> Vec3 {
+        let dxy = self.limits.vxy_max_mm_s * dt_s;
+        let dz = self.limits.vz_max_mm_s * dt_s;
+        let old = self.foot_mm[i];
+        let d = sp - old;
+        let mut step = Vec3::new(d.x.clamp(-dxy, dxy), d.y.clamp(-dxy, dxy), d.z.clamp(-dz, dz));
+        if let (Some(a), true) = (self.limits.accel_max_mm_s2, dt_s > 0.0) {
+            // The axis velocity may change by at most a dt per tick; near the target it
+            // brakes so as to stop there: the largest speed v from which braking by a dt
+            // per tick covers at most the distance d left (v²/2a + v dt/2 = d).
+            for k in 0..3 {
+                let v_prev = self.vel_mm_s[i][k];
+                let dist = d[k].abs();
+                let brake = a * (-dt_s / 2.0 + (dt_s * dt_s / 4.0 + 2.0 * dist / a).sqrt());
+                let v_want = (step[k] / dt_s).clamp(-brake, brake);
+                let v = v_want.clamp(v_prev - a * dt_s, v_prev + a * dt_s);
+                // Never past the target.
+                step[k] = if (v * dt_s).abs() > dist && v * d[k] > 0.0 { d[k] } else { v * dt_s };
+            }
+        }
+        if dt_s > 0.0 {
+            self.vel_mm_s[i] = step / dt_s;
+        }
+        old + step
+    }
+
+    /// [`Plant::step`] on world-frame ground. The loaded feet stay where they stand in the
+    /// world and carry the body: it is as high as the foot that pushes it highest puts it (a
+    /// foot whose target is above the ground there, by more than the lift threshold, leaves
+    /// it), and horizontally where the loaded feet put it on average. A foot in the air meets
+    /// the ground where its path first goes below it (a riser's face included).
+    fn step_world(&mut self, t0_s: f64, dt_s: f64, setpoints: &[Vec3]) -> Contacts {
+        let mut out = Contacts::default();
+        let mut new = [Vec3::zeros(); MAX_LEGS];
+        let old_body = self.body_mm;
+        let old_feet = self.foot_mm;
+        for i in 0..self.legs {
+            new[i] = self.limited_move(i, setpoints[i], dt_s);
+        }
+        let mut body_z = f64::NEG_INFINITY;
+        for i in 0..self.legs {
+            if self.on_ground[i] {
+                body_z = body_z.max(self.anchor_mm[i].z - new[i].z);
+            }
+        }
+        let (mut sum_xy, mut n) = (Vec2::zeros(), 0.0);
+        for i in 0..self.legs {
+            if !self.on_ground[i] {
+                continue;
+            }
+            // Height above its ground the foot would have at this body height, and that its
+            // target asks for.
+            let above = body_z + new[i].z - self.anchor_mm[i].z;
+            let wants = body_z + setpoints[i].z - self.anchor_mm[i].z;
+            if wants > self.lift_mm && above > 0.0 {
+                self.on_ground[i] = false;
+                self.foothold[i] += 1;
+            } else {
+                sum_xy += self.anchor_mm[i].xy() - new[i].xy();
+                n += 1.0;
+            }
+        }
+        if n > 0.0 {
+            let xy = sum_xy / n;
+            self.body_mm = Vec3::new(xy.x, xy.y, body_z);
+        }
+        let body = self.body_mm;
+        for i in 0..self.legs {
+            if self.on_ground[i] {
+                self.foot_mm[i] = self.anchor_mm[i] - body;
+                continue;
+            }
+            let (a, b) = (old_body + old_feet[i], body + new[i]);
+            match self.first_world_contact(a, b) {
+                Some((u, w)) => {
+                    let body_at = old_body + (body - old_body) * u;
+                    let pos = w - body_at;
+                    self.on_ground[i] = true;
+                    self.anchor_mm[i] = w;
+                    self.foot_mm[i] = w - body;
+                    out.items[out.len] = ContactReport { leg: (i + 1) as u8, t_s: t0_s + u * dt_s, pos_mm: pos };
+                    out.len += 1;
+                }
+                None => self.foot_mm[i] = new[i],
+            }
+        }
+        out
+    }
+
+    /// First fraction `u` of the world segment `a → b` at which the foot meets the ground,
+    /// with the world point it meets it at: on a tread at the ground's height, on a riser's
+    /// face (the ground jumps above the foot) at the foot's height. A foot that starts at or
+    /// below the ground meets it at once only when it is going down (rising out of a hole or
+    /// off a riser is not a contact).
+    fn first_world_contact(&self, a: Vec3, b: Vec3) -> Option<(f64, Vec3)> {
+        let at = |u: f64| a + (b - a) * u;
+        let gap = |u: f64| {
+            let p = at(u);
+            p.z - self.world_ground_z_mm(p.x, p.y)
+        };
+        if gap(0.0) <= EPS_MM {
+            return (b.z < a.z - 1e-12).then(|| (0.0, at(0.0)));
+        }
+        if gap(1.0) > EPS_MM {
+            return None;
+        }
+        // Bisection: gap(lo) > 0, gap(hi) <= 0.
+        let (mut lo, mut hi) = (0.0f64, 1.0f64);
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if gap(mid) > EPS_MM {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+            if hi - lo < 1e-15 {
+                break;
+            }
+        }
+        let p = at(hi);
+        let ground = self.world_ground_z_mm(p.x, p.y);
+        // On a tread the foot meets the ground's height; against a riser it stops where it is.
+        let z = if ground - p.z < 1e-6 { ground } else { p.z };
+        Some((hi, Vec3::new(p.x, p.y, z)))
     }
 
     /// First fraction `u` of the segment `a → b` at which the foot meets the ground, with

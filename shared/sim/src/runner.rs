@@ -142,6 +142,10 @@ pub struct Report {
     /// Support/transfer intervals per leg (for the gait diagram; not in the JSON).
     #[serde(skip)]
     pub phases: Vec<PhaseSpan>,
+    /// What the paper measured on its robot, measured on the simulated one (world-frame
+    /// ground only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub measured: Option<crate::measure::Measured>,
 }
 
 fn kind_name(k: &EventKind) -> Option<&'static str> {
@@ -188,10 +192,15 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
     let limit_s = (opts.cycles as f64 + 1.0) * params.period_s * 4.0 + 120.0;
     let mut contacts = crate::plant::Contacts::default();
     let mut finish_tick: Option<u64> = None;
+    let mut meter = plant.is_world().then(crate::measure::Meter::default);
+    let dir = [gait.dir.x, gait.dir.y];
     let mut end;
     loop {
         // Borrow the output: it is large (its event buffer), copying it per tick is waste.
         let out = engine.step(contacts.as_slice());
+        if let Some(m) = meter.as_mut() {
+            m.tick(out, &plant, contacts.as_slice(), dir);
+        }
         events.extend_from_slice(out.events.as_slice());
         for i in 0..legs {
             if !gait.in_working_volume(i, out.setpoints_mm[i]) {
@@ -218,7 +227,9 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
         phases.push(PhaseSpan { leg: i as u8 + 1, state: span_state[i], from_s: span_start[i], to_s: end.t_s });
     }
     let stats = engine.stats();
-    build_report(scenario, opts, events, phases, end, outside, stats)
+    let mut report = build_report(scenario, opts, events, phases, end, outside, stats);
+    report.measured = meter.map(crate::measure::Meter::finish);
+    report
 }
 
 /// Where a run ended.
@@ -351,5 +362,6 @@ pub fn build_report(
             engine: stats,
         },
         phases,
+        measured: None,
     }
 }

@@ -10,8 +10,10 @@
 use serde::Serialize;
 
 use super::event::{ContactReport, Event, EventBuf, EventKind, StopReason};
+use super::plane::Plane;
 use crate::gait::Gait;
 use crate::geometry::{Vec2, Vec3};
+use crate::params::BasePlane;
 use crate::params::GaitParams;
 use crate::timing::TransferPlan;
 use crate::{hollow, stability, MAX_LEGS};
@@ -130,6 +132,17 @@ pub struct Core {
     /// A lift-off due this little before another leg's transfer end waits for that end to
     /// be decided, s (one tick: contact times are known to within a sample).
     pub(crate) tie_s: f64,
+    /// Body height at `s_ref` (world z of the body origin above its start), mm, and its rate
+    /// per mm of travel: altitude control (both 0 with the fixed base plane). Foot heights
+    /// inside the core are world heights; setpoints subtract the body height.
+    pub(crate) body_z_ref: f64,
+    pub(crate) climb: f64,
+    /// Travel up to which `climb` holds; beyond it the body climbs at `slope` (the base
+    /// plane's slope along the direction of motion).
+    pub(crate) climb_until_s: f64,
+    pub(crate) slope: f64,
+    /// The base plane, world frame.
+    pub(crate) plane: Plane,
 }
 
 #[derive(Clone, Copy, PartialEq, PartialOrd)]
@@ -193,6 +206,11 @@ impl Core {
             speed_request: None,
             ignored_contacts: 0,
             tie_s: 0.0,
+            body_z_ref: 0.0,
+            climb: 0.0,
+            climb_until_s: 0.0,
+            slope: 0.0,
+            plane: Plane::level(-p.base_height_mm),
         };
         core.refresh_stability_deadline();
         core
@@ -234,6 +252,7 @@ impl Core {
     }
 
     pub(crate) fn rebase(&mut self, t: f64) {
+        self.body_z_ref = self.body_z_at(t);
         self.g_ref = self.gait_time_at(t);
         self.s_ref = self.travel_at(t);
         self.t_ref = t;
@@ -243,8 +262,36 @@ impl Core {
         self.mu * self.g.p.period_s
     }
 
-    /// Foot position of leg `i` (0-based) at time `t` (not earlier than the last event).
+    /// Whether the base plane follows the supports (altitude control).
+    pub(crate) fn follows(&self) -> bool {
+        self.g.p.base_plane == BasePlane::Supports
+    }
+
+    /// Body height at `t`: world z of the body origin above where it started, mm.
+    pub fn body_z_at(&self, t: f64) -> f64 {
+        self.body_z_at_travel(self.travel_at(t))
+    }
+
+    /// Body height when the body has travelled `s` (not less than at the last event), mm.
+    pub(crate) fn body_z_at_travel(&self, s: f64) -> f64 {
+        let s1 = self.climb_until_s.max(self.s_ref);
+        self.body_z_ref + (s.min(s1) - self.s_ref) * self.climb + (s - s1).max(0.0) * self.slope
+    }
+
+    /// The base plane, world frame (the body frame at the start).
+    pub fn base_plane(&self) -> Plane {
+        self.plane
+    }
+
+    /// Foot position of leg `i` (0-based) at time `t` (not earlier than the last event), in
+    /// the body frame: the setpoint.
     pub fn foot(&self, i: usize, t: f64) -> Vec3 {
+        let w = self.foot_world_z(i, t);
+        Vec3::new(w.x, w.y, w.z - self.body_z_at(t.min(self.freeze_t)))
+    }
+
+    /// Foot position of leg `i` at `t`: x and y in the body frame, z in the world.
+    pub(crate) fn foot_world_z(&self, i: usize, t: f64) -> Vec3 {
         match self.legs[i] {
             Leg::Support { td_pos, td_s, .. } => {
                 let xy = td_pos.xy() - self.g.dir * (self.travel_at(t) - td_s);
@@ -256,7 +303,8 @@ impl Core {
             }
             Leg::Extra { t_nc, end, .. } => {
                 let t = t.min(self.freeze_t);
-                let z = (end.z - self.g.p.vz_mm_s * (t - t_nc)).max(self.g.p.min_foot_z_mm);
+                let floor = self.g.p.min_foot_z_mm + self.body_z_at(t);
+                let z = (end.z - self.g.p.vz_mm_s * (t - t_nc)).max(floor);
                 Vec3::new(end.x, end.y, z)
             }
         }
@@ -300,7 +348,10 @@ impl Core {
     /// estimate).
     pub fn planned_landing(&self, i: usize) -> Option<(f64, f64)> {
         match self.legs[i] {
-            Leg::Transfer { plan, g_end, .. } => Some((self.t_of_g(g_end), plan.end_mm.z)),
+            Leg::Transfer { plan, g_end, .. } => {
+                let t_end = self.t_of_g(g_end);
+                Some((t_end, plan.end_mm.z - self.body_z_at(t_end)))
+            }
             _ => None,
         }
     }
@@ -449,7 +500,7 @@ impl Core {
                 consider(h.step_end_t, Next::StepEnd);
             } else {
                 // Eq (17): the descent to h_e,max takes h_e,max / v_z.
-                let t_re = hollow::extra_return_time_from_depth(self.g.h_e_max_mm, self.g.p.vz_mm_s);
+                let t_re = hollow::extra_return_time_from_depth(self.h_e_max_mm(&h), self.g.p.vz_mm_s);
                 consider(h.t_nc + t_re, Next::KinematicLimit);
             }
         }
@@ -517,9 +568,9 @@ impl Core {
             self.halt(StopReason::Stability, t, events);
             return;
         }
-        let start = self.foot(i, t);
-        let end = self.g.flp_r0_mm[i];
-        let top = start.z.max(-p.base_height_mm) + p.clearance_mm;
+        let start = self.foot_world_z(i, t);
+        let mut end = self.transfer_target(i, next_end_g);
+        let top = self.transfer_top(t, start.z, &mut end, next_end_g);
         let g_now = self.gait_time_at(t);
         let span = next_end_g - g_now;
         // Eq (9) solved for v_xy; velocity control (eqs 13-16) when it exceeds v_xy,max.
@@ -540,6 +591,8 @@ impl Core {
         events.push(self.event(t, i + 1, EventKind::LiftOff { stroke_mm: stroke }, before, after));
     }
 
+    /// Leg `i` is on the ground at `pos` (body x, y; world z) from `t`; with altitude
+    /// control the base plane is fitted anew to the supports.
     pub(crate) fn touch_down(&mut self, i: usize, pos: Vec3, t: f64, liftoff_g: f64, next_end_g: f64, ext: f64) {
         self.legs[i] = Leg::Support {
             td_pos: pos,
@@ -549,10 +602,19 @@ impl Core {
             hollow_shift: 0.0,
             protrusion_ext: ext,
         };
+        if self.follows() {
+            self.refit_base_plane(t);
+        }
     }
 
     pub(crate) fn on_contact(&mut self, c: &ContactReport, t: f64, events: &mut EventBuf) {
         let i = c.leg as usize - 1;
+        // Reported in the body frame; the core keeps world heights.
+        let c = &if self.follows() {
+            ContactReport { pos_mm: c.pos_mm + Vec3::new(0.0, 0.0, self.body_z_at(t)), ..*c }
+        } else {
+            *c
+        };
         match self.legs[i] {
             Leg::Support { .. } => self.ignored_contacts += 1,
             Leg::Transfer { .. } => self.on_transfer_contact(i, c, t, events),

@@ -21,7 +21,7 @@ impl Core {
             return;
         };
         let before = self.lsm_at(t);
-        let z = c.pos_mm.z.clamp(p.min_foot_z_mm, end.z);
+        let z = c.pos_mm.z.clamp(p.min_foot_z_mm + self.body_z_at(t), end.z);
         let running = h.stopped.is_none();
         let t_m = if running { (h.step_end_t - t).max(0.0) } else { 0.0 };
         let ext = t_m * self.v;
@@ -87,7 +87,7 @@ impl Core {
         let step_s = hollow::extra_return_time(r_next, h.r_n, self.v);
         let shift_mm = hollow::rear_limit_shift(r_next, h.r_n);
         // Eq (17): the time the leg may descend before it reaches h_e,max (eq 21).
-        let limit_t = h.t_nc + hollow::extra_return_time_from_depth(self.g.h_e_max_mm, p.vz_mm_s);
+        let limit_t = h.t_nc + hollow::extra_return_time_from_depth(self.h_e_max_mm(&h), p.vz_mm_s);
         let reason =
             if !control::stroke_allowed(r_next, self.g.stroke_bounds_mm) || self.support_leg_beyond_rmax(t, shift_mm) {
                 Some(StopReason::StrokeLimit)

@@ -55,6 +55,11 @@ pub struct TickOutput {
     pub lsm_mm: f64,
     /// Body travel since the start along the direction of motion, mm.
     pub travel_mm: f64,
+    /// Body height above where it started (world z of the body origin), mm: altitude
+    /// control's doing (0 with the fixed base plane).
+    pub body_z_mm: f64,
+    /// The base plane, world frame (the body frame at the start).
+    pub base_plane: super::plane::Plane,
     /// What the gait is doing (as committed).
     pub mode: GaitMode,
     /// Events that became final this tick (they lag by the latency window).
@@ -128,6 +133,8 @@ impl Engine {
                 speed_mm_s: 0.0,
                 lsm_mm: 0.0,
                 travel_mm: 0.0,
+                body_z_mm: 0.0,
+                base_plane: super::plane::Plane::level(-params.base_height_mm),
                 mode: GaitMode::Walking,
                 events: EventBuf::default(),
             },
@@ -301,6 +308,8 @@ impl Engine {
         o.speed_mm_s = speed;
         o.lsm_mm = core.lsm_at(t);
         o.travel_mm = core.travel_at(t);
+        o.body_z_mm = core.body_z_at(t);
+        o.base_plane = core.base_plane();
         o.mode = core.mode();
     }
 }

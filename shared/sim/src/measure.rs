@@ -1,0 +1,169 @@
+//! What the paper measured on RIMHO (Section 8), measured on the simulated robot: the body's
+//! velocity from sampled positions filtered by a 41-point median, its mean, the body's height
+//! above the ground under its supports, and the a-posteriori terrain map (Section 3) against
+//! the true ground. Only for world-frame ground (stairs, ramps, ...): the Section 7 reports
+//! stay as they are.
+
+use serde::Serialize;
+use wavecrab_gait::{ContactReport, Plane, TickOutput, Vec3, MAX_LEGS};
+
+use crate::plant::Plant;
+
+/// Body positions are sampled this often, s (a localization system's rate).
+pub const SAMPLE_PERIOD_S: f64 = 0.1;
+/// Points of the median filter (the paper's 41).
+pub const MEDIAN_POINTS: usize = 41;
+
+/// The body's height at the end of one cycle.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct CycleHeight {
+    /// Cycle, from 1.
+    pub index: u32,
+    /// Body height above the true ground under its supports (the plane through the
+    /// support feet, at the body's x, y), mm; H0 is the target.
+    pub body_above_ground_mm: f64,
+}
+
+/// The a-posteriori terrain map against the true ground.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct TerrainMapError {
+    /// Footholds in the map.
+    pub footholds: u64,
+    /// RMS of (mapped height - true ground height) over them, mm.
+    pub rms_error_mm: f64,
+    /// Largest absolute error, mm.
+    pub max_error_mm: f64,
+}
+
+/// The measurements of a run on world-frame ground.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct Measured {
+    /// Sampling period of the body's position, s.
+    pub sample_period_s: f64,
+    /// Body speed along its direction of travel, `[t_s, mm/s]`: finite differences of the
+    /// sampled positions, each the median of the 41 around it.
+    pub velocity: Vec<[f64; 2]>,
+    /// Mean of the filtered velocity over the walk, mm/s.
+    pub mean_velocity_mm_s: f64,
+    /// `[t_s, body z, base-plane estimate under the body]`, world frame, mm, at each sample.
+    pub body_height: Vec<[f64; 3]>,
+    /// Body height above the ground under its supports at each cycle's end.
+    pub cycle_heights: Vec<CycleHeight>,
+    /// The terrain map the feet found, against the true ground.
+    pub terrain_map: TerrainMapError,
+}
+
+/// Collects the measurements tick by tick; allocation happens only at samples (every
+/// [`SAMPLE_PERIOD_S`]), never per tick.
+#[derive(Debug, Default)]
+pub struct Meter {
+    next_sample_s: f64,
+    positions: Vec<(f64, f64)>,
+    body_height: Vec<[f64; 3]>,
+    cycle_heights: Vec<CycleHeight>,
+    cycle: u32,
+    map_sq_mm2: f64,
+    map_max_mm: f64,
+    map_n: u64,
+}
+
+impl Meter {
+    /// Records one tick: the engine's output after it and the plant's contacts in it.
+    pub fn tick(&mut self, out: &TickOutput, plant: &Plant, contacts: &[ContactReport], dir: [f64; 2]) {
+        for c in contacts {
+            // The map: where the engine believes the foot stands (its body height and
+            // travel), against the true ground at that point.
+            let travel = out.travel_mm - out.speed_mm_s * (out.t_s - c.t_s).max(0.0);
+            let x = c.pos_mm.x + dir[0] * travel;
+            let y = c.pos_mm.y + dir[1] * travel;
+            let mapped = c.pos_mm.z + out.body_z_mm;
+            let err = error_to_ground(plant, x, y, mapped);
+            self.map_sq_mm2 += err * err;
+            self.map_max_mm = self.map_max_mm.max(err.abs());
+            self.map_n += 1;
+        }
+        let body = plant.body_mm();
+        if out.t_s + 1e-9 >= self.next_sample_s {
+            self.next_sample_s += SAMPLE_PERIOD_S;
+            let along = body.x * dir[0] + body.y * dir[1];
+            self.positions.push((out.t_s, along));
+            let plane: Plane = out.base_plane;
+            let under = plane.z_at(body.xy());
+            self.body_height.push([out.t_s, body.z, under]);
+        }
+        let cycle = out.gait_time.floor().max(0.0) as u32;
+        if cycle > self.cycle {
+            self.cycle = cycle;
+            if let Some(h) = above_supports(plant) {
+                self.cycle_heights.push(CycleHeight { index: cycle, body_above_ground_mm: h });
+            }
+        }
+    }
+
+    /// The measurements of the run.
+    pub fn finish(self) -> Measured {
+        let raw: Vec<(f64, f64)> = self
+            .positions
+            .windows(2)
+            .map(|w| (0.5 * (w[0].0 + w[1].0), (w[1].1 - w[0].1) / (w[1].0 - w[0].0)))
+            .collect();
+        let half = MEDIAN_POINTS / 2;
+        let mut window = Vec::with_capacity(MEDIAN_POINTS);
+        let mut velocity = Vec::with_capacity(raw.len());
+        for k in half..raw.len().saturating_sub(half) {
+            window.clear();
+            window.extend(raw[k - half..=k + half].iter().map(|p| p.1));
+            window.sort_by(f64::total_cmp);
+            velocity.push([raw[k].0, window[half]]);
+        }
+        let mean =
+            if velocity.is_empty() { 0.0 } else { velocity.iter().map(|v| v[1]).sum::<f64>() / velocity.len() as f64 };
+        let n = self.map_n.max(1) as f64;
+        Measured {
+            sample_period_s: SAMPLE_PERIOD_S,
+            velocity,
+            mean_velocity_mm_s: mean,
+            body_height: self.body_height,
+            cycle_heights: self.cycle_heights,
+            terrain_map: TerrainMapError {
+                footholds: self.map_n,
+                rms_error_mm: (self.map_sq_mm2 / n).sqrt(),
+                max_error_mm: self.map_max_mm,
+            },
+        }
+    }
+}
+
+/// How far height `z` at world (x, y) is from the true ground's surface, mm: at a riser or a
+/// wall (the ground jumps within 0.01 mm) any height between its foot and its top is on the
+/// surface.
+fn error_to_ground(plant: &Plant, x: f64, y: f64, z: f64) -> f64 {
+    const EPS_MM: f64 = 0.01;
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for (dx, dy) in [(0.0, 0.0), (EPS_MM, 0.0), (-EPS_MM, 0.0), (0.0, EPS_MM), (0.0, -EPS_MM)] {
+        let g = plant.world_ground_z_mm(x + dx, y + dy);
+        lo = lo.min(g);
+        hi = hi.max(g);
+    }
+    if hi - lo < 1e-6 || z < lo {
+        z - lo
+    } else if z > hi {
+        z - hi
+    } else {
+        0.0
+    }
+}
+
+/// Body height above the plane through the support feet (true ground), at the body's x, y.
+fn above_supports(plant: &Plant) -> Option<f64> {
+    let mut pts = [Vec3::zeros(); MAX_LEGS];
+    let mut k = 0;
+    for i in 0..plant.feet().len() {
+        if let Some(p) = plant.support_world_mm(i) {
+            pts[k] = p;
+            k += 1;
+        }
+    }
+    let body = plant.body_mm();
+    (k >= 3).then(|| Plane::fit(&pts[..k])).flatten().map(|p| body.z - p.z_at(body.xy()))
+}
