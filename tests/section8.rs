@@ -86,3 +86,22 @@ fn results_do_not_depend_on_the_tick_rate() {
         assert!((x.min_lsm_mm - y.min_lsm_mm).abs() < 0.5, "{x:?} / {y:?}");
     }
 }
+
+#[test]
+fn a_step_higher_than_the_legs_reach_stops_the_robot_on_four_legs_with_the_numbers() {
+    let s = scenario("step-too-high");
+    let r = simulate("step-too-high", 1000.0);
+    assert_eq!(r.summary.stop, Some(wavecrab_gait::StopReason::StepTooHigh), "{:?}", r.summary);
+    let [met, reach] = r.summary.stop_step_mm.expect("the step's numbers");
+    let p = s.params;
+    // The leg reaches H_min + R_z above the body origin, H0 below which lies the base plane.
+    let expected_reach = p.min_foot_z_mm + p.working_height_mm + p.base_height_mm;
+    assert!((reach - expected_reach).abs() < 1e-6, "reach {reach}, expected {expected_reach}");
+    assert!(met >= p.clearance_mm - 1.0 && met < 300.0, "met the 300 mm step at {met} mm");
+    // Every leg ends in support: a four-leg stance.
+    for leg in 1..=4u8 {
+        let last = r.phases.iter().filter(|ph| ph.leg == leg).last().unwrap();
+        assert_eq!(last.state, wavecrab_gait::LegState::Support, "leg {leg}: {last:?}");
+    }
+    assert!(r.summary.distance_mm < 900.0, "it stopped before the step");
+}

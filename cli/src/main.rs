@@ -364,6 +364,13 @@ fn sim(
         let text = wavecrab_sim::plot::svg(&report);
         std::fs::write(&svg, text).with_context(|| format!("writing {}", svg.display()))?;
         say("plot", &svg);
+        if let Some(text) = wavecrab_sim::plot::measured_svg(&report) {
+            // Beside the plot: NAME-velocity.svg (as the paper's Figs 20 and 21).
+            let stem = svg.file_stem().and_then(|s| s.to_str()).unwrap_or("plot");
+            let path = svg.with_file_name(format!("{stem}-velocity.svg"));
+            std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+            say("velocity plot", &path);
+        }
     }
     Ok(())
 }
@@ -415,6 +422,13 @@ pub(crate) fn human_summary(r: &Report) -> String {
     );
     if let Some(stop) = m.stop {
         let _ = writeln!(s, "  STOPPED: {}", stop.describe());
+        if let Some([met, reach]) = m.stop_step_mm {
+            let _ = writeln!(
+                s,
+                "  the foot met the step {met:.1} mm above the base plane; the leg reaches {reach:.1} mm above it \
+                 (a higher clearance-mm lifts the transfers higher, up to that)"
+            );
+        }
     } else if !m.completed {
         let _ = writeln!(s, "  did not complete the requested cycles");
     }

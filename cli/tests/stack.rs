@@ -108,6 +108,34 @@ fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
     a_resent_tick_is_one_sample(&rec_a);
 }
 
+/// `wavecrab sim` of a shipped scenario for `cycles` cycles at `tick_hz`.
+fn sim_cycles(name: &str, cycles: u32, tick_hz: u32) -> Value {
+    let out = wavecrab()
+        .args(["sim", "--tick-hz", &tick_hz.to_string(), "--cycles", &cycles.to_string(), "--json", "-", "--scenario"])
+        .arg(scenario(name))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+#[test]
+fn lockstep_section8_walks_match_the_offline_simulator() {
+    // World-frame ground and altitude control through the live stack: the fake bridge's robot
+    // stands on the stairs and the slope, the coordinator's base plane follows its supports.
+    for (name, hz) in [("stairs-up", 500), ("slope-then-stairs-down", 1000)] {
+        let args = ["--lockstep", "--cycles", "2", "--tick-hz", &hz.to_string(), "--scenario"];
+        let path = scenario(name);
+        let mut all: Vec<&str> = args.to_vec();
+        all.push(path.to_str().unwrap());
+        let (_, v, _) = run(&all, &inst(&format!("t-s8-{hz}")));
+        let offline = sim_cycles(name, 2, hz);
+        same_results(&v, &offline, 0.05);
+        assert!(!v["controls"].as_array().unwrap().is_empty(), "{name}: the stairs and slope call for controls");
+        assert_eq!(v["summary"]["stop"], Value::Null, "{name}: {}", v["summary"]);
+    }
+}
+
 /// Two lockstep recordings hold the same walk from the first tick to the last: the same
 /// number of ticks, and identical setpoint, contact and gait-event streams (one sample per
 /// tick: setpoints re-sent while nothing came back are the same sample; publication stamps,

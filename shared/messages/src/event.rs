@@ -100,6 +100,7 @@ fn stop_code(r: StopReason) -> u8 {
         StopReason::Stability => 3,
         StopReason::Deadlock => 4,
         StopReason::Operator => 5,
+        StopReason::StepTooHigh => 6,
     }
 }
 
@@ -110,6 +111,7 @@ fn stop_reason(c: u8) -> Option<StopReason> {
         3 => StopReason::Stability,
         4 => StopReason::Deadlock,
         5 => StopReason::Operator,
+        6 => StopReason::StepTooHigh,
         _ => return None,
     })
 }
@@ -148,7 +150,9 @@ impl GaitEvent {
             EventKind::VelocityControl { mu, period_s, speed_mm_s } => {
                 (EventCode::VelocityControl, 0, [mu, period_s, speed_mm_s, 0.0])
             }
-            EventKind::Stop { reason } => (EventCode::Stop, stop_code(reason), [0.0; 4]),
+            EventKind::Stop { reason, detail_mm } => {
+                (EventCode::Stop, stop_code(reason), [detail_mm[0], detail_mm[1], 0.0, 0.0])
+            }
             EventKind::Resume => (EventCode::Resume, 0, [0.0; 4]),
         };
         m.kind = kind as u8;
@@ -180,7 +184,7 @@ impl GaitEvent {
                 branch: EarlyBranch::from_code(self.code)?,
             },
             EventCode::VelocityControl => EventKind::VelocityControl { mu: v[0], period_s: v[1], speed_mm_s: v[2] },
-            EventCode::Stop => EventKind::Stop { reason: stop_reason(self.code)? },
+            EventCode::Stop => EventKind::Stop { reason: stop_reason(self.code)?, detail_mm: [v[0], v[1]] },
             EventCode::Resume => EventKind::Resume,
         };
         Some(Event {

@@ -85,7 +85,7 @@ mod tests {
             },
             EventKind::ProtrusionControl { stroke_mm: 510.3, t_m_s: 0.57, branch: EarlyBranch::TransferForward },
             EventKind::VelocityControl { mu: 1.2, period_s: 90.0, speed_mm_s: 7.5 },
-            EventKind::Stop { reason: StopReason::Deadlock },
+            EventKind::Stop { reason: StopReason::StepTooHigh, detail_mm: [210.5, 177.0] },
             EventKind::Resume,
         ];
         for kind in kinds {

@@ -5,9 +5,12 @@
 //!   (the unavoidable floor of the commit-and-replay design).
 //! - `scenario/o-type-3-cycles`: a whole Section 7 scenario at 1 kHz with the plant; its
 //!   simulated duration (219 s) is the real-time baseline: the report prints the ratio.
+//! - `scenario/stairs-up-10-cycles`: Section 8's stairs (world-frame ground, altitude
+//!   control, the measurements), 1093 s simulated, at 1 kHz.
 //! - `lsm/quadruped`: the LSM of a four-foot polygon.
 //!
-//! Targets (issue): tick p50 <= 1 us; the 3-cycle scenario in <= 50 ms (>= 5000x real time).
+//! Targets (issues): tick p50 <= 1 us; the 3-cycle scenario in <= 50 ms (>= 5000x real time);
+//! stairs-up >= 5000x real time.
 
 use std::hint::black_box;
 use std::time::{Duration, Instant};
@@ -19,6 +22,11 @@ use wavecrab_sim::{run, RunOptions, Scenario};
 fn o_type() -> Scenario {
     let src = include_str!("../../../scenarios/o-type.toml");
     Scenario::from_toml_str(src, "o-type.toml").expect("scenario")
+}
+
+fn stairs_up() -> Scenario {
+    let src = include_str!("../../../scenarios/stairs-up.toml");
+    Scenario::from_toml_str(src, "stairs-up.toml").expect("scenario")
 }
 
 fn benches(c: &mut Criterion) {
@@ -42,6 +50,10 @@ fn benches(c: &mut Criterion) {
     let mut g = c.benchmark_group("scenario");
     g.sample_size(10).measurement_time(Duration::from_secs(5));
     g.bench_function("o-type-3-cycles", |b| b.iter(|| black_box(run(&s, RunOptions { tick_hz: 1000.0, cycles: 3 }))));
+    let stairs = stairs_up();
+    g.bench_function("stairs-up-10-cycles", |b| {
+        b.iter(|| black_box(run(&stairs, RunOptions { tick_hz: 1000.0, cycles: stairs.cycles })))
+    });
     g.finish();
 
     // Ratios against the baselines, measured here and now.
@@ -81,6 +93,16 @@ fn benches(c: &mut Criterion) {
         5,
     );
     let sim_s = report.summary.duration_s;
+    let stairs_opts = RunOptions { tick_hz: 1000.0, cycles: stairs.cycles };
+    let stairs_sim_s = run(&stairs, stairs_opts).summary.duration_s;
+    let stairs_run_s = median(
+        &mut || {
+            let t = Instant::now();
+            black_box(run(&stairs, stairs_opts));
+            t.elapsed().as_secs_f64()
+        },
+        5,
+    );
     println!("\nwavecrab engine benchmark (medians of this run)");
     println!("  engine tick           {tick_ns:8.1} ns  = {:.2}x the state-copy baseline ({copy_ns:.1} ns); target <= 1000 ns: {}",
         tick_ns / copy_ns, if tick_ns <= 1000.0 { "met" } else { "MISSED" });
@@ -90,6 +112,12 @@ fn benches(c: &mut Criterion) {
         sim_s / run_s,
         if run_s <= 0.05 { "met" } else { "MISSED" },
         if sim_s / run_s >= 5000.0 { "met" } else { "MISSED" }
+    );
+    println!(
+        "  stairs-up, 10 cycles  {:8.1} ms  = {:.0}x real time ({stairs_sim_s:.1} s simulated); >= 5000x real time: {}",
+        stairs_run_s * 1e3,
+        stairs_sim_s / stairs_run_s,
+        if stairs_sim_s / stairs_run_s >= 5000.0 { "met" } else { "MISSED" }
     );
 }
 

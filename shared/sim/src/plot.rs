@@ -100,3 +100,72 @@ fn draw<DB: DrawingBackend>(
     }
     Ok(())
 }
+
+/// The measurements of a run on world-frame ground as an SVG document, as the paper's Figs 20
+/// and 21: the body's velocity (41-point median) and its mean against the commanded speed,
+/// above the body's height and the base-plane estimate under it. `None` without measurements.
+pub fn measured_svg(r: &Report) -> Option<String> {
+    let m = r.measured.as_ref()?;
+    let mut out = String::new();
+    {
+        let root = SVGBackend::with_string(&mut out, (WIDTH, HEIGHT)).into_drawing_area();
+        if let Err(e) = draw_measured(&root, r, m) {
+            let _ = root.draw(&Text::new(format!("plot failed: {e}"), (20, 20), ("sans-serif", 16)));
+        }
+        let _ = root.present();
+    }
+    Some(out)
+}
+
+fn draw_measured<DB: DrawingBackend>(
+    root: &DrawingArea<DB, plotters::coord::Shift>,
+    r: &Report,
+    m: &crate::measure::Measured,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    root.fill(&WHITE)?;
+    let (top, bottom) = root.split_vertically(HEIGHT / 2);
+    let t_end = r.summary.duration_s.max(1.0);
+    let v0 = r.summary.commanded_speed_mm_s;
+    let (lo, hi) = m.velocity.iter().fold((0.0f64, v0 * 1.5), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
+    let mut v = ChartBuilder::on(&top)
+        .caption(
+            format!("{}: body velocity (median of 41, every {} s)", r.scenario, m.sample_period_s),
+            ("sans-serif", 20),
+        )
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..t_end, lo..(hi * 1.1))?;
+    v.configure_mesh().x_desc("time (s)").y_desc("velocity (mm/s)").draw()?;
+    v.draw_series(LineSeries::new(m.velocity.iter().map(|p| (p[0], p[1])), &BLUE))?
+        .label("measured")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    let mean = m.mean_velocity_mm_s;
+    v.draw_series(LineSeries::new([(0.0, mean), (t_end, mean)], RED))?
+        .label(format!("mean {mean:.3} mm/s"))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
+    v.draw_series(LineSeries::new([(0.0, v0), (t_end, v0)], BLACK.mix(0.4)))?
+        .label(format!("commanded {v0} mm/s"))
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.4)));
+    v.configure_series_labels().position(SeriesLabelPosition::LowerRight).background_style(WHITE).draw()?;
+    let (zlo, zhi) = m
+        .body_height
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p[1]).min(p[2]), hi.max(p[1]).max(p[2])));
+    let pad = ((zhi - zlo) * 0.05).max(10.0);
+    let mut z = ChartBuilder::on(&bottom)
+        .caption("body height and the base plane under it (world z)", ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(35)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0.0..t_end, (zlo - pad)..(zhi + pad))?;
+    z.configure_mesh().x_desc("time (s)").y_desc("z (mm)").draw()?;
+    z.draw_series(LineSeries::new(m.body_height.iter().map(|p| (p[0], p[1])), &BLUE))?
+        .label("body")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    z.draw_series(LineSeries::new(m.body_height.iter().map(|p| (p[0], p[2])), &GREEN))?
+        .label("base plane under the body")
+        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GREEN));
+    z.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE).draw()?;
+    Ok(())
+}

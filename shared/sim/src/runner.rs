@@ -101,6 +101,10 @@ pub struct Summary {
     pub completed: bool,
     /// Why the vehicle stopped, if it did and did not resume.
     pub stop: Option<StopReason>,
+    /// For a stop at a step too high: how high above the base plane the foot met it and the
+    /// highest the leg reaches above the base plane there, mm.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub stop_step_mm: Option<[f64; 2]>,
     /// Setpoints that left their leg's working volume or were not finite (must be 0).
     pub setpoints_outside_volume: u64,
     /// Engine counters.
@@ -266,6 +270,7 @@ pub fn build_report(
     let mut lsm = Vec::new();
     let mut cycles: Vec<Option<(f64, String)>> = vec![None; n as usize];
     let mut stop = None;
+    let mut stop_step_mm = None;
     for e in events.iter().filter(|e| in_run(e)) {
         match e.kind {
             EventKind::HollowControl { stroke_mm, h_e_mm, steps, start_t_s, .. } => controls.push(ControlReport {
@@ -288,8 +293,14 @@ pub fn build_report(
                 steps: None,
                 t_m_s: Some(t_m_s),
             }),
-            EventKind::Stop { reason } => stop = Some(reason),
-            EventKind::Resume => stop = None,
+            EventKind::Stop { reason, detail_mm } => {
+                stop = Some(reason);
+                stop_step_mm = (reason == StopReason::StepTooHigh).then_some(detail_mm);
+            }
+            EventKind::Resume => {
+                stop = None;
+                stop_step_mm = None;
+            }
             _ => {}
         }
         if let Some(kind) = kind_name(&e.kind) {
@@ -301,7 +312,7 @@ pub fn build_report(
                 lsm_before_mm: e.lsm_before_mm,
                 lsm_after_mm: e.lsm_after_mm,
                 reason: match e.kind {
-                    EventKind::Stop { reason } => Some(reason),
+                    EventKind::Stop { reason, .. } => Some(reason),
                     _ => None,
                 },
                 stroke_mm: match e.kind {
@@ -358,6 +369,7 @@ pub fn build_report(
             ticks: last.tick,
             completed,
             stop,
+            stop_step_mm,
             setpoints_outside_volume: outside,
             engine: stats,
         },

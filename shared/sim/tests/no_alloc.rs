@@ -88,3 +88,42 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
     assert!(controls >= 12, "the walk must exercise both controls, saw {controls}");
     assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "heap allocations inside the control loop");
 }
+
+#[test]
+fn a_walk_up_stairs_with_altitude_control_allocates_nothing() {
+    // World-frame ground (stairs), the base plane refitted at every touch-down, the body
+    // climbing: the engine tick and the world-frame plant step allocate nothing.
+    let src = include_str!("../../../scenarios/stairs-up.toml");
+    let s = wavecrab_sim::Scenario::from_toml_str(src, "stairs-up.toml").unwrap();
+    let mut engine = Engine::new(s.params, 1000.0, 1);
+    let gait = *engine.gait();
+    let start = engine.output().setpoints_mm;
+    let mut plant = Plant::new(&gait, s.terrain.clone(), s.limits, &start[..4]);
+    assert!(plant.is_world());
+    let dt = engine.dt_s();
+    let mut contacts = wavecrab_sim::plant::Contacts::default();
+    let mut controls = 0u32;
+
+    COUNTING.with(|c| c.set(true));
+    loop {
+        let out = engine.step(contacts.as_slice());
+        for e in out.events.as_slice() {
+            if matches!(
+                e.kind,
+                wavecrab_gait::EventKind::HollowControl { .. } | wavecrab_gait::EventKind::ProtrusionControl { .. }
+            ) {
+                controls += 1;
+            }
+        }
+        if out.gait_time > 3.0 {
+            break;
+        }
+        let (t, sp) = (out.t_s, out.setpoints_mm);
+        contacts = plant.step(t - dt, dt, &sp[..4]);
+    }
+    COUNTING.with(|c| c.set(false));
+
+    assert!(plant.body_mm().z > 100.0, "the body climbed: {:?}", plant.body_mm());
+    assert!(controls >= 4, "the stairs call for controls, saw {controls}");
+    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "heap allocations inside the control loop");
+}

@@ -97,6 +97,21 @@ impl Core {
         top
     }
 
+    /// With altitude control: whether a foot moving forward on its transfer `plan` met
+    /// ground at `pos` (body x, y; world z) at the transfer's top: a step (a wall) higher than
+    /// the transfer clears, which a blind leg cannot place itself on (the Section 7 model has
+    /// no walls: there eq 26 applies). Returns how high above the base plane it met the step
+    /// and the highest the leg reaches above the base plane there, mm.
+    pub(crate) fn step_too_high(&self, plan: &crate::timing::TransferPlan, pos: Vec3, t: f64) -> Option<[f64; 2]> {
+        if !self.follows() || pos.z < plan.top_z_mm - 1.0 {
+            return None;
+        }
+        let p = self.g.p;
+        let plane = self.plane.z_at(self.world_xy(pos.xy(), self.travel_at(t)));
+        let reach = p.min_foot_z_mm + p.working_height_mm + self.body_z_at(t);
+        Some([pos.z - plane, reach - plane])
+    }
+
     /// Eq (21)'s h_e,max for the hollow control `h`: how far below the end of its transfer
     /// the leg can reach. With the fixed base plane it is |H_min| - H0; with altitude control
     /// it is measured from where that transfer ended in the body frame.

@@ -641,6 +641,11 @@ impl Core {
 
     /// Stops everything where it is: the body, the gait clock and every foot.
     pub(crate) fn halt(&mut self, reason: StopReason, t: f64, events: &mut EventBuf) {
+        self.halt_with(reason, [f64::NAN; 2], t, events);
+    }
+
+    /// [`Core::halt`] with the numbers of the reason (see [`EventKind::Stop`]).
+    pub(crate) fn halt_with(&mut self, reason: StopReason, detail_mm: [f64; 2], t: f64, events: &mut EventBuf) {
         let leg = match self.mode {
             Mode::Hollow(h) => h.leg + 1,
             _ => 0,
@@ -651,7 +656,7 @@ impl Core {
         self.freeze_t = t;
         self.mode = Mode::Halted(reason);
         let l = self.lsm_at(t);
-        events.push(self.event(t, leg, EventKind::Stop { reason }, l, l));
+        events.push(self.event(t, leg, EventKind::Stop { reason, detail_mm }, l, l));
     }
 }
 

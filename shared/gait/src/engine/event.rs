@@ -33,6 +33,10 @@ pub enum StopReason {
     Deadlock,
     /// An operator asked for a stop: the gait halted at a four-leg stance.
     Operator,
+    /// With altitude control, a leg moving forward met a step (a wall) at the top of its
+    /// transfer: higher than the transfer clears. The robot stands on four legs, the leg
+    /// against the step.
+    StepTooHigh,
 }
 
 impl StopReason {
@@ -50,6 +54,9 @@ impl StopReason {
                 "deadlock: the foot reached its kinematic limit (eq 21) without finding ground"
             }
             StopReason::Operator => "stopped by the operator at a four-leg stance",
+            StopReason::StepTooHigh => {
+                "a step higher than the transfer clears: a foot met it moving forward at the top of its transfer; the robot stands on four legs"
+            }
         }
     }
 }
@@ -153,6 +160,10 @@ pub enum EventKind {
     Stop {
         /// Why.
         reason: StopReason,
+        /// For [`StopReason::StepTooHigh`]: how high above the base plane the foot met the
+        /// step, and the highest its leg reaches above the base plane there, mm (NaN for the
+        /// other reasons).
+        detail_mm: [f64; 2],
     },
     /// The vehicle moves again after a stop: the leg found ground.
     Resume,

@@ -118,7 +118,7 @@ impl Core {
                 self.mode = Mode::Hollow(h);
                 self.rebase(t);
                 self.v = 0.0;
-                events.push(self.event(t, h.leg + 1, EventKind::Stop { reason }, lsm, lsm));
+                events.push(self.event(t, h.leg + 1, EventKind::Stop { reason, detail_mm: [f64::NAN; 2] }, lsm, lsm));
             }
         }
     }

@@ -2,7 +2,7 @@
 //! time or early. The formulas are in [`crate::protrusion`].
 
 use super::core::{Core, Leg};
-use super::event::{ContactReport, EarlyBranch, EventBuf, EventKind};
+use super::event::{ContactReport, EarlyBranch, EventBuf, EventKind, StopReason};
 use crate::protrusion;
 use crate::timing::Subphase;
 
@@ -42,6 +42,16 @@ impl Core {
             }
         };
         let pos = c.pos_mm;
+        if branch == EarlyBranch::TransferForward {
+            if let Some(detail) = self.step_too_high(&plan, pos, t) {
+                // The foot rests against the step; nothing moves from here.
+                self.touch_down(i, pos, t, g_end + beta, g_end + 1.0, 0.0);
+                let after = self.lsm_at(t);
+                events.push(self.event(t, i + 1, EventKind::TouchDown { early: true, early_mm }, before, after));
+                self.halt_with(StopReason::StepTooHigh, detail, t, events);
+                return;
+            }
+        }
         let ext = t_m * p.speed_mm_s;
         // Rear limit: eq (27), never beyond the stroke R_max allows.
         let limit = protrusion::rear_limit_along(p.stroke_mm, t_m, p.speed_mm_s).max(-self.g.r_max_mm / 2.0);
