@@ -100,7 +100,7 @@ fn a_step_higher_than_the_legs_reach_stops_the_robot_on_four_legs_with_the_numbe
     assert!(met >= p.clearance_mm - 1.0 && met < 300.0, "met the 300 mm step at {met} mm");
     // Every leg ends in support: a four-leg stance.
     for leg in 1..=4u8 {
-        let last = r.phases.iter().filter(|ph| ph.leg == leg).last().unwrap();
+        let last = r.phases.iter().rfind(|ph| ph.leg == leg).unwrap();
         assert_eq!(last.state, wavecrab_gait::LegState::Support, "leg {leg}: {last:?}");
     }
     assert!(r.summary.distance_mm < 900.0, "it stopped before the step");
