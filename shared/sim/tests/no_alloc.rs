@@ -50,22 +50,14 @@ unsafe impl GlobalAlloc for Counting {
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
-#[test]
-fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
-    let params = GaitParams::section7();
-    let mut engine = Engine::new(params, 1000.0, 1);
-    let gait = *engine.gait();
-    let mut terrain = Terrain::flat(120.0);
-    terrain.set(1, None, 20.0); // protrusions under leg 2
-    terrain.set(2, None, 20.0); // and leg 3
-    terrain.set(3, None, -30.0); // a hole under leg 4
-    let limits = PlantLimits { vxy_max_mm_s: 100.0, vz_max_mm_s: 50.0, accel_max_mm_s2: Some(2000.0) };
-    let start = engine.output().setpoints_mm;
-    let mut plant = Plant::new(&gait, terrain, limits, &start[..4]);
+/// Walks `engine` with `plant` for three cycles, counting the heap allocations of this
+/// thread; returns (hollow and protrusion controls seen, allocations).
+fn walk_three_cycles(engine: &mut Engine, plant: &mut Plant) -> (u32, u64) {
     let dt = engine.dt_s();
+    let legs = engine.gait().legs;
     let mut contacts = wavecrab_sim::plant::Contacts::default();
     let mut controls = 0u32;
-
+    let before = ALLOCS.load(Ordering::SeqCst);
     COUNTING.with(|c| c.set(true));
     loop {
         let out = engine.step(contacts.as_slice());
@@ -81,12 +73,28 @@ fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
             break;
         }
         let (t, sp) = (out.t_s, out.setpoints_mm);
-        contacts = plant.step(t - dt, dt, &sp[..4]);
+        contacts = plant.step(t - dt, dt, &sp[..legs]);
     }
     COUNTING.with(|c| c.set(false));
+    (controls, ALLOCS.load(Ordering::SeqCst) - before)
+}
+
+#[test]
+fn a_three_cycle_walk_with_hollow_and_protrusion_control_allocates_nothing() {
+    let params = GaitParams::section7();
+    let mut engine = Engine::new(params, 1000.0, 1);
+    let gait = *engine.gait();
+    let mut terrain = Terrain::flat(120.0);
+    terrain.set(1, None, 20.0); // protrusions under leg 2
+    terrain.set(2, None, 20.0); // and leg 3
+    terrain.set(3, None, -30.0); // a hole under leg 4
+    let limits = PlantLimits { vxy_max_mm_s: 100.0, vz_max_mm_s: 50.0, accel_max_mm_s2: Some(2000.0) };
+    let start = engine.output().setpoints_mm;
+    let mut plant = Plant::new(&gait, terrain, limits, &start[..4]);
+    let (controls, allocs) = walk_three_cycles(&mut engine, &mut plant);
 
     assert!(controls >= 12, "the walk must exercise both controls, saw {controls}");
-    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "heap allocations inside the control loop");
+    assert_eq!(allocs, 0, "heap allocations inside the control loop");
 }
 
 #[test]
@@ -100,30 +108,9 @@ fn a_walk_up_stairs_with_altitude_control_allocates_nothing() {
     let start = engine.output().setpoints_mm;
     let mut plant = Plant::new(&gait, s.terrain.clone(), s.limits, &start[..4]);
     assert!(plant.is_world());
-    let dt = engine.dt_s();
-    let mut contacts = wavecrab_sim::plant::Contacts::default();
-    let mut controls = 0u32;
-
-    COUNTING.with(|c| c.set(true));
-    loop {
-        let out = engine.step(contacts.as_slice());
-        for e in out.events.as_slice() {
-            if matches!(
-                e.kind,
-                wavecrab_gait::EventKind::HollowControl { .. } | wavecrab_gait::EventKind::ProtrusionControl { .. }
-            ) {
-                controls += 1;
-            }
-        }
-        if out.gait_time > 3.0 {
-            break;
-        }
-        let (t, sp) = (out.t_s, out.setpoints_mm);
-        contacts = plant.step(t - dt, dt, &sp[..4]);
-    }
-    COUNTING.with(|c| c.set(false));
+    let (controls, allocs) = walk_three_cycles(&mut engine, &mut plant);
 
     assert!(plant.body_mm().z > 100.0, "the body climbed: {:?}", plant.body_mm());
     assert!(controls >= 4, "the stairs call for controls, saw {controls}");
-    assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "heap allocations inside the control loop");
+    assert_eq!(allocs, 0, "heap allocations inside the control loop");
 }
