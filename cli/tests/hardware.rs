@@ -485,7 +485,13 @@ fn wait_up(bridge: &mut std::process::Child, instance: &str) {
     use std::time::{Duration, Instant};
     let t0 = Instant::now();
     while wavecrab_messages::ipc::nodes_of(instance).is_empty() {
-        assert!(bridge.try_wait().unwrap().is_none(), "the bridge exited during bring-up");
+        if bridge.try_wait().unwrap().is_some() {
+            let mut err = String::new();
+            if let Some(mut e) = bridge.stderr.take() {
+                let _ = std::io::Read::read_to_string(&mut e, &mut err);
+            }
+            panic!("the bridge exited during bring-up:\n{err}");
+        }
         assert!(t0.elapsed() < Duration::from_secs(30), "the bridge did not come up");
         std::thread::sleep(Duration::from_millis(20));
     }

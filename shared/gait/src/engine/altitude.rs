@@ -2,8 +2,8 @@
 //! ARCHITECTURE.md "Altitude control"): the base plane is fitted to the support footholds
 //! at every touch-down, transfers end on it, and the body climbs or descends so as to be H0
 //! above it a quarter cycle of travel later (never taking a support foot out of its working
-//! volume), then parallel to it. The body stays level. With the fixed base plane (the default, Section 7) none of
-//! this runs and the core is the paper's.
+//! volume), then parallel to it. The body stays level. With the fixed base plane (the
+//! default, Section 7) none of this runs and the core is the paper's.
 
 use super::core::{Core, Hollow, Leg};
 use super::plane::Plane;

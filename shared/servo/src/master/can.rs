@@ -151,7 +151,10 @@ impl CanBus {
                     let deadline = Instant::now() + (self.timeout * 10).max(super::SETUP_WAIT);
                     let mut found = false;
                     while !found && Instant::now() < deadline {
-                        match self.t.recv(self.timeout).map_err(|e| bus_err(&self.bus.name, e))? {
+                        // Up to the deadline, not one bus timeout: a motor (or an emulator a
+                        // loaded machine has not scheduled) may answer its first command late.
+                        let wait = deadline.saturating_duration_since(Instant::now());
+                        match self.t.recv(wait).map_err(|e| bus_err(&self.bus.name, e))? {
                             Some(f) => {
                                 if let Some(r) = mit::parse_reply(master, &f, &ranges) {
                                     if r.motor == s.id {
