@@ -7,7 +7,7 @@
 use wavecrab_sim::Report;
 use wavecrab_tests::{scenario, simulate};
 
-fn check_walk(name: &str, r: &Report, steady_from_cycle: u32) {
+fn check_walk(name: &str, r: &Report) {
     let s = scenario(name);
     let p = s.params;
     assert!(r.summary.completed, "{name}: the walk ended early: {:?}", r.summary.stop);
@@ -32,18 +32,14 @@ fn check_walk(name: &str, r: &Report, steady_from_cycle: u32) {
     assert!(m.cycle_heights.len() as u32 >= s.cycles - 1, "{name}: {:?}", m.cycle_heights);
     for h in &m.cycle_heights {
         let off = h.body_above_ground_mm - p.base_height_mm;
-        // Stepping from the flat onto the slope or stairs (and from the slope onto the stairs
-        // down), the plane through the supports jumps when a front foot lands far above or
-        // below the others; the body then catches up within the next quarter cycle.
-        let limit = if h.index >= steady_from_cycle { 5.0 } else { 20.0 };
-        assert!(off.abs() <= limit, "{name}: body {off:+.2} mm from H0 at the end of cycle {}", h.index);
+        assert!(off.abs() <= 5.0, "{name}: body {off:+.2} mm from H0 at the end of cycle {}", h.index);
     }
 }
 
 #[test]
 fn stairs_up_walks_ten_cycles_at_the_commanded_speed_with_the_body_at_h0() {
     let r = simulate("stairs-up", 1000.0);
-    check_walk("stairs-up", &r, 2);
+    check_walk("stairs-up", &r);
     // The body climbed the stairs: 10 mm every 50 mm of travel, less the first 700 mm flat.
     let m = r.measured.as_ref().unwrap();
     let last = m.body_height.last().unwrap();
@@ -54,8 +50,7 @@ fn stairs_up_walks_ten_cycles_at_the_commanded_speed_with_the_body_at_h0() {
 #[test]
 fn slope_then_stairs_down_walks_ten_cycles() {
     let r = simulate("slope-then-stairs-down", 1000.0);
-    // Cycles 1 and 5 hold the flat-to-slope and slope-to-stairs steps.
-    check_walk("slope-then-stairs-down", &r, 6);
+    check_walk("slope-then-stairs-down", &r);
 }
 
 #[test]

@@ -5,7 +5,7 @@
 //! stay as they are.
 
 use serde::Serialize;
-use wavecrab_gait::{ContactReport, Plane, TickOutput, Vec3, MAX_LEGS};
+use wavecrab_gait::{ContactReport, GaitMode, Plane, TickOutput, Vec3, MAX_LEGS};
 
 use crate::plant::Plant;
 
@@ -47,7 +47,8 @@ pub struct Measured {
     pub mean_velocity_mm_s: f64,
     /// `[t_s, body z, base-plane estimate under the body]`, world frame, mm, at each sample.
     pub body_height: Vec<[f64; 3]>,
-    /// Body height above the ground under its supports at each cycle's end.
+    /// Body height above the ground under its supports at each cycle's end: the first
+    /// instant after the cycle's gait time with every foot loaded and the gait walking.
     pub cycle_heights: Vec<CycleHeight>,
     /// The terrain map the feet found, against the true ground.
     pub terrain_map: TerrainMapError,
@@ -62,6 +63,7 @@ pub struct Meter {
     body_height: Vec<[f64; 3]>,
     cycle_heights: Vec<CycleHeight>,
     cycle: u32,
+    pending_cycle: Option<u32>,
     map_sq_mm2: f64,
     map_max_mm: f64,
     map_n: u64,
@@ -91,11 +93,21 @@ impl Meter {
             let under = plane.z_at(body.xy());
             self.body_height.push([out.t_s, body.z, under]);
         }
+        // A cycle ends when its gait time is up and its last foot has landed: at the first
+        // tick after that with every foot loaded and the gait walking (not waiting over a
+        // hole, nor letting the body settle after one).
         let cycle = out.gait_time.floor().max(0.0) as u32;
         if cycle > self.cycle {
             self.cycle = cycle;
-            if let Some(h) = above_supports(plant) {
-                self.cycle_heights.push(CycleHeight { index: cycle, body_above_ground_mm: h });
+            self.pending_cycle = Some(cycle);
+        }
+        if let Some(index) = self.pending_cycle {
+            let stance = (0..plant.feet().len()).all(|i| plant.support_world_mm(i).is_some());
+            if stance && out.mode == GaitMode::Walking {
+                self.pending_cycle = None;
+                if let Some(h) = above_supports(plant) {
+                    self.cycle_heights.push(CycleHeight { index, body_above_ground_mm: h });
+                }
             }
         }
     }

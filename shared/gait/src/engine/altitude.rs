@@ -1,8 +1,8 @@
 //! Altitude control (`base-plane = "supports"`; not in the paper's equations, see
 //! ARCHITECTURE.md "Altitude control"): the base plane is fitted to the support footholds
-//! at every touch-down, transfers end on it, and the body climbs or descends so as to be H0
-//! above it a quarter cycle of travel later (never taking a support foot out of its working
-//! volume), then parallel to it. The body stays level. With the fixed base plane (the
+//! at every touch-down, transfers end on it, and the body climbs or descends to H0 above it
+//! at the legs' vertical speed (never taking a support foot out of its working volume),
+//! moving parallel to it meanwhile and after. The body stays level. With the fixed base plane (the
 //! default, Section 7) none of this runs and the core is the paper's.
 
 use super::core::{Core, Hollow, Leg};
@@ -35,20 +35,20 @@ impl Core {
         }
         self.rebase(t);
         let p = self.g.p;
-        // The body aims at H0 above the plane a quarter cycle of travel ahead.
-        let horizon = self.g.travel_per_cycle_mm / 4.0;
-        let s = self.travel_at(t);
         let b = self.body_z_ref;
-        let ahead = self.world_xy(Vec2::zeros(), s + horizon);
-        let mut climb = (self.plane.z_at(ahead) + p.base_height_mm - b) / horizon;
-        // Over that travel no support foot may leave its working volume's height.
+        // The body closes its gap to H0 above the plane at the legs' vertical speed v_z (the
+        // transfer's, eq 9), in time, so also while the gait waits; meanwhile and after it
+        // moves parallel to the plane with the travel. No support foot may leave its
+        // working volume's height for it.
+        let here = self.world_xy(Vec2::zeros(), self.travel_at(t));
+        let mut gap = self.plane.z_at(here) + p.base_height_mm - b;
         let (z_lo, z_hi) = (p.min_foot_z_mm, p.min_foot_z_mm + p.working_height_mm);
-        for i in 0..k {
-            let z_body = pts[i].z - b;
-            climb = climb.min((z_body - z_lo) / horizon).max((z_body - z_hi) / horizon);
+        for pt in &pts[..k] {
+            let z_body = pt.z - b;
+            gap = gap.min(z_body - z_lo).max(z_body - z_hi);
         }
-        self.climb = climb;
-        self.climb_until_s = s + horizon;
+        self.gap_mm = gap;
+        self.gap_rate_mm_s = p.vz_mm_s;
         self.slope = self.plane.grad[0] * self.g.dir.x + self.plane.grad[1] * self.g.dir.y;
     }
 
@@ -61,8 +61,9 @@ impl Core {
             return flp;
         }
         let p = self.g.p;
-        let s_end = self.travel_at(self.t_of_g(g_end));
-        let b_end = self.body_z_at_travel(s_end);
+        let t_end = self.t_of_g(g_end);
+        let s_end = self.travel_at(t_end);
+        let b_end = self.body_z_at(t_end);
         let z = self.plane.z_at(self.world_xy(flp.xy(), s_end));
         let lo = p.min_foot_z_mm + b_end;
         let hi = p.min_foot_z_mm + p.working_height_mm + b_end;

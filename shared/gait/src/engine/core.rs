@@ -95,6 +95,12 @@ pub(crate) struct Hollow {
 pub(crate) enum Mode {
     Walking,
     Hollow(Hollow),
+    /// Altitude control after a hollow control that stopped the gait: leg `leg` found the
+    /// ground and the body closes its height gap before the gait goes on at `until_t`.
+    Settling {
+        leg: usize,
+        until_t: f64,
+    },
     Halted(StopReason),
 }
 
@@ -132,14 +138,16 @@ pub struct Core {
     /// A lift-off due this little before another leg's transfer end waits for that end to
     /// be decided, s (one tick: contact times are known to within a sample).
     pub(crate) tie_s: f64,
-    /// Body height at `s_ref` (world z of the body origin above its start), mm, and its rate
-    /// per mm of travel: altitude control (both 0 with the fixed base plane). Foot heights
-    /// inside the core are world heights; setpoints subtract the body height.
+    /// Body height at `t_ref` (world z of the body origin above its start), mm: altitude
+    /// control (0 with the fixed base plane). Foot heights inside the core are world
+    /// heights; setpoints subtract the body height.
     pub(crate) body_z_ref: f64,
-    pub(crate) climb: f64,
-    /// Travel up to which `climb` holds; beyond it the body climbs at `slope` (the base
-    /// plane's slope along the direction of motion).
-    pub(crate) climb_until_s: f64,
+    /// What the body still has to climb (negative: descend) at `t_ref`, mm, and how fast it
+    /// closes it, mm/s (in time, so also while the gait waits).
+    pub(crate) gap_mm: f64,
+    pub(crate) gap_rate_mm_s: f64,
+    /// The base plane's slope along the direction of motion: the body's climb per mm of
+    /// travel besides the gap.
     pub(crate) slope: f64,
     /// The base plane, world frame.
     pub(crate) plane: Plane,
@@ -155,6 +163,7 @@ pub(crate) enum Next {
     VelocityEnd,
     StepEnd,
     KinematicLimit,
+    Settled,
     LiftOff(usize),
 }
 
@@ -207,8 +216,8 @@ impl Core {
             ignored_contacts: 0,
             tie_s: 0.0,
             body_z_ref: 0.0,
-            climb: 0.0,
-            climb_until_s: 0.0,
+            gap_mm: 0.0,
+            gap_rate_mm_s: 0.0,
             slope: 0.0,
             plane: Plane::level(-p.base_height_mm),
         };
@@ -252,10 +261,18 @@ impl Core {
     }
 
     pub(crate) fn rebase(&mut self, t: f64) {
-        self.body_z_ref = self.body_z_at(t);
+        let b = self.body_z_at(t);
+        self.gap_mm -= self.gap_closed_at(t);
+        self.body_z_ref = b;
         self.g_ref = self.gait_time_at(t);
         self.s_ref = self.travel_at(t);
         self.t_ref = t;
+    }
+
+    /// How much of the gap the body has closed by `t` since `t_ref`, mm (signed).
+    fn gap_closed_at(&self, t: f64) -> f64 {
+        let closed = (self.gap_rate_mm_s * (t - self.t_ref).max(0.0)).min(self.gap_mm.abs());
+        closed.copysign(self.gap_mm)
     }
 
     pub(crate) fn period(&self) -> f64 {
@@ -267,15 +284,13 @@ impl Core {
         self.g.p.base_plane == BasePlane::Supports
     }
 
-    /// Body height at `t`: world z of the body origin above where it started, mm.
+    /// Body height at `t` (not before the last event): world z of the body origin above
+    /// where it started, mm.
     pub fn body_z_at(&self, t: f64) -> f64 {
-        self.body_z_at_travel(self.travel_at(t))
-    }
-
-    /// Body height when the body has travelled `s` (not less than at the last event), mm.
-    pub(crate) fn body_z_at_travel(&self, s: f64) -> f64 {
-        let s1 = self.climb_until_s.max(self.s_ref);
-        self.body_z_ref + (s.min(s1) - self.s_ref) * self.climb + (s - s1).max(0.0) * self.slope
+        if self.gap_mm == 0.0 && self.slope == 0.0 {
+            return self.body_z_ref;
+        }
+        self.body_z_ref + (self.travel_at(t) - self.s_ref) * self.slope + self.gap_closed_at(t)
     }
 
     /// The base plane, world frame (the body frame at the start).
@@ -375,6 +390,7 @@ impl Core {
             Mode::Walking => GaitMode::Walking,
             Mode::Hollow(h) if h.stopped.is_some() => GaitMode::Stopped,
             Mode::Hollow(_) => GaitMode::HollowControl,
+            Mode::Settling { .. } => GaitMode::Stopped,
             Mode::Halted(_) => GaitMode::Halted,
         }
     }
@@ -504,6 +520,9 @@ impl Core {
                 consider(h.t_nc + t_re, Next::KinematicLimit);
             }
         }
+        if let Mode::Settling { until_t, .. } = self.mode {
+            consider(until_t, Next::Settled);
+        }
         best
     }
 
@@ -547,6 +566,7 @@ impl Core {
                 }
                 Next::SpeedChange => self.change_speed(t_e, events),
                 Next::KinematicLimit => self.on_deadlock(t_e, events),
+                Next::Settled => self.on_settled(t_e, events),
             }
             self.refresh_stability_deadline();
         }
@@ -648,6 +668,7 @@ impl Core {
     pub(crate) fn halt_with(&mut self, reason: StopReason, detail_mm: [f64; 2], t: f64, events: &mut EventBuf) {
         let leg = match self.mode {
             Mode::Hollow(h) => h.leg + 1,
+            Mode::Settling { leg, .. } => leg + 1,
             _ => 0,
         };
         self.rebase(t);

@@ -36,8 +36,31 @@ impl Core {
             }
         } else {
             self.finish_hollow(t, events);
-            events.push(self.event(t, i + 1, EventKind::Resume, after, after));
+            if self.follows() && self.gap_mm != 0.0 {
+                // Altitude control: the foot found the ground off the base plane, which
+                // moved; the body reaches its new height before the gait goes on, so that it
+                // walks on at H0 (the body is in a four-leg stance and waits anyway).
+                self.rate = 0.0;
+                self.v = 0.0;
+                let until_t = t + self.gap_mm.abs() / self.gap_rate_mm_s;
+                self.mode = Mode::Settling { leg: i, until_t };
+            } else {
+                events.push(self.event(t, i + 1, EventKind::Resume, after, after));
+            }
         }
+    }
+
+    /// The body has reached its height after a stopped hollow control: the gait goes on.
+    pub(crate) fn on_settled(&mut self, t: f64, events: &mut EventBuf) {
+        let Mode::Settling { leg, .. } = self.mode else {
+            return;
+        };
+        self.rebase(t);
+        self.rate = 1.0 / self.period();
+        self.v = self.g.p.speed_mm_s / self.mu;
+        self.mode = Mode::Walking;
+        let l = self.lsm_at(t);
+        events.push(self.event(t, leg + 1, EventKind::Resume, l, l));
     }
 
     pub(crate) fn on_transfer_end(&mut self, i: usize, t: f64, events: &mut EventBuf) {

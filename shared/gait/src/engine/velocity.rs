@@ -11,10 +11,13 @@ impl Core {
         self.rebase(t);
         self.mu = mu;
         let (period, speed) = control::slowed_gait(self.g.p.period_s, self.g.p.speed_mm_s, mu);
-        if !matches!(self.mode, Mode::Hollow(_)) {
+        if !matches!(self.mode, Mode::Hollow(_) | Mode::Settling { .. }) {
             self.rate = 1.0 / period;
         }
-        let stopped = matches!(self.mode, Mode::Hollow(Hollow { stopped: Some(_), .. }) | Mode::Halted(_));
+        let stopped = matches!(
+            self.mode,
+            Mode::Hollow(Hollow { stopped: Some(_), .. }) | Mode::Halted(_) | Mode::Settling { .. }
+        );
         if !stopped {
             self.v = speed;
         }
