@@ -176,6 +176,7 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
     let mut names = vec![
         "compute.engine_tick".to_owned(),
         "loop.bare".to_owned(),
+        "loop.sleep".to_owned(),
         "loop.coordinator".to_owned(),
         "reaction.feedback_to_contacts".to_owned(),
         "reaction.feedback_to_setpoints".to_owned(),
@@ -222,6 +223,31 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
     let targets = v["targets"].as_array().unwrap();
     assert!(targets.len() >= 8);
     assert!(targets.iter().all(|t| t["met"].is_boolean() && t["what"].is_string()));
+    // Ratios over interleaved blocks: a median inside its interquartile range, in the JSON,
+    // the targets and the plot.
+    let ratios = v["ratios"].as_object().unwrap();
+    for m in ["event", "poll"] {
+        for q in ["p50", "p99"] {
+            let k = format!("delivery ({m}) {q}, wavecrab / raw iceoryx2");
+            let r = ratios.get(&k).unwrap_or_else(|| panic!("ratio {k} missing: {ratios:?}"));
+            let (lo, med, hi) = (r["q25"].as_f64().unwrap(), r["median"].as_f64().unwrap(), r["q75"].as_f64().unwrap());
+            assert!(lo <= med && med <= hi && lo > 0.0, "{k}: {r}");
+            assert!(r["blocks"].as_u64().unwrap() >= 5, "{k}: {r}");
+            let t = targets.iter().find(|t| t["what"] == k.as_str()).unwrap_or_else(|| panic!("target {k}"));
+            assert_eq!(t["interval"], serde_json::json!([lo, hi]), "{k}: the target is judged on the interval");
+            let verdict = t["verdict"].as_str().unwrap();
+            let expected = if hi <= 1.1 {
+                "met"
+            } else if lo > 1.1 {
+                "missed"
+            } else {
+                "undecided"
+            };
+            assert_eq!(verdict, expected, "{k}: {t}");
+            assert!(labels.iter().any(|l| l.starts_with(&format!("{k}: "))), "{k} in the plot: {labels:?}");
+        }
+    }
+    assert!(ratios.contains_key("loop lateness p99, std::thread::sleep loop / bare loop"), "{ratios:?}");
 }
 
 #[test]

@@ -29,23 +29,29 @@ pub(super) fn engine_tick(samples: usize) -> Histogram<u64> {
     h
 }
 
-pub(super) fn bare_loop(hz: f64, seconds: f64, req: &RtRequest) -> (Histogram<u64>, wavecrab_rt::RtReport) {
-    let req = *req;
-    std::thread::scope(|s| {
-        s.spawn(move || {
-            let rt = wavecrab_rt::preflight(&req);
-            let mut rate = FixedRate::new(hz);
-            let mut h = histogram();
-            let n = (hz * seconds) as u64;
-            for _ in 0..n {
-                let late = rate.wait();
-                h.saturating_record(late.max(1));
-            }
-            (h, rt)
-        })
-        .join()
-        .expect("bare loop thread")
-    })
+/// CPU time a process has used (user and system), in clock ticks; 0 when unreadable.
+fn cpu_ticks(pid: u32) -> u64 {
+    let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else {
+        return 0;
+    };
+    // The fields after the command name, which is in parentheses and may hold spaces.
+    let Some(rest) = stat.rsplit_once(')').map(|(_, r)| r) else {
+        return 0;
+    };
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    // utime and stime are fields 14 and 15 of the whole line: 12 and 13 after the name.
+    let get = |i: usize| f.get(i).and_then(|v| v.parse::<u64>().ok()).unwrap_or(0);
+    get(11) + get(12)
+}
+
+fn clock_ticks_per_s() -> f64 {
+    // SAFETY: sysconf only reads a system constant.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
+    if hz > 0 {
+        hz as f64
+    } else {
+        100.0
+    }
 }
 
 pub(super) fn rss_kib(pid: u32) -> u64 {
@@ -74,8 +80,9 @@ pub(super) fn stack_run(
     seconds: f64,
     cpu: usize,
     sample_every: Option<Duration>,
+    spin_us: u64,
 ) -> anyhow::Result<StackRun> {
-    let instance = format!("bench-{}", std::process::id());
+    let instance = format!("bench-{}-{spin_us}", std::process::id());
     let scen = std::env::temp_dir().join(format!("wavecrab-{instance}.toml"));
     std::fs::write(&scen, crate::run::BUILT_IN).with_context(|| format!("writing {}", scen.display()))?;
     let scen_s = scen.display().to_string();
@@ -107,15 +114,31 @@ pub(super) fn stack_run(
     let hz = args.tick_hz.to_string();
     let prio = args.priority.to_string();
     let cpu_s = cpu.to_string();
+    let spin_s = spin_us.to_string();
     procs.list.push((
         "coordinator",
         spawn(
             "wavecrab-coordinator",
-            &["--scenario", &scen_s, "--tick-hz", &hz, "--max-ticks", &ticks, "--priority", &prio, "--cpu", &cpu_s],
+            &[
+                "--scenario",
+                &scen_s,
+                "--tick-hz",
+                &hz,
+                "--max-ticks",
+                &ticks,
+                "--priority",
+                &prio,
+                "--cpu",
+                &cpu_s,
+                "--spin-us",
+                &spin_s,
+            ],
         )?,
     ));
     let mut last: [Option<Health>; 5] = [None; 5];
     let mut rss_start: BTreeMap<&str, u64> = BTreeMap::new();
+    let mut cpu_start: BTreeMap<&str, (Instant, u64)> = BTreeMap::new();
+    let mut cpu_end: BTreeMap<&str, (Instant, u64)> = BTreeMap::new();
     let mut feedback_ns: BTreeMap<u64, u64> = BTreeMap::new();
     let mut reaction = histogram();
     let mut monitor_stage = histogram();
@@ -151,6 +174,10 @@ pub(super) fn stack_run(
         for (name, c) in &procs.list {
             if !rss_start.contains_key(name) && started.elapsed() > Duration::from_secs(1) {
                 rss_start.insert(name, rss_kib(c.id()));
+                cpu_start.insert(name, (Instant::now(), cpu_ticks(c.id())));
+            }
+            if let Some(t) = Some(cpu_ticks(c.id())).filter(|t| *t > 0) {
+                cpu_end.insert(name, (Instant::now(), t));
             }
         }
         if let (Some(every), Some(h)) = (sample_every, last[process::COORDINATOR as usize]) {
@@ -218,6 +245,12 @@ pub(super) fn stack_run(
                 loop_allocations: h.loop_allocations,
                 allocations_per_iteration: h.loop_allocations as f64 / (h.iterations.max(1)) as f64,
                 rss_start_kib: rss_start.get(name).copied().unwrap_or(0),
+                cpu_share: match (cpu_start.get(name), cpu_end.get(name)) {
+                    (Some((t0, c0)), Some((t1, c1))) if t1 > t0 => {
+                        c1.saturating_sub(*c0) as f64 / clock_ticks_per_s() / (*t1 - *t0).as_secs_f64()
+                    }
+                    _ => 0.0,
+                },
                 rss_end_kib: rss_end
                     .get(name)
                     .copied()
@@ -242,8 +275,8 @@ pub(super) fn stack_run(
     })
 }
 
-/// One delivery measurement: this process sends `samples` setpoint-sized messages at 1 kHz,
-/// a peer process (`wavecrab bench-peer`) receives them and reports the latency.
+/// One block of a delivery measurement: this process sends `samples` setpoint-sized messages
+/// at 1 kHz, a peer process (`wavecrab bench-peer`) receives them and reports each latency, ns.
 pub(super) fn delivery(
     transport: &str,
     mode: &str,
@@ -251,8 +284,10 @@ pub(super) fn delivery(
     peer_cpu: usize,
     send_cpu: usize,
     priority: i32,
-) -> anyhow::Result<Stats> {
-    let instance = format!("bp-{}-{transport}-{mode}", std::process::id());
+) -> anyhow::Result<Vec<u64>> {
+    static BLOCK: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let block = BLOCK.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let instance = format!("bp-{}-{block}-{transport}-{mode}", std::process::id());
     let me = std::env::current_exe().context("locating wavecrab")?;
     let mut child = Command::new(me)
         .args(["bench-peer", "--transport", transport, "--mode", mode, "--instance", &instance])
@@ -286,6 +321,106 @@ pub(super) fn delivery(
         bail!("bench peer ({transport}, {mode}) gave no result after {:?}", waited.elapsed());
     }
     serde_json::from_str(line.trim()).context("bench peer result")
+}
+
+/// Latencies of the transports in `order`, measured in `blocks` interleaved rounds (the order,
+/// then reversed: A B C C B A ...) of `block_n` messages each: slow drifts of a shared machine
+/// (another tenant, frequency, cache) then hit every transport alike. Per transport, the
+/// per-block samples, ns.
+pub(super) fn interleaved_delivery(
+    order: &[&'static str],
+    mode: &str,
+    blocks: usize,
+    block_n: usize,
+    peer_cpu: usize,
+    send_cpu: usize,
+    priority: i32,
+) -> anyhow::Result<BTreeMap<&'static str, Vec<Vec<u64>>>> {
+    let mut out: BTreeMap<&'static str, Vec<Vec<u64>>> = order.iter().map(|t| (*t, Vec::new())).collect();
+    for round in 0..blocks {
+        let mut this: Vec<&'static str> = order.to_vec();
+        if round % 2 == 1 {
+            this.reverse();
+        }
+        for t in this {
+            let samples = delivery(t, mode, block_n, peer_cpu, send_cpu, priority)?;
+            out.get_mut(t).expect("listed").push(samples);
+        }
+    }
+    Ok(out)
+}
+
+/// A fixed-rate loop paced the way most robotics frameworks pace: `std::thread::sleep` for
+/// what is left of the period (a relative sleep), each wake-up's lateness against its
+/// deadline, ns, for `n` periods.
+fn sleep_paced(hz: f64, n: u64, h: &mut Histogram<u64>) {
+    let period = Duration::from_secs_f64(1.0 / hz);
+    let mut next = Instant::now() + period;
+    for _ in 0..n {
+        let now = Instant::now();
+        if next > now {
+            std::thread::sleep(next - now);
+        }
+        let late = Instant::now().saturating_duration_since(next);
+        h.saturating_record((late.as_nanos() as u64).max(1));
+        next += period;
+    }
+}
+
+/// The loops of [`interleaved_loops`], each block's lateness.
+pub(super) struct Loops {
+    pub(super) bare: Vec<Histogram<u64>>,
+    pub(super) sleep: Vec<Histogram<u64>>,
+    pub(super) spin: Vec<Histogram<u64>>,
+    /// Per block of the spin-margin loop, the share of the time it spun.
+    pub(super) spin_share: Vec<f64>,
+    pub(super) rt: wavecrab_rt::RtReport,
+}
+
+/// Three loops in `blocks` interleaved rounds of `block_s` each, on one thread (same rate,
+/// priority and core): the bare `clock_nanosleep` loop, a `std::thread::sleep` loop, and the
+/// `clock_nanosleep` loop with a spin margin of `spin_us` before each deadline.
+pub(super) fn interleaved_loops(hz: f64, blocks: usize, block_s: f64, spin_us: u64, req: &RtRequest) -> Loops {
+    let req = *req;
+    std::thread::scope(|s| {
+        s.spawn(move || {
+            let rt = wavecrab_rt::preflight(&req);
+            let n = (hz * block_s) as u64;
+            let mut out = Loops { bare: Vec::new(), sleep: Vec::new(), spin: Vec::new(), spin_share: Vec::new(), rt };
+            for round in 0..blocks {
+                let mut order = [0, 1, 2];
+                if round % 2 == 1 {
+                    order.reverse();
+                }
+                for which in order {
+                    let mut h = histogram();
+                    match which {
+                        0 | 2 => {
+                            let spin = if which == 2 { spin_us * 1000 } else { 0 };
+                            let mut rate = FixedRate::with_spin(hz, spin);
+                            let t0 = Instant::now();
+                            for _ in 0..n {
+                                h.saturating_record(rate.wait().max(1));
+                            }
+                            if which == 2 {
+                                out.spin_share.push(rate.spun_ns() as f64 / t0.elapsed().as_nanos() as f64);
+                                out.spin.push(h);
+                            } else {
+                                out.bare.push(h);
+                            }
+                        }
+                        _ => {
+                            sleep_paced(hz, n, &mut h);
+                            out.sleep.push(h);
+                        }
+                    }
+                }
+            }
+            out
+        })
+        .join()
+        .expect("loop thread")
+    })
 }
 
 /// The receiving side of a delivery measurement, and the sending half it talks to.
@@ -404,7 +539,7 @@ pub mod peer {
     }
 
     /// `wavecrab bench-peer`: receives `samples` messages (after 50 of warm-up) and prints
-    /// the latency percentiles as one JSON line.
+    /// the latency of each, ns, as one JSON array.
     pub fn run(
         transport: &str,
         mode: &str,
@@ -423,13 +558,13 @@ pub mod peer {
             lock_memory: false,
             prefault_stack_bytes: 0,
         });
-        let mut h = histogram();
+        let mut h: Vec<u64> = Vec::with_capacity(samples);
         let want = samples as u64 + 50;
         let mut got = 0u64;
-        fn record(got: &mut u64, publish_mono_ns: u64, h: &mut Histogram<u64>) {
+        fn record(got: &mut u64, publish_mono_ns: u64, h: &mut Vec<u64>) {
             *got += 1;
             if *got > 50 {
-                h.saturating_record(mono_ns().saturating_sub(publish_mono_ns).max(1));
+                h.push(mono_ns().saturating_sub(publish_mono_ns).max(1));
             }
         }
         let deadline = Instant::now() + Duration::from_secs(60);
@@ -495,7 +630,7 @@ pub mod peer {
                 let _ = std::fs::remove_file(&path);
             }
         }
-        println!("{}", serde_json::to_string(&Stats::of(&h))?);
+        println!("{}", serde_json::to_string(&h)?);
         Ok(())
     }
 }

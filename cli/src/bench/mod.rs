@@ -2,12 +2,17 @@
 //! against, measured in the same invocation.
 //!
 //! - compute: one gait-engine tick (in this process);
-//! - loop lateness: a bare `clock_nanosleep(TIMER_ABSTIME)` loop in this process, then the
-//!   real coordinator (with the servo bridge and contact monitor) at the same rate, priority
-//!   and core;
+//! - loop lateness: a bare `clock_nanosleep(TIMER_ABSTIME)` loop and a `std::thread::sleep`
+//!   loop in this process (interleaved blocks), then the real coordinator (with the servo
+//!   bridge and contact monitor) at the same rate, priority and core;
 //! - setpoint delivery across two processes: wavecrab's IPC layer, raw iceoryx2 with the same
 //!   payload, and a Unix-domain datagram socket, each with the receiver woken by an event and
-//!   busy-polling on its own core;
+//!   busy-polling on its own core, in interleaved blocks;
+//!
+//! Ratios between two measurements are taken per block pair of the interleaved runs (A B B A
+//! ...), and reported as the median over the blocks with its interquartile range: a target
+//! is met when the whole range is within it, missed when the whole range is outside it, and
+//! undecided otherwise.
 //! - reaction across the three processes during the stack run: a feedback sample published,
 //!   its contact batch published, the setpoints computed with that batch published;
 //! - heap allocations per loop iteration and resident memory of each process.
@@ -27,10 +32,13 @@ use serde::Serialize;
 use wavecrab_rt::RtRequest;
 
 pub use measure::peer;
-use measure::{bare_loop, delivery, engine_tick, stack_run};
+use measure::{engine_tick, interleaved_delivery, interleaved_loops, stack_run};
 
 /// Receiver modes.
 pub const MODES: [&str; 2] = ["event", "poll"];
+
+/// The spin margin measured beside the sleeping loops, µs (the coordinator's `--spin-us`).
+pub const SPIN_US: u64 = 200;
 
 /// Options of `wavecrab bench`.
 #[derive(Debug, Clone, clap::Args)]
@@ -117,28 +125,112 @@ fn histogram() -> Histogram<u64> {
     Histogram::new_with_bounds(1, 60_000_000_000, 3).expect("valid bounds")
 }
 
+fn histogram_of(ns: &[u64]) -> Histogram<u64> {
+    let mut h = histogram();
+    for &v in ns {
+        h.saturating_record(v.max(1));
+    }
+    h
+}
+
+fn merged(hs: &[Histogram<u64>]) -> Histogram<u64> {
+    let mut h = histogram();
+    for x in hs {
+        h.add(x).expect("same bounds");
+    }
+    h
+}
+
+/// A ratio between two measurements over interleaved blocks: the median of the per-block
+/// ratios and its interquartile range.
+#[derive(Debug, Clone, Copy, Serialize, PartialEq)]
+pub struct Spread {
+    /// Median of the per-block ratios.
+    pub median: f64,
+    /// First quartile.
+    pub q25: f64,
+    /// Third quartile.
+    pub q75: f64,
+    /// Block pairs.
+    pub blocks: usize,
+}
+
+impl Spread {
+    /// The spread of `ratios` (one per block pair); `None` when there is none.
+    pub fn of(ratios: &[f64]) -> Option<Self> {
+        let mut v: Vec<f64> = ratios.iter().copied().filter(|r| r.is_finite()).collect();
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        // Linear interpolation between order statistics (the "type 7" quantile).
+        let q = |p: f64| {
+            let h = p * (v.len() - 1) as f64;
+            let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+            v[lo] + (v[hi] - v[lo]) * (h - lo as f64)
+        };
+        Some(Self { median: q(0.5), q25: q(0.25), q75: q(0.75), blocks: v.len() })
+    }
+}
+
 /// A target and whether this run met it.
 #[derive(Debug, Clone, Serialize)]
 pub struct Target {
     /// What is compared.
     pub what: String,
-    /// Measured ratio or value.
+    /// Measured ratio or value (a ratio's median over the interleaved blocks).
     pub measured: f64,
+    /// The interquartile range of a ratio over the interleaved blocks.
+    pub interval: Option<[f64; 2]>,
     /// Limit.
     pub limit: f64,
-    /// Met?
+    /// Met? (for a ratio: its whole interval within the limit)
     pub met: bool,
+    /// `met`, `missed`, or `undecided` (a ratio's interval straddles the limit).
+    pub verdict: &'static str,
 }
 
 impl Target {
-    /// Met when `measured <= limit`.
-    fn at_most(what: impl Into<String>, measured: f64, limit: f64) -> Self {
-        Self { what: what.into(), measured, limit, met: measured <= limit }
+    fn verdict(met: bool, missed: bool) -> &'static str {
+        match (met, missed) {
+            (true, _) => "met",
+            (false, true) => "missed",
+            (false, false) => "undecided",
+        }
     }
 
-    /// Met when `measured >= limit`.
-    fn at_least(what: impl Into<String>, measured: f64, limit: f64) -> Self {
-        Self { what: what.into(), measured, limit, met: measured >= limit }
+    /// Met when `measured <= limit`.
+    fn at_most(what: impl Into<String>, measured: f64, limit: f64) -> Self {
+        let met = measured <= limit;
+        Self { what: what.into(), measured, interval: None, limit, met, verdict: Self::verdict(met, !met) }
+    }
+
+    /// A ratio met when its whole interquartile range is at most `limit`.
+    fn spread_at_most(what: impl Into<String>, s: Option<Spread>, limit: f64) -> Self {
+        let s = s.unwrap_or(Spread { median: f64::NAN, q25: f64::NAN, q75: f64::NAN, blocks: 0 });
+        let (met, missed) = (s.q75 <= limit, s.q25 > limit);
+        Self {
+            what: what.into(),
+            measured: s.median,
+            interval: Some([s.q25, s.q75]),
+            limit,
+            met,
+            verdict: Self::verdict(met, missed),
+        }
+    }
+
+    /// A ratio met when its whole interquartile range is at least `limit`.
+    fn spread_at_least(what: impl Into<String>, s: Option<Spread>, limit: f64) -> Self {
+        let s = s.unwrap_or(Spread { median: f64::NAN, q25: f64::NAN, q75: f64::NAN, blocks: 0 });
+        let (met, missed) = (s.q25 >= limit, s.q75 < limit);
+        Self {
+            what: what.into(),
+            measured: s.median,
+            interval: Some([s.q25, s.q75]),
+            limit,
+            met,
+            verdict: Self::verdict(met, missed),
+        }
     }
 }
 
@@ -155,6 +247,8 @@ pub struct ProcessFigures {
     pub rss_start_kib: u64,
     /// Resident memory at the end, KiB.
     pub rss_end_kib: u64,
+    /// CPU time used over wall time while it ran (1.0: one core all the time).
+    pub cpu_share: f64,
 }
 
 /// Everything `wavecrab bench` reports.
@@ -172,6 +266,8 @@ pub struct Results {
     pub quick: bool,
     /// Every measurement by name.
     pub metrics: BTreeMap<String, Stats>,
+    /// Ratios between measurements over interleaved blocks, by name.
+    pub ratios: BTreeMap<String, Spread>,
     /// Per process of the stack run.
     pub processes: BTreeMap<String, ProcessFigures>,
     /// The targets of the project and how this run did.
@@ -208,7 +304,10 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         bail!("--cpu {cpu}: this machine has {cores} CPUs");
     }
     let send_cpu = if cores > 1 { (cpu + cores - 1) % cores } else { 0 };
-    let (loop_s, delivery_n, compute_n) = if args.quick { (4.0, 1500, 20_000) } else { (30.0, 20_000, 200_000) };
+    // Interleaved blocks: (blocks, messages per block) for delivery, (blocks, s per block)
+    // for the in-process loops.
+    let (loop_s, compute_n) = if args.quick { (4.0, 20_000) } else { (30.0, 200_000) };
+    let (blocks, block_n, loop_blocks, loop_block_s) = if args.quick { (6, 300, 6, 0.5) } else { (20, 1000, 20, 1.5) };
     let req = RtRequest {
         fifo_priority: (args.priority > 0).then_some(args.priority),
         cpu: Some(cpu),
@@ -216,21 +315,65 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         prefault_stack_bytes: 256 * 1024,
     };
     let mut metrics = BTreeMap::new();
+    let mut ratios = BTreeMap::new();
     eprintln!("wavecrab bench: engine tick ({compute_n} ticks)");
     metrics.insert("compute.engine_tick".to_owned(), Stats::of(&engine_tick(compute_n)));
-    eprintln!("wavecrab bench: bare clock_nanosleep loop, {loop_s} s at {} Hz on CPU {cpu}", args.tick_hz);
-    let (bare, rt) = bare_loop(args.tick_hz, loop_s, &req);
-    metrics.insert("loop.bare".to_owned(), Stats::of(&bare));
+    eprintln!(
+        "wavecrab bench: bare clock_nanosleep loop, std::thread::sleep loop and a {SPIN_US} us spin margin, {loop_blocks} interleaved blocks of {loop_block_s} s at {} Hz on CPU {cpu}",
+        args.tick_hz
+    );
+    let loops = interleaved_loops(args.tick_hz, loop_blocks, loop_block_s, SPIN_US, &req);
+    let rt = loops.rt.clone();
+    metrics.insert("loop.bare".to_owned(), Stats::of(&merged(&loops.bare)));
+    metrics.insert("loop.sleep".to_owned(), Stats::of(&merged(&loops.sleep)));
+    metrics.insert("loop.spin".to_owned(), Stats::of(&merged(&loops.spin)));
+    for (q, name) in [(0.5, "p50"), (0.99, "p99")] {
+        for (other, what) in [(&loops.sleep, "std::thread::sleep loop"), (&loops.spin, "spin-margin loop")] {
+            let r: Vec<f64> = loops
+                .bare
+                .iter()
+                .zip(other)
+                .map(|(b, s)| ratio(s.value_at_quantile(q) as f64, b.value_at_quantile(q) as f64))
+                .collect();
+            if let Some(sp) = Spread::of(&r) {
+                ratios.insert(format!("loop lateness {name}, {what} / bare loop"), sp);
+            }
+        }
+    }
+    if let Some(sp) = Spread::of(&loops.spin_share) {
+        ratios.insert("CPU share spun by the spin-margin loop".to_owned(), sp);
+    }
     eprintln!("wavecrab bench: the coordinator's loop with the stack, {loop_s} s");
-    let stack = stack_run(args, loop_s, cpu, None)?;
+    let stack = stack_run(args, loop_s, cpu, None, 0)?;
     metrics.insert("loop.coordinator".to_owned(), stack.coordinator);
     metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&stack.reaction));
     metrics.insert("reaction.feedback_to_contacts".to_owned(), Stats::of(&stack.monitor_stage));
-    for t in TRANSPORTS {
-        for m in MODES {
-            eprintln!("wavecrab bench: delivery {t}, {m} ({delivery_n} messages)");
-            let s = delivery(t, m, delivery_n, cpu, send_cpu, args.priority)?;
-            metrics.insert(format!("delivery.{t}.{m}"), s);
+    eprintln!("wavecrab bench: the coordinator's loop with a {SPIN_US} us spin margin (--spin-us), {loop_s} s");
+    let spun = stack_run(args, loop_s, cpu, None, SPIN_US)?;
+    metrics.insert("loop.coordinator_spin".to_owned(), spun.coordinator.clone());
+    let spin_cpu = spun.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
+    let plain_cpu = stack.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
+    for m in MODES {
+        eprintln!("wavecrab bench: delivery, {m}: {blocks} interleaved rounds of {block_n} messages per transport");
+        let got = interleaved_delivery(&TRANSPORTS, m, blocks, block_n, cpu, send_cpu, args.priority)?;
+        let block_stats: BTreeMap<&str, Vec<Stats>> =
+            got.iter().map(|(t, bl)| (*t, bl.iter().map(|b| Stats::of(&histogram_of(b))).collect())).collect();
+        for (t, bl) in &got {
+            let all: Vec<u64> = bl.iter().flatten().copied().collect();
+            metrics.insert(format!("delivery.{t}.{m}"), Stats::of(&histogram_of(&all)));
+        }
+        let per_block = |a: &str, b: &str, f: fn(&Stats) -> f64| -> Option<Spread> {
+            let r: Vec<f64> = block_stats[a].iter().zip(&block_stats[b]).map(|(x, y)| ratio(f(x), f(y))).collect();
+            Spread::of(&r)
+        };
+        if let Some(sp) = per_block("wavecrab", "iceoryx2", |s| s.p50_us) {
+            ratios.insert(format!("delivery ({m}) p50, wavecrab / raw iceoryx2"), sp);
+        }
+        if let Some(sp) = per_block("wavecrab", "iceoryx2", |s| s.p99_us) {
+            ratios.insert(format!("delivery ({m}) p99, wavecrab / raw iceoryx2"), sp);
+        }
+        if let Some(sp) = per_block("uds", "wavecrab", |s| s.p50_us) {
+            ratios.insert(format!("delivery ({m}) p50, Unix socket / wavecrab (speed-up)"), sp);
         }
     }
     let wire_n = if args.quick { 2000 } else { 20_000 };
@@ -263,24 +406,29 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let m = |k: &str| metrics.get(k).cloned().unwrap_or_default();
     let mut targets = Vec::new();
     for mode in MODES {
-        let (w, raw, uds) = (
-            m(&format!("delivery.wavecrab.{mode}")),
-            m(&format!("delivery.iceoryx2.{mode}")),
-            m(&format!("delivery.uds.{mode}")),
-        );
-        let r50 = ratio(w.p50_us, raw.p50_us);
-        let r99 = ratio(w.p99_us, raw.p99_us);
-        targets.push(Target::at_most(format!("delivery ({mode}) p50, wavecrab / raw iceoryx2"), r50, 1.1));
-        targets.push(Target::at_most(format!("delivery ({mode}) p99, wavecrab / raw iceoryx2"), r99, 1.1));
-        let speedup = ratio(uds.p50_us, w.p50_us);
-        targets.push(Target::at_least(
-            format!("delivery ({mode}) p50, Unix socket / wavecrab (speed-up)"),
-            speedup,
-            2.0,
-        ));
+        for what in [
+            format!("delivery ({mode}) p50, wavecrab / raw iceoryx2"),
+            format!("delivery ({mode}) p99, wavecrab / raw iceoryx2"),
+        ] {
+            let sp = ratios.get(&what).copied();
+            targets.push(Target::spread_at_most(what, sp, 1.1));
+        }
+        let what = format!("delivery ({mode}) p50, Unix socket / wavecrab (speed-up)");
+        let sp = ratios.get(&what).copied();
+        targets.push(Target::spread_at_least(what, sp, 2.0));
     }
     let lat = ratio(m("loop.coordinator").p99_us, m("loop.bare").p99_us);
-    targets.push(Target::at_most("loop lateness p99, coordinator / bare loop", lat, 1.1));
+    // One pair: the stack run is one block, not interleaved with the bare loop.
+    targets.push(Target::at_most("loop lateness p99, coordinator / bare loop (one pair)", lat, 1.1));
+    targets.push(Target::at_most(
+        format!(
+            "coordinator loop lateness p99 with a {SPIN_US} us spin margin, us (CPU {:.1} % vs {:.1} % without)",
+            spin_cpu * 100.0,
+            plain_cpu * 100.0
+        ),
+        m("loop.coordinator_spin").p99_us,
+        60.0,
+    ));
     for (name, p) in &stack.processes {
         targets.push(Target::at_most(
             format!("allocations per loop iteration, {name}"),
@@ -297,6 +445,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         tick_hz: args.tick_hz,
         quick: args.quick,
         metrics,
+        ratios,
         processes: stack.processes,
         targets,
         soak: Vec::new(),
@@ -310,7 +459,7 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
     let seconds = minutes * 60.0;
     let every = Duration::from_secs_f64((seconds / 20.0).clamp(5.0, 60.0));
     eprintln!("wavecrab bench: soak, the stack in real time for {minutes} min at {} Hz on CPU {cpu}", args.tick_hz);
-    let run = stack_run(args, seconds, cpu, Some(every))?;
+    let run = stack_run(args, seconds, cpu, Some(every), 0)?;
     let mut metrics = BTreeMap::new();
     metrics.insert("loop.coordinator".to_owned(), run.coordinator);
     metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&run.reaction));
@@ -338,6 +487,7 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
         tick_hz: args.tick_hz,
         quick: false,
         metrics,
+        ratios: BTreeMap::new(),
         processes: run.processes,
         targets,
         soak: run.soak,

@@ -59,15 +59,26 @@ pub fn table(r: &Results) -> String {
             }
         }
     }
+    if !r.ratios.is_empty() {
+        let _ = writeln!(s, "ratios over interleaved blocks (median [interquartile range], block pairs):");
+        for (k, v) in &r.ratios {
+            let _ = writeln!(s, "  {:<66} {:>7.3} [{:.3}, {:.3}] n={}", k, v.median, v.q25, v.q75, v.blocks);
+        }
+    }
     let _ = writeln!(s, "targets:");
     for t in &r.targets {
+        let interval = match t.interval {
+            Some([lo, hi]) => format!(" [{lo:.3}, {hi:.3}]"),
+            None => String::new(),
+        };
         let _ = writeln!(
             s,
-            "  {:<60} {:>9.3} (limit {}) {}",
+            "  {:<66} {:>9.3}{} (limit {}) {}",
             t.what,
             t.measured,
+            interval,
             t.limit,
-            if t.met { "met" } else { "MISSED" }
+            if t.met { "met".to_owned() } else { t.verdict.to_uppercase() }
         );
     }
     s
@@ -79,11 +90,12 @@ pub fn svg(r: &Results) -> String {
     use plotters::prelude::*;
     let mut out = String::new();
     {
-        let root = SVGBackend::with_string(&mut out, (1200, 700)).into_drawing_area();
+        let root = SVGBackend::with_string(&mut out, (1200, 1000)).into_drawing_area();
+        let (top, bottom) = root.split_vertically(700);
         let draw = || -> Result<(), Box<dyn std::error::Error + '_>> {
             root.fill(&WHITE)?;
             let hi = r.metrics.values().map(|s| s.max_us).fold(1.0f64, f64::max) * 2.0;
-            let mut c = ChartBuilder::on(&root)
+            let mut c = ChartBuilder::on(&top)
                 .caption("wavecrab bench: latency distributions", ("sans-serif", 20))
                 .margin(10)
                 .x_label_area_size(35)
@@ -106,6 +118,7 @@ pub fn svg(r: &Results) -> String {
                 .border_style(BLACK)
                 .background_style(WHITE.mix(0.8))
                 .draw()?;
+            draw_ratios(&bottom, r)?;
             root.present()?;
             Ok(())
         };
@@ -114,4 +127,45 @@ pub fn svg(r: &Results) -> String {
         }
     }
     out
+}
+
+/// The ratios over interleaved blocks: each median as a dot, its interquartile range as a bar,
+/// one row per ratio, named on the left.
+fn draw_ratios<DB: plotters::prelude::DrawingBackend>(
+    area: &plotters::prelude::DrawingArea<DB, plotters::coord::Shift>,
+    r: &Results,
+) -> Result<(), Box<dyn std::error::Error>>
+where
+    DB::ErrorType: 'static,
+{
+    use plotters::prelude::*;
+    let rows: Vec<(&String, &Spread)> = r.ratios.iter().collect();
+    if rows.is_empty() {
+        return Ok(());
+    }
+    let hi = rows.iter().map(|(_, s)| s.q75).filter(|v| v.is_finite()).fold(1.2f64, f64::max) * 1.1;
+    let (labels, plot) = area.split_horizontally(480);
+    let n = rows.len() as f64;
+    let mut c = ChartBuilder::on(&plot)
+        .caption("ratios over interleaved blocks: median and interquartile range", ("sans-serif", 16))
+        .margin(10)
+        .x_label_area_size(30)
+        .build_cartesian_2d(0.0f64..hi, -0.5f64..n - 0.5)?;
+    c.configure_mesh().disable_y_mesh().y_labels(0).x_desc("ratio").draw()?;
+    c.draw_series(std::iter::once(PathElement::new(vec![(1.0, -0.5), (1.0, n - 0.5)], BLACK.mix(0.4))))?;
+    for (i, (_, s)) in rows.iter().enumerate() {
+        let y = n - 1.0 - i as f64;
+        c.draw_series(std::iter::once(PathElement::new(vec![(s.q25, y), (s.q75, y)], BLUE.stroke_width(3))))?;
+        c.draw_series(std::iter::once(Circle::new((s.median, y), 4, BLUE.filled())))?;
+    }
+    // The row names, aligned with the rows of the chart (its plotting area starts below the
+    // caption and ends above the x labels).
+    let (_, h) = labels.dim_in_pixel();
+    let (y0, y1) = (38.0, h as f64 - 40.0);
+    for (i, (k, s)) in rows.iter().enumerate() {
+        let y = y0 + (y1 - y0) * (i as f64 + 0.5) / n;
+        let text = format!("{k}: {:.2} [{:.2}, {:.2}]", s.median, s.q25, s.q75);
+        labels.draw(&Text::new(text, (8, y as i32 - 6), ("sans-serif", 11)))?;
+    }
+    Ok(())
 }

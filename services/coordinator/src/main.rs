@@ -75,6 +75,11 @@ struct Args {
     /// A foot bears load above this contact force, N (for the start pose).
     #[arg(long, default_value_t = 20.0)]
     force_threshold_n: f64,
+    /// In real time: sleep only to this many microseconds before each tick's deadline, then
+    /// spin on the clock to it (absorbs the timer's wake-up lateness at the cost of that CPU;
+    /// at most half the period; 0: off).
+    #[arg(long, default_value_t = 0)]
+    spin_us: u64,
 }
 
 fn main() -> ExitCode {
@@ -270,7 +275,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let (heartbeat, supervisor) = wavecrab_service::supervise("coordinator", &stop)?;
     let config_every = (args.tick_hz.round() as u64).max(1);
     let mut event_seq: u64 = 0;
-    let mut rate = FixedRate::new(args.tick_hz * args.time_scale);
+    let mut rate = FixedRate::with_spin(args.tick_hz * args.time_scale, args.spin_us.saturating_mul(1000));
     let mut health = Health {
         version: VERSION,
         process: process::COORDINATOR,

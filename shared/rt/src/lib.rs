@@ -279,10 +279,17 @@ impl Lateness {
 /// A fixed-rate loop: each [`FixedRate::wait`] sleeps to the next absolute deadline and
 /// accounts how late the wake-up was. After an overrun it skips to the next deadline in the
 /// future instead of bursting to catch up.
+///
+/// With a spin margin ([`FixedRate::with_spin`]) it sleeps only to that margin before the
+/// deadline and then spins on the clock: the wake-up's own lateness (the timer's slack and
+/// the scheduler's) is absorbed by the margin, at the cost of the CPU spinning meanwhile
+/// ([`FixedRate::spun_ns`]).
 #[derive(Debug, Clone)]
 pub struct FixedRate {
     period_ns: u64,
     next_ns: u64,
+    spin_ns: u64,
+    spun_ns: u64,
     /// Lateness so far.
     pub lateness: Lateness,
 }
@@ -290,8 +297,20 @@ pub struct FixedRate {
 impl FixedRate {
     /// A loop at `hz`, first deadline one period from now.
     pub fn new(hz: f64) -> Self {
+        Self::with_spin(hz, 0)
+    }
+
+    /// A loop at `hz` that sleeps to `spin_ns` before each deadline and spins from there
+    /// (0: sleep to the deadline). The margin is capped at half the period.
+    pub fn with_spin(hz: f64, spin_ns: u64) -> Self {
         let period_ns = (1e9 / hz).round() as u64;
-        Self { period_ns, next_ns: now_ns() + period_ns, lateness: Lateness::new() }
+        Self {
+            period_ns,
+            next_ns: now_ns() + period_ns,
+            spin_ns: spin_ns.min(period_ns / 2),
+            spun_ns: 0,
+            lateness: Lateness::new(),
+        }
     }
 
     /// Period, ns.
@@ -299,9 +318,31 @@ impl FixedRate {
         self.period_ns
     }
 
-    /// Sleeps until the next deadline; returns the lateness of this wake-up, ns.
+    /// The spin margin, ns (0: none).
+    pub fn spin_ns(&self) -> u64 {
+        self.spin_ns
+    }
+
+    /// Time spent spinning so far, ns: the CPU the margin costs.
+    pub fn spun_ns(&self) -> u64 {
+        self.spun_ns
+    }
+
+    /// Sleeps until the next deadline (with a spin margin: sleeps to the margin, then spins);
+    /// returns the lateness of this wake-up, ns.
     pub fn wait(&mut self) -> u64 {
-        sleep_until_ns(self.next_ns);
+        if self.spin_ns == 0 {
+            sleep_until_ns(self.next_ns);
+        } else {
+            sleep_until_ns(self.next_ns - self.spin_ns);
+            let from = now_ns();
+            let mut now = from;
+            while now < self.next_ns {
+                std::hint::spin_loop();
+                now = now_ns();
+            }
+            self.spun_ns += now - from;
+        }
         let now = now_ns();
         let late = now.saturating_sub(self.next_ns);
         self.lateness.record(late);
@@ -403,5 +444,25 @@ mod tests {
         let p = l.lateness.percentiles();
         assert_eq!(p.count, 50);
         assert!(p.p50_ns <= p.p99_ns && p.p99_ns <= p.max_ns);
+    }
+
+    #[test]
+    fn a_spin_margin_never_wakes_before_the_deadline_and_counts_what_it_spins() {
+        let start = now_ns();
+        let mut l = FixedRate::with_spin(1000.0, 200_000);
+        assert_eq!(l.spin_ns(), 200_000);
+        for k in 1..=50u64 {
+            l.wait();
+            // Absolute deadlines: the k-th wake-up is at least k periods after the start
+            // (an overrun skips ahead, which only makes it later).
+            assert!(now_ns() - start >= k * 1_000_000, "wake-up {k} early");
+        }
+        // What it spun is part of the time that passed (how much depends on how late each
+        // sleep woke: a loaded machine may leave nothing to spin).
+        assert!(l.spun_ns() <= now_ns() - start, "{}", l.spun_ns());
+        assert_eq!(l.lateness.percentiles().count, 50);
+        // The margin is capped at half the period.
+        assert_eq!(FixedRate::with_spin(1000.0, 900_000).spin_ns(), 500_000);
+        assert_eq!(FixedRate::new(1000.0).spun_ns(), 0);
     }
 }
