@@ -64,6 +64,8 @@ pub struct Meter {
     cycle_heights: Vec<CycleHeight>,
     cycle: u32,
     pending_cycle: Option<u32>,
+    /// The engine's body height at the end of the last two ticks: `(t_s, mm)`, newest first.
+    last_body: (Option<(f64, f64)>, Option<(f64, f64)>),
     map_sq_mm2: f64,
     map_max_mm: f64,
     map_n: u64,
@@ -78,12 +80,21 @@ impl Meter {
             let travel = out.travel_mm - out.speed_mm_s * (out.t_s - c.t_s).max(0.0);
             let x = c.pos_mm.x + dir[0] * travel;
             let y = c.pos_mm.y + dir[1] * travel;
-            let mapped = c.pos_mm.z + out.body_z_mm;
+            // The body's height at the contact: the contact changes the body's motion only
+            // from then on, so it is the last tick's height carried on at the last tick's
+            // rate (the engine's body height is piecewise linear).
+            let mapped = c.pos_mm.z
+                + match self.last_body {
+                    (Some((t1, z1)), Some((t0, z0))) if t1 > t0 => z1 + (z1 - z0) / (t1 - t0) * (c.t_s - t1),
+                    (Some((_, z1)), _) => z1,
+                    _ => out.body_z_mm,
+                };
             let err = error_to_ground(plant, x, y, mapped);
             self.map_sq_mm2 += err * err;
             self.map_max_mm = self.map_max_mm.max(err.abs());
             self.map_n += 1;
         }
+        self.last_body = (Some((out.t_s, out.body_z_mm)), self.last_body.0);
         let body = plant.body_mm();
         if out.t_s + 1e-9 >= self.next_sample_s {
             self.next_sample_s += SAMPLE_PERIOD_S;
