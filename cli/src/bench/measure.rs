@@ -437,6 +437,7 @@ pub mod peer {
     type RawSub = iceoryx2::port::subscriber::Subscriber<ipc::Service, Setpoints, ()>;
 
     fn raw_node(instance: &str, who: &str) -> anyhow::Result<Node<ipc::Service>> {
+        wavecrab_messages::ipc::quiet_iceoryx2();
         let name = NodeName::new(&format!("raw-{instance}-{who}")).map_err(|e| anyhow::anyhow!("{e:?}"))?;
         NodeBuilder::new()
             .name(&name)

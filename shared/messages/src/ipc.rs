@@ -309,8 +309,9 @@ impl<T: Debug + Copy + Default + ZeroCopySend + 'static> Sub<T> {
 
 /// iceoryx2 reports through its own logger (its default configuration file, missing by
 /// design, is a warning there): only its errors are shown, unless `IOX2_LOG_LEVEL` asks for
-/// more. The stack reports what matters itself.
-fn quiet_iceoryx2() {
+/// more. The stack reports what matters itself. [`Stack::open`] calls it; a process that
+/// uses iceoryx2 directly calls it first.
+pub fn quiet_iceoryx2() {
     iceoryx2::prelude::set_log_level_from_env_or(LogLevel::Error);
 }
 

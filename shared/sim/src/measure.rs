@@ -54,6 +54,9 @@ pub struct Measured {
     pub terrain_map: TerrainMapError,
 }
 
+/// A value at a time: `(t_s, mm)`.
+type TimedMm = (f64, f64);
+
 /// Collects the measurements tick by tick; allocation happens only at samples (every
 /// [`SAMPLE_PERIOD_S`]), never per tick.
 #[derive(Debug, Default)]
@@ -65,7 +68,7 @@ pub struct Meter {
     cycle: u32,
     pending_cycle: Option<u32>,
     /// The engine's body height at the end of the last two ticks: `(t_s, mm)`, newest first.
-    last_body: (Option<(f64, f64)>, Option<(f64, f64)>),
+    last_body: (Option<TimedMm>, Option<TimedMm>),
     map_sq_mm2: f64,
     map_max_mm: f64,
     map_n: u64,
