@@ -205,24 +205,11 @@ impl Target {
         Self { what: what.into(), measured, interval: None, limit, met, verdict: Self::verdict(met, !met) }
     }
 
-    /// A ratio met when its whole interquartile range is at most `limit`.
-    fn spread_at_most(what: impl Into<String>, s: Option<Spread>, limit: f64) -> Self {
+    /// A ratio met when its whole interquartile range is at most `limit` (`at_least`: at
+    /// least `limit`), missed when the whole range is beyond it.
+    fn spread(what: impl Into<String>, s: Option<Spread>, limit: f64, at_least: bool) -> Self {
         let s = s.unwrap_or(Spread { median: f64::NAN, q25: f64::NAN, q75: f64::NAN, blocks: 0 });
-        let (met, missed) = (s.q75 <= limit, s.q25 > limit);
-        Self {
-            what: what.into(),
-            measured: s.median,
-            interval: Some([s.q25, s.q75]),
-            limit,
-            met,
-            verdict: Self::verdict(met, missed),
-        }
-    }
-
-    /// A ratio met when its whole interquartile range is at least `limit`.
-    fn spread_at_least(what: impl Into<String>, s: Option<Spread>, limit: f64) -> Self {
-        let s = s.unwrap_or(Spread { median: f64::NAN, q25: f64::NAN, q75: f64::NAN, blocks: 0 });
-        let (met, missed) = (s.q25 >= limit, s.q75 < limit);
+        let (met, missed) = if at_least { (s.q25 >= limit, s.q75 < limit) } else { (s.q75 <= limit, s.q25 > limit) };
         Self {
             what: what.into(),
             measured: s.median,
@@ -411,11 +398,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
             format!("delivery ({mode}) p99, wavecrab / raw iceoryx2"),
         ] {
             let sp = ratios.get(&what).copied();
-            targets.push(Target::spread_at_most(what, sp, 1.1));
+            targets.push(Target::spread(what, sp, 1.1, false));
         }
         let what = format!("delivery ({mode}) p50, Unix socket / wavecrab (speed-up)");
         let sp = ratios.get(&what).copied();
-        targets.push(Target::spread_at_least(what, sp, 2.0));
+        targets.push(Target::spread(what, sp, 2.0, true));
     }
     let lat = ratio(m("loop.coordinator").p99_us, m("loop.bare").p99_us);
     // One pair: the stack run is one block, not interleaved with the bare loop.
