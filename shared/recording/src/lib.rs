@@ -227,6 +227,10 @@ impl Writer {
         let mcap = mcap::WriteOptions::new()
             .compression(Some(mcap::Compression::Lz4))
             .chunk_size(Some(8 << 20))
+            // Message indexes cost an allocation per channel growth per chunk (a Vec per
+            // channel, rebuilt each chunk); readers find every message through the chunk
+            // indexes without them (they are optional in MCAP).
+            .emit_message_indexes(false)
             .profile("")
             .library(format!("wavecrab {}", env!("CARGO_PKG_VERSION")))
             .create(out)
