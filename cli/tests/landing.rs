@@ -9,8 +9,8 @@
 //!   landing (one that began before it).
 //!
 //! A representative subset runs by default (every model, backend and scenario at least
-//! once); the whole matrix runs with `WAVECRAB_FULL_MATRIX=1` (the other cells are listed as
-//! ignored until then). The terrain map of `o-type` is checked against the scenario.
+//! once); the whole matrix runs with `WAVECRAB_FULL_MATRIX=1` (until then the run says how
+//! many cells it left out). The terrain map of `o-type` is checked against the scenario.
 
 mod common;
 
@@ -143,14 +143,18 @@ fn main() {
     let full = std::env::var_os("WAVECRAB_FULL_MATRIX").is_some();
     let mut trials = Vec::new();
     let mut index = 0;
+    let mut left_out = 0;
     for m in MODELS {
         for (backend, hw) in BACKENDS {
             for sc in SCENARIOS {
                 let name = format!("{sc}/{backend}/{}", m.name);
                 let in_ci = CI.contains(&(m.name, *backend, *sc));
                 index += 1;
-                let trial = Trial::test(name.clone(), move || cell(index, m, backend, *hw, sc));
-                trials.push(if full || in_ci { trial } else { trial.with_ignored_flag(true) });
+                if full || in_ci {
+                    trials.push(Trial::test(name.clone(), move || cell(index, m, backend, *hw, sc)));
+                } else {
+                    left_out += 1;
+                }
             }
         }
     }
@@ -159,6 +163,13 @@ fn main() {
         "flat in real time (--time-scale 1), a rigid quantized Dynamixel foot: no adaptation",
         real_time_flat,
     ));
+    if left_out > 0 {
+        // Not tests of this run, and not counted as passed: said on the terminal, so that
+        // nobody reads the subset as the whole matrix.
+        println!(
+            "landing: the representative subset of the matrix; {left_out} more cells NOT RUN (WAVECRAB_FULL_MATRIX=1 runs them)"
+        );
+    }
     libtest_mimic::run(&args, trials).exit();
 }
 

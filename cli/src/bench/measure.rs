@@ -176,8 +176,13 @@ pub(super) fn stack_run(
                 rss_start.insert(name, rss_kib(c.id()));
                 cpu_start.insert(name, (Instant::now(), cpu_ticks(c.id())));
             }
-            if let Some(t) = Some(cpu_ticks(c.id())).filter(|t| *t > 0) {
-                cpu_end.insert(name, (Instant::now(), t));
+            // The CPU time so far, every 100 ms (the process may end before the loop does;
+            // reading it every millisecond would load the machine being measured).
+            let due = cpu_end.get(name).is_none_or(|(at, _)| at.elapsed() >= Duration::from_millis(100));
+            if due {
+                if let Some(t) = Some(cpu_ticks(c.id())).filter(|t| *t > 0) {
+                    cpu_end.insert(name, (Instant::now(), t));
+                }
             }
         }
         if let (Some(every), Some(h)) = (sample_every, last[process::COORDINATOR as usize]) {

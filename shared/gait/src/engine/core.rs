@@ -674,6 +674,9 @@ impl Core {
         self.rebase(t);
         self.rate = 0.0;
         self.v = 0.0;
+        // Nothing moves: not even the body's height (the next touch-down after a resume sets
+        // it again).
+        self.gap_mm = 0.0;
         self.freeze_t = t;
         self.mode = Mode::Halted(reason);
         let l = self.lsm_at(t);
