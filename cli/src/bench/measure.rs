@@ -44,14 +44,10 @@ fn cpu_ticks(pid: u32) -> u64 {
     get(11) + get(12)
 }
 
+/// The unit of `/proc/<pid>/stat`'s times: USER_HZ, which Linux fixes at 100 for that
+/// interface whatever the kernel's own tick.
 fn clock_ticks_per_s() -> f64 {
-    // SAFETY: sysconf only reads a system constant.
-    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) };
-    if hz > 0 {
-        hz as f64
-    } else {
-        100.0
-    }
+    100.0
 }
 
 pub(super) fn rss_kib(pid: u32) -> u64 {

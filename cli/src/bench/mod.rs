@@ -378,13 +378,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         let is_bus = hw.is_some();
         let c = wavecrab_servo_bridge::bench::backend_cycles(hw, &scenario, args.tick_hz, wire_n)
             .map_err(|e| anyhow::anyhow!("{name}: {e}"))?;
-        let stats = |ns: &[u64]| {
-            let mut h = histogram();
-            for &v in ns {
-                h.record(v.max(1)).expect("within bounds");
-            }
-            Stats::of(&h)
-        };
+        let stats = |ns: &[u64]| Stats::of(&histogram_of(ns));
         metrics.insert(format!("wire.{name}"), stats(&c.wire_ns));
         if is_bus {
             metrics.insert(format!("bus_cycle.{name}"), stats(&c.cycle_ns));
@@ -507,4 +501,38 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
         std::fs::write(p, svg(&r)).with_context(|| format!("writing {}", p.display()))?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_spread_is_the_median_and_quartiles_of_the_block_ratios() {
+        // Five block ratios, given out of order, one of them from a block that measured
+        // nothing (infinite: left out).
+        let s = Spread::of(&[1.4, 1.0, f64::INFINITY, 1.2, 0.9, 1.1]).unwrap();
+        assert_eq!(s.blocks, 5);
+        // Sorted 0.9 1.0 1.1 1.2 1.4: the median is the middle one, the quartiles the 2nd
+        // and 4th (positions 1 and 3 of 0..4).
+        assert!((s.median - 1.1).abs() < 1e-12 && (s.q25 - 1.0).abs() < 1e-12 && (s.q75 - 1.2).abs() < 1e-12, "{s:?}");
+        // Between order statistics the quartile interpolates: 1 2 3 4 gives q25 = 1.75.
+        let s = Spread::of(&[4.0, 3.0, 2.0, 1.0]).unwrap();
+        assert!((s.q25 - 1.75).abs() < 1e-12 && (s.median - 2.5).abs() < 1e-12 && (s.q75 - 3.25).abs() < 1e-12);
+        assert_eq!(Spread::of(&[f64::NAN]), None);
+    }
+
+    #[test]
+    fn a_ratio_target_is_judged_on_its_whole_range() {
+        let s = |lo, hi| Some(Spread { median: (lo + hi) / 2.0, q25: lo, q75: hi, blocks: 10 });
+        assert_eq!(Target::spread("r", s(0.9, 1.05), 1.1, false).verdict, "met");
+        assert_eq!(Target::spread("r", s(1.0, 1.2), 1.1, false).verdict, "undecided");
+        assert_eq!(Target::spread("r", s(1.15, 1.3), 1.1, false).verdict, "missed");
+        assert_eq!(Target::spread("r", s(2.1, 2.5), 2.0, true).verdict, "met");
+        assert_eq!(Target::spread("r", s(1.5, 2.5), 2.0, true).verdict, "undecided");
+        assert_eq!(Target::spread("r", s(1.5, 1.9), 2.0, true).verdict, "missed");
+        // No blocks at all is never met.
+        let none = Target::spread("r", None, 1.1, false);
+        assert!(!none.met && none.verdict == "undecided");
+    }
 }
