@@ -74,9 +74,9 @@ fn mode_name(m: u8) -> &'static str {
 pub fn run(args: &TopArgs) -> anyhow::Result<()> {
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open_with(&args.instance, &format!("top-{}", std::process::id()), false)?;
-    let health_sub = stack.polled_subscriber::<Health>(Topic::Health)?;
-    let setpoints_sub = stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?;
-    let events_sub = stack.polled_subscriber::<GaitEvent>(Topic::GaitEvents)?;
+    let health_sub = stack.observer::<Health>(Topic::Health)?;
+    let setpoints_sub = stack.observer::<Setpoints>(Topic::Setpoints)?;
+    let events_sub = stack.observer::<GaitEvent>(Topic::GaitEvents)?;
     let mut health: [Option<(Health, Instant)>; 5] = [None; 5];
     let mut last_sp: Option<Setpoints> = None;
     let mut last_adaptation: Option<GaitEvent> = None;
@@ -176,6 +176,14 @@ pub fn run(args: &TopArgs) -> anyhow::Result<()> {
                     h.ipc_errors
                 );
             }
+        }
+        if health[process::LOGGER as usize].is_none() {
+            // Observers read what the logger relays, never the control loops themselves.
+            let _ = writeln!(
+                s,
+                "(top reads the stack through the logger's relay: with no logger on instance `{}`, nothing shows)",
+                args.instance
+            );
         }
         let _ = writeln!(s, "{:<16} {:>9} {:>12}", "topic", "rate/s", "last sample");
         for (name, r) in [("setpoints", &r_sp), ("gait_events", &r_ev), ("health", &r_health)] {

@@ -129,15 +129,35 @@ struct Watch {
 }
 
 impl Watch {
+    /// Through the logger's relay, as every observer reads a running stack.
     fn new(instance: &str) -> Self {
+        Self::start(instance, true)
+    }
+
+    /// For a rig without a logger: its reader places are free, and the watch takes them.
+    fn in_loggers_place(instance: &str) -> Self {
+        Self::start(instance, false)
+    }
+
+    fn start(instance: &str, observe: bool) -> Self {
         let seen = Arc::new(Mutex::new(Seen::default()));
         let stop = Arc::new(AtomicBool::new(false));
         let (s2, st2, i2) = (seen.clone(), stop.clone(), instance.to_owned());
         let thread = std::thread::spawn(move || {
             let stack = Stack::open_with(&i2, "fault-watch", false).unwrap();
-            let health = stack.polled_subscriber::<Health>(Topic::Health).unwrap();
-            let sps = stack.polled_subscriber::<Setpoints>(Topic::Setpoints).unwrap();
-            let fbs = stack.polled_subscriber::<Feedback>(Topic::Feedback).unwrap();
+            let (health, sps, fbs) = if observe {
+                (
+                    stack.observer::<Health>(Topic::Health).unwrap(),
+                    stack.observer::<Setpoints>(Topic::Setpoints).unwrap(),
+                    stack.observer::<Feedback>(Topic::Feedback).unwrap(),
+                )
+            } else {
+                (
+                    stack.polled_subscriber::<Health>(Topic::Health).unwrap(),
+                    stack.polled_subscriber::<Setpoints>(Topic::Setpoints).unwrap(),
+                    stack.polled_subscriber::<Feedback>(Topic::Feedback).unwrap(),
+                )
+            };
             while !st2.load(Ordering::Relaxed) {
                 {
                     let mut s = s2.lock().unwrap();
@@ -470,7 +490,7 @@ fn bridge_alone(instance: &str, extra: &[&str]) -> (Services, Watch) {
     let mut bridge = vec!["--scenario".to_owned(), scen];
     bridge.extend(extra.iter().map(|s| s.to_string()));
     let mut svc = Services::new(instance, &[("servo-bridge", bridge), ("contact-monitor", vec![])]);
-    let watch = Watch::new(instance);
+    let watch = Watch::in_loggers_place(instance);
     svc.start("servo-bridge");
     svc.start("contact-monitor");
     watch.wait_for("the bridge reports", Duration::from_secs(30), |s| {
@@ -619,7 +639,7 @@ fn a_flooded_topic_is_counted_and_the_walk_goes_on() {
             ("coordinator", args(&["--scenario", &scen, "--time-scale", "2", "--priority", "0", "--no-mlock"])),
         ],
     );
-    let watch = Watch::new(&instance);
+    let watch = Watch::in_loggers_place(&instance);
     for s in ["servo-bridge", "contact-monitor", "coordinator"] {
         svc.start(s);
     }
@@ -675,8 +695,12 @@ fn lockstep_with_sensor(name: &str, scen: &str, sensor: &[&str]) -> (serde_json:
         assert!(start.elapsed() < Duration::from_secs(120), "the walk ends");
         std::thread::sleep(Duration::from_millis(50));
     }
-    std::thread::sleep(Duration::from_millis(300));
-    let seen = watch.now();
+    // The watch reads through the logger's relay, which may be behind a lockstep walk: the
+    // coordinator's last health comes after its last setpoints.
+    let seen = watch.wait_for("the logger relayed the walk's end", Duration::from_secs(60), |s| {
+        s.health_of(process::COORDINATOR)
+            .is_some_and(|h| h.state == state::STOPPING && s.setpoints.is_some_and(|sp| sp.tick >= h.tick))
+    });
     drop(svc);
     nothing_lost_silently(&rec, true);
     let r = wavecrab_recording::read(&rec).unwrap();

@@ -559,7 +559,7 @@ fn bridge_health_until(
     use std::time::{Duration, Instant};
     use wavecrab_messages::{process, Health, Topic};
     let stack = wavecrab_messages::ipc::Stack::open_with(instance, "health-watch", false).unwrap();
-    let sub = stack.polled_subscriber::<Health>(Topic::Health).unwrap();
+    let sub = stack.polled_subscriber::<Health>(Topic::Health).unwrap(); // in the logger's place (this rig has none)
     let t0 = Instant::now();
     let mut last = None;
     while t0.elapsed() < Duration::from_secs(20) {

@@ -65,6 +65,11 @@ pub(super) struct StackRun {
     pub(super) soak: Vec<SoakSample>,
     pub(super) coordinator: Stats,
     pub(super) reaction: Histogram<u64>,
+    /// The reaction's IPC and compute: feedback to its batch published, plus the tick's work
+    /// (woken to setpoints published).
+    pub(super) reaction_work: Histogram<u64>,
+    /// The reaction's wait: the batch published to the coordinator's next tick starting.
+    pub(super) reaction_wait: Histogram<u64>,
     pub(super) monitor_stage: Histogram<u64>,
     pub(super) processes: BTreeMap<String, ProcessFigures>,
 }
@@ -83,10 +88,10 @@ pub(super) fn stack_run(
     std::fs::write(&scen, crate::run::BUILT_IN).with_context(|| format!("writing {}", scen.display()))?;
     let scen_s = scen.display().to_string();
     let stack = Stack::open(&instance, "bench")?;
-    let health_sub = stack.polled_subscriber::<Health>(Topic::Health)?;
-    let fb_sub = stack.polled_subscriber::<Feedback>(Topic::Feedback)?;
-    let cb_sub = stack.polled_subscriber::<ContactBatch>(Topic::Contacts)?;
-    let sp_sub = stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?;
+    let health_sub = stack.observer::<Health>(Topic::Health)?;
+    let fb_sub = stack.observer::<Feedback>(Topic::Feedback)?;
+    let cb_sub = stack.observer::<ContactBatch>(Topic::Contacts)?;
+    let sp_sub = stack.observer::<Setpoints>(Topic::Setpoints)?;
     let spawn = |bin: &str, extra: &[&str]| -> anyhow::Result<Child> {
         use std::os::unix::process::CommandExt;
         let path = crate::run::binary(bin)?;
@@ -137,7 +142,10 @@ pub(super) fn stack_run(
     let mut cpu_end: BTreeMap<&str, (Instant, u64)> = BTreeMap::new();
     let mut feedback_ns: BTreeMap<u64, u64> = BTreeMap::new();
     let mut reaction = histogram();
+    let mut reaction_work = histogram();
+    let mut reaction_wait = histogram();
     let mut monitor_stage = histogram();
+    let mut batch_ns: BTreeMap<u64, u64> = BTreeMap::new();
     let mut through = 0u64;
     let mut soak = Vec::new();
     let mut last_sample = Instant::now();
@@ -157,15 +165,25 @@ pub(super) fn stack_run(
             if let Some(f) = feedback_ns.get(&b.tick) {
                 monitor_stage.saturating_record(b.publish_mono_ns.saturating_sub(*f).max(1));
             }
+            batch_ns.insert(b.tick, b.publish_mono_ns);
         }
         while let Some(s) = sp_sub.try_recv()? {
             // Every feedback tick whose batch this tick consumed for the first time.
             for k in (through + 1)..=s.contacts_through_tick {
                 if let Some(f) = feedback_ns.remove(&k) {
-                    reaction.saturating_record(s.publish_mono_ns.saturating_sub(f).max(1));
+                    let total = s.publish_mono_ns.saturating_sub(f);
+                    reaction.saturating_record(total.max(1));
+                    // A batch that came in after the tick woke (before it read its
+                    // contacts) waited for nothing.
+                    if let (Some(b), true) = (batch_ns.get(&k), s.tick_start_mono_ns > 0) {
+                        let wait = s.tick_start_mono_ns.saturating_sub(*b).min(total);
+                        reaction_wait.saturating_record(wait.max(1));
+                        reaction_work.saturating_record((total - wait).max(1));
+                    }
                 }
             }
             through = through.max(s.contacts_through_tick);
+            batch_ns.retain(|k, _| *k > through);
         }
         for (name, c) in &procs.list {
             if !rss_start.contains_key(name) && started.elapsed() > Duration::from_secs(1) {
@@ -271,6 +289,8 @@ pub(super) fn stack_run(
             cdf: Vec::new(),
         },
         reaction,
+        reaction_work,
+        reaction_wait,
         monitor_stage,
         processes,
     })
@@ -464,11 +484,16 @@ pub mod peer {
             .enable_safe_overflow(true)
             .subscriber_max_buffer_size(wavecrab_messages::ipc::BUFFER)
             .history_size(0)
+            // The same settings as the stack's setpoints service.
+            .max_publishers(4)
+            .max_subscribers(Topic::Setpoints.reader_slots())
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("raw iceoryx2 service: {e:?}"))?;
         let ev = node
             .service_builder(&en)
             .event()
+            .max_notifiers(8)
+            .max_listeners(Topic::Setpoints.reader_slots())
             .open_or_create()
             .map_err(|e| anyhow::anyhow!("raw iceoryx2 event: {e:?}"))?;
         Ok((ps, ev))

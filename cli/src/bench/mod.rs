@@ -334,6 +334,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let stack = stack_run(args, loop_s, cpu, None, 0)?;
     metrics.insert("loop.coordinator".to_owned(), stack.coordinator);
     metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&stack.reaction));
+    metrics.insert("reaction.ipc_and_compute".to_owned(), Stats::of(&stack.reaction_work));
+    metrics.insert("reaction.wait_for_tick".to_owned(), Stats::of(&stack.reaction_wait));
     metrics.insert("reaction.feedback_to_contacts".to_owned(), Stats::of(&stack.monitor_stage));
     eprintln!("wavecrab bench: the coordinator's loop with a {SPIN_US} us spin margin (--spin-us), {loop_s} s");
     let spun = stack_run(args, loop_s, cpu, None, SPIN_US)?;
@@ -410,12 +412,26 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         m("loop.coordinator_spin").p99_us,
         60.0,
     ));
+    // Contact event to corrected setpoint: its IPC and compute part within one period plus
+    // the IPC's own p99 (the rest is the wait for the next tick, reported beside it).
+    let period_us = 1e6 / args.tick_hz;
+    let ipc_p99 = m("delivery.wavecrab.event").p99_us;
+    targets.push(Target::at_most(
+        format!(
+            "reaction p99, IPC and compute, us (the wait for the next tick apart: p50 {:.0} us, p99 {:.0} us)",
+            m("reaction.wait_for_tick").p50_us,
+            m("reaction.wait_for_tick").p99_us
+        ),
+        m("reaction.ipc_and_compute").p99_us,
+        period_us + ipc_p99,
+    ));
     for (name, p) in &stack.processes {
         targets.push(Target::at_most(
             format!("allocations per loop iteration, {name}"),
             p.allocations_per_iteration,
             0.0,
         ));
+        targets.push(Target::at_most(format!("RSS at the end, {name}, MiB"), p.rss_end_kib as f64 / 1024.0, 16.0));
     }
     let tick = m("compute.engine_tick").p50_us;
     targets.push(Target::at_most("engine tick p50, us", tick, 1.0));

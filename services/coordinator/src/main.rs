@@ -196,6 +196,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         args.landing_tolerance_mm.unwrap_or(params.touchdown_tolerance_mm.max(bridge_tolerance_mm));
 
     drop(health_sub);
+    // In lockstep nothing paces the walk but the stack: the coordinator keeps within
+    // LOGGER_LEAD ticks of what the logger has recorded (its health says), so that the
+    // recording loses nothing however the machine shares its cores.
+    let logger_watch = if args.lockstep { Some(stack.polled_subscriber::<Health>(Topic::Health)?) } else { None };
     let rt = match wavecrab_service::preflight(&args.rt) {
         Ok(r) => r,
         Err(code) => return Ok(code),
@@ -344,6 +348,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }};
     }
+    let (mut logger_tick, mut logger_seen, mut waiting_for_logger) = (0u64, Instant::now(), false);
     let result = loop {
         heartbeat.beat();
         if wavecrab_rt::terminated(&stop)
@@ -353,8 +358,34 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             break Ok(());
         }
         let mut n = 0;
+        let tick_start_ns;
         if args.lockstep {
             housekeep!();
+            if let Some(w) = &logger_watch {
+                let poll = |logger_tick: &mut u64, seen: &mut Instant| {
+                    while let Ok(Some(h)) = w.try_recv() {
+                        if h.version == VERSION && h.process == process::LOGGER {
+                            *logger_tick = h.tick;
+                            *seen = Instant::now();
+                        }
+                    }
+                };
+                poll(&mut logger_tick, &mut logger_seen);
+                // A logger that has said nothing for a second (killed, restarting) is not
+                // waited for: the walk goes on, as in real time.
+                while logger_tick > 0
+                    && tick > logger_tick + LOGGER_LEAD / 2
+                    && (tick > logger_tick + LOGGER_LEAD || waiting_for_logger)
+                    && logger_seen.elapsed() < Duration::from_secs(1)
+                    && !wavecrab_rt::terminated(&stop)
+                {
+                    waiting_for_logger = true;
+                    wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 200_000);
+                    heartbeat.beat();
+                    poll(&mut logger_tick, &mut logger_seen);
+                }
+                waiting_for_logger = false;
+            }
             // Tick k needs the contact monitor's batch for tick k-1.
             let mut waited = 0u32;
             loop {
@@ -388,8 +419,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                     args.common.instance
                 ));
             }
+            tick_start_ns = wavecrab_messages::mono_ns();
         } else {
             rate.wait();
+            tick_start_ns = wavecrab_messages::mono_ns();
             housekeep!();
             take_contacts!(n);
         }
@@ -472,6 +505,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         sp.contacts_through_tick = last_batch;
         sp.commands_applied = applied.0;
         sp.command_values = applied.1;
+        sp.tick_start_mono_ns = tick_start_ns;
         if args.fault_ipc_after > 0 && tick == args.fault_ipc_after {
             let what = "scripted fault (--fault-ipc-after)".to_owned();
             ipc!(Err::<(), _>(wavecrab_messages::ipc::IpcError { service: setpoints_pub.name().to_owned(), what }));
@@ -574,6 +608,10 @@ fn drain(
     }
     Ok(())
 }
+
+/// Lockstep: the most ticks the coordinator runs ahead of the logger's recording (half the
+/// per-tick topics' buffer; the logger reports its progress every 512 ticks).
+const LOGGER_LEAD: u64 = 2048;
 
 /// The feet as the servo bridge reports them while it holds (a fresh bridge reports its
 /// start pose), and which of them bear load. `Err(code)`: stop with that exit status.

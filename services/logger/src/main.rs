@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 
 use schemars::JsonSchema;
 use serde::Serialize;
-use wavecrab_messages::ipc::Sub;
+use wavecrab_messages::ipc::{Port, Relay, Sub};
 use wavecrab_messages::{
     mono_ns, process, state, wall_ns, ContactBatch, CoordinatorConfig, Feedback, GaitEvent, Health, Payload, Setpoints,
     Topic, VERSION,
@@ -66,6 +66,12 @@ fn main() -> ExitCode {
     wavecrab_service::main("logger", run)
 }
 
+/// A drain that took fewer samples than this waits 1 ms before the next.
+const BATCH: usize = 64;
+
+/// Samples of one topic relayed to observers per drain, at most (then only the newest).
+const RELAY_PER_DRAIN: usize = 64;
+
 struct Recorder {
     out: Writer,
     counts: BTreeMap<&'static str, u64>,
@@ -75,6 +81,8 @@ struct Recorder {
     last_seq: BTreeMap<(&'static str, u64), u64>,
     /// The newest coordinator tick recorded.
     last_tick: u64,
+    /// A forward to the observers failed (they miss samples; the recording does not).
+    relay_failed: bool,
 }
 
 /// How a sample is recorded.
@@ -124,13 +132,26 @@ impl Recorder {
         &mut self,
         topic: Topic,
         sub: &Sub<T>,
+        relay: &Relay<T>,
         meta: impl Fn(&T) -> Meta,
     ) -> anyhow::Result<usize> {
         let mut n = 0;
+        let mut last = None;
         while let Some(s) = sub.try_recv()? {
+            // Observers are served while the logger keeps up; the recording comes first: when
+            // it is behind (a long backlog in one drain), they get the first and the newest
+            // samples of it, not all (an observer sees the gap in the ticks).
+            if n < RELAY_PER_DRAIN {
+                self.relay_failed |= relay.forward(&s).is_err();
+            } else {
+                last = Some(s);
+            }
             let m = meta(&s);
             self.write(topic.name(), &s, m)?;
             n += 1;
+        }
+        if let Some(s) = last {
+            self.relay_failed |= relay.forward(&s).is_err();
         }
         Ok(n)
     }
@@ -223,12 +244,20 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let healths = stack.polled_subscriber::<Health>(Topic::Health)?;
     let configs = stack.polled_subscriber::<CoordinatorConfig>(Topic::Config)?;
     let health_pub = stack.publisher::<Health>(Topic::Health)?;
+    // The relays to observers: they read the stack here, never from a control loop.
+    let relay_setpoints = stack.relay::<Setpoints>(Topic::Setpoints)?;
+    let relay_feedback = stack.relay::<Feedback>(Topic::Feedback)?;
+    let relay_contacts = stack.relay::<ContactBatch>(Topic::Contacts)?;
+    let relay_events = stack.relay::<GaitEvent>(Topic::GaitEvents)?;
+    let relay_health = stack.relay::<Health>(Topic::Health)?;
+    let relay_config = stack.relay::<CoordinatorConfig>(Topic::Config)?;
     let mut rec = Recorder {
         out: Writer::create(&record, header, rotation)?,
         counts: BTreeMap::new(),
         drops: Drops::default(),
         last_seq: BTreeMap::new(),
         last_tick: 0,
+        relay_failed: false,
     };
     rec.out.fsync_every_flush(args.fsync)?;
     let mut health = Health { version: VERSION, process: process::LOGGER, state: state::RUNNING, ..Health::default() };
@@ -238,6 +267,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut last_drops = Instant::now();
     let mut draining_since: Option<Instant> = None;
     let mut iterations = 0u64;
+    let mut relay_warned = false;
+    let mut reported_tick = 0u64;
+    let mut last_reconnect = Instant::now() - Duration::from_secs(1);
     let heartbeat = wavecrab_rt::supervisor::Heartbeat::new();
     let supervisor =
         wavecrab_rt::supervisor::spawn("logger", heartbeat.clone(), stop.clone(), |_| "recording", |_| true)?;
@@ -251,13 +283,36 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if wavecrab_rt::terminated(&stop) && draining_since.is_none() {
             draining_since = Some(Instant::now());
         }
+        // Observers that joined are connected here, counted apart from the recording's
+        // allocations (as a control loop's housekeeping is).
+        if last_reconnect.elapsed() >= Duration::from_millis(10) {
+            last_reconnect = Instant::now();
+            let relays: [&dyn Port; 6] =
+                [&relay_setpoints, &relay_feedback, &relay_contacts, &relay_events, &relay_health, &relay_config];
+            if wavecrab_messages::ipc::reconnect(&relays).is_err() {
+                rec.relay_failed = true;
+            }
+        }
         let mut n = 0;
-        n += rec.drain(Topic::Setpoints, &setpoints, |s| meta(s.publish_mono_ns, s.tick, s.run_id, s.tick))?;
-        n += rec.drain(Topic::Feedback, &feedback, |s| meta(s.publish_mono_ns, s.tick, s.source_id, s.seq))?;
-        n += rec.drain(Topic::Contacts, &contacts, |s| meta(s.publish_mono_ns, s.tick, s.source_id, s.seq))?;
-        n += rec.drain(Topic::GaitEvents, &events, |s| meta(s.publish_mono_ns, s.seq, s.run_id, s.seq))?;
-        n += rec.drain(Topic::Health, &healths, |s| unsequenced(s.publish_mono_ns))?;
-        n += rec.drain(Topic::Config, &configs, |s| unsequenced(s.publish_mono_ns))?;
+        n += rec.drain(Topic::Setpoints, &setpoints, &relay_setpoints, |s| {
+            meta(s.publish_mono_ns, s.tick, s.run_id, s.tick)
+        })?;
+        n += rec.drain(Topic::Feedback, &feedback, &relay_feedback, |s| {
+            meta(s.publish_mono_ns, s.tick, s.source_id, s.seq)
+        })?;
+        n += rec.drain(Topic::Contacts, &contacts, &relay_contacts, |s| {
+            meta(s.publish_mono_ns, s.tick, s.source_id, s.seq)
+        })?;
+        n +=
+            rec.drain(Topic::GaitEvents, &events, &relay_events, |s| meta(s.publish_mono_ns, s.seq, s.run_id, s.seq))?;
+        n += rec.drain(Topic::Health, &healths, &relay_health, |s| unsequenced(s.publish_mono_ns))?;
+        n += rec.drain(Topic::Config, &configs, &relay_config, |s| unsequenced(s.publish_mono_ns))?;
+        if rec.relay_failed && !relay_warned {
+            tracing::warn!(
+                "relaying to observers failed: top, run's summary and telemetry miss samples (the recording does not)"
+            );
+            relay_warned = true;
+        }
         if last_drops.elapsed() >= Duration::from_secs(1) {
             rec.write_drops()?;
             last_drops = Instant::now();
@@ -266,12 +321,17 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             rec.out.flush()?;
             last_flush = Instant::now();
         }
-        if last_health.elapsed() >= Duration::from_millis(100) {
+        // Every 100 ms, and every 512 ticks recorded: a lockstep coordinator keeps within
+        // reach of this figure (it never outruns the recording).
+        if last_health.elapsed() >= Duration::from_millis(100) || rec.last_tick >= reported_tick + 512 {
+            reported_tick = rec.last_tick;
             health.dropped = rec.drops.total;
             health.iterations = rec.counts.values().sum();
             health.loop_allocations = wavecrab_rt::alloc_count::allocations();
             health.tick = rec.last_tick;
-            health_pub.send(&health)?;
+            // Observers see the logger's own health too (it does not read it back in time).
+            let sent = health_pub.send_stamped(&health)?;
+            rec.relay_failed |= relay_health.forward(&sent).is_err();
             last_health = Instant::now();
         }
         if let Some(since) = draining_since {
@@ -283,6 +343,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         if n == 0 {
             setpoints.wait(Duration::from_millis(5))?;
+        } else if n < BATCH {
+            // A few samples came: let more gather before the next drain. Every drain costs a
+            // receive and a relay check per topic whatever it finds, so small drains are what
+            // makes a logger fall behind a lockstep walk; 1 ms is a quarter of the buffer's
+            // depth at the fastest lockstep rates.
+            std::thread::sleep(Duration::from_millis(1));
         }
     }
     rec.write_drops()?;
@@ -293,7 +359,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     tracing::info!("wrote {total} samples to {}, {lost} dropped", names.join(", "));
     health.state = state::STOPPING;
     health.dropped = lost;
-    let _ = health_pub.send(&health);
+    if let Ok(sent) = health_pub.send_stamped(&health) {
+        let _ = relay_health.forward(&sent);
+    }
     let _ = supervisor.join();
     Ok(ExitCode::SUCCESS)
 }

@@ -9,7 +9,7 @@ use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
 use iceoryx2::prelude::*;
 
 use crate::Topic;
@@ -41,9 +41,19 @@ pub struct Stack {
     instance: String,
 }
 
-/// Subscriber buffer of every topic: the samples a slow reader may fall behind before the
-/// oldest are overwritten (and counted as lost by the reader).
+/// Subscriber buffer of the per-tick control topics (setpoints, feedback, contacts): the
+/// samples a slow reader may fall behind before the oldest are overwritten (and counted as
+/// lost by the reader). The other topics' are smaller ([`Topic::buffer`]).
 pub const BUFFER: usize = 4096;
+
+/// Largest subscriber buffer of an observed topic (0.5 s of setpoints at 2 kHz; the slower
+/// topics keep their own, smaller one): an observer that falls further behind loses the
+/// oldest samples, counted by its own sequence checks.
+pub const OBSERVER_BUFFER: usize = 1024;
+
+/// Observers one observed topic serves at once (`top`, `run`'s summary, a bench, telemetry,
+/// a raw subscriber). One more is refused with an error naming the service.
+pub const MAX_OBSERVERS: usize = 16;
 
 impl Stack {
     /// Creates the node `process` of stack `instance`, first removing what dead processes
@@ -78,11 +88,13 @@ impl Stack {
     fn event(&self, topic: Topic) -> Result<PortFactoryEvent, IpcError> {
         let name = topic.wakeup(&self.instance);
         let sn: ServiceName = name.as_str().try_into().map_err(|e| err(&name, format!("bad name: {e:?}")))?;
+        // A listener that joins is connected by the next notify, inside a tick: only the
+        // declared readers may listen (see [`Topic::reader_slots`]).
         self.node
             .service_builder(&sn)
             .event()
             .max_notifiers(8)
-            .max_listeners(8)
+            .max_listeners(topic.reader_slots())
             .open_or_create()
             .map_err(|e| err(&name, format!("cannot open: {e:?}")))
     }
@@ -91,7 +103,20 @@ impl Stack {
         &self,
         topic: Topic,
     ) -> Result<PortFactoryPubSub<T>, IpcError> {
-        let name = topic.service(&self.instance);
+        // Only the declared readers have a place: a reader that joins is connected by the
+        // publisher's next send, inside a control tick (iceoryx2 0.9.3 updates connections
+        // in every send), so observers read the logger's relay instead ([`Stack::observer`]).
+        self.pubsub_named(&topic.service(&self.instance), topic.reader_slots(), topic.buffer(), 4)
+    }
+
+    fn pubsub_named<T: Debug + Copy + Default + ZeroCopySend + 'static>(
+        &self,
+        name: &str,
+        max_subscribers: usize,
+        buffer: usize,
+        max_publishers: usize,
+    ) -> Result<PortFactoryPubSub<T>, IpcError> {
+        let name = name.to_owned();
         let sn: ServiceName = name.as_str().try_into().map_err(|e| err(&name, format!("bad name: {e:?}")))?;
         let mut attempt = 0;
         loop {
@@ -100,11 +125,11 @@ impl Stack {
                 .service_builder(&sn)
                 .publish_subscribe::<T>()
                 .enable_safe_overflow(true)
-                .subscriber_max_buffer_size(BUFFER)
+                .subscriber_max_buffer_size(buffer)
                 .history_size(0)
-                .max_publishers(4)
-                .max_subscribers(8)
-                .max_nodes(16)
+                .max_publishers(max_publishers)
+                .max_subscribers(max_subscribers)
+                .max_nodes(MAX_OBSERVERS + 8)
                 .open_or_create();
             match r {
                 Ok(s) => return Ok(s),
@@ -157,18 +182,70 @@ impl Stack {
         Ok(sub)
     }
 
-    /// A subscriber on `topic` that is only polled (no wake-ups).
+    /// A subscriber on `topic` that is only polled (no wake-ups). For the stack's declared
+    /// readers only (the processes [`Topic::readers`] names); anything else is an observer.
     pub fn polled_subscriber<T: Debug + Copy + Default + ZeroCopySend + 'static>(
         &self,
         topic: Topic,
     ) -> Result<Sub<T>, IpcError> {
         let name = topic.service(&self.instance);
+        let service = self.pubsub::<T>(topic)?;
+        let mut attempt = 0;
+        let subscriber = loop {
+            match service.subscriber_builder().create() {
+                Ok(s) => break s,
+                // A reader that was killed still holds its place until its node is cleaned up.
+                Err(SubscriberCreateError::ExceedsMaxSupportedSubscribers) if attempt < 20 => {
+                    attempt += 1;
+                    let _ = Node::<ipc::Service>::try_cleanup_dead_nodes(Config::global_config());
+                    std::thread::sleep(Duration::from_millis(50));
+                }
+                Err(SubscriberCreateError::ExceedsMaxSupportedSubscribers) => {
+                    return Err(err(
+                        &name,
+                        format!(
+                            "all {} reader places are taken (they are the stack's: {}); an observer reads `{}` instead",
+                            topic.reader_slots(),
+                            topic.readers().join(", "),
+                            topic.observed(&self.instance)
+                        ),
+                    ))
+                }
+                Err(e) => return Err(err(&name, format!("cannot create subscriber: {e:?}"))),
+            }
+        };
+        Ok(Sub { subscriber, listener: None, name })
+    }
+
+    /// An observer of `topic`: a polled subscriber on the copy the logger relays, outside
+    /// every control loop (joining or leaving costs the loops nothing). The samples keep
+    /// their publication stamps; they arrive a logger iteration later (≤ 5 ms), and only
+    /// while the logger runs.
+    pub fn observer<T: Debug + Copy + Default + ZeroCopySend + 'static>(
+        &self,
+        topic: Topic,
+    ) -> Result<Sub<T>, IpcError> {
+        let name = topic.observed(&self.instance);
         let subscriber = self
-            .pubsub::<T>(topic)?
+            .pubsub_named::<T>(&name, MAX_OBSERVERS, topic.buffer().min(OBSERVER_BUFFER), 2)?
             .subscriber_builder()
             .create()
-            .map_err(|e| err(&name, format!("cannot create subscriber: {e:?}")))?;
+            .map_err(|e| match e {
+                SubscriberCreateError::ExceedsMaxSupportedSubscribers => {
+                    err(&name, format!("{MAX_OBSERVERS} observers are reading it already"))
+                }
+                e => err(&name, format!("cannot create subscriber: {e:?}")),
+            })?;
         Ok(Sub { subscriber, listener: None, name })
+    }
+
+    /// The logger's relay of `topic` to its observers ([`Stack::observer`]).
+    pub fn relay<T: crate::Payload>(&self, topic: Topic) -> Result<Relay<T>, IpcError> {
+        let name = topic.observed(&self.instance);
+        let service = self.pubsub_named::<T>(&name, MAX_OBSERVERS, topic.buffer().min(OBSERVER_BUFFER), 2)?;
+        let publisher =
+            service.publisher_builder().create().map_err(|e| err(&name, format!("cannot create publisher: {e:?}")))?;
+        Ok(Relay { publisher, service, name })
     }
 
     /// The underlying node (for request-response services).
@@ -191,13 +268,18 @@ impl<T: crate::Payload> Pub<T> {
     /// Sends a copy of `value`, stamped with its publication time, into shared memory and
     /// wakes the readers. Allocation-free.
     pub fn send(&self, value: &T) -> Result<(), IpcError> {
+        self.send_stamped(value).map(|_| ())
+    }
+
+    /// [`Pub::send`], returning the copy as sent (with its stamp).
+    pub fn send_stamped(&self, value: &T) -> Result<T, IpcError> {
         let sample = self.publisher.loan_uninit().map_err(|e| err(&self.name, format!("loan failed: {e:?}")))?;
         let mut v = *value;
         v.set_publish_mono_ns(crate::mono_ns());
         let sample = sample.write_payload(v);
         sample.send().map_err(|e| err(&self.name, format!("send failed: {e:?}")))?;
         self.notifier.notify().map_err(|e| err(&self.name, format!("notify failed: {e:?}")))?;
-        Ok(())
+        Ok(v)
     }
 
     /// Connects to readers that joined since the last call (a restarted process): maps
@@ -213,6 +295,40 @@ impl<T: crate::Payload> Pub<T> {
     /// Service name.
     pub fn name(&self) -> &str {
         &self.name
+    }
+}
+
+/// A relay of one topic to its observers (the logger's): forwards samples unchanged,
+/// publication stamp included, and wakes nobody (observers poll).
+pub struct Relay<T: crate::Payload> {
+    publisher: Publisher<ipc::Service, T, ()>,
+    service: PortFactoryPubSub<T>,
+    name: String,
+}
+
+impl<T: crate::Payload> Relay<T> {
+    /// Forwards `value` as it was published, if anybody observes the topic (the logger
+    /// spends nothing on a topic nobody watches). An observer that joined is connected here.
+    pub fn forward(&self, value: &T) -> Result<(), IpcError> {
+        use iceoryx2::service::port_factory::PortFactory as _;
+        if self.service.dynamic_config().number_of_subscribers() == 0 {
+            return Ok(());
+        }
+        let sample = self.publisher.loan_uninit().map_err(|e| err(&self.name, format!("loan failed: {e:?}")))?;
+        sample.write_payload(*value).send().map_err(|e| err(&self.name, format!("send failed: {e:?}")))?;
+        Ok(())
+    }
+
+    /// Service name.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+}
+
+impl<T: crate::Payload> Port for Relay<T> {
+    fn update_connections(&self) -> Result<(), IpcError> {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        self.publisher.update_connections().map_err(|e| err(&self.name, format!("connection update failed: {e:?}")))
     }
 }
 

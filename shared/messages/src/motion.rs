@@ -60,6 +60,12 @@ pub struct Setpoints {
     /// The coordinator run that computed them (its start time, ns since the Unix epoch): a
     /// restarted coordinator counts ticks from 1 again under a new run.
     pub run_id: u64,
+    /// When the coordinator's loop woke for this tick (its period began, or in lockstep the
+    /// contact batch it waited for came in), CLOCK_MONOTONIC ns; 0 if not known. A contact
+    /// batch published before it waited for this tick; `publish_mono_ns` minus it is the
+    /// tick's compute and send.
+    #[serde(default)]
+    pub tick_start_mono_ns: u64,
     /// Time of publication, CLOCK_MONOTONIC ns (set by the publisher; one clock for every
     /// process of the machine, so latencies between them are differences of these stamps).
     pub publish_mono_ns: u64,

@@ -42,6 +42,46 @@ impl Topic {
         format!("wavecrab/{instance}/{}", self.name())
     }
 
+    /// The logger's relay of this topic to observers (`top`, `run`, bench, telemetry).
+    pub fn observed(self, instance: &str) -> String {
+        format!("wavecrab/{instance}/observe/{}", self.name())
+    }
+
+    /// The processes that read this topic directly, one place each (the coordinator reads
+    /// feedback twice while it starts: its pose measurement and its loop). Nothing else may
+    /// join: a reader that joins is connected inside the publisher's next tick. Observers
+    /// read [`Topic::observed`].
+    pub fn readers(self) -> &'static [&'static str] {
+        match self {
+            Topic::Setpoints => &["servo-bridge", "contact-monitor", "logger"],
+            Topic::Feedback => &["coordinator (start)", "coordinator", "contact-monitor", "logger"],
+            Topic::Contacts => &["coordinator", "logger"],
+            Topic::GaitEvents => &["logger"],
+            Topic::Health => &["coordinator (its start; in lockstep, the logger's progress)", "servo-bridge", "logger"],
+            Topic::Commands => &["coordinator"],
+            Topic::Config => &["servo-bridge", "logger"],
+        }
+    }
+
+    /// Samples a reader of this topic may fall behind before the oldest are overwritten (and
+    /// counted as lost). The per-tick topics hold 4096 ticks (8 s at 500 Hz, 2 s at 2 kHz:
+    /// what a logger stalled on its disk may need); health (10 Hz) 64, 6 s; gait events,
+    /// a few a second, 512; config, once a run, 16. Every publisher's shared memory is
+    /// readers x buffer x payload, and a memory-locked process keeps all it maps resident.
+    pub fn buffer(self) -> usize {
+        match self {
+            Topic::Setpoints | Topic::Feedback | Topic::Contacts => 4096,
+            Topic::GaitEvents => 512,
+            Topic::Health => 64,
+            Topic::Commands | Topic::Config => 16,
+        }
+    }
+
+    /// How many readers may subscribe to this topic's service at once.
+    pub fn reader_slots(self) -> usize {
+        self.readers().len()
+    }
+
     /// The event service that wakes the receivers of this topic.
     pub fn wakeup(self, instance: &str) -> String {
         format!("wavecrab/{instance}/{}/wakeup", self.name())
