@@ -26,7 +26,7 @@ while [ $# -gt 0 ]; do
     esac
 done
 
-services="coordinator servo-bridge contact-monitor logger"
+services="coordinator servo-bridge contact-monitor logger telemetry"
 units="$root/etc/systemd/system"
 has_systemd=0
 if [ -z "$root" ] && [ -d /run/systemd/system ]; then has_systemd=1; fi

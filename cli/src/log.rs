@@ -347,3 +347,66 @@ pub fn export_command(file: &Path, topic: &str, format: Format, out: Option<&Pat
     }
     Ok(true)
 }
+
+/// `wavecrab log export FILE --foxglove --out OUT`: the recording for Foxglove, with the same
+/// scene and transforms the telemetry service serves (built from the recorded setpoints and
+/// feedback, one scene per 40 ms of gait time). Never overwrites `out`.
+pub fn export_foxglove(file: &Path, out: &Path) -> anyhow::Result<bool> {
+    use foxglove::messages::{FrameTransforms, SceneUpdate};
+    use foxglove::{ChannelBuilder, Context, McapWriter, PartialMetadata, Schema};
+    use wavecrab_telemetry::scene::{self, Footholds, Geometry};
+
+    let rec = read(file)?;
+    if out.exists() {
+        anyhow::bail!("--out {}: the file exists; an export never overwrites one", out.display());
+    }
+    let header =
+        rec.header.as_ref().with_context(|| format!("{}: no header (not a wavecrab recording?)", file.display()))?;
+    let scenario = wavecrab_sim::Scenario::from_toml_str(&header.scenario_toml, &header.scenario_file)
+        .map_err(|e| anyhow::anyhow!("{}: the recorded scenario: {e}", file.display()))?;
+    let geometry = Geometry::of(&scenario.params);
+    let ctx = Context::new();
+    let writer = McapWriter::new()
+        .context(&ctx)
+        .create_new_buffered_file(out)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
+    let mut channels = BTreeMap::new();
+    for (topic, ch) in &rec.channels {
+        let c = ChannelBuilder::new(topic.as_str())
+            .context(&ctx)
+            .message_encoding(ch.encoding.as_str())
+            .schema(Schema::new(ch.schema_name.as_str(), ch.schema_encoding.as_str(), ch.schema.clone().into_bytes()))
+            .build_raw()
+            .map_err(|e| anyhow::anyhow!("channel {topic}: {e}"))?;
+        channels.insert(topic.as_str(), c);
+    }
+    let scene_ch = ChannelBuilder::new("/scene").context(&ctx).build::<SceneUpdate>();
+    let tf_ch = ChannelBuilder::new("/tf").context(&ctx).build::<FrameTransforms>();
+    let mut found = Footholds::default();
+    let mut last_fb: Option<wavecrab_messages::Feedback> = None;
+    let mut last_scene_t_s = f64::NEG_INFINITY;
+    let mut scenes = 0u64;
+    for m in &rec.messages {
+        let meta = PartialMetadata { log_time: Some(m.log_ns) };
+        if let Some(c) = channels.get(m.topic.as_str()) {
+            c.log_with_meta(&m.data, meta);
+        }
+        match m.topic.as_str() {
+            "feedback" => last_fb = m.decode().ok(),
+            "setpoints" => {
+                let Ok(sp) = m.decode::<wavecrab_messages::Setpoints>() else { continue };
+                found.note(&geometry, &sp);
+                if sp.t_s - last_scene_t_s >= 0.04 - 1e-9 {
+                    last_scene_t_s = sp.t_s;
+                    scene_ch.log_with_meta(&scene::scene(&geometry, &sp, last_fb.as_ref(), &found, m.log_ns), meta);
+                    tf_ch.log_with_meta(&scene::transforms(&geometry, &sp, m.log_ns), meta);
+                    scenes += 1;
+                }
+            }
+            _ => {}
+        }
+    }
+    writer.close().map_err(|e| anyhow::anyhow!("{}: {e}", out.display()))?;
+    println!("{}: {} messages and {scenes} scenes", out.display(), rec.messages.len());
+    Ok(true)
+}

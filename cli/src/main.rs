@@ -134,8 +134,13 @@ enum Log {
         /// Recording (MCAP).
         file: PathBuf,
         /// Topic (`wavecrab log info` lists them).
-        #[arg(long)]
-        topic: String,
+        #[arg(long, required_unless_present = "foxglove")]
+        topic: Option<String>,
+        /// Write an MCAP file for Foxglove instead: every recorded channel, plus the 3D scene
+        /// (`/scene`, `foxglove.SceneUpdate`) and transforms (`/tf`) the telemetry service
+        /// serves live, one per 40 ms of gait time. Needs --out.
+        #[arg(long, conflicts_with_all = ["topic", "format"], requires = "out")]
+        foxglove: bool,
         /// Output format.
         #[arg(long, value_enum, default_value = "csv")]
         format: log::Format,
@@ -203,7 +208,10 @@ fn main() -> ExitCode {
         Command::Log { what } => {
             let r = match what {
                 Log::Info { file, json } => log::info_command(&file, json).map(|_| true),
-                Log::Export { file, topic, format, out } => log::export_command(&file, &topic, format, out.as_deref()),
+                Log::Export { file, foxglove: true, out: Some(out), .. } => log::export_foxglove(&file, &out),
+                Log::Export { file, topic, format, out, .. } => {
+                    log::export_command(&file, topic.as_deref().unwrap_or_default(), format, out.as_deref())
+                }
             };
             match r {
                 Ok(true) => ExitCode::SUCCESS,

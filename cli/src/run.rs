@@ -66,6 +66,10 @@ pub struct RunArgs {
     /// (default: the monitor's, 2).
     #[arg(long)]
     pub debounce: Option<u32>,
+    /// Serve the stack to Foxglove over WebSocket on [ADDR:]PORT (the address defaults to
+    /// 127.0.0.1: this machine only). Read-only: no operator commands.
+    #[arg(long, value_name = "[ADDR:]PORT")]
+    pub telemetry: Option<String>,
 }
 
 #[derive(Serialize)]
@@ -157,13 +161,25 @@ impl Children {
         }
     }
 
+    /// The first process of the stack that exited. The telemetry service is not the
+    /// stack's: when it ends it is reported once and left out ([`Children::observer_ended`]).
     pub(crate) fn dead(&mut self) -> Option<(&'static str, std::process::ExitStatus)> {
         for (name, c) in &mut self.list {
+            if *name == "telemetry" {
+                continue;
+            }
             if let Ok(Some(st)) = c.try_wait() {
                 return Some((name, st));
             }
         }
         None
+    }
+
+    /// The telemetry service's exit status, once, if it ended (the walk goes on without it).
+    pub(crate) fn observer_ended(&mut self) -> Option<std::process::ExitStatus> {
+        let i = self.list.iter_mut().position(|(n, c)| *n == "telemetry" && matches!(c.try_wait(), Ok(Some(_))))?;
+        let (_, mut c) = self.list.remove(i);
+        c.try_wait().ok().flatten()
     }
 }
 
@@ -298,9 +314,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
 
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(&instance, "front-door")?;
-    let health_sub = stack.polled_subscriber::<Health>(Topic::Health)?;
-    let events_sub = stack.polled_subscriber::<GaitEvent>(Topic::GaitEvents)?;
-    let setpoints_sub = stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?;
+    let health_sub = stack.observer::<Health>(Topic::Health)?;
+    let events_sub = stack.observer::<GaitEvent>(Topic::GaitEvents)?;
+    let setpoints_sub = stack.observer::<Setpoints>(Topic::Setpoints)?;
 
     let scen = scenario_path.display().to_string();
     let inst = instance.as_str();
@@ -368,10 +384,21 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let name_arg = if args.scenario.is_none() { "o-type" } else { scenario.name.as_str() };
     let logger: [&str; 8] =
         ["--record", &record_s, "--scenario", &scen, "--scenario-name", name_arg, "--settings", &settings_s];
+    // Telemetry (an observer beside the logger, at normal priority) is checked like the others.
+    let telemetry_args: Option<Vec<&str>> = args.telemetry.as_deref().map(|l| vec!["--scenario", &scen, "--listen", l]);
+    let telemetry_bin = match &telemetry_args {
+        Some(_) => Some(binary("wavecrab-telemetry")?),
+        None => None,
+    };
     // One validation path: each service runs the checks of its start (ranges, scenario,
     // hardware against the gait, bus budgets) with the arguments it is about to be started
     // with. A refusal starts nothing and leaves nothing behind.
-    for (bin, a) in [(&bins[0], &logger[..]), (&bins[1], &bridge), (&bins[2], &monitor), (&bins[3], &coord)] {
+    let mut checks: Vec<(&Path, &[&str])> =
+        vec![(&bins[0], &logger[..]), (&bins[1], &bridge), (&bins[2], &monitor), (&bins[3], &coord)];
+    if let (Some(bin), Some(a)) = (&telemetry_bin, &telemetry_args) {
+        checks.push((bin, a));
+    }
+    for (bin, a) in checks {
         let out = Command::new(bin)
             .args(["--instance", inst])
             .args(a)
@@ -390,6 +417,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         }
     }
     children.list.push(("logger", spawn(&bins[0], &logger)?));
+    if let (Some(bin), Some(a)) = (&telemetry_bin, &telemetry_args) {
+        children.list.push(("telemetry", spawn(bin, a)?));
+    }
     children.list.push(("servo-bridge", spawn(&bins[1], &bridge)?));
     children.list.push(("contact-monitor", spawn(&bins[2], &monitor)?));
     // The coordinator starts once the others report healthy.
@@ -438,6 +468,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         if wavecrab_rt::terminated(&stop) {
             eprintln!("\nwavecrab run: interrupted, stopping the stack");
             break;
+        }
+        if let Some(st) = children.observer_ended() {
+            eprintln!("\nwavecrab run: the telemetry service ended ({st}); the walk goes on without it");
         }
         if let Some((name, st)) = children.dead() {
             if name == "coordinator" && st.success() {

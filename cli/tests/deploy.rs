@@ -12,7 +12,7 @@ use common::{bin_dir, repo, tmp};
 /// README states it.
 const SECURITY_THRESHOLD: u32 = 25;
 
-const SERVICES: [&str; 4] = ["coordinator", "servo-bridge", "contact-monitor", "logger"];
+const SERVICES: [&str; 5] = ["coordinator", "servo-bridge", "contact-monitor", "logger", "telemetry"];
 
 fn install(root: &Path, extra: &[&str]) -> std::process::Output {
     Command::new("sh")
@@ -40,12 +40,19 @@ fn a_staged_install_holds_the_binaries_units_and_config_and_uninstalls() {
     for s in SERVICES {
         assert!(root.join(format!("usr/local/bin/wavecrab-{s}")).is_file(), "{s} binary");
         let unit = std::fs::read_to_string(root.join(format!("etc/systemd/system/wavecrab-{s}.service"))).unwrap();
+        // The telemetry service is an observer: no real-time limits, and it may listen on TCP.
+        let rt: &[&str] = if s == "telemetry" {
+            &["RestrictRealtime=yes"]
+        } else {
+            &["LimitMEMLOCK=infinity", "LimitRTPRIO=", "RestrictAddressFamilies=AF_UNIX\n"]
+        };
+        for key in rt {
+            assert!(unit.contains(key), "wavecrab-{s}.service has {key}");
+        }
         for key in [
             "Type=notify",
             "WatchdogSec=",
             "Restart=on-failure",
-            "LimitMEMLOCK=infinity",
-            "LimitRTPRIO=",
             "User=wavecrab",
             "NoNewPrivileges=yes",
             "ProtectSystem=strict",

@@ -49,6 +49,32 @@ fn the_mcap_python_package_reads_and_validates_every_message() {
 }
 
 #[test]
+fn an_o_type_recording_exported_for_foxglove_holds_the_scene_with_foxgloves_schema() {
+    let rec = record("o-type", "6", &inst("r-fox"));
+    let fox = rec.with_extension("foxglove.mcap");
+    let out = wavecrab().args(["log", "export", "--foxglove", "--out"]).arg(&fox).arg(&rec).output().unwrap();
+    assert!(out.status.success(), "{}", text(&out));
+    // Never over an existing file.
+    let again = wavecrab().args(["log", "export", "--foxglove", "--out"]).arg(&fox).arg(&rec).output().unwrap();
+    assert_eq!(again.status.code(), Some(2), "{}", text(&again));
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python/check_foxglove.py");
+    let out = Command::new("python3").arg(&script).arg(&fox).output().unwrap();
+    assert!(
+        out.status.success(),
+        "Foxglove's own SceneUpdate (tests/python/requirements.txt) must read it: {}",
+        text(&out)
+    );
+    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    // One scene per 40 ms of gait time, with the scenario's four legs, and a transform each.
+    let ticks = wavecrab_recording::read(&rec).unwrap().of("setpoints").count() as f64;
+    let expected = ticks * 0.002 / 0.04;
+    let scenes = v["scenes"].as_f64().unwrap();
+    assert!((scenes - expected).abs() <= 2.0, "{scenes} scenes for {ticks} ticks: {v}");
+    assert_eq!(v["legs"], 4);
+    assert_eq!(v["transforms"], v["scenes"]);
+}
+
+#[test]
 fn log_info_and_export_describe_the_recording() {
     let rec = record("flat", "4", &inst("r-log"));
     let out = wavecrab().args(["log", "info", "--json"]).arg(&rec).output().unwrap();

@@ -1,6 +1,6 @@
 //! The units under a real systemd: a Debian container (debootstrap, cached in the target
 //! folder) booted with systemd-nspawn, the stack installed into it with `install.sh --root`,
-//! then: `systemctl start wavecrab.target` with all four services active (Type=notify), the
+//! then: `systemctl start wavecrab.target` with all five services active (Type=notify), the
 //! coordinator's FIFO priority and CPU affinity as configured, kill -9 of each service
 //! followed by its restart and the stack walking again, and a hung coordinator (SIGSTOP)
 //! caught by the watchdog while the servo bridge holds the legs. Needs root, systemd-nspawn
@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-const SERVICES: [&str; 4] = ["logger", "servo-bridge", "contact-monitor", "coordinator"];
+const SERVICES: [&str; 5] = ["logger", "servo-bridge", "contact-monitor", "coordinator", "telemetry"];
 
 fn os_release(key: &str) -> Option<String> {
     std::fs::read_to_string("/etc/os-release")
@@ -307,7 +307,7 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
     assert!(ok, "{out}");
     let (_, ok) = c.sh("systemctl start wavecrab.target");
     assert!(ok, "systemctl start wavecrab.target");
-    c.wait_for("all four services active", Duration::from_secs(60), Container::all_active);
+    c.wait_for("all five services active", Duration::from_secs(60), Container::all_active);
     for s in SERVICES {
         assert_eq!(c.prop(&format!("wavecrab-{s}.service"), "Type"), "notify");
     }
@@ -354,10 +354,9 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
     assert!(journal.to_lowercase().contains("watchdog"), "{journal}");
     c.wait_for("walking again after the watchdog", Duration::from_secs(90), Container::walking);
     // With every peer back, the coordinator's ticks allocate nothing (reconnections are
-    // housekeeping, counted apart): its count stands still over two seconds of walking. One
-    // `top` reads it at the start and the end of the window: a reader that joins while a tick
-    // sends is connected by that send (iceoryx2 maps its memory there, and that allocates),
-    // so a second reader started for the second reading would be measuring itself.
+    // housekeeping, counted apart): its count stands still over three seconds of walking.
+    // `top` reads through the logger's relay, so its own joining costs the coordinator
+    // nothing either: every frame shows the same count, the first included.
     let (top, _) =
         c.sh("runuser -u wavecrab -- /usr/local/bin/wavecrab top --instance robot --frames 6 --interval-ms 500");
     let counts: Vec<u64> = top
@@ -366,8 +365,7 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
         .filter_map(|l| l.split_whitespace().nth(9).and_then(|a| a.parse().ok()))
         .collect();
     assert!(counts.len() >= 5, "{top}");
-    // The first frame may predate the join of this very reader; from the second on, nothing.
-    assert!(counts[1..].iter().all(|n| *n == counts[1]), "no allocation in the coordinator's ticks: {counts:?}");
+    assert!(counts.iter().all(|n| *n == counts[0]), "no allocation in the coordinator's ticks: {counts:?}");
     drop(c);
     assert!(nspawn_cgroups().is_empty(), "the container's cgroups are cleaned up: {:?}", nspawn_cgroups());
     assert!(!Path::new("/run/systemd/nspawn").exists());

@@ -2,7 +2,7 @@
 //!
 //! The stack's configuration file (`/etc/wavecrab/wavecrab.toml` when installed): a `[stack]`
 //! table for what every service shares (`instance`, `scenario`) and a table per service
-//! (`[coordinator]`, `[servo-bridge]`, `[contact-monitor]`, `[logger]`) whose keys are that
+//! (`[coordinator]`, `[servo-bridge]`, `[contact-monitor]`, `[logger]`, `[telemetry]`) whose keys are that
 //! service's command-line options without the leading `--` (`tick-hz = 500`,
 //! `lockstep = true`). A service started with `--config FILE` reads its table and its
 //! `[stack]` keys as if given first on its command line, so options given after them win.
@@ -19,7 +19,7 @@ use clap::error::{ContextKind, ContextValue, ErrorKind};
 use clap::{CommandFactory, FromArgMatches};
 
 /// The tables a configuration file may hold.
-pub const TABLES: [&str; 5] = ["stack", "coordinator", "servo-bridge", "contact-monitor", "logger"];
+pub const TABLES: [&str; 6] = ["stack", "coordinator", "servo-bridge", "contact-monitor", "logger", "telemetry"];
 
 pub use wavecrab_diag::ConfigError;
 
