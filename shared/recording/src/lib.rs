@@ -286,11 +286,12 @@ impl Writer {
     /// with [`Writer::fsync_every_flush`]): after this, a crash of the writer loses nothing
     /// written so far. Starts a new part when the rotation limits say so.
     pub fn flush(&mut self) -> Result<(), Error> {
-        let path = self.current();
+        // The file name is only built for an error (no allocation per flush).
+        let (part, base) = (self.part, &self.path);
         let Some(mcap) = self.mcap.as_mut() else {
             return Ok(());
         };
-        mcap.flush().map_err(|e| error(&path, e))?;
+        mcap.flush().map_err(|e| error(&part_path(base, part), e))?;
         self.sync()?;
         let full = self.rotation.max_bytes > 0 && self.bytes() >= self.rotation.max_bytes;
         let old = self.rotation.max_duration.is_some_and(|d| self.part_started.elapsed() >= d);
@@ -424,17 +425,45 @@ impl Recording {
     }
 }
 
-/// Reads a recording part, taking every complete record of a truncated file.
+/// A record inside a chunk may hold at most this much (or the file's size, if larger): the
+/// largest the writer makes is the header with its scenario text, well under it.
+const RECORD_LIMIT_BYTES: usize = 64 << 20;
+
+/// Reads a recording part, taking every complete record of a truncated file. A damaged
+/// chunk (its CRC does not match) ends the reading there, reported as a truncation.
 pub fn read(path: &Path) -> Result<Recording, Error> {
     let buf = std::fs::read(path).map_err(|e| error(path, format!("cannot read: {e}")))?;
     if buf.len() < mcap::MAGIC.len() || buf[..mcap::MAGIC.len()] != *mcap::MAGIC {
         return Err(error(path, "not an MCAP file (no MCAP magic at the start)"));
     }
-    let reader = mcap::read::ChunkFlattener::new_with_options(
-        &buf,
-        mcap::read::Options::IgnoreEndMagic | mcap::read::Options::ValidateChunkCrcs,
-    )
-    .map_err(|e| error(path, e))?;
+    // Every chunk's CRC is checked before any of its records is taken (a damaged chunk gives
+    // nothing, not altered samples), and no record may claim more than the file holds (a
+    // damaged length is an error, not an allocation of that size).
+    let mut reader = mcap::sans_io::LinearReader::new_with_options(
+        mcap::sans_io::LinearReaderOptions::default()
+            .with_skip_end_magic(true)
+            .with_validate_chunk_crcs(true)
+            .with_prevalidate_chunk_crcs(true)
+            .with_record_length_limit(buf.len().max(RECORD_LIMIT_BYTES)),
+    );
+    let mut rest = &buf[..];
+    let mut next = move || -> Option<Result<mcap::records::Record<'static>, mcap::McapError>> {
+        while let Some(event) = reader.next_event() {
+            match event {
+                Ok(mcap::sans_io::LinearReadEvent::ReadRequest(need)) => {
+                    let n = need.min(rest.len());
+                    reader.insert(n).copy_from_slice(&rest[..n]);
+                    reader.notify_read(n);
+                    rest = &rest[n..];
+                }
+                Ok(mcap::sans_io::LinearReadEvent::Record { data, opcode }) => {
+                    return Some(mcap::parse_record(opcode, data).map(|r| r.into_owned()));
+                }
+                Err(e) => return Some(Err(e)),
+            }
+        }
+        None
+    };
     let mut schemas: BTreeMap<u16, (String, String, String)> = BTreeMap::new();
     let mut by_id: BTreeMap<u16, String> = BTreeMap::new();
     let mut rec = Recording {
@@ -446,7 +475,7 @@ pub fn read(path: &Path) -> Result<Recording, Error> {
     };
     let mut data_end = false;
     let mut failure = None;
-    for r in reader {
+    while let Some(r) = next() {
         match r {
             Err(e) => {
                 failure = Some(e.to_string());

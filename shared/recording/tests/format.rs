@@ -91,6 +91,44 @@ fn a_truncated_file_gives_back_every_flushed_chunk() {
 }
 
 #[test]
+fn a_corrupted_chunk_is_found_by_its_checksum_and_nothing_after_it_is_read() {
+    let dir = wavecrab_testkit::scratch();
+    let p = tmp(&dir, "bad.mcap");
+    let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
+    for t in 1..=50 {
+        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
+    }
+    w.flush().unwrap();
+    let first = std::fs::metadata(&p).unwrap().len() as usize;
+    for t in 51..=100 {
+        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
+    }
+    w.flush().unwrap();
+    let second = std::fs::metadata(&p).unwrap().len() as usize;
+    w.finish().unwrap();
+    let good = read(&p).unwrap();
+    let (mut detected, mut same, mut altered) = (0, 0, 0);
+    for at in first + 60..second - 8 {
+        let mut bytes = std::fs::read(&p).unwrap();
+        bytes[at] ^= 0x10;
+        let bad = tmp(&dir, "bad2.mcap");
+        std::fs::write(&bad, &bytes).unwrap();
+        match read(&bad) {
+            Err(_) => detected += 1,
+            Ok(r) if r.truncated.is_some() => detected += 1,
+            Ok(r) => {
+                let a: Vec<_> = r.messages.iter().map(|m| (m.log_ns, m.publish_ns, m.data.clone())).collect();
+                let b: Vec<_> = good.messages.iter().map(|m| (m.log_ns, m.publish_ns, m.data.clone())).collect();
+                if a == b { same += 1 } else { altered += 1 }
+            }
+        }
+    }
+    // A flip the reader cannot see changes nothing it gives back (the chunk header's times).
+    assert_eq!(altered, 0, "{altered} of the flips gave altered samples ({detected} found, {same} harmless)");
+    assert!(detected > (second - first) / 2, "{detected} of {} flips found", second - first - 68);
+}
+
+#[test]
 fn with_fsync_every_flushed_message_is_in_the_file_while_the_writer_lives() {
     let dir = wavecrab_testkit::scratch();
     let p = tmp(&dir, "synced.mcap");
