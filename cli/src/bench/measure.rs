@@ -50,15 +50,68 @@ fn clock_ticks_per_s() -> f64 {
     100.0
 }
 
+/// The machine's CPU time so far from the first line of `/proc/stat`: (stolen, all), in
+/// USER_HZ ticks; (0, 0) when unreadable. Steal is time a hypervisor ran something else while
+/// this machine's virtual CPUs had work: on a VM it makes latency tails no code here can.
+pub(super) fn steal_ticks() -> (u64, u64) {
+    let text = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let Some(cpu) = text.lines().find(|l| l.starts_with("cpu ")) else {
+        return (0, 0);
+    };
+    // user nice system idle iowait irq softirq steal (guest time is counted in user already).
+    let f: Vec<u64> = cpu.split_whitespace().skip(1).take(8).filter_map(|v| v.parse().ok()).collect();
+    if f.len() < 8 {
+        return (0, 0);
+    }
+    (f[7], f.iter().sum())
+}
+
+/// The share of CPU time stolen between two [`steal_ticks`] readings.
+pub(super) fn steal_share(start: (u64, u64), end: (u64, u64)) -> f64 {
+    let all = end.1.saturating_sub(start.1);
+    if all == 0 {
+        0.0
+    } else {
+        end.0.saturating_sub(start.0) as f64 / all as f64
+    }
+}
+
+fn str_refs(v: &[String]) -> Vec<&str> {
+    v.iter().map(String::as_str).collect()
+}
+
 pub(super) fn rss_kib(pid: u32) -> u64 {
-    std::fs::read_to_string(format!("/proc/{pid}/status"))
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmRSS:"))
-                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
-        })
-        .unwrap_or(0)
+    memory(pid).rss_kib
+}
+
+/// A process's resident memory by kind, from `/proc/<pid>/status`, KiB.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct Memory {
+    /// All of it (`VmRSS`).
+    pub(super) rss_kib: u64,
+    /// Heap, stacks and other private pages (`RssAnon`).
+    pub(super) anon_kib: u64,
+    /// The binary and libraries (`RssFile`): page cache, shared with every process that maps it.
+    pub(super) file_kib: u64,
+    /// Shared memory (`RssShmem`): the iceoryx2 segments, one physical copy mapped by every
+    /// process of the stack that uses the topic.
+    pub(super) shmem_kib: u64,
+}
+
+pub(super) fn memory(pid: u32) -> Memory {
+    let text = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    let field = |key: &str| {
+        text.lines()
+            .find(|l| l.starts_with(key))
+            .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse().ok()))
+            .unwrap_or(0)
+    };
+    Memory {
+        rss_kib: field("VmRSS:"),
+        anon_kib: field("RssAnon:"),
+        file_kib: field("RssFile:"),
+        shmem_kib: field("RssShmem:"),
+    }
 }
 
 pub(super) struct StackRun {
@@ -109,8 +162,25 @@ pub(super) fn stack_run(
     let rec = std::env::temp_dir().join(format!("wavecrab-{instance}.mcap"));
     let rec_s = rec.display().to_string();
     procs.list.push(("logger", spawn("wavecrab-logger", &["--record", &rec_s, "--scenario", &scen_s])?));
-    procs.list.push(("servo-bridge", spawn("wavecrab-servo-bridge", &["--scenario", &scen_s])?));
-    procs.list.push(("contact-monitor", spawn("wavecrab-contact-monitor", &[])?));
+    // As deployed (deploy/etc/wavecrab.toml): the bridge one priority above the coordinator and
+    // the monitor one below, both on another core than the coordinator's, so that none of them
+    // waits behind the coordinator's spin (SCHED_FIFO threads of one priority do not preempt
+    // each other) and the coordinator never waits behind them.
+    let cores = wavecrab_rt::fingerprint().cores;
+    let other = if cores > 1 { Some(if cpu == 0 { 1 } else { 0 }) } else { None };
+    let other_s = other.map(|c| c.to_string());
+    let peer = |offset: i32| -> Vec<String> {
+        let prio = if args.priority > 0 { (args.priority + offset).clamp(1, 99) } else { 0 };
+        let mut a = vec!["--priority".to_owned(), prio.to_string()];
+        if let Some(c) = &other_s {
+            a.extend(["--cpu".to_owned(), c.clone()]);
+        }
+        a
+    };
+    let bridge_args = [vec!["--scenario".to_owned(), scen_s.clone()], peer(1)].concat();
+    let monitor_args = peer(-1);
+    procs.list.push(("servo-bridge", spawn("wavecrab-servo-bridge", &str_refs(&bridge_args))?));
+    procs.list.push(("contact-monitor", spawn("wavecrab-contact-monitor", &str_refs(&monitor_args))?));
     let ticks = ((args.tick_hz * seconds) as u64).to_string();
     let hz = args.tick_hz.to_string();
     let prio = args.priority.to_string();
@@ -140,6 +210,8 @@ pub(super) fn stack_run(
     let mut rss_start: BTreeMap<&str, u64> = BTreeMap::new();
     let mut cpu_start: BTreeMap<&str, (Instant, u64)> = BTreeMap::new();
     let mut cpu_end: BTreeMap<&str, (Instant, u64)> = BTreeMap::new();
+    // The last memory figures read while each process ran (the coordinator ends the run).
+    let mut rss_end: BTreeMap<&str, Memory> = BTreeMap::new();
     let mut feedback_ns: BTreeMap<u64, u64> = BTreeMap::new();
     let mut reaction = histogram();
     let mut reaction_work = histogram();
@@ -197,6 +269,9 @@ pub(super) fn stack_run(
                 if let Some(t) = Some(cpu_ticks(c.id())).filter(|t| *t > 0) {
                     cpu_end.insert(name, (Instant::now(), t));
                 }
+                if let Some(m) = Some(memory(c.id())).filter(|m| m.rss_kib > 0) {
+                    rss_end.insert(name, m);
+                }
             }
         }
         if let (Some(every), Some(h)) = (sample_every, last[process::COORDINATOR as usize]) {
@@ -234,9 +309,10 @@ pub(super) fn stack_run(
             bail!("the coordinator did not come up within 20 s");
         }
     }
-    let mut rss_end: BTreeMap<&str, u64> = BTreeMap::new();
     for (name, c) in &procs.list {
-        rss_end.insert(name, rss_kib(c.id()));
+        if let Some(m) = Some(memory(c.id())).filter(|m| m.rss_kib > 0) {
+            rss_end.insert(name, m);
+        }
     }
     std::thread::sleep(Duration::from_millis(150));
     while let Some(h) = health_sub.try_recv()? {
@@ -257,6 +333,11 @@ pub(super) fn stack_run(
         (process::LOGGER, "logger"),
     ] {
         let h = last[code as usize].unwrap_or_default();
+        let end = rss_end
+            .get(name)
+            .copied()
+            .filter(|m| m.rss_kib > 0)
+            .unwrap_or(Memory { rss_kib: rss_start.get(name).copied().unwrap_or(0), ..Memory::default() });
         processes.insert(
             name.to_owned(),
             ProcessFigures {
@@ -270,11 +351,10 @@ pub(super) fn stack_run(
                     }
                     _ => 0.0,
                 },
-                rss_end_kib: rss_end
-                    .get(name)
-                    .copied()
-                    .filter(|v| *v > 0)
-                    .unwrap_or_else(|| rss_start.get(name).copied().unwrap_or(0)),
+                rss_end_kib: end.rss_kib,
+                private_end_kib: end.anon_kib,
+                file_end_kib: end.file_kib,
+                shmem_end_kib: end.shmem_kib,
             },
         );
     }

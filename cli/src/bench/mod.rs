@@ -232,8 +232,15 @@ pub struct ProcessFigures {
     pub allocations_per_iteration: f64,
     /// Resident memory once up, KiB.
     pub rss_start_kib: u64,
-    /// Resident memory at the end, KiB.
+    /// Resident memory at the end, KiB (the sum of the three below).
     pub rss_end_kib: u64,
+    /// Of it, the process's own pages (heap, stacks: `RssAnon`), KiB.
+    pub private_end_kib: u64,
+    /// Of it, the binary and its libraries (page cache, shared: `RssFile`), KiB.
+    pub file_end_kib: u64,
+    /// Of it, the topics' shared-memory segments (`RssShmem`): one physical copy, mapped and
+    /// locked by every process that uses the topic, KiB.
+    pub shmem_end_kib: u64,
     /// CPU time used over wall time while it ran (1.0: one core all the time).
     pub cpu_share: f64,
 }
@@ -251,6 +258,9 @@ pub struct Results {
     pub tick_hz: f64,
     /// Quick mode.
     pub quick: bool,
+    /// The share of the machine's CPU time its hypervisor took over the run (`steal` in
+    /// `/proc/stat`; 0 on bare metal). Read it beside the latency tails.
+    pub steal_share: f64,
     /// Every measurement by name.
     pub metrics: BTreeMap<String, Stats>,
     /// Ratios between measurements over interleaved blocks, by name.
@@ -301,6 +311,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         lock_memory: false,
         prefault_stack_bytes: 256 * 1024,
     };
+    let steal_start = measure::steal_ticks();
     let mut metrics = BTreeMap::new();
     let mut ratios = BTreeMap::new();
     eprintln!("wavecrab bench: engine tick ({compute_n} ticks)");
@@ -426,12 +437,13 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         period_us + ipc_p99,
     ));
     for (name, p) in &stack.processes {
-        targets.push(Target::at_most(
-            format!("allocations per loop iteration, {name}"),
-            p.allocations_per_iteration,
-            0.0,
-        ));
+        targets.push(allocation_target(name, p, loop_s));
         targets.push(Target::at_most(format!("RSS at the end, {name}, MiB"), p.rss_end_kib as f64 / 1024.0, 16.0));
+        targets.push(Target::at_most(
+            format!("RSS at the end without the topics' shared memory, {name}, MiB"),
+            (p.private_end_kib + p.file_end_kib) as f64 / 1024.0,
+            16.0,
+        ));
     }
     let tick = m("compute.engine_tick").p50_us;
     targets.push(Target::at_most("engine tick p50, us", tick, 1.0));
@@ -441,6 +453,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         rt: rt.to_string(),
         tick_hz: args.tick_hz,
         quick: args.quick,
+        steal_share: measure::steal_share(steal_start, measure::steal_ticks()),
         metrics,
         ratios,
         processes: stack.processes,
@@ -449,10 +462,26 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     })
 }
 
+/// A process's allocation target over a stack run of `run_s`: none per loop iteration for a
+/// control service; per MCAP chunk (one per 100 ms flush) for the logger, which is not a
+/// control loop and allocates nothing per message (the recording crate's allocation test).
+fn allocation_target(name: &str, p: &ProcessFigures, run_s: f64) -> Target {
+    if name == "logger" {
+        Target::at_most(
+            "allocations per MCAP chunk (one every 100 ms), logger",
+            p.loop_allocations as f64 / (run_s * 10.0).max(1.0),
+            1.0,
+        )
+    } else {
+        Target::at_most(format!("allocations per loop iteration, {name}"), p.allocations_per_iteration, 0.0)
+    }
+}
+
 /// `--soak MINUTES`: the stack in real time, sampled every minute (every 5 s for short runs).
 fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
     let cores = wavecrab_rt::fingerprint().cores;
     let cpu = args.cpu.unwrap_or(cores - 1);
+    let steal_start = measure::steal_ticks();
     let seconds = minutes * 60.0;
     let every = Duration::from_secs_f64((seconds / 20.0).clamp(5.0, 60.0));
     eprintln!("wavecrab bench: soak, the stack in real time for {minutes} min at {} Hz on CPU {cpu}", args.tick_hz);
@@ -469,11 +498,7 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
             _ => 0.0,
         };
         targets.push(Target::at_most(format!("RSS growth over the soak, {name}, KiB"), growth, 1024.0));
-        targets.push(Target::at_most(
-            format!("allocations per loop iteration, {name}"),
-            p.allocations_per_iteration,
-            0.0,
-        ));
+        targets.push(allocation_target(name, p, seconds));
     }
     let misses = run.soak.last().map(|s| s.deadline_misses).unwrap_or(0);
     targets.push(Target::at_most("coordinator deadline misses", misses as f64, 0.0));
@@ -483,6 +508,7 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
         rt: "see the coordinator's health".into(),
         tick_hz: args.tick_hz,
         quick: false,
+        steal_share: measure::steal_share(steal_start, measure::steal_ticks()),
         metrics,
         ratios: BTreeMap::new(),
         processes: run.processes,

@@ -18,6 +18,7 @@ pub fn table(r: &Results) -> String {
         f.governor.as_deref().unwrap_or("unreadable"),
         r.rt
     );
+    let _ = writeln!(s, "CPU time taken by the hypervisor over the run (steal): {:.1} %", r.steal_share * 100.0);
     let _ =
         writeln!(s, "{:<38} {:>9} {:>10} {:>10} {:>10} {:>10}", "metric (us)", "samples", "p50", "p99", "p99.9", "max");
     for (k, v) in &r.metrics {
@@ -29,14 +30,21 @@ pub fn table(r: &Results) -> String {
     }
     let _ = writeln!(
         s,
-        "{:<38} {:>12} {:>14} {:>12} {:>12}",
-        "process", "iterations", "allocs/iter", "RSS start", "RSS end"
+        "{:<38} {:>12} {:>14} {:>12} {:>12} {:>30}",
+        "process", "iterations", "allocs/iter", "RSS start", "RSS end", "of it: own + binary + topics"
     );
     for (k, p) in &r.processes {
         let _ = writeln!(
             s,
-            "{:<38} {:>12} {:>14} {:>9} KiB {:>9} KiB",
-            k, p.iterations, p.allocations_per_iteration, p.rss_start_kib, p.rss_end_kib
+            "{:<38} {:>12} {:>14.4} {:>8} KiB {:>8} KiB {:>8} + {:>6} + {:>8} KiB",
+            k,
+            p.iterations,
+            p.allocations_per_iteration,
+            p.rss_start_kib,
+            p.rss_end_kib,
+            p.private_end_kib,
+            p.file_end_kib,
+            p.shmem_end_kib
         );
     }
     if let Some(base) = r.metrics.get("wire.fake_cycle") {

@@ -260,6 +260,14 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         relay_failed: false,
     };
     rec.out.fsync_every_flush(args.fsync)?;
+    // Every channel is in the recording from the start, even one that never sees a sample.
+    rec.out.declare::<Setpoints>(Topic::Setpoints.name())?;
+    rec.out.declare::<Feedback>(Topic::Feedback.name())?;
+    rec.out.declare::<ContactBatch>(Topic::Contacts.name())?;
+    rec.out.declare::<GaitEvent>(Topic::GaitEvents.name())?;
+    rec.out.declare::<Health>(Topic::Health.name())?;
+    rec.out.declare::<CoordinatorConfig>(Topic::Config.name())?;
+    rec.out.declare::<Drops>(DROPS_TOPIC)?;
     let mut health = Health { version: VERSION, process: process::LOGGER, state: state::RUNNING, ..Health::default() };
     let flush_every = Duration::from_millis(args.flush_ms);
     let mut last_flush = Instant::now();

@@ -147,6 +147,9 @@ fn stem_and_extension(path: &Path) -> (String, String) {
 struct Channel {
     id: u16,
     count: u32,
+    /// Schema name and text, to declare the channel again in the next part.
+    schema_name: String,
+    schema: Vec<u8>,
 }
 
 /// Writes a recording; see the crate documentation for the layout.
@@ -237,13 +240,40 @@ impl Writer {
             .map_err(|e| error(&path, e))?;
         self.mcap = Some(mcap);
         self.part_started = Instant::now();
-        self.channels.clear();
+        // Every part is readable on its own: it holds each channel seen so far, even one that
+        // has no message in it.
+        let seen = std::mem::take(&mut self.channels);
         self.files.push(path);
         let mut header = self.header.clone();
         header.part = self.part;
         let started = header.started_ns;
         self.write(HEADER_TOPIC, None, started, started, &header)?;
-        self.flush()
+        for (topic, ch) in seen.into_iter().filter(|(t, _)| t != HEADER_TOPIC) {
+            self.add_channel(topic, ch.schema_name, ch.schema)?;
+        }
+        // A part is never rotated before its first message, however small the limit.
+        self.end_chunk()
+    }
+
+    /// Adds the channel of `topic` and its schema, if not there yet. [`Writer::write`] does it
+    /// on first use; declaring every channel up front makes the part hold each channel even
+    /// before its first message, and keeps the schema's building out of the steady state.
+    pub fn declare<T: JsonSchema>(&mut self, topic: &str) -> Result<(), Error> {
+        if self.channels.contains_key(topic) {
+            return Ok(());
+        }
+        let schema = schemars::schema_for!(T);
+        let schema_text = serde_json::to_vec(&schema).map_err(|e| error(&self.current(), e))?;
+        self.add_channel(topic.to_owned(), T::schema_name().into_owned(), schema_text)
+    }
+
+    fn add_channel(&mut self, topic: String, schema_name: String, schema: Vec<u8>) -> Result<(), Error> {
+        let path = self.current();
+        let mcap = self.mcap.as_mut().ok_or_else(|| error(&path, "the recording is closed"))?;
+        let schema_id = mcap.add_schema(&schema_name, "jsonschema", &schema).map_err(|e| error(&path, e))?;
+        let id = mcap.add_channel(schema_id, &topic, "json", &BTreeMap::new()).map_err(|e| error(&path, e))?;
+        self.channels.insert(topic, Channel { id, count: 0, schema_name, schema });
+        Ok(())
     }
 
     /// Writes one message on `topic` (its channel and schema are added on first use).
@@ -256,19 +286,14 @@ impl Writer {
         publish_ns: u64,
         msg: &T,
     ) -> Result<(), Error> {
+        if !self.channels.contains_key(topic) {
+            self.declare::<T>(topic)?;
+        }
         // No allocation per message: the file name is only built for an error.
         let (part, base) = (self.part, &self.path);
         let path = || part_path(base, part);
         let mcap = self.mcap.as_mut().ok_or_else(|| error(&path(), "the recording is closed"))?;
-        if !self.channels.contains_key(topic) {
-            let schema = schemars::schema_for!(T);
-            let schema_text = serde_json::to_vec(&schema).map_err(|e| error(&path(), e))?;
-            let name = T::schema_name();
-            let schema_id = mcap.add_schema(&name, "jsonschema", &schema_text).map_err(|e| error(&path(), e))?;
-            let id = mcap.add_channel(schema_id, topic, "json", &BTreeMap::new()).map_err(|e| error(&path(), e))?;
-            self.channels.insert(topic.to_owned(), Channel { id, count: 0 });
-        }
-        let ch = self.channels.get_mut(topic).expect("inserted above");
+        let ch = self.channels.get_mut(topic).expect("declared above");
         ch.count = ch.count.wrapping_add(1);
         self.buf.clear();
         serde_json::to_writer(&mut self.buf, msg).map_err(|e| error(&path(), format!("{topic}: {e}")))?;
@@ -286,13 +311,7 @@ impl Writer {
     /// with [`Writer::fsync_every_flush`]): after this, a crash of the writer loses nothing
     /// written so far. Starts a new part when the rotation limits say so.
     pub fn flush(&mut self) -> Result<(), Error> {
-        // The file name is only built for an error (no allocation per flush).
-        let (part, base) = (self.part, &self.path);
-        let Some(mcap) = self.mcap.as_mut() else {
-            return Ok(());
-        };
-        mcap.flush().map_err(|e| error(&part_path(base, part), e))?;
-        self.sync()?;
+        self.end_chunk()?;
         let full = self.rotation.max_bytes > 0 && self.bytes() >= self.rotation.max_bytes;
         let old = self.rotation.max_duration.is_some_and(|d| self.part_started.elapsed() >= d);
         if full || old {
@@ -301,6 +320,16 @@ impl Writer {
             self.open_part()?;
         }
         Ok(())
+    }
+
+    fn end_chunk(&mut self) -> Result<(), Error> {
+        // The file name is only built for an error (no allocation per flush).
+        let (part, base) = (self.part, &self.path);
+        let Some(mcap) = self.mcap.as_mut() else {
+            return Ok(());
+        };
+        mcap.flush().map_err(|e| error(&part_path(base, part), e))?;
+        self.sync()
     }
 
     /// Bytes handed to the current part's file so far (complete chunks).

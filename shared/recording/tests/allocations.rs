@@ -35,7 +35,8 @@ fn allocations(path: &Path, chunks: u64, per_chunk: u64) -> u64 {
     let mut chunk = |w: &mut Writer| {
         for _ in 0..per_chunk {
             tick += 1;
-            let sp = Setpoints { tick, t_s: tick as f64 * 0.002, lsm_mm: 12.5 + tick as f64 * 1e-3, ..Setpoints::default() };
+            let sp =
+                Setpoints { tick, t_s: tick as f64 * 0.002, lsm_mm: 12.5 + tick as f64 * 1e-3, ..Setpoints::default() };
             w.write("setpoints", Some(tick), tick, tick, &sp).unwrap();
             let fb = Feedback { tick, seq: tick, ..Feedback::default() };
             w.write("feedback", Some(tick), tick, tick, &fb).unwrap();

@@ -119,7 +119,11 @@ fn a_corrupted_chunk_is_found_by_its_checksum_and_nothing_after_it_is_read() {
             Ok(r) => {
                 let a: Vec<_> = r.messages.iter().map(|m| (m.log_ns, m.publish_ns, m.data.clone())).collect();
                 let b: Vec<_> = good.messages.iter().map(|m| (m.log_ns, m.publish_ns, m.data.clone())).collect();
-                if a == b { same += 1 } else { altered += 1 }
+                if a == b {
+                    same += 1
+                } else {
+                    altered += 1
+                }
             }
         }
     }
@@ -153,6 +157,8 @@ fn rotation_starts_self_contained_parts() {
     let mut w =
         Writer::create(&p, header(), Rotation { max_bytes: 2000, max_duration: Some(Duration::from_secs(3600)) })
             .unwrap();
+    // A channel declared up front and never written is in every part too.
+    w.declare::<Setpoints>("quiet").unwrap();
     for t in 1..=60 {
         w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
         if t % 10 == 0 {
@@ -167,6 +173,8 @@ fn rotation_starts_self_contained_parts() {
         let r = read(f).unwrap();
         assert!(r.truncated.is_none());
         assert_eq!(r.header.as_ref().unwrap().part, i as u32);
+        assert!(r.channels.contains_key("quiet"), "part {i}: {:?}", r.channels.keys());
+        assert!(r.channels.contains_key("setpoints"), "part {i}: {:?}", r.channels.keys());
         all.extend(r.of("setpoints").map(|m| m.sequence));
     }
     assert_eq!(all, (1..=60).collect::<Vec<_>>());
