@@ -14,6 +14,7 @@ use anyhow::Context;
 use plotters::prelude::*;
 use wavecrab_messages::{contact_kind, ContactBatch, EventCode, Feedback, GaitEvent, Setpoints};
 use wavecrab_recording::{read, Recording};
+use wavecrab_sim::plot::layout::{self, Mark, Placer, Rect, LEGEND_W};
 use wavecrab_sim::Scenario;
 
 const W: u32 = 1200;
@@ -71,47 +72,79 @@ fn adaptation(e: &GaitEvent) -> Option<(&'static str, RGBColor)> {
     }
 }
 
+/// Font size of the labels on the data.
+const LABEL: f64 = 13.0;
+
 fn lsm<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
     root.fill(&WHITE)?;
+    let (plot, side) = root.split_horizontally(W - LEGEND_W);
     let t_end = d.setpoints.last().map(|s| s.t_s).unwrap_or(1.0).max(1e-3);
     let (lo, hi) = range(d.setpoints.iter().map(|s| s.lsm_mm));
-    let mut c = ChartBuilder::on(root)
+    let lo = lo.min(0.0);
+    // A band above the curve for the adaptations' labels, so that none sits on the data.
+    let top = hi + (hi - lo) * 0.6;
+    let mut c = ChartBuilder::on(&plot)
         .caption(format!("{}: longitudinal stability margin", d.name), ("sans-serif", 20))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(60)
-        .build_cartesian_2d(0.0..t_end, lo.min(0.0)..hi)?;
+        .build_cartesian_2d(0.0..t_end, lo..top)?;
     c.configure_mesh().x_desc("time (s)").y_desc("LSM (mm)").draw()?;
-    c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.lsm_mm)), &BLUE))?
-        .label("LSM")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.lsm_mm)), &BLUE))?;
     c.draw_series(LineSeries::new([(0.0, 0.0), (t_end, 0.0)], BLACK.mix(0.4)))?;
-    let mut labelled = std::collections::BTreeSet::new();
+    let area = Rect::of(c.plotting_area());
+    let band_bottom = c.backend_coord(&(0.0, hi)).1;
+    let mut placer = Placer::new(Rect { y1: band_bottom, ..area });
+    let mut shown = Vec::new();
     for e in &d.events {
         let Some((name, color)) = adaptation(e) else { continue };
-        let s = c.draw_series(LineSeries::new([(e.t_s, lo.min(0.0)), (e.t_s, hi)], color.mix(0.6)))?;
-        if labelled.insert(name) {
-            s.label(format!("{name} control")).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+        c.draw_series(LineSeries::new([(e.t_s, lo), (e.t_s, top)], color.mix(0.6)))?;
+        if !shown.contains(&name) {
+            shown.push(name);
         }
-        c.draw_series([Text::new(
-            format!("{name} leg {}", e.leg),
-            (e.t_s, hi - (hi - lo) * 0.05),
-            ("sans-serif", 11),
-        )])?;
+        // Staggered rows in the band: right of the event's line, else left of it.
+        let text = format!("{name} leg {}", e.leg);
+        let (w, h) = layout::text_size(&text, LABEL);
+        let x = c.backend_coord(&(e.t_s, hi)).0;
+        let rows = (area.y0 + 4..band_bottom - h).step_by(h as usize + 2);
+        let candidates: Vec<(i32, i32)> = rows.flat_map(|y| [(x + 3, y), (x - 3 - w, y)]).collect();
+        if let Some(at) = placer.place(&text, LABEL, candidates) {
+            root.draw(&Text::new(text, at, layout::top_left(LABEL)))?;
+        }
     }
-    c.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
+    let mut entries =
+        vec![("LSM".to_owned(), Mark::Line(BLUE)), ("LSM = 0: stability limit".to_owned(), Mark::Faint(BLACK))];
+    for (name, color) in [("hollow", GREEN), ("protrusion", MAGENTA), ("velocity", CYAN), ("stop", RED)] {
+        if shown.contains(&name) {
+            entries.push((format!("{name} control"), Mark::Line(color)));
+        }
+    }
+    if !shown.is_empty() {
+        entries.push(("label: control and its leg".to_owned(), Mark::Note));
+    }
+    if placer.omitted > 0 {
+        entries.push((format!("{} labels left out (no room)", placer.omitted), Mark::Note));
+    }
+    layout::legend(&side, Some("legend"), &entries)?;
     Ok(())
 }
 
 fn gait<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
     root.fill(&WHITE)?;
+    let (plot, side) = root.split_horizontally(W - LEGEND_W);
     let t_end = d.setpoints.last().map(|s| s.t_s).unwrap_or(1.0).max(1e-3);
     let legs = d.legs;
-    let mut c = ChartBuilder::on(root)
-        .caption(
-            format!("{}: gait diagram (thick: support; thin: transfer; red: extra-transfer)", d.name),
-            ("sans-serif", 18),
-        )
+    layout::legend(
+        &side,
+        Some("legend"),
+        &[
+            ("support".to_owned(), Mark::Bar(BLACK, 6)),
+            ("transfer".to_owned(), Mark::Bar(BLUE, 1)),
+            ("extra-transfer".to_owned(), Mark::Bar(RED, 3)),
+        ],
+    )?;
+    let mut c = ChartBuilder::on(&plot)
+        .caption(format!("{}: gait diagram", d.name), ("sans-serif", 18))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(60)
@@ -153,31 +186,50 @@ fn gait<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
 
 fn feet<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
     root.fill(&WHITE)?;
-    let root = root.titled(
-        &format!("{}: foot trajectories, body frame (line: commanded; dots: measured)", d.name),
-        ("sans-serif", 18),
-    )?;
-    let (side, top) = root.split_horizontally(W / 2);
+    let (plots, side) = root.split_horizontally(W - LEGEND_W);
+    let plots = plots.titled(&format!("{}: foot trajectories, body frame", d.name), ("sans-serif", 18))?;
+    let (pw, _) = plots.dim_in_pixel();
+    let (side_view, top_view) = plots.split_horizontally(pw / 2);
     let all = || d.setpoints.iter().flat_map(|s| s.foot_mm[..d.legs].iter().copied());
     let (x0, x1) = range(all().map(|p| p.x));
     let (y0, y1) = range(all().map(|p| p.y));
     let (z0, z1) =
         range(all().map(|p| p.z).chain(d.feedback.iter().flat_map(|f| f.foot_mm[..d.legs].iter().map(|p| p.z))));
-    for (area, title, vertical) in [(&side, "side view (x, z)", true), (&top, "top view (x, y)", false)] {
-        let (v0, v1) = if vertical { (z0, z1) } else { (y0, y1) };
-        let mut c = ChartBuilder::on(area)
-            .caption(title, ("sans-serif", 14))
-            .margin(10)
-            .x_label_area_size(35)
-            .y_label_area_size(55)
-            .build_cartesian_2d(x0..x1, v0..v1)?;
+    for (area, title, vertical) in [(&side_view, "side view (x, z)", true), (&top_view, "top view (x, y)", false)] {
+        let build = |area: &DrawingArea<DB, plotters::coord::Shift>, x: (f64, f64), v: (f64, f64)| {
+            ChartBuilder::on(area)
+                .caption(title, ("sans-serif", 14))
+                .margin(10)
+                .x_label_area_size(35)
+                .y_label_area_size(55)
+                .build_cartesian_2d(x.0..x.1, v.0..v.1)
+        };
+        let (xr, vr) = if vertical {
+            ((x0, x1), (z0, z1))
+        } else {
+            // Equal axes: the top view shows the footprint's true shape. The plotting area's
+            // size comes from a dry run of the same layout.
+            let mut dry = String::new();
+            let (aw, ah) = area.dim_in_pixel();
+            let px = {
+                let scratch = SVGBackend::with_string(&mut dry, (aw, ah)).into_drawing_area();
+                let probe = ChartBuilder::on(&scratch)
+                    .caption(title, ("sans-serif", 14))
+                    .margin(10)
+                    .x_label_area_size(35)
+                    .y_label_area_size(55)
+                    .build_cartesian_2d(x0..x1, y0..y1)
+                    .map_err(|_| DrawingAreaErrorKind::LayoutError)?;
+                probe.plotting_area().dim_in_pixel()
+            };
+            layout::equal_scale((x0, x1), (y0, y1), px)
+        };
+        let mut c = build(area, xr, vr)?;
         c.configure_mesh().x_desc("x (mm)").y_desc(if vertical { "z (mm)" } else { "y (mm)" }).draw()?;
         for leg in 0..d.legs {
             let color = LEG_COLORS[leg % LEG_COLORS.len()];
             let pick = |p: wavecrab_messages::PointMm| (p.x, if vertical { p.z } else { p.y });
-            c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| pick(s.foot_mm[leg])), color))?
-                .label(format!("leg {}", leg + 1))
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+            c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| pick(s.foot_mm[leg])), color))?;
             c.draw_series(
                 thin(&d.feedback)
                     .step_by(4)
@@ -186,15 +238,20 @@ fn feet<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
                     .map(|p| Circle::new(p, 1, color.mix(0.5).filled())),
             )?;
         }
-        c.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
     }
+    let mut entries: Vec<(String, Mark)> =
+        (0..d.legs).map(|leg| (format!("leg {}", leg + 1), Mark::Line(LEG_COLORS[leg % LEG_COLORS.len()]))).collect();
+    entries.push(("line: commanded".to_owned(), Mark::Note));
+    entries.push(("dots: measured".to_owned(), Mark::Dot(RGBColor(128, 128, 128))));
+    layout::legend(&side, Some("legend"), &entries)?;
     Ok(())
 }
 
 fn stroke_speed<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
     root.fill(&WHITE)?;
+    let (plots, side) = root.split_horizontally(W - LEGEND_W);
     let t_end = d.setpoints.last().map(|s| s.t_s).unwrap_or(1.0).max(1e-3);
-    let (upper, lower) = root.split_vertically(H / 2);
+    let (upper, lower) = plots.split_vertically(H / 2);
     let (s0, s1) = range(d.setpoints.iter().map(|s| s.stroke_mm));
     let mut c = ChartBuilder::on(&upper)
         .caption(format!("{}: stroke", d.name), ("sans-serif", 18))
@@ -203,10 +260,7 @@ fn stroke_speed<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shif
         .y_label_area_size(60)
         .build_cartesian_2d(0.0..t_end, s0..s1)?;
     c.configure_mesh().x_desc("time (s)").y_desc("stroke (mm)").draw()?;
-    c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.stroke_mm)), &BLUE))?
-        .label("stroke")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
-    c.configure_series_labels().border_style(BLACK).draw()?;
+    c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.stroke_mm)), &BLUE))?;
     let (v0, v1) = range(d.setpoints.iter().map(|s| s.speed_mm_s));
     let mut c = ChartBuilder::on(&lower)
         .caption("body speed", ("sans-serif", 18))
@@ -215,10 +269,12 @@ fn stroke_speed<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shif
         .y_label_area_size(60)
         .build_cartesian_2d(0.0..t_end, v0.min(0.0)..v1)?;
     c.configure_mesh().x_desc("time (s)").y_desc("speed (mm/s)").draw()?;
-    c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.speed_mm_s)), &RED))?
-        .label("speed")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
-    c.configure_series_labels().border_style(BLACK).draw()?;
+    c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.speed_mm_s)), &RED))?;
+    layout::legend(
+        &side,
+        Some("legend"),
+        &[("stroke".to_owned(), Mark::Line(BLUE)), ("speed".to_owned(), Mark::Line(RED))],
+    )?;
     Ok(())
 }
 
@@ -257,40 +313,67 @@ fn footholds(d: &Data) -> Vec<Foothold> {
 
 fn terrain<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &Data) -> Res<DB> {
     root.fill(&WHITE)?;
+    let (plot, side) = root.split_horizontally(W - LEGEND_W);
     let f = footholds(d);
     let (x0, x1) = range(f.iter().map(|p| p.x_mm));
     let (y0, y1) = range(f.iter().map(|p| p.y_mm));
     let (z0, z1) = range(f.iter().filter(|p| !p.hole).map(|p| p.z_mm));
-    let mut c = ChartBuilder::on(root)
-        .caption(
-            format!(
-                "{}: terrain found by the feet (world frame; colour and label: leg and height above the base plane, mm; x: hole)",
-                d.name
-            ),
-            ("sans-serif", 18),
-        )
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(60)
-        .build_cartesian_2d(x0..x1, y0..y1)?;
+    let caption = format!("{}: terrain found by the feet (world frame)", d.name);
+    let build = |area: &DrawingArea<DB, plotters::coord::Shift>, x: (f64, f64), y: (f64, f64)| {
+        ChartBuilder::on(area)
+            .caption(&caption, ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(x.0..x.1, y.0..y.1)
+    };
+    // Equal axes (a top view): the plotting area's size comes from a dry run of the layout.
+    let px = {
+        let mut dry = String::new();
+        let scratch = SVGBackend::with_string(&mut dry, plot.dim_in_pixel()).into_drawing_area();
+        let probe = ChartBuilder::on(&scratch)
+            .caption(&caption, ("sans-serif", 18))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(x0..x1, y0..y1)
+            .map_err(|_| DrawingAreaErrorKind::LayoutError)?;
+        probe.plotting_area().dim_in_pixel()
+    };
+    let (xr, yr) = layout::equal_scale((x0, x1), (y0, y1), px);
+    let mut c = build(&plot, xr, yr)?;
     c.configure_mesh().x_desc("x (mm)").y_desc("y (mm)").draw()?;
     let shade = |z: f64| {
         let u = ((z - z0) / (z1 - z0).max(1e-9)).clamp(0.0, 1.0);
         RGBColor((40.0 + 200.0 * u) as u8, 80, (240.0 - 200.0 * u) as u8)
     };
-    c.draw_series(f.iter().filter(|p| !p.hole).map(|p| Circle::new((p.x_mm, p.y_mm), 6, shade(p.z_mm).filled())))?
-        .label("foothold")
-        .legend(|(x, y)| Circle::new((x + 10, y), 5, BLUE.filled()));
+    c.draw_series(f.iter().filter(|p| !p.hole).map(|p| Circle::new((p.x_mm, p.y_mm), 6, shade(p.z_mm).filled())))?;
     c.draw_series(
         f.iter().filter(|p| p.hole).map(|p| Cross::new((p.x_mm, p.y_mm), 7, ShapeStyle::from(&BLACK).stroke_width(2))),
-    )?
-    .label("hole (no contact)")
-    .legend(|(x, y)| Cross::new((x + 10, y), 5, BLACK));
-    for p in &f {
-        let label = if p.hole { format!("{} hole", p.leg) } else { format!("{} {:+.0}", p.leg, p.z_mm) };
-        c.draw_series([Text::new(label, (p.x_mm, p.y_mm), ("sans-serif", 10))])?;
+    )?;
+    // Labels beside their marks, never on another label or mark: every mark is blocked first.
+    let mut placer = Placer::new(Rect::of(c.plotting_area()));
+    let at: Vec<(i32, i32)> = f.iter().map(|p| c.backend_coord(&(p.x_mm, p.y_mm))).collect();
+    for &(x, y) in &at {
+        placer.block(Rect { x0: x - 7, y0: y - 7, x1: x + 8, y1: y + 8 });
     }
-    c.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
+    for (p, &point) in f.iter().zip(&at) {
+        let label = if p.hole { format!("{} hole", p.leg) } else { format!("{} {:+.0}", p.leg, p.z_mm) };
+        if let Some(pos) = placer.place(&label, LABEL, layout::around(point, &label, LABEL)) {
+            layout::draw_label(root, &label, LABEL, pos, point, 9)?;
+        }
+    }
+    let mut entries = vec![
+        (format!("foothold, {z0:+.0} mm"), Mark::Dot(shade(z0))),
+        (format!("foothold, {z1:+.0} mm"), Mark::Dot(shade(z1))),
+        ("hole (no contact)".to_owned(), Mark::Cross(BLACK)),
+        ("label: leg and height above".to_owned(), Mark::Note),
+        ("the base plane (mm), or hole".to_owned(), Mark::Note),
+    ];
+    if placer.omitted > 0 {
+        entries.push((format!("{} labels left out (no room)", placer.omitted), Mark::Note));
+    }
+    layout::legend(&side, Some("legend"), &entries)?;
     Ok(())
 }
 

@@ -6,6 +6,10 @@ use wavecrab_gait::LegState;
 
 use crate::runner::Report;
 
+pub mod layout;
+
+use layout::{Mark, Placer, Rect, LEGEND_W};
+
 const WIDTH: u32 = 1200;
 const HEIGHT: u32 = 800;
 
@@ -29,22 +33,26 @@ fn draw<DB: DrawingBackend>(
     r: &Report,
 ) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     root.fill(&WHITE)?;
-    let (top, bottom) = root.split_vertically(HEIGHT * 3 / 5);
+    let (plots, side) = root.split_horizontally(WIDTH - LEGEND_W);
+    let (top, bottom) = plots.split_vertically(HEIGHT * 3 / 5);
     let t_end = r.summary.duration_s.max(1.0);
     let (lo, hi) = r.lsm.iter().fold((0.0f64, 1.0f64), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
+    let (y0, y1) = (lo - 10.0 - (hi - lo) * 0.05, hi * 1.08);
     let mut lsm = ChartBuilder::on(&top)
         .caption(format!("{}: longitudinal stability margin", r.scenario), ("sans-serif", 20))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(60)
-        .build_cartesian_2d(0.0..t_end, (lo - 10.0)..(hi * 1.08))?;
+        .build_cartesian_2d(0.0..t_end, y0..y1)?;
     lsm.configure_mesh().x_desc("time (s)").y_desc("LSM (mm)").draw()?;
-    lsm.draw_series(LineSeries::new(r.lsm.iter().map(|p| (p[0], p[1])), &BLUE))?
-        .label("LSM")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    lsm.draw_series(LineSeries::new(r.lsm.iter().map(|p| (p[0], p[1])), &BLUE))?;
     lsm.draw_series(LineSeries::new([(0.0, 0.0), (t_end, 0.0)], BLACK.mix(0.4)))?;
-    // Label the event points near the bottom of the curve, as the paper's figures do.
+    // Label the event points below the curve, as the paper's figures do: each label at the
+    // first place below its point that no other label takes, with a leader line when it is
+    // not right under its point.
+    let mut placer = Placer::new(Rect::of(lsm.plotting_area()));
     let label_below = lo + (hi - lo) * 0.2;
+    let mut labels = Vec::new();
     for e in &r.events {
         let (prefix, lsm_v) = match e.kind {
             "lift_off" => ("fs", e.lsm_after_mm),
@@ -54,23 +62,30 @@ fn draw<DB: DrawingBackend>(
             _ => continue,
         };
         lsm.draw_series([Circle::new((e.t_s, lsm_v), 3, RED.filled())])?;
+        let p = lsm.backend_coord(&(e.t_s, lsm_v));
+        placer.block(Rect { x0: p.0 - 3, y0: p.1 - 3, x1: p.0 + 4, y1: p.1 + 4 });
         if lsm_v < label_below {
-            lsm.draw_series([Text::new(
-                format!("{prefix}{}", e.leg),
-                (e.t_s, lsm_v - (hi - lo) * 0.04),
-                ("sans-serif", 11),
-            )])?;
+            labels.push((format!("{prefix}{}", e.leg), p));
+        }
+    }
+    const SIZE: f64 = 13.0;
+    for (text, p) in &labels {
+        let (w, h) = layout::text_size(text, SIZE);
+        let mut candidates = vec![(p.0 - w / 2, p.1 + 5), (p.0 + 6, p.1 - h / 2), (p.0 - 6 - w, p.1 - h / 2)];
+        candidates.extend((1..6).flat_map(|k| [(p.0 - w / 2, p.1 + 5 + 14 * k), (p.0 + 4, p.1 + 5 + 14 * k)]));
+        candidates.extend((0..4).map(|k| (p.0 - w / 2, p.1 - 5 - h - 14 * k)));
+        if let Some(at) = placer.place(text, SIZE, candidates) {
+            layout::draw_label(root, text, SIZE, at, *p, 8)?;
         }
     }
     for c in &r.controls {
         let color = if c.kind == "hollow" { GREEN } else { MAGENTA };
-        lsm.draw_series(LineSeries::new([(c.t_s, lo - 10.0), (c.t_s, hi * 1.08)], color.mix(0.5)))?;
+        lsm.draw_series(LineSeries::new([(c.t_s, y0), (c.t_s, y1)], color.mix(0.5)))?;
     }
-    lsm.configure_series_labels().border_style(BLACK).background_style(WHITE.mix(0.8)).draw()?;
 
     let legs = r.params.legs as u32;
     let mut diagram = ChartBuilder::on(&bottom)
-        .caption("gait diagram (bar: support; thin: transfer; red: extra-transfer)", ("sans-serif", 16))
+        .caption("gait diagram", ("sans-serif", 16))
         .margin(10)
         .x_label_area_size(35)
         .y_label_area_size(60)
@@ -98,6 +113,24 @@ fn draw<DB: DrawingBackend>(
         };
         diagram.draw_series([Rectangle::new([(p.from_s, y - h), (p.to_s, y + h)], color)])?;
     }
+    let mut entries = vec![
+        ("LSM".to_owned(), Mark::Line(BLUE)),
+        ("LSM = 0: stability limit".to_owned(), Mark::Faint(BLACK)),
+        ("event point, labelled:".to_owned(), Mark::Dot(RED)),
+        ("fsN lift-off of leg N".to_owned(), Mark::Note),
+        ("ftN touch-down of leg N".to_owned(), Mark::Note),
+        ("ncN no contact (a hole)".to_owned(), Mark::Note),
+        ("cN contact after a hole".to_owned(), Mark::Note),
+        ("hollow control".to_owned(), Mark::Line(GREEN)),
+        ("protrusion control".to_owned(), Mark::Line(MAGENTA)),
+        ("support".to_owned(), Mark::Bar(BLACK, 5)),
+        ("transfer".to_owned(), Mark::Bar(BLUE, 1)),
+        ("extra-transfer".to_owned(), Mark::Bar(RED, 3)),
+    ];
+    if placer.omitted > 0 {
+        entries.push((format!("{} labels left out (no room)", placer.omitted), Mark::Note));
+    }
+    layout::legend(&side, Some("legend"), &entries)?;
     Ok(())
 }
 
@@ -123,7 +156,8 @@ fn draw_measured<DB: DrawingBackend>(
     m: &crate::measure::Measured,
 ) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
     root.fill(&WHITE)?;
-    let (top, bottom) = root.split_vertically(HEIGHT / 2);
+    let (plots, side) = root.split_horizontally(WIDTH - LEGEND_W);
+    let (top, bottom) = plots.split_vertically(HEIGHT / 2);
     let t_end = r.summary.duration_s.max(1.0);
     let v0 = r.summary.commanded_speed_mm_s;
     let (lo, hi) = m.velocity.iter().fold((0.0f64, v0 * 1.5), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
@@ -137,17 +171,10 @@ fn draw_measured<DB: DrawingBackend>(
         .y_label_area_size(60)
         .build_cartesian_2d(0.0..t_end, lo..(hi * 1.1))?;
     v.configure_mesh().x_desc("time (s)").y_desc("velocity (mm/s)").draw()?;
-    v.draw_series(LineSeries::new(m.velocity.iter().map(|p| (p[0], p[1])), &BLUE))?
-        .label("measured")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
+    v.draw_series(LineSeries::new(m.velocity.iter().map(|p| (p[0], p[1])), &BLUE))?;
     let mean = m.mean_velocity_mm_s;
-    v.draw_series(LineSeries::new([(0.0, mean), (t_end, mean)], RED))?
-        .label(format!("mean {mean:.3} mm/s"))
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
-    v.draw_series(LineSeries::new([(0.0, v0), (t_end, v0)], BLACK.mix(0.4)))?
-        .label(format!("commanded {v0} mm/s"))
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLACK.mix(0.4)));
-    v.configure_series_labels().position(SeriesLabelPosition::LowerRight).background_style(WHITE).draw()?;
+    v.draw_series(LineSeries::new([(0.0, mean), (t_end, mean)], RED))?;
+    v.draw_series(LineSeries::new([(0.0, v0), (t_end, v0)], BLACK.mix(0.4)))?;
     let (zlo, zhi) = m
         .body_height
         .iter()
@@ -160,12 +187,18 @@ fn draw_measured<DB: DrawingBackend>(
         .y_label_area_size(60)
         .build_cartesian_2d(0.0..t_end, (zlo - pad)..(zhi + pad))?;
     z.configure_mesh().x_desc("time (s)").y_desc("z (mm)").draw()?;
-    z.draw_series(LineSeries::new(m.body_height.iter().map(|p| (p[0], p[1])), &BLUE))?
-        .label("body")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
-    z.draw_series(LineSeries::new(m.body_height.iter().map(|p| (p[0], p[2])), &GREEN))?
-        .label("base plane under the body")
-        .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], GREEN));
-    z.configure_series_labels().position(SeriesLabelPosition::UpperLeft).background_style(WHITE).draw()?;
+    z.draw_series(LineSeries::new(m.body_height.iter().map(|p| (p[0], p[1])), &BLUE))?;
+    z.draw_series(LineSeries::new(m.body_height.iter().map(|p| (p[0], p[2])), &GREEN))?;
+    layout::legend(
+        &side,
+        Some("velocity"),
+        &[
+            ("measured".to_owned(), Mark::Line(BLUE)),
+            (format!("mean {mean:.3} mm/s"), Mark::Line(RED)),
+            (format!("commanded {v0} mm/s"), Mark::Faint(BLACK)),
+            ("body height".to_owned(), Mark::Line(BLUE)),
+            ("base plane under the body".to_owned(), Mark::Line(GREEN)),
+        ],
+    )?;
     Ok(())
 }
