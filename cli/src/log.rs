@@ -104,11 +104,14 @@ pub fn info(rec: &Recording) -> Info {
 }
 
 /// `wavecrab log info FILE [--json]`.
-pub fn info_command(file: &Path, json: bool) -> anyhow::Result<()> {
+pub fn info_command(file: &Path, json: Option<&str>) -> anyhow::Result<()> {
     let rec = read(file)?;
     let i = info(&rec);
-    if json {
-        println!("{}", serde_json::to_string_pretty(&i)?);
+    if let Some(dest) = json {
+        crate::write_json(dest, &i)?;
+        if dest != "-" {
+            eprintln!("json: {dest}");
+        }
         return Ok(());
     }
     let mut s = String::new();

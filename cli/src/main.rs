@@ -123,10 +123,12 @@ enum Log {
     #[command(allow_negative_numbers = true)]
     Info {
         /// Recording (MCAP).
-        file: PathBuf,
-        /// Print JSON instead of text.
-        #[arg(long)]
-        json: bool,
+        #[arg(required_unless_present = "json")]
+        file: Option<PathBuf>,
+        /// Write JSON instead of text, to PATH or `-` (standard output). The old spelling, a
+        /// bare `--json` before the recording, still means `-`.
+        #[arg(long, value_name = "PATH|-")]
+        json: Option<String>,
     },
     /// The messages of one topic as CSV or JSON lines.
     #[command(allow_negative_numbers = true)]
@@ -207,7 +209,13 @@ fn main() -> ExitCode {
         },
         Command::Log { what } => {
             let r = match what {
-                Log::Info { file, json } => log::info_command(&file, json).map(|_| true),
+                Log::Info { file: Some(file), json } => log::info_command(&file, json.as_deref()).map(|_| true),
+                Log::Info { file: None, json } => {
+                    // `log info --json FILE`: the switch of earlier releases.
+                    let file = PathBuf::from(json.unwrap_or_default());
+                    eprintln!("wavecrab log info: a bare --json is deprecated: write `--json - {}`", file.display());
+                    log::info_command(&file, Some("-")).map(|_| true)
+                }
                 Log::Export { file, foxglove: true, out: Some(out), .. } => log::export_foxglove(&file, &out),
                 Log::Export { file, topic, format, out, .. } => {
                     log::export_command(&file, topic.as_deref().unwrap_or_default(), format, out.as_deref())

@@ -23,8 +23,8 @@ pub struct RunArgs {
     /// Scenario file (default: the built-in O-type terrain of the paper's Fig 18).
     #[arg(long)]
     pub scenario: Option<PathBuf>,
-    /// Stop after this much gait time, s.
-    #[arg(long, conflicts_with = "cycles")]
+    /// Stop after this much gait time, s (`--duration`, the old spelling, still works).
+    #[arg(long = "duration-s", alias = "duration", value_name = "S", conflicts_with = "cycles")]
     pub duration: Option<f64>,
     /// Stop after this many locomotion cycles (default: the scenario's).
     #[arg(long)]
@@ -44,7 +44,8 @@ pub struct RunArgs {
     /// Write the summary as JSON to PATH, or to standard output with `-`.
     #[arg(long, value_name = "PATH|-")]
     pub json: Option<String>,
-    /// Stack instance name (default: one of its own, so runs never collide).
+    /// Stack instance name (default: `default`, as for top, ctl and the services; a run refuses
+    /// an instance where a stack is running).
     #[arg(long)]
     pub instance: Option<String>,
     /// Recording file, MCAP (default: recordings/<UTC time>-<scenario>.mcap in the working
@@ -213,7 +214,7 @@ pub(crate) fn binary(name: &str) -> anyhow::Result<PathBuf> {
 
 /// Runs the stack; exit 2 on bad input (nothing started).
 pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
-    let instance = args.instance.clone().unwrap_or_else(|| format!("run-{}", std::process::id()));
+    let instance = args.instance.clone().unwrap_or_else(|| "default".to_owned());
     if let Err(e) = wavecrab_messages::check_instance(&instance) {
         eprintln!("--instance: {e}");
         return Ok(ExitCode::from(2));
@@ -241,7 +242,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     }
     if let Some(d) = args.duration {
         if !(d.is_finite() && d > 0.0) {
-            eprintln!("--duration must be a positive number of seconds, got {d}");
+            eprintln!("--duration-s must be a positive number of seconds, got {d}");
             return Ok(ExitCode::from(2));
         }
     }
@@ -312,8 +313,28 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::from(2));
     }
 
+    // One stack per instance: another one running there would mix its topics with ours.
+    let ours = ["front-door", "coordinator", "servo-bridge", "contact-monitor", "logger"]
+        .map(|p| format!("wavecrab-{instance}-{p}"));
+    let running: Vec<String> = wavecrab_messages::ipc::nodes_of(&instance)
+        .into_iter()
+        .filter(|(name, alive)| *alive && ours.contains(name))
+        .map(|(name, _)| name)
+        .collect();
+    if !running.is_empty() {
+        eprintln!(
+            "--instance {instance}: a stack is running there ({}); stop it, or pass --instance NAME",
+            running.join(", ")
+        );
+        return Ok(ExitCode::from(2));
+    }
     let stop = wavecrab_rt::termination_flag()?;
     let stack = Stack::open(&instance, "front-door")?;
+    if args.instance.is_none() {
+        eprintln!("wavecrab run: instance {instance} (wavecrab top and ctl find it without --instance)");
+    } else {
+        eprintln!("wavecrab run: instance {instance}");
+    }
     let health_sub = stack.observer::<Health>(Topic::Health)?;
     let events_sub = stack.observer::<GaitEvent>(Topic::GaitEvents)?;
     let setpoints_sub = stack.observer::<Setpoints>(Topic::Setpoints)?;

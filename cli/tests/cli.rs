@@ -76,6 +76,9 @@ fn sim_writes_json_and_plot_files() {
     assert!(doc.contains("longitudinal stability margin") && doc.contains("gait diagram"));
     assert!(doc.contains(">\nfs4\n</text>"), "event points are labelled");
     assert!(doc.contains("<polyline"), "the LSM curve is drawn");
+    let problems = wavecrab_testkit::svg_text_problems(&doc);
+    assert!(problems.is_empty(), "labels overprint or leave the canvas:\n{}", problems.join("\n"));
+    assert!(doc.contains(">\nfsN lift-off of leg N\n</text>"), "the legend explains the labels");
 }
 
 #[test]
@@ -115,7 +118,9 @@ fn negative_numbers_are_values_and_get_the_range_error() {
     let dir = wavecrab_testkit::scratch();
     for (args, msg) in [
         (vec!["run", "--time-scale", "-1"], "--time-scale must be above 0 and at most 1000, got -1"),
-        (vec!["run", "--duration", "-3"], "--duration must be a positive number of seconds, got -3"),
+        (vec!["run", "--duration-s", "-3"], "--duration-s must be a positive number of seconds, got -3"),
+        // The old spelling still works.
+        (vec!["run", "--duration", "-3"], "--duration-s must be a positive number of seconds, got -3"),
         (vec!["sim", "--tick-hz", "-5", "--scenario"], "--tick-hz must be from 10 to 100000, got -5"),
     ] {
         let mut c = wavecrab();
@@ -252,8 +257,10 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
 
 #[test]
 fn a_short_soak_reports_memory_and_misses_over_time() {
-    let out =
-        Command::new(env!("CARGO_BIN_EXE_wavecrab")).args(["bench", "--soak", "0.2", "--json", "-"]).output().unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_wavecrab"))
+        .args(["bench", "--soak-min", "0.2", "--json", "-"])
+        .output()
+        .unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let samples = v["soak"].as_array().unwrap();

@@ -104,7 +104,7 @@ fn fifty_observers_joining_and_leaving_add_no_allocation_to_any_control_tick() {
     let instance = inst("t-observers");
     let rec = tmp("t-observers.mcap");
     let mut run = wavecrab()
-        .args(["run", "--duration", "300", "--instance", &instance, "--record"])
+        .args(["run", "--duration-s", "300", "--instance", &instance, "--record"])
         .arg(&rec)
         .arg("--scenario")
         .arg(scenario("flat"))

@@ -14,7 +14,7 @@ use common::{inst, pid_of, scenario, tmp, wait_for_stack, wavecrab};
 fn record(name: &str, duration_s: &str, instance: &str) -> PathBuf {
     let rec = tmp(&format!("{instance}.mcap"));
     let out = wavecrab()
-        .args(["run", "--lockstep", "--instance", instance, "--duration", duration_s, "--record"])
+        .args(["run", "--lockstep", "--instance", instance, "--duration-s", duration_s, "--record"])
         .arg(&rec)
         .arg("--scenario")
         .arg(scenario(name))
@@ -77,10 +77,21 @@ fn an_o_type_recording_exported_for_foxglove_holds_the_scene_with_foxgloves_sche
 #[test]
 fn log_info_and_export_describe_the_recording() {
     let rec = record("flat", "4", &inst("r-log"));
-    let out = wavecrab().args(["log", "info", "--json"]).arg(&rec).output().unwrap();
+    let out = wavecrab().args(["log", "info", "--json", "-"]).arg(&rec).output().unwrap();
     assert!(out.status.success(), "{}", text(&out));
     let info: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(info["complete"], true);
+    // The old spelling, a bare `--json`, gives the same JSON and says what to write instead.
+    let old = wavecrab().args(["log", "info", "--json"]).arg(&rec).output().unwrap();
+    assert!(old.status.success(), "{}", text(&old));
+    assert_eq!(serde_json::from_slice::<Value>(&old.stdout).unwrap(), info);
+    assert!(String::from_utf8_lossy(&old.stderr).contains("deprecated: write `--json -"), "{}", text(&old));
+    // To a file: the same JSON there, and the path said.
+    let file = tmp("r-log-info.json");
+    let to_file = wavecrab().args(["log", "info", "--json"]).arg(&file).arg(&rec).output().unwrap();
+    assert!(to_file.status.success(), "{}", text(&to_file));
+    assert_eq!(serde_json::from_str::<Value>(&std::fs::read_to_string(&file).unwrap()).unwrap(), info);
+    assert!(String::from_utf8_lossy(&to_file.stderr).contains(&format!("json: {}", file.display())));
     let sp = &info["topics"]["setpoints"];
     let ticks = sp["messages"].as_u64().unwrap();
     assert!(ticks >= 2000, "4 s at 500 Hz: {sp}");
@@ -158,7 +169,7 @@ fn plots_of_a_recorded_hollow_walk() {
         ("gait.svg", &["leg 1", "leg 2", "leg 3", "leg 4"]),
         ("feet.svg", &["leg 1", "leg 2", "leg 3", "leg 4", "z (mm)", "y (mm)"]),
         ("stroke_speed.svg", &["stroke", "speed", "stroke (mm)", "speed (mm/s)"]),
-        ("terrain.svg", &["foothold", "hole (no contact)"]),
+        ("terrain.svg", &["hole (no contact)", "label: leg and height above"]),
     ];
     for (name, labels) in expect {
         let (texts, lines) = svg_texts(&dir.join(name));
@@ -166,7 +177,17 @@ fn plots_of_a_recorded_hollow_walk() {
             assert!(texts.iter().any(|t| t == l), "{name} has the series {l:?}: {texts:?}");
         }
         assert!(lines > 0, "{name} draws lines");
+        // Readable: no label on another, none cut off at the canvas's edge.
+        let svg = std::fs::read_to_string(dir.join(name)).unwrap();
+        let problems = wavecrab_testkit::svg_text_problems(&svg);
+        assert!(problems.is_empty(), "{name}:\n{}", problems.join("\n"));
     }
+    // The terrain's footholds are labelled, in the legend's colours from low to high.
+    let (texts, _) = svg_texts(&dir.join("terrain.svg"));
+    assert!(texts.iter().filter(|t| t.starts_with("foothold, ")).count() == 2, "{texts:?}");
+    // The LSM's adaptation labels: every hollow control in the recording named once in the band.
+    let (texts, _) = svg_texts(&dir.join("lsm.svg"));
+    assert!(texts.iter().any(|t| t.starts_with("hollow leg ")), "{texts:?}");
 }
 
 #[test]

@@ -342,6 +342,12 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
         assert!(start.elapsed() < Duration::from_secs(30), "no coordinator: {}", String::from_utf8_lossy(&out.stderr));
         std::thread::sleep(Duration::from_millis(200));
     }
+    // A second stack on the same instance is refused, naming the one running there.
+    let second = wavecrab().args(["run", "--lockstep", "--instance", instance]).output().unwrap();
+    let err = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(2), "{err}");
+    assert!(err.contains(&format!("--instance {instance}: a stack is running there (")), "{err}");
+    assert!(err.contains(&format!("wavecrab-{instance}-coordinator")), "{err}");
     std::thread::sleep(Duration::from_millis(1500));
     let out = wavecrab().args(["ctl", "--instance", instance, "stop"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
@@ -373,6 +379,24 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     let last = samples(&rec, "setpoints").pop().unwrap();
     assert_eq!(last["mode"], 3, "halted");
     assert_eq!(last["leg_state"].as_array().unwrap()[..4], [0, 0, 0, 0], "all four legs on the ground");
+}
+
+/// The only test on the default instance: `run`, `top` and `ctl` agree on it without
+/// `--instance`, and `run` says which it is when it starts.
+#[test]
+fn a_bare_run_is_on_the_instance_top_and_ctl_default_to() {
+    let out = wavecrab()
+        .args(["run", "--lockstep", "--cycles", "1", "--record"])
+        .arg(tmp("t-default.mcap"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.contains("wavecrab run: instance default (wavecrab top and ctl find it without --instance)"), "{err}");
+    for cmd in [&["top", "--help"][..], &["ctl", "--help"][..]] {
+        let help = wavecrab().args(cmd).output().unwrap();
+        assert!(String::from_utf8_lossy(&help.stdout).contains("[default: default]"), "{cmd:?}");
+    }
 }
 
 #[test]

@@ -48,7 +48,7 @@ impl Walking {
     fn start(name: &str, listen: &str) -> Self {
         let instance = inst(name);
         let run = wavecrab()
-            .args(["run", "--duration", "600", "--instance", &instance, "--telemetry", listen, "--record"])
+            .args(["run", "--duration-s", "600", "--instance", &instance, "--telemetry", listen, "--record"])
             .arg(tmp(&format!("{name}.mcap")))
             .arg("--scenario")
             .arg(scenario("flat"))

@@ -62,8 +62,9 @@ pub struct BenchArgs {
     #[arg(long, default_value_t = 80)]
     pub priority: i32,
     /// Soak test instead: run the stack in real time this many minutes and report deadline
-    /// misses, lateness and resident memory over time.
-    #[arg(long, value_name = "MINUTES")]
+    /// misses, lateness and resident memory over time (`--soak`, the old spelling, still
+    /// works).
+    #[arg(long = "soak-min", alias = "soak", value_name = "MINUTES")]
     pub soak: Option<f64>,
 }
 
@@ -477,7 +478,7 @@ fn allocation_target(name: &str, p: &ProcessFigures, run_s: f64) -> Target {
     }
 }
 
-/// `--soak MINUTES`: the stack in real time, sampled every minute (every 5 s for short runs).
+/// `--soak-min MINUTES`: the stack in real time, sampled every minute (every 5 s for short runs).
 fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
     let cores = wavecrab_rt::fingerprint().cores;
     let cpu = args.cpu.unwrap_or(cores - 1);
@@ -524,7 +525,7 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
     }
     let r = match args.soak {
         Some(m) if !(m.is_finite() && m > 0.0 && m <= 7.0 * 24.0 * 60.0) => {
-            bail!("--soak must be a positive number of minutes, at most a week, got {m}")
+            bail!("--soak-min must be a positive number of minutes, at most a week, got {m}")
         }
         Some(m) => soak(args, m)?,
         None => run(args)?,

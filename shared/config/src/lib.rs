@@ -34,6 +34,11 @@ struct Entry {
     args: Vec<String>,
 }
 
+/// The keys of `[stack]`: options several services share, each given to every service that
+/// has it (the bridge, the monitor and the coordinator all judge a foot loaded by the same
+/// force threshold).
+pub const STACK_KEYS: [&str; 3] = ["instance", "scenario", "force-threshold-n"];
+
 /// Reads `file` for `service` (one of [`TABLES`], not `stack`), checking every table and
 /// key against the service's options (`cmd`), and returns the arguments it stands for.
 fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result<Vec<Entry>, ConfigError> {
@@ -57,8 +62,8 @@ fn entries(file: &Path, src: &str, service: &str, cmd: &clap::Command) -> Result
             let name = format!("{t}.{k}");
             let arg = cmd.get_arguments().find(|a| a.get_long() == Some(k) && !["config", "check-config"].contains(&k));
             if t == "stack" {
-                if !["instance", "scenario"].contains(&k) {
-                    return Err(err(at, &name, "unknown key ([stack] holds instance and scenario)".into()));
+                if !STACK_KEYS.contains(&k) {
+                    return Err(err(at, &name, format!("unknown key ([stack] holds {})", STACK_KEYS.join(", "))));
                 }
                 if arg.is_none() {
                     continue; // a service without that option (the contact monitor has no scenario)
@@ -231,7 +236,11 @@ fn parse_with_origins<A: CommandFactory + FromArgMatches>(
             message: format!("cannot read: {e}"),
         })
     })?;
-    let entries = entries(&file, &src, service, &cmd).map_err(Failure::Config)?;
+    let mut entries = entries(&file, &src, service, &cmd).map_err(Failure::Config)?;
+    // [stack] first, and a key of the service's own table replaces the same key of [stack].
+    let own: Vec<String> = entries.iter().filter(|e| e.table != "stack").map(|e| e.key.clone()).collect();
+    entries.retain(|e| e.table != "stack" || !own.contains(&e.key));
+    entries.sort_by_key(|e| e.table != "stack");
     let mut merged: Vec<OsString> = vec![argv.first().cloned().unwrap_or_default()];
     for e in &entries {
         merged.extend(e.args.iter().map(OsString::from));
@@ -295,6 +304,14 @@ mod tests {
         priority: i32,
         #[arg(long)]
         lockstep: bool,
+        #[arg(long)]
+        force_threshold_n: Option<f64>,
+    }
+
+    #[derive(Parser, Debug)]
+    struct Logger {
+        #[arg(long, default_value = "default")]
+        instance: String,
     }
 
     fn write(dir: &wavecrab_testkit::TempDir, name: &str, text: &str) -> PathBuf {
@@ -331,6 +348,28 @@ mod tests {
         let a = run(&f, &["--tick-hz", "250", "--lockstep"]).unwrap();
         assert_eq!(a.tick_hz, 250.0);
         assert!(a.lockstep);
+    }
+
+    #[test]
+    fn a_shared_stack_key_reaches_every_service_that_has_the_option() {
+        let dir = wavecrab_testkit::scratch();
+        let f = write(&dir, "shared.toml", "[stack]\nscenario = \"s.toml\"\nforce-threshold-n = 12.5\n");
+        assert_eq!(run(&f, &[]).unwrap().force_threshold_n, Some(12.5));
+        // A service's own table wins over [stack].
+        let f = write(
+            &dir,
+            "own.toml",
+            "[stack]\nscenario = \"s.toml\"\nforce-threshold-n = 12.5\n[coordinator]\nforce-threshold-n = 30\n",
+        );
+        assert_eq!(run(&f, &[]).unwrap().force_threshold_n, Some(30.0));
+        // A service without the option (the logger) is not given it.
+        let argv = ["logger".to_owned(), "--config".to_owned(), f.display().to_string()];
+        assert_eq!(parse_from::<Logger>("logger", argv).unwrap().instance, "default");
+        // Anything else in [stack] is named with the keys it holds.
+        let f = write(&dir, "bad.toml", "[stack]\nscenario = \"s.toml\"\ntick-hz = 500\n");
+        let e = config_error(run(&f, &[]));
+        assert_eq!((e.line, e.key.as_str()), (3, "stack.tick-hz"));
+        assert!(e.to_string().contains("instance, scenario, force-threshold-n"), "{e}");
     }
 
     #[test]
