@@ -29,8 +29,11 @@ enum Command {
     #[command(allow_negative_numbers = true)]
     Sim {
         /// Scenario file (TOML).
-        #[arg(long)]
-        scenario: PathBuf,
+        #[arg(value_name = "FILE", required_unless_present = "scenario")]
+        file: Option<PathBuf>,
+        /// The old spelling of FILE (deprecated).
+        #[arg(long, value_name = "FILE", conflicts_with = "file")]
+        scenario: Option<PathBuf>,
         /// Tick rate, Hz (default: the scenario's, else 1000).
         #[arg(long)]
         tick_hz: Option<f64>,
@@ -75,8 +78,9 @@ enum Command {
     Plot {
         /// Recording (MCAP).
         file: PathBuf,
-        /// Folder for the SVGs (default: <recording stem>-plots beside it).
-        #[arg(long)]
+        /// Folder for the SVGs (default: <recording stem>-plots beside it; `--out`, the old
+        /// spelling, still works).
+        #[arg(long = "out-dir", alias = "out", value_name = "DIR")]
         out: Option<PathBuf>,
     },
     /// Latency benchmarks of this machine, each with its baseline measured in the same run:
@@ -174,7 +178,33 @@ enum Ctl {
     },
 }
 
+/// Spellings of earlier releases that still work, each `(subcommand, old, new)`: a note says
+/// what to write instead. They go in the next release.
+const DEPRECATED: [(&str, &str, &str); 4] = [
+    ("sim", "--scenario", "the file as the first argument: wavecrab sim FILE"),
+    ("run", "--duration", "--duration-s"),
+    ("bench", "--soak", "--soak-min"),
+    ("plot", "--out", "--out-dir"),
+];
+
+/// The deprecation notes for a command line (`argv` without the program name).
+fn deprecation_notes(argv: &[String]) -> Vec<String> {
+    let Some(sub) = argv.first() else { return Vec::new() };
+    DEPRECATED
+        .iter()
+        .filter(|(s, old, _)| {
+            s == sub
+                && argv[1..].iter().take_while(|a| *a != "--").any(|a| a == old || a.starts_with(&format!("{old}=")))
+        })
+        .map(|(s, old, new)| format!("wavecrab {s}: {old} is deprecated and goes in the next release: write {new}"))
+        .collect()
+}
+
 fn main() -> ExitCode {
+    let argv: Vec<String> = std::env::args().skip(1).collect();
+    for note in deprecation_notes(&argv) {
+        eprintln!("{note}");
+    }
     let cli = Cli::parse();
     match cli.command {
         Command::Run(args) => match run::run(args) {
@@ -285,17 +315,19 @@ fn main() -> ExitCode {
                 }
             }
         }
-        Command::Sim { scenario, tick_hz, cycles, json, plot } => match sim(&scenario, tick_hz, cycles, json, plot) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(SimError::Input(msg)) => {
-                eprintln!("{msg}");
-                ExitCode::from(2)
+        Command::Sim { file, scenario, tick_hz, cycles, json, plot } => {
+            match sim(&file.or(scenario).unwrap_or_default(), tick_hz, cycles, json, plot) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(SimError::Input(msg)) => {
+                    eprintln!("{msg}");
+                    ExitCode::from(2)
+                }
+                Err(SimError::Other(e)) => {
+                    eprintln!("error: {e:#}");
+                    ExitCode::FAILURE
+                }
             }
-            Err(SimError::Other(e)) => {
-                eprintln!("error: {e:#}");
-                ExitCode::FAILURE
-            }
-        },
+        }
     }
 }
 

@@ -1,4 +1,4 @@
-//! `wavecrab plot FILE [--out DIR]`: SVG plots of a recording.
+//! `wavecrab plot FILE [--out-dir DIR]`: SVG plots of a recording.
 //!
 //! - `lsm.svg`: the LSM against time, adaptations (hollow, protrusion and velocity control,
 //!   stops) marked;

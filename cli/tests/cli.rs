@@ -17,7 +17,7 @@ fn temp(dir: &wavecrab_testkit::TempDir, name: &str) -> PathBuf {
 
 #[test]
 fn sim_json_to_stdout_is_the_documented_document() {
-    let out = wavecrab().args(["sim", "--scenario"]).arg(scenario("o-type")).args(["--json", "-"]).output().unwrap();
+    let out = wavecrab().arg("sim").arg(scenario("o-type")).args(["--json", "-"]).output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("stdout is only the JSON");
     assert_eq!(v["scenario"], "o-type");
@@ -54,7 +54,7 @@ fn sim_writes_json_and_plot_files() {
     let json = temp(&dir, "flat.json");
     let svg = temp(&dir, "flat.svg");
     let out = wavecrab()
-        .args(["sim", "--cycles", "1", "--tick-hz", "500", "--scenario"])
+        .args(["sim", "--cycles", "1", "--tick-hz", "500"])
         .arg(scenario("flat"))
         .arg("--json")
         .arg(&json)
@@ -87,7 +87,7 @@ fn a_bad_scenario_exits_2_naming_file_line_and_key_and_runs_nothing() {
     let bad = temp(&dir, "bad.toml");
     std::fs::write(&bad, "name = \"bad\"\n[gait]\nduty-factor = 0.7\nstroke-mm = -5\n").unwrap();
     let json = temp(&dir, "bad.json");
-    let out = wavecrab().args(["sim", "--scenario"]).arg(&bad).arg("--json").arg(&json).output().unwrap();
+    let out = wavecrab().arg("sim").arg(&bad).arg("--json").arg(&json).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     let file = bad.display().to_string();
@@ -103,7 +103,7 @@ fn every_misspelt_key_of_a_scenario_is_named_with_its_table() {
     let bad = temp(&dir, "typos.toml");
     std::fs::write(&bad, "name = \"typos\"\n[gait]\nduty-facter = 0.8\nspeed-mm-s = 9.0\n[plant]\nvz-max-mms = 50.0\n")
         .unwrap();
-    let out = wavecrab().args(["sim", "--scenario"]).arg(&bad).output().unwrap();
+    let out = wavecrab().arg("sim").arg(&bad).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     let err = String::from_utf8_lossy(&out.stderr);
     let file = bad.display().to_string();
@@ -121,7 +121,7 @@ fn negative_numbers_are_values_and_get_the_range_error() {
         (vec!["run", "--duration-s", "-3"], "--duration-s must be a positive number of seconds, got -3"),
         // The old spelling still works.
         (vec!["run", "--duration", "-3"], "--duration-s must be a positive number of seconds, got -3"),
-        (vec!["sim", "--tick-hz", "-5", "--scenario"], "--tick-hz must be from 10 to 100000, got -5"),
+        (vec!["sim", "--tick-hz", "-5"], "--tick-hz must be from 10 to 100000, got -5"),
     ] {
         let mut c = wavecrab();
         c.args(&args).current_dir(temp(&dir, ""));
@@ -136,6 +136,64 @@ fn negative_numbers_are_values_and_get_the_range_error() {
 }
 
 #[test]
+fn sim_plots_of_a_stair_walk_are_readable() {
+    let dir = wavecrab_testkit::scratch();
+    let svg = temp(&dir, "stairs.svg");
+    let out = wavecrab()
+        .args(["sim", "--cycles", "2", "--tick-hz", "500"])
+        .arg(scenario("stairs-up"))
+        .arg("--plot")
+        .arg(&svg)
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let velocity = temp(&dir, "stairs-velocity.svg");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains(&format!("velocity plot: {}", velocity.display())), "{stdout}");
+    for p in [&svg, &velocity] {
+        let doc = std::fs::read_to_string(p).unwrap();
+        let problems = wavecrab_testkit::svg_text_problems(&doc);
+        assert!(problems.is_empty(), "{}:\n{}", p.display(), problems.join("\n"));
+    }
+}
+
+#[test]
+fn the_old_spellings_still_work_and_say_what_to_write_instead() {
+    let old = wavecrab().args(["sim", "--cycles", "1", "--scenario"]).arg(scenario("flat")).output().unwrap();
+    let new = wavecrab().args(["sim", "--cycles", "1"]).arg(scenario("flat")).output().unwrap();
+    assert!(old.status.success(), "{}", String::from_utf8_lossy(&old.stderr));
+    assert_eq!(old.stdout, new.stdout, "the same run");
+    assert!(String::from_utf8_lossy(&old.stderr).contains(
+        "wavecrab sim: --scenario is deprecated and goes in the next release: write the file as the first argument"
+    ));
+    assert!(!String::from_utf8_lossy(&new.stderr).contains("deprecated"));
+    let dir = wavecrab_testkit::scratch();
+    for (args, note) in [
+        (
+            vec!["run", "--duration", "-3"],
+            "wavecrab run: --duration is deprecated and goes in the next release: write --duration-s",
+        ),
+        (
+            vec!["bench", "--soak=-1"],
+            "wavecrab bench: --soak is deprecated and goes in the next release: write --soak-min",
+        ),
+        (
+            vec!["plot", "none.mcap", "--out", "x"],
+            "wavecrab plot: --out is deprecated and goes in the next release: write --out-dir",
+        ),
+    ] {
+        // Each refused (bad value, no such file): nothing is started or written.
+        let out = wavecrab().args(&args).current_dir(dir.path()).output().unwrap();
+        assert_ne!(out.status.code(), Some(0), "{args:?}");
+        assert!(
+            String::from_utf8_lossy(&out.stderr).contains(note),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}
+
+#[test]
 fn malformed_truncated_and_wrong_type_files_exit_2() {
     let dir = wavecrab_testkit::scratch();
     for (name, text, needle) in [
@@ -146,19 +204,19 @@ fn malformed_truncated_and_wrong_type_files_exit_2() {
     ] {
         let f = temp(&dir, name);
         std::fs::write(&f, text).unwrap();
-        let out = wavecrab().args(["sim", "--scenario"]).arg(&f).output().unwrap();
+        let out = wavecrab().arg("sim").arg(&f).output().unwrap();
         assert_eq!(out.status.code(), Some(2), "{name}");
         let err = String::from_utf8_lossy(&out.stderr);
         assert!(err.contains(&f.display().to_string()) && err.contains(needle), "{name}: {err}");
     }
-    let out = wavecrab().args(["sim", "--scenario", "no/such/file.toml"]).output().unwrap();
+    let out = wavecrab().args(["sim", "no/such/file.toml"]).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("no/such/file.toml: cannot read"));
 }
 
 #[test]
 fn the_deep_hole_stop_is_reported() {
-    let out = wavecrab().args(["sim", "--scenario"]).arg(scenario("deep-hole")).output().unwrap();
+    let out = wavecrab().arg("sim").arg(scenario("deep-hole")).output().unwrap();
     assert!(out.status.success());
     let stdout = String::from_utf8_lossy(&out.stdout);
     assert!(stdout.contains("STOPPED: deadlock"), "{stdout}");

@@ -197,7 +197,7 @@ fn with_table(src: &Path, table: &str, lines: &str, name: &str) -> PathBuf {
 /// `wavecrab sim` of a scenario at the stack's tick rate for `CYCLES` cycles.
 fn sim(name: &str) -> Value {
     let out = wavecrab()
-        .args(["sim", "--tick-hz", "500", "--cycles", &CYCLES.to_string(), "--json", "-", "--scenario"])
+        .args(["sim", "--tick-hz", "500", "--cycles", &CYCLES.to_string(), "--json", "-"])
         .arg(scenario(name))
         .output()
         .unwrap();
@@ -308,7 +308,7 @@ fn terrain_map() -> Result<(), Failed> {
     )?;
     let dir = tmp("map-plots");
     let _ = std::fs::remove_dir_all(&dir);
-    succeed(wavecrab().arg("plot").arg(&rec).arg("--out").arg(&dir))?;
+    succeed(wavecrab().arg("plot").arg(&rec).arg("--out-dir").arg(&dir))?;
     // The export names the contact kinds the map is drawn from.
     let csv = succeed(wavecrab().args(["log", "export", "--topic", "contacts", "--format", "csv"]).arg(&rec))?;
     let csv = String::from_utf8_lossy(&csv.stdout);

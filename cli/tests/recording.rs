@@ -162,7 +162,7 @@ fn svg_texts(path: &Path) -> (Vec<String>, usize) {
 fn plots_of_a_recorded_hollow_walk() {
     let rec = record("hollows", "60", &inst("r-plot"));
     let dir = tmp("r-plot-svg");
-    let out = wavecrab().arg("plot").arg(&rec).arg("--out").arg(&dir).output().unwrap();
+    let out = wavecrab().arg("plot").arg(&rec).arg("--out-dir").arg(&dir).output().unwrap();
     assert!(out.status.success(), "{}", text(&out));
     let expect: [(&str, &[&str]); 5] = [
         ("lsm.svg", &["LSM", "hollow control", "LSM (mm)"]),
@@ -181,6 +181,14 @@ fn plots_of_a_recorded_hollow_walk() {
         let svg = std::fs::read_to_string(dir.join(name)).unwrap();
         let problems = wavecrab_testkit::svg_text_problems(&svg);
         assert!(problems.is_empty(), "{name}:\n{}", problems.join("\n"));
+        // The legend sits in its column right of the data (the plots are 1200 px wide, the
+        // column 250), not on it.
+        let doc = roxmltree::Document::parse(&svg).unwrap();
+        let legend = doc.descendants().find(|n| n.has_tag_name("text") && n.text().map(str::trim) == Some("legend"));
+        let x: f64 = legend.and_then(|n| n.attribute("x")).and_then(|x| x.parse().ok()).unwrap_or(0.0);
+        assert!(x >= 950.0, "{name}: the legend at x = {x}");
+        // The command says where it wrote.
+        assert!(String::from_utf8_lossy(&out.stdout).contains(&dir.join(name).display().to_string()), "{}", text(&out));
     }
     // The terrain's footholds are labelled, in the legend's colours from low to high.
     let (texts, _) = svg_texts(&dir.join("terrain.svg"));

@@ -111,7 +111,7 @@ fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
 /// `wavecrab sim` of a shipped scenario for `cycles` cycles at `tick_hz`.
 fn sim_cycles(name: &str, cycles: u32, tick_hz: u32) -> Value {
     let out = wavecrab()
-        .args(["sim", "--tick-hz", &tick_hz.to_string(), "--cycles", &cycles.to_string(), "--json", "-", "--scenario"])
+        .args(["sim", "--tick-hz", &tick_hz.to_string(), "--cycles", &cycles.to_string(), "--json", "-"])
         .arg(scenario(name))
         .output()
         .unwrap();

@@ -90,8 +90,7 @@ pub fn pid_of(instance: &str, binary: &str) -> Option<i32> {
 
 /// The offline simulator's JSON report of a scenario at 500 Hz.
 pub fn sim(name: &str) -> Value {
-    let out =
-        wavecrab().args(["sim", "--tick-hz", "500", "--json", "-", "--scenario"]).arg(scenario(name)).output().unwrap();
+    let out = wavecrab().args(["sim", "--tick-hz", "500", "--json", "-"]).arg(scenario(name)).output().unwrap();
     assert!(out.status.success());
     serde_json::from_slice(&out.stdout).unwrap()
 }
