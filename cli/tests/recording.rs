@@ -158,6 +158,57 @@ fn svg_texts(path: &Path) -> (Vec<String>, usize) {
     (texts, lines)
 }
 
+/// Pixels per axis unit of each panel of a plot, from its numeric tick labels: `(across, up)`,
+/// panels from left to right. X ticks are centred under the axis (one row per panel), y ticks
+/// right-aligned beside it (one column per panel).
+fn tick_scales(svg: &str) -> Vec<(f64, f64)> {
+    let doc = roxmltree::Document::parse(svg).unwrap();
+    let mut rows: std::collections::BTreeMap<(i64, &str), Vec<(f64, f64)>> = Default::default();
+    for t in doc.descendants().filter(|n| n.has_tag_name("text") && n.attribute("transform").is_none()) {
+        let Ok(v) = t.text().unwrap_or("").trim().parse::<f64>() else { continue };
+        let (x, y): (f64, f64) =
+            (t.attribute("x").unwrap().parse().unwrap(), t.attribute("y").unwrap().parse().unwrap());
+        match t.attribute("text-anchor") {
+            Some("middle") => rows.entry((y as i64, "x")).or_default().push((v, x)),
+            Some("end") => rows.entry((x as i64, "y")).or_default().push((v, y)),
+            _ => {}
+        }
+    }
+    let scale = |p: &Vec<(f64, f64)>| {
+        let (a, b) = (
+            p.iter().min_by(|a, b| a.0.total_cmp(&b.0)).unwrap(),
+            p.iter().max_by(|a, b| a.0.total_cmp(&b.0)).unwrap(),
+        );
+        ((b.1 - a.1) / (b.0 - a.0)).abs()
+    };
+    let mut xs: Vec<(i64, f64)> = Vec::new();
+    let mut ys: Vec<(i64, f64)> = Vec::new();
+    for ((at, axis), p) in &rows {
+        if p.len() >= 2 {
+            if *axis == "x" {
+                // Per panel: x ticks share a row; panels side by side share it too, so split
+                // the row where the values fall back.
+                let mut sorted = p.clone();
+                sorted.sort_by(|a, b| a.1.total_cmp(&b.1));
+                let mut run = vec![sorted[0]];
+                for w in sorted.windows(2) {
+                    if w[1].0 < w[0].0 {
+                        xs.push((run[0].1 as i64, scale(&run)));
+                        run.clear();
+                    }
+                    run.push(w[1]);
+                }
+                xs.push((run[0].1 as i64, scale(&run)));
+            } else {
+                ys.push((*at, scale(p)));
+            }
+        }
+    }
+    xs.sort_by_key(|x| x.0);
+    ys.sort_by_key(|y| y.0);
+    xs.iter().zip(&ys).map(|(x, y)| (x.1, y.1)).collect()
+}
+
 #[test]
 fn plots_of_a_recorded_hollow_walk() {
     let rec = record("hollows", "60", &inst("r-plot"));
@@ -189,6 +240,12 @@ fn plots_of_a_recorded_hollow_walk() {
         assert!(x >= 950.0, "{name}: the legend at x = {x}");
         // The command says where it wrote.
         assert!(String::from_utf8_lossy(&out.stdout).contains(&dir.join(name).display().to_string()), "{}", text(&out));
+    }
+    // The top views have equal axes: a millimetre is as long across as up.
+    for (name, panel) in [("terrain.svg", 0), ("feet.svg", 1)] {
+        let svg = std::fs::read_to_string(dir.join(name)).unwrap();
+        let (x_px_mm, y_px_mm) = tick_scales(&svg)[panel];
+        assert!((x_px_mm / y_px_mm - 1.0).abs() < 0.02, "{name}: {x_px_mm} px/mm across, {y_px_mm} up");
     }
     // The terrain's footholds are labelled, in the legend's colours from low to high.
     let (texts, _) = svg_texts(&dir.join("terrain.svg"));
