@@ -128,11 +128,39 @@ fn lockstep_section8_walks_match_the_offline_simulator() {
         let path = scenario(name);
         let mut all: Vec<&str> = args.to_vec();
         all.push(path.to_str().unwrap());
-        let (_, v, _) = run(&all, &inst(&format!("t-s8-{hz}")));
+        let (_, v, rec) = run(&all, &inst(&format!("t-s8-{hz}")));
         let offline = sim_cycles(name, 2, hz);
         same_results(&v, &offline, 0.05);
+        same_body_height(name, &rec, &offline);
         assert!(!v["controls"].as_array().unwrap().is_empty(), "{name}: the stairs and slope call for controls");
         assert_eq!(v["summary"]["stop"], Value::Null, "{name}: {}", v["summary"]);
+    }
+}
+
+/// The setpoints carry the body's height (what the 3D scene's body frame follows): it
+/// changes as the simulated robot's body does at the same ticks, and on stairs up it climbs.
+fn same_body_height(name: &str, rec: &Path, offline: &Value) {
+    let sp = samples(rec, "setpoints");
+    let at = |t: f64| sp.iter().find(|s| (s["t_s"].as_f64().unwrap() - t).abs() < 1e-9);
+    let truth = offline["measured"]["body_height"].as_array().unwrap();
+    let mut compared = 0;
+    let mut start: Option<(f64, f64)> = None;
+    let mut climb_mm = f64::NEG_INFINITY;
+    for h in truth {
+        let (t, z) = (h[0].as_f64().unwrap(), h[1].as_f64().unwrap());
+        let Some(s) = at(t) else { continue };
+        let body = s["body_z_mm"].as_f64().unwrap();
+        let (z0, b0) = *start.get_or_insert((z, body));
+        assert!(
+            ((body - b0) - (z - z0)).abs() < 0.1,
+            "{name} at {t} s: setpoints' body height {body} mm from {b0}, the robot's body {z} mm from {z0}"
+        );
+        climb_mm = climb_mm.max(body - b0);
+        compared += 1;
+    }
+    assert!(compared >= 10, "{name}: {compared} samples at the same ticks");
+    if name == "stairs-up" {
+        assert!(climb_mm > 5.0, "{name}: the body climbed {climb_mm} mm in two cycles");
     }
 }
 

@@ -52,6 +52,8 @@ pub struct Scalars {
     pub speed_mm_s: f64,
     /// Distance walked, mm.
     pub travel_mm: f64,
+    /// Body height above its start (altitude control), mm.
+    pub body_z_mm: f64,
     /// Gait mode: walking, hollow control, stopped, halted, repositioning.
     pub mode: String,
     /// Per process (coordinator, servo_bridge, contact_monitor, logger).

@@ -285,6 +285,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 stroke_mm: s.stroke_mm,
                 speed_mm_s: s.speed_mm_s,
                 travel_mm: s.travel_mm,
+                body_z_mm: s.body_z_mm,
                 mode: channels::mode_name(s.mode).to_owned(),
                 processes: procs.clone(),
             };

@@ -4,9 +4,10 @@
 //! live server and `wavecrab log export --foxglove` show the same robot.
 //!
 //! Frames: `world` is the body's start pose, level (x forward, y left, z up, metres);
-//! `body` moves from it by the distance walked along the crab direction. The setpoints carry
-//! no body height over the ground, so `body` stays at the start height: the feet are drawn
-//! where the engine commands them, relative to the body.
+//! `body` moves from it by the distance walked along the crab direction and by the body's
+//! height change (altitude control, the setpoints' `body_z_mm`). The body is kept level,
+//! so the transform has no rotation. The feet are drawn where the engine commands them,
+//! relative to the body.
 
 use foxglove::messages::{
     line_primitive, Color, CubePrimitive, FrameTransform, FrameTransforms, KeyValuePair, LinePrimitive, Point3, Pose,
@@ -68,7 +69,7 @@ impl Footholds {
                 if self.points.len() == Self::CAP {
                     self.points.pop_front();
                 }
-                self.points.push_back(PointMm { x: f.x + offset[0], y: f.y + offset[1], z: f.z });
+                self.points.push_back(PointMm { x: f.x + offset[0], y: f.y + offset[1], z: f.z + offset[2] });
             }
             self.last_state[i] = sp.leg_state[i];
         }
@@ -80,10 +81,11 @@ impl Footholds {
     }
 }
 
-/// Where the body is in the world frame, mm: the distance walked along the crab direction.
-pub fn body_offset_mm(g: &Geometry, sp: &Setpoints) -> [f64; 2] {
+/// Where the body is in the world frame, mm: the distance walked along the crab direction,
+/// and its height above its start.
+pub fn body_offset_mm(g: &Geometry, sp: &Setpoints) -> [f64; 3] {
     let d = geometry::direction(g.crab_angle_rad);
-    [sp.travel_mm * d.x, sp.travel_mm * d.y]
+    [sp.travel_mm * d.x, sp.travel_mm * d.y, sp.body_z_mm]
 }
 
 const SUPPORT: Color = Color { r: 0.20, g: 0.70, b: 0.30, a: 1.0 };
@@ -221,7 +223,7 @@ pub fn transforms(g: &Geometry, sp: &Setpoints, ns: u64) -> FrameTransforms {
             timestamp: stamp(ns),
             parent_frame_id: "world".into(),
             child_frame_id: "body".into(),
-            translation: Some(Vector3 { x: m(o[0]), y: m(o[1]), z: 0.0 }),
+            translation: Some(Vector3 { x: m(o[0]), y: m(o[1]), z: m(o[2]) }),
             rotation: Some(Quaternion { x: 0.0, y: 0.0, z: 0.0, w: 1.0 }),
         }],
     }
@@ -273,5 +275,21 @@ mod tests {
         assert!((p.x - (sp.foot_mm[1].x + 100.0)).abs() < 1e-9, "walked 100 mm along x: {p:?}");
         let t = transforms(&g, &sp, 0);
         assert!((t.transforms[0].translation.unwrap().x - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn the_body_frame_and_the_footholds_follow_the_body_height() {
+        // Up a stair: the body has climbed 10 mm, the feet stay in the body frame.
+        let (g, mut sp) = walking();
+        sp.body_z_mm = 10.0;
+        let t = transforms(&g, &sp, 0);
+        let up = t.transforms[0].translation.unwrap();
+        assert!((up.z - 0.010).abs() < 1e-12, "body frame at {up:?}");
+        let mut found = Footholds::default();
+        found.note(&g, &sp);
+        sp.leg_state[1] = 0;
+        found.note(&g, &sp);
+        let p = *found.points().last().unwrap();
+        assert!((p.z - (sp.foot_mm[1].z + 10.0)).abs() < 1e-9, "foothold in the world frame: {p:?}");
     }
 }

@@ -45,6 +45,10 @@ pub struct Setpoints {
     pub lsm_mm: f64,
     /// Body travel since start, mm.
     pub travel_mm: f64,
+    /// Body height: world z of the body's origin above its start pose, mm (altitude
+    /// control; 0 while the base plane stays fixed). Foot targets stay in the body frame.
+    #[serde(default)]
+    pub body_z_mm: f64,
     /// Gait time (cycles).
     pub gait_time: f64,
     /// 0 walking, 1 hollow control, 2 stopped, 3 halted, 4 repositioning (before the gait).
@@ -130,6 +134,7 @@ impl Setpoints {
             speed_mm_s: out.speed_mm_s,
             lsm_mm: out.lsm_mm,
             travel_mm: out.travel_mm,
+            body_z_mm: out.body_z_mm,
             gait_time: out.gait_time,
             mode: mode_code(out.mode),
             landing_t_s: out.landing_t_s,
