@@ -11,6 +11,7 @@ use wavecrab_sim::{run, Report, RunOptions, Scenario};
 mod bench;
 mod landings;
 mod log;
+mod measure;
 mod plot;
 mod replay;
 mod run;
@@ -479,6 +480,30 @@ pub(crate) fn human_summary(r: &Report) -> String {
         }
     } else if !m.completed {
         let _ = writeln!(s, "  did not complete the requested cycles");
+    }
+    if let Some(me) = &r.measured {
+        let _ = writeln!(
+            s,
+            "  measured: mean body velocity {:.4} mm/s ({}-point median of positions every {} s)",
+            me.mean_velocity_mm_s,
+            wavecrab_sim::measure::MEDIAN_POINTS,
+            me.sample_period_s
+        );
+        let heights = me.cycle_heights.iter().map(|c| c.body_above_ground_mm);
+        let (lo, hi) = heights.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), h| (lo.min(h), hi.max(h)));
+        if lo <= hi {
+            let _ = writeln!(
+                s,
+                "  body above the ground under its supports at the cycles' ends: {lo:.2} to {hi:.2} mm (H0 {} mm)",
+                p.base_height_mm
+            );
+        }
+        let map = &me.terrain_map;
+        let _ = writeln!(
+            s,
+            "  terrain map against the true ground: RMS error {:.4} mm, max {:.4} mm, over {} footholds",
+            map.rms_error_mm, map.max_error_mm, map.footholds
+        );
     }
     s
 }

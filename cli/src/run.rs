@@ -10,7 +10,7 @@ use anyhow::Context;
 use serde::Serialize;
 use wavecrab_gait::Event;
 use wavecrab_messages::ipc::Stack;
-use wavecrab_messages::{process, reason, GaitEvent, Health, Setpoints, Topic, VERSION};
+use wavecrab_messages::{process, reason, Feedback, GaitEvent, Health, Setpoints, Topic, VERSION};
 use wavecrab_sim::runner::{build_report, End, Report};
 use wavecrab_sim::{RunOptions, Scenario};
 
@@ -104,6 +104,28 @@ struct RunSummary<'a> {
     landings: Vec<wavecrab_messages::LandingHistogram>,
     landing_edges_mm: [f64; 8],
     landing_tolerance_mm: f64,
+}
+
+/// Takes every setpoints and feedback sample that came in: the newest setpoints into `last`,
+/// both into the meter (setpoints first: feedback waits for the setpoints it answers).
+fn drain_motion(
+    setpoints: &wavecrab_messages::ipc::Sub<Setpoints>,
+    feedback: &wavecrab_messages::ipc::Sub<Feedback>,
+    meter: &mut Option<crate::measure::LiveMeter>,
+    last: &mut Setpoints,
+) -> anyhow::Result<()> {
+    while let Some(s) = setpoints.try_recv()? {
+        if let Some(m) = meter.as_mut() {
+            m.setpoints(&s);
+        }
+        *last = s;
+    }
+    while let Some(f) = feedback.try_recv()? {
+        if let Some(m) = meter.as_mut() {
+            m.feedback(&f);
+        }
+    }
+    Ok(())
 }
 
 /// One process's line of the summary: only what it measured.
@@ -338,6 +360,13 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let health_sub = stack.observer::<Health>(Topic::Health)?;
     let events_sub = stack.observer::<GaitEvent>(Topic::GaitEvents)?;
     let setpoints_sub = stack.observer::<Setpoints>(Topic::Setpoints)?;
+    // On world-frame ground: what the paper measured, from the setpoints and the feedback.
+    let feedback_sub = stack.observer::<Feedback>(Topic::Feedback)?;
+    let mut meter = scenario
+        .terrain
+        .ground
+        .is_declared()
+        .then(|| crate::measure::LiveMeter::new(&scenario.params, scenario.terrain.clone()));
 
     let scen = scenario_path.display().to_string();
     let inst = instance.as_str();
@@ -472,15 +501,15 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let tty = std::io::stderr().is_terminal();
     let mut failure = None;
     loop {
-        std::thread::sleep(Duration::from_millis(20));
+        // Often enough that the observers' buffers (1024 samples) hold what comes in between,
+        // also while the logger relays a backlog at once.
+        std::thread::sleep(Duration::from_millis(5));
         while let Some(e) = events_sub.try_recv()? {
             if let Some(ev) = e.to_event().filter(|_| e.version == VERSION) {
                 events.push(ev);
             }
         }
-        while let Some(s) = setpoints_sub.try_recv()? {
-            last = s;
-        }
+        drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
         while let Some(h) = health_sub.try_recv()? {
             if (h.process as usize) < health.len() {
                 health[h.process as usize] = Some(h);
@@ -554,12 +583,12 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             events.push(ev);
         }
     }
-    while let Some(s) = setpoints_sub.try_recv()? {
-        last = s;
-    }
+    drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
     let end = End { t_s: last.t_s, gait_time: last.gait_time, travel_mm: last.travel_mm, tick: last.tick };
-    let report =
+    let mut report =
         build_report(&scenario, RunOptions { tick_hz, cycles }, events, Vec::new(), end, 0, Default::default());
+    let odometry_gaps = meter.as_ref().map(|m| m.gaps());
+    report.measured = meter.map(crate::measure::LiveMeter::finish);
     let processes: Vec<ProcessSummary> =
         [process::COORDINATOR, process::SERVO_BRIDGE, process::CONTACT_MONITOR, process::LOGGER]
             .iter()
@@ -612,6 +641,12 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         for l in crate::landings::lines(h, legs) {
             human.push_str(&format!("    {l}\n"));
         }
+    }
+    if let Some(gaps) = odometry_gaps.filter(|g| *g > 0) {
+        human.push_str(&format!(
+            "  leg odometry: {gaps} feedback samples not paired with the previous one (lost on the way): \
+             their steps are missing from the measured travel\n"
+        ));
     }
     human.push_str(&format!("  recording: {record_s}\n"));
     let to_stdout = args.json.as_deref() == Some("-");

@@ -132,6 +132,7 @@ fn lockstep_section8_walks_match_the_offline_simulator() {
         let offline = sim_cycles(name, 2, hz);
         same_results(&v, &offline, 0.05);
         same_body_height(name, &rec, &offline);
+        same_measurements(name, &v, &offline);
         assert!(!v["controls"].as_array().unwrap().is_empty(), "{name}: the stairs and slope call for controls");
         assert_eq!(v["summary"]["stop"], Value::Null, "{name}: {}", v["summary"]);
     }
@@ -162,6 +163,25 @@ fn same_body_height(name: &str, rec: &Path, offline: &Value) {
     if name == "stairs-up" {
         assert!(climb_mm > 5.0, "{name}: the body climbed {climb_mm} mm in two cycles");
     }
+}
+
+/// `wavecrab run` measures what the paper measured (leg odometry from the feedback, the
+/// terrain map from the setpoints) and finds what `wavecrab sim` finds on its robot.
+fn same_measurements(name: &str, live: &Value, offline: &Value) {
+    let (m, o) = (&live["measured"], &offline["measured"]);
+    let f = |v: &Value| v.as_f64().unwrap_or_else(|| panic!("{name}: not a number: {v} in {m}"));
+    let v = f(&m["mean_velocity_mm_s"]);
+    assert!((v - 6.0).abs() < 0.06, "{name}: measured mean body velocity {v} mm/s, commanded 6");
+    assert!((v - f(&o["mean_velocity_mm_s"])).abs() < 0.01, "{name}: {v} against {}", o["mean_velocity_mm_s"]);
+    let (mine, theirs) = (m["cycle_heights"].as_array().unwrap(), o["cycle_heights"].as_array().unwrap());
+    assert_eq!(mine.len(), theirs.len(), "{name}: cycle ends measured: {mine:?} against {theirs:?}");
+    for (a, b) in mine.iter().zip(theirs) {
+        let h = f(&a["body_above_ground_mm"]);
+        assert!((h - 350.0).abs() < 5.0, "{name}: cycle {}: body {h} mm above its supports", a["index"]);
+        assert!((h - f(&b["body_above_ground_mm"])).abs() < 0.1, "{name}: {a} against {b}");
+    }
+    let map = &m["terrain_map"];
+    assert!(f(&map["footholds"]) >= 4.0 && f(&map["rms_error_mm"]) < 1.0, "{name}: terrain map {map}");
 }
 
 /// Two lockstep recordings hold the same walk from the first tick to the last: the same

@@ -49,6 +49,13 @@ pub struct Setpoints {
     /// control; 0 while the base plane stays fixed). Foot targets stay in the body frame.
     #[serde(default)]
     pub body_z_mm: f64,
+    /// The base plane the body keeps H0 above (altitude control): z = `base_plane_z0_mm` +
+    /// `base_plane_grad` · (x, y) in the world frame (the body frame at the start), mm.
+    #[serde(default)]
+    pub base_plane_z0_mm: f64,
+    /// Its slope along world x and y, mm per mm.
+    #[serde(default)]
+    pub base_plane_grad: [f64; 2],
     /// Gait time (cycles).
     pub gait_time: f64,
     /// 0 walking, 1 hollow control, 2 stopped, 3 halted, 4 repositioning (before the gait).
@@ -135,6 +142,8 @@ impl Setpoints {
             lsm_mm: out.lsm_mm,
             travel_mm: out.travel_mm,
             body_z_mm: out.body_z_mm,
+            base_plane_z0_mm: out.base_plane.z0_mm,
+            base_plane_grad: out.base_plane.grad,
             gait_time: out.gait_time,
             mode: mode_code(out.mode),
             landing_t_s: out.landing_t_s,

@@ -128,46 +128,57 @@ impl Meter {
 
     /// The measurements of the run.
     pub fn finish(self) -> Measured {
-        let raw: Vec<(f64, f64)> = self
-            .positions
-            .windows(2)
-            .map(|w| (0.5 * (w[0].0 + w[1].0), (w[1].1 - w[0].1) / (w[1].0 - w[0].0)))
-            .collect();
-        let half = MEDIAN_POINTS / 2;
-        let mut window = Vec::with_capacity(MEDIAN_POINTS);
-        let mut velocity = Vec::with_capacity(raw.len());
-        for k in half..raw.len().saturating_sub(half) {
-            window.clear();
-            window.extend(raw[k - half..=k + half].iter().map(|p| p.1));
-            window.sort_by(f64::total_cmp);
-            velocity.push([raw[k].0, window[half]]);
-        }
-        let mean =
-            if velocity.is_empty() { 0.0 } else { velocity.iter().map(|v| v[1]).sum::<f64>() / velocity.len() as f64 };
-        let n = self.map_n.max(1) as f64;
+        let (velocity, mean) = filtered_velocity(&self.positions);
         Measured {
             sample_period_s: SAMPLE_PERIOD_S,
             velocity,
             mean_velocity_mm_s: mean,
             body_height: self.body_height,
             cycle_heights: self.cycle_heights,
-            terrain_map: TerrainMapError {
-                footholds: self.map_n,
-                rms_error_mm: (self.map_sq_mm2 / n).sqrt(),
-                max_error_mm: self.map_max_mm,
-            },
+            terrain_map: TerrainMapError::of(self.map_n, self.map_sq_mm2, self.map_max_mm),
         }
     }
 }
 
-/// How far height `z` at world (x, y) is from the true ground's surface, mm: at a riser or a
-/// wall (the ground jumps within 0.01 mm) any height between its foot and its top is on the
-/// surface.
+impl TerrainMapError {
+    /// From `footholds` errors, the sum of their squares and the largest absolute one.
+    pub fn of(footholds: u64, sum_sq_mm2: f64, max_mm: f64) -> Self {
+        Self { footholds, rms_error_mm: (sum_sq_mm2 / footholds.max(1) as f64).sqrt(), max_error_mm: max_mm }
+    }
+}
+
+/// The body's velocity from positions along its travel sampled every [`SAMPLE_PERIOD_S`]
+/// (`(t_s, mm)`): finite differences, each the median of the [`MEDIAN_POINTS`] around it,
+/// as `[t_s, mm/s]`, and their mean over the walk (mm/s; 0 for a walk too short to filter).
+pub fn filtered_velocity(positions: &[(f64, f64)]) -> (Vec<[f64; 2]>, f64) {
+    let raw: Vec<(f64, f64)> =
+        positions.windows(2).map(|w| (0.5 * (w[0].0 + w[1].0), (w[1].1 - w[0].1) / (w[1].0 - w[0].0))).collect();
+    let half = MEDIAN_POINTS / 2;
+    let mut window = Vec::with_capacity(MEDIAN_POINTS);
+    let mut velocity = Vec::with_capacity(raw.len());
+    for k in half..raw.len().saturating_sub(half) {
+        window.clear();
+        window.extend(raw[k - half..=k + half].iter().map(|p| p.1));
+        window.sort_by(f64::total_cmp);
+        velocity.push([raw[k].0, window[half]]);
+    }
+    let mean =
+        if velocity.is_empty() { 0.0 } else { velocity.iter().map(|v| v[1]).sum::<f64>() / velocity.len() as f64 };
+    (velocity, mean)
+}
+
 fn error_to_ground(plant: &Plant, x: f64, y: f64, z: f64) -> f64 {
+    error_to_surface(|x, y| plant.world_ground_z_mm(x, y), x, y, z)
+}
+
+/// How far height `z` at world (x, y) is from the surface of the ground `ground_z_mm(x, y)`
+/// (world z, mm): at a riser or a wall (the ground jumps within 0.01 mm) any height between
+/// its foot and its top is on the surface.
+pub fn error_to_surface(ground_z_mm: impl Fn(f64, f64) -> f64, x: f64, y: f64, z: f64) -> f64 {
     const EPS_MM: f64 = 0.01;
     let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
     for (dx, dy) in [(0.0, 0.0), (EPS_MM, 0.0), (-EPS_MM, 0.0), (0.0, EPS_MM), (0.0, -EPS_MM)] {
-        let g = plant.world_ground_z_mm(x + dx, y + dy);
+        let g = ground_z_mm(x + dx, y + dy);
         lo = lo.min(g);
         hi = hi.max(g);
     }
