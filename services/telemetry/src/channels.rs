@@ -60,7 +60,9 @@ pub struct Scalars {
     pub processes: BTreeMap<String, ProcessScalars>,
 }
 
-/// The telemetry service's own counts, on `/telemetry` (its drops are here).
+/// The telemetry service's own counts, on `/telemetry`: what it sent, what its rates left
+/// out and what it lost before it. A slow client's own queue drops its oldest messages
+/// inside the `foxglove` SDK (0.30), which does not report how many: those are not counted.
 #[derive(Debug, Clone, Default, Serialize, JsonSchema)]
 pub struct Status {
     /// Connected clients.
