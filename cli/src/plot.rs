@@ -62,6 +62,55 @@ fn range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
 
 type Res<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
 
+/// The x and y ranges of a chart.
+type Ranges = ((f64, f64), (f64, f64));
+
+/// A chart's caption and label areas: one layout for the chart and for its dry run.
+#[derive(Clone, Copy)]
+struct Frame<'a> {
+    caption: &'a str,
+    caption_px: u32,
+    x_label_px: u32,
+    y_label_px: u32,
+}
+
+type Chart<'b, DB> =
+    ChartContext<'b, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+
+impl Frame<'_> {
+    /// The chart of ranges `x`, `y` on `area`.
+    fn build<'b, DB: DrawingBackend>(
+        &self,
+        area: &'b DrawingArea<DB, plotters::coord::Shift>,
+        x: (f64, f64),
+        y: (f64, f64),
+    ) -> Result<Chart<'b, DB>, DrawingAreaErrorKind<DB::ErrorType>> {
+        ChartBuilder::on(area)
+            .caption(self.caption, ("sans-serif", self.caption_px))
+            .margin(10)
+            .x_label_area_size(self.x_label_px)
+            .y_label_area_size(self.y_label_px)
+            .build_cartesian_2d(x.0..x.1, y.0..y.1)
+    }
+
+    /// Ranges `x`, `y` widened to equal axes (a top view keeps the true shape) on an area of
+    /// `area_px` pixels: the plotting area's size comes from a dry run of the same layout.
+    fn equal_axes<E: std::error::Error + Send + Sync>(
+        &self,
+        area_px: (u32, u32),
+        x: (f64, f64),
+        y: (f64, f64),
+    ) -> Result<Ranges, DrawingAreaErrorKind<E>> {
+        let mut dry = String::new();
+        let px = {
+            let scratch = SVGBackend::with_string(&mut dry, area_px).into_drawing_area();
+            let probe = self.build(&scratch, x, y).map_err(|_| DrawingAreaErrorKind::LayoutError)?;
+            probe.plotting_area().dim_in_pixel()
+        };
+        Ok(layout::equal_scale(x, y, px))
+    }
+}
+
 fn adaptation(e: &GaitEvent) -> Option<(&'static str, RGBColor)> {
     match e.kind {
         k if k == EventCode::HollowControl as u8 => Some(("hollow", GREEN)),
@@ -196,35 +245,10 @@ fn feet<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
     let (z0, z1) =
         range(all().map(|p| p.z).chain(d.feedback.iter().flat_map(|f| f.foot_mm[..d.legs].iter().map(|p| p.z))));
     for (area, title, vertical) in [(&side_view, "side view (x, z)", true), (&top_view, "top view (x, y)", false)] {
-        let build = |area: &DrawingArea<DB, plotters::coord::Shift>, x: (f64, f64), v: (f64, f64)| {
-            ChartBuilder::on(area)
-                .caption(title, ("sans-serif", 14))
-                .margin(10)
-                .x_label_area_size(35)
-                .y_label_area_size(55)
-                .build_cartesian_2d(x.0..x.1, v.0..v.1)
-        };
-        let (xr, vr) = if vertical {
-            ((x0, x1), (z0, z1))
-        } else {
-            // Equal axes: the top view shows the footprint's true shape. The plotting area's
-            // size comes from a dry run of the same layout.
-            let mut dry = String::new();
-            let (aw, ah) = area.dim_in_pixel();
-            let px = {
-                let scratch = SVGBackend::with_string(&mut dry, (aw, ah)).into_drawing_area();
-                let probe = ChartBuilder::on(&scratch)
-                    .caption(title, ("sans-serif", 14))
-                    .margin(10)
-                    .x_label_area_size(35)
-                    .y_label_area_size(55)
-                    .build_cartesian_2d(x0..x1, y0..y1)
-                    .map_err(|_| DrawingAreaErrorKind::LayoutError)?;
-                probe.plotting_area().dim_in_pixel()
-            };
-            layout::equal_scale((x0, x1), (y0, y1), px)
-        };
-        let mut c = build(area, xr, vr)?;
+        let frame = Frame { caption: title, caption_px: 14, x_label_px: 35, y_label_px: 55 };
+        let (xr, vr) =
+            if vertical { ((x0, x1), (z0, z1)) } else { frame.equal_axes(area.dim_in_pixel(), (x0, x1), (y0, y1))? };
+        let mut c = frame.build(area, xr, vr)?;
         c.configure_mesh().x_desc("x (mm)").y_desc(if vertical { "z (mm)" } else { "y (mm)" }).draw()?;
         for leg in 0..d.legs {
             let color = LEG_COLORS[leg % LEG_COLORS.len()];
@@ -319,29 +343,9 @@ fn terrain<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d
     let (y0, y1) = range(f.iter().map(|p| p.y_mm));
     let (z0, z1) = range(f.iter().filter(|p| !p.hole).map(|p| p.z_mm));
     let caption = format!("{}: terrain found by the feet (world frame)", d.name);
-    let build = |area: &DrawingArea<DB, plotters::coord::Shift>, x: (f64, f64), y: (f64, f64)| {
-        ChartBuilder::on(area)
-            .caption(&caption, ("sans-serif", 18))
-            .margin(10)
-            .x_label_area_size(35)
-            .y_label_area_size(60)
-            .build_cartesian_2d(x.0..x.1, y.0..y.1)
-    };
-    // Equal axes (a top view): the plotting area's size comes from a dry run of the layout.
-    let px = {
-        let mut dry = String::new();
-        let scratch = SVGBackend::with_string(&mut dry, plot.dim_in_pixel()).into_drawing_area();
-        let probe = ChartBuilder::on(&scratch)
-            .caption(&caption, ("sans-serif", 18))
-            .margin(10)
-            .x_label_area_size(35)
-            .y_label_area_size(60)
-            .build_cartesian_2d(x0..x1, y0..y1)
-            .map_err(|_| DrawingAreaErrorKind::LayoutError)?;
-        probe.plotting_area().dim_in_pixel()
-    };
-    let (xr, yr) = layout::equal_scale((x0, x1), (y0, y1), px);
-    let mut c = build(&plot, xr, yr)?;
+    let frame = Frame { caption: &caption, caption_px: 18, x_label_px: 35, y_label_px: 60 };
+    let (xr, yr) = frame.equal_axes(plot.dim_in_pixel(), (x0, x1), (y0, y1))?;
+    let mut c = frame.build(&plot, xr, yr)?;
     c.configure_mesh().x_desc("x (mm)").y_desc("y (mm)").draw()?;
     let shade = |z: f64| {
         let u = ((z - z0) / (z1 - z0).max(1e-9)).clamp(0.0, 1.0);

@@ -286,9 +286,7 @@ impl Writer {
         publish_ns: u64,
         msg: &T,
     ) -> Result<(), Error> {
-        if !self.channels.contains_key(topic) {
-            self.declare::<T>(topic)?;
-        }
+        self.declare::<T>(topic)?;
         // No allocation per message: the file name is only built for an error.
         let (part, base) = (self.part, &self.path);
         let path = || part_path(base, part);
