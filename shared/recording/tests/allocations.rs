@@ -4,28 +4,14 @@
 use std::path::Path;
 
 use wavecrab_messages::{Feedback, Setpoints};
-use wavecrab_recording::{Header, Rotation, Writer};
+use wavecrab_recording::{Rotation, Writer};
 use wavecrab_rt::alloc_count;
+
+mod common;
+use common::header;
 
 #[global_allocator]
 static ALLOC: alloc_count::Counting = alloc_count::Counting;
-
-fn header() -> Header {
-    Header {
-        format: wavecrab_recording::FORMAT.into(),
-        format_version: wavecrab_recording::FORMAT_VERSION,
-        software_version: "test".into(),
-        protocol_version: wavecrab_messages::VERSION,
-        instance: "t".into(),
-        scenario_name: "flat".into(),
-        scenario_file: "flat.toml".into(),
-        scenario_toml: "[gait]\n".into(),
-        processes: Default::default(),
-        fingerprint: wavecrab_rt::fingerprint(),
-        started_ns: 1,
-        part: 0,
-    }
-}
 
 /// Writes `chunks` chunks of `per_chunk` setpoints and feedback each (after three chunks of
 /// warm-up) and returns the allocations counted over them.

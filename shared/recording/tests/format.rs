@@ -4,27 +4,13 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use wavecrab_messages::Setpoints;
-use wavecrab_recording::{part_path, read, Header, Rotation, Writer, HEADER_TOPIC};
+use wavecrab_recording::{part_path, read, Rotation, Writer, HEADER_TOPIC};
+
+mod common;
+use common::header;
 
 fn tmp(dir: &wavecrab_testkit::TempDir, name: &str) -> PathBuf {
     dir.path().join(name)
-}
-
-fn header() -> Header {
-    Header {
-        format: wavecrab_recording::FORMAT.into(),
-        format_version: wavecrab_recording::FORMAT_VERSION,
-        software_version: "test".into(),
-        protocol_version: wavecrab_messages::VERSION,
-        instance: "t".into(),
-        scenario_name: "flat".into(),
-        scenario_file: "flat.toml".into(),
-        scenario_toml: "[gait]\n".into(),
-        processes: Default::default(),
-        fingerprint: wavecrab_rt::fingerprint(),
-        started_ns: 1,
-        part: 0,
-    }
 }
 
 fn setpoints(tick: u64) -> Setpoints {
