@@ -17,9 +17,7 @@ use std::collections::VecDeque;
 
 use wavecrab_gait::{geometry, GaitParams, Plane, Vec2, Vec3, MAX_LEGS};
 use wavecrab_messages::{Feedback, Setpoints};
-use wavecrab_sim::measure::{
-    error_to_surface, filtered_velocity, CycleHeight, Measured, TerrainMapError, SAMPLE_PERIOD_S,
-};
+use wavecrab_sim::measure::{error_to_surface, Measured, Series};
 use wavecrab_sim::Terrain;
 
 /// Setpoints kept to pair feedback with the legs' states of its measurement tick.
@@ -65,15 +63,7 @@ pub struct LiveMeter {
     prev: Option<(u64, f64, [Vec3; MAX_LEGS], [u8; MAX_LEGS])>,
     body_mm: Vec3,
     gaps: u64,
-    next_sample_s: f64,
-    positions: Vec<(f64, f64)>,
-    body_height: Vec<[f64; 3]>,
-    cycle_heights: Vec<CycleHeight>,
-    cycle: u32,
-    pending_cycle: Option<u32>,
-    map_n: u64,
-    map_sq_mm2: f64,
-    map_max_mm: f64,
+    series: Series,
 }
 
 impl LiveMeter {
@@ -92,15 +82,7 @@ impl LiveMeter {
             prev: None,
             body_mm: Vec3::zeros(),
             gaps: 0,
-            next_sample_s: 0.0,
-            positions: Vec::new(),
-            body_height: Vec::new(),
-            cycle_heights: Vec::new(),
-            cycle: 0,
-            pending_cycle: None,
-            map_n: 0,
-            map_sq_mm2: 0.0,
-            map_max_mm: 0.0,
+            series: Series::default(),
         }
     }
 
@@ -121,10 +103,7 @@ impl LiveMeter {
                 let f = sp.foot_mm[i];
                 let (x, y) = (f.x + self.dir.x * sp.travel_mm, f.y + self.dir.y * sp.travel_mm);
                 let ground = |x: f64, y: f64| self.ground_z0_mm + self.ground.ground.height_mm(x, y);
-                let err = error_to_surface(ground, x, y, f.z + sp.body_z_mm);
-                self.map_n += 1;
-                self.map_sq_mm2 += err * err;
-                self.map_max_mm = self.map_max_mm.max(err.abs());
+                self.series.foothold(error_to_surface(ground, x, y, f.z + sp.body_z_mm));
             }
         }
         self.last_state = sp.leg_state;
@@ -236,40 +215,19 @@ impl LiveMeter {
             None => {}
         }
         self.prev = Some((k, t, feet, state));
-        if t + 1e-9 >= self.next_sample_s {
-            self.next_sample_s += SAMPLE_PERIOD_S;
-            let b = self.body_mm;
-            self.positions.push((t, b.x * self.dir.x + b.y * self.dir.y));
-            self.body_height.push([t, b.z, plane.z_at(b.xy())]);
-        }
-        // A cycle ends at the first sample after its gait time with every foot in support
-        // and the gait walking (as `wavecrab sim` measures it).
-        let cycle = gait_time.floor().max(0.0) as u32;
-        if cycle > self.cycle {
-            self.cycle = cycle;
-            self.pending_cycle = Some(cycle);
-        }
-        if let Some(index) = self.pending_cycle {
-            if mode == WALKING && (0..legs).all(|i| state[i] == SUPPORT) {
-                self.pending_cycle = None;
-                if let Some(p) = Plane::fit(&feet[..legs]) {
-                    self.cycle_heights.push(CycleHeight { index, body_above_ground_mm: -p.z_at(Vec2::zeros()) });
-                }
+        let b = self.body_mm;
+        self.series.body(t, b.x * self.dir.x + b.y * self.dir.y, b.z, plane.z_at(b.xy()));
+        let stance_walking = mode == WALKING && (0..legs).all(|i| state[i] == SUPPORT);
+        if let Some(index) = self.series.cycle_end(gait_time, stance_walking) {
+            if let Some(p) = Plane::fit(&feet[..legs]) {
+                self.series.cycle_height(index, -p.z_at(Vec2::zeros()));
             }
         }
     }
 
     /// The measurements of the run.
     pub fn finish(self) -> Measured {
-        let (velocity, mean) = filtered_velocity(&self.positions);
-        Measured {
-            sample_period_s: SAMPLE_PERIOD_S,
-            velocity,
-            mean_velocity_mm_s: mean,
-            body_height: self.body_height,
-            cycle_heights: self.cycle_heights,
-            terrain_map: TerrainMapError::of(self.map_n, self.map_sq_mm2, self.map_max_mm),
-        }
+        self.series.finish()
     }
 }
 

@@ -57,21 +57,80 @@ pub struct Measured {
 /// A value at a time: `(t_s, mm)`.
 type TimedMm = (f64, f64);
 
-/// Collects the measurements tick by tick; allocation happens only at samples (every
-/// [`SAMPLE_PERIOD_S`]), never per tick.
+/// What a meter collects, tick by tick, whatever it measures from (the simulator's plant,
+/// or `wavecrab run`'s topics); allocation happens only at samples (every
+/// [`SAMPLE_PERIOD_S`]) and cycle ends, never per tick.
 #[derive(Debug, Default)]
-pub struct Meter {
+pub struct Series {
     next_sample_s: f64,
     positions: Vec<(f64, f64)>,
     body_height: Vec<[f64; 3]>,
     cycle_heights: Vec<CycleHeight>,
     cycle: u32,
     pending_cycle: Option<u32>,
-    /// The engine's body height at the end of the last two ticks: `(t_s, mm)`, newest first.
-    last_body: (Option<TimedMm>, Option<TimedMm>),
     map_sq_mm2: f64,
     map_max_mm: f64,
     map_n: u64,
+}
+
+impl Series {
+    /// A foothold of the terrain map, `err_mm` from the true ground.
+    pub fn foothold(&mut self, err_mm: f64) {
+        self.map_sq_mm2 += err_mm * err_mm;
+        self.map_max_mm = self.map_max_mm.max(err_mm.abs());
+        self.map_n += 1;
+    }
+
+    /// The body at `t_s`: `along_mm` travelled along its direction, at world height `z_mm`,
+    /// the base plane `plane_z_mm` under it. Kept every [`SAMPLE_PERIOD_S`].
+    pub fn body(&mut self, t_s: f64, along_mm: f64, z_mm: f64, plane_z_mm: f64) {
+        if t_s + 1e-9 >= self.next_sample_s {
+            self.next_sample_s += SAMPLE_PERIOD_S;
+            self.positions.push((t_s, along_mm));
+            self.body_height.push([t_s, z_mm, plane_z_mm]);
+        }
+    }
+
+    /// The cycle that ends at this instant, if one does. A cycle ends when its gait time is
+    /// up and its last foot has landed: at the first instant after that with every foot in
+    /// support and the gait walking (`stance_walking`; not waiting over a hole, nor letting
+    /// the body settle after one).
+    pub fn cycle_end(&mut self, gait_time: f64, stance_walking: bool) -> Option<u32> {
+        let cycle = gait_time.floor().max(0.0) as u32;
+        if cycle > self.cycle {
+            self.cycle = cycle;
+            self.pending_cycle = Some(cycle);
+        }
+        let index = self.pending_cycle.filter(|_| stance_walking)?;
+        self.pending_cycle = None;
+        Some(index)
+    }
+
+    /// The body's height above the ground under its supports at the end of cycle `index`.
+    pub fn cycle_height(&mut self, index: u32, body_above_ground_mm: f64) {
+        self.cycle_heights.push(CycleHeight { index, body_above_ground_mm });
+    }
+
+    /// The measurements.
+    pub fn finish(self) -> Measured {
+        let (velocity, mean) = filtered_velocity(&self.positions);
+        Measured {
+            sample_period_s: SAMPLE_PERIOD_S,
+            velocity,
+            mean_velocity_mm_s: mean,
+            body_height: self.body_height,
+            cycle_heights: self.cycle_heights,
+            terrain_map: TerrainMapError::of(self.map_n, self.map_sq_mm2, self.map_max_mm),
+        }
+    }
+}
+
+/// Measures the simulated robot tick by tick, from its plant (the truth).
+#[derive(Debug, Default)]
+pub struct Meter {
+    series: Series,
+    /// The engine's body height at the end of the last two ticks: `(t_s, mm)`, newest first.
+    last_body: (Option<TimedMm>, Option<TimedMm>),
 }
 
 impl Meter {
@@ -92,51 +151,23 @@ impl Meter {
                     (Some((_, z1)), _) => z1,
                     _ => out.body_z_mm,
                 };
-            let err = error_to_ground(plant, x, y, mapped);
-            self.map_sq_mm2 += err * err;
-            self.map_max_mm = self.map_max_mm.max(err.abs());
-            self.map_n += 1;
+            self.series.foothold(error_to_ground(plant, x, y, mapped));
         }
         self.last_body = (Some((out.t_s, out.body_z_mm)), self.last_body.0);
         let body = plant.body_mm();
-        if out.t_s + 1e-9 >= self.next_sample_s {
-            self.next_sample_s += SAMPLE_PERIOD_S;
-            let along = body.x * dir[0] + body.y * dir[1];
-            self.positions.push((out.t_s, along));
-            let plane: Plane = out.base_plane;
-            let under = plane.z_at(body.xy());
-            self.body_height.push([out.t_s, body.z, under]);
-        }
-        // A cycle ends when its gait time is up and its last foot has landed: at the first
-        // tick after that with every foot loaded and the gait walking (not waiting over a
-        // hole, nor letting the body settle after one).
-        let cycle = out.gait_time.floor().max(0.0) as u32;
-        if cycle > self.cycle {
-            self.cycle = cycle;
-            self.pending_cycle = Some(cycle);
-        }
-        if let Some(index) = self.pending_cycle {
-            let stance = (0..plant.feet().len()).all(|i| plant.support_world_mm(i).is_some());
-            if stance && out.mode == GaitMode::Walking {
-                self.pending_cycle = None;
-                if let Some(h) = above_supports(plant) {
-                    self.cycle_heights.push(CycleHeight { index, body_above_ground_mm: h });
-                }
+        let plane: Plane = out.base_plane;
+        self.series.body(out.t_s, body.x * dir[0] + body.y * dir[1], body.z, plane.z_at(body.xy()));
+        let stance = (0..plant.feet().len()).all(|i| plant.support_world_mm(i).is_some());
+        if let Some(index) = self.series.cycle_end(out.gait_time, stance && out.mode == GaitMode::Walking) {
+            if let Some(h) = above_supports(plant) {
+                self.series.cycle_height(index, h);
             }
         }
     }
 
     /// The measurements of the run.
     pub fn finish(self) -> Measured {
-        let (velocity, mean) = filtered_velocity(&self.positions);
-        Measured {
-            sample_period_s: SAMPLE_PERIOD_S,
-            velocity,
-            mean_velocity_mm_s: mean,
-            body_height: self.body_height,
-            cycle_heights: self.cycle_heights,
-            terrain_map: TerrainMapError::of(self.map_n, self.map_sq_mm2, self.map_max_mm),
-        }
+        self.series.finish()
     }
 }
 
