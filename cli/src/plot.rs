@@ -6,7 +6,9 @@
 //! - `feet.svg`: foot trajectories in the body frame, commanded and measured (side and top);
 //! - `stroke_speed.svg`: stroke and body speed against time;
 //! - `terrain.svg`: the terrain as the feet found it (the paper's Section 3 a-posteriori
-//!   map): every foothold in the world frame with its height, and every hole (no contact).
+//!   map): every foothold in the world frame with its height, and every hole (no contact);
+//! - `velocity.svg`, on world-frame ground: the body's velocity (41-point median) and height
+//!   as the paper plotted them (Figs 20 and 21), measured as `wavecrab run` measures them.
 
 use std::path::{Path, PathBuf};
 
@@ -15,6 +17,7 @@ use plotters::prelude::*;
 use wavecrab_messages::{contact_kind, ContactBatch, EventCode, Feedback, GaitEvent, Setpoints};
 use wavecrab_recording::{read, Recording};
 use wavecrab_sim::plot::layout::{self, Mark, Placer, Rect, LEGEND_W};
+use wavecrab_sim::runner::{build_report, End};
 use wavecrab_sim::Scenario;
 
 const W: u32 = 1200;
@@ -43,6 +46,8 @@ struct Data {
     feedback: Vec<Feedback>,
     contacts: Vec<ContactBatch>,
     events: Vec<GaitEvent>,
+    /// The recorded scenario, when the header holds one that parses.
+    scenario: Option<Scenario>,
 }
 
 fn thin<T>(v: &[T]) -> impl Iterator<Item = &T> {
@@ -403,11 +408,12 @@ fn render(which: &str, d: &Data) -> anyhow::Result<String> {
 fn data(rec: &Recording) -> anyhow::Result<Data> {
     let h =
         rec.header.as_ref().with_context(|| format!("{}: no header: not a wavecrab recording", rec.path.display()))?;
-    let params = if h.scenario_toml.is_empty() {
+    let scenario = if h.scenario_toml.is_empty() {
         None
     } else {
-        Scenario::from_toml_str(&h.scenario_toml, "header scenario").ok().map(|s| s.params)
+        Scenario::from_toml_str(&h.scenario_toml, "header scenario").ok()
     };
+    let params = scenario.as_ref().map(|s| s.params);
     let crab_angle_rad = params.map_or(0.0, |p| p.crab_angle_rad);
     let base_height_mm = params.map_or(wavecrab_gait::GaitParams::section7().base_height_mm, |p| p.base_height_mm);
     // The first coordinator run (a restart begins another, with its own ticks).
@@ -430,7 +436,38 @@ fn data(rec: &Recording) -> anyhow::Result<Data> {
         feedback: rec.decode("feedback")?,
         contacts: rec.decode("contacts")?,
         events: rec.decode("gait_events")?,
+        scenario,
     })
+}
+
+/// On world-frame ground: the body velocity (41-point median) and height as the paper
+/// plotted them (Figs 20 and 21), measured from the recorded setpoints and feedback as
+/// `wavecrab run` measures them.
+fn velocity(d: &Data) -> Option<String> {
+    let scenario = d.scenario.as_ref().filter(|s| s.terrain.ground.is_declared())?;
+    let run = d.setpoints[0].run_id;
+    let mut meter = crate::measure::LiveMeter::new(&scenario.params, scenario.terrain.clone());
+    let mut feedback = d.feedback.iter().filter(|f| f.run_id == run).peekable();
+    for sp in &d.setpoints {
+        meter.setpoints(sp);
+        while let Some(f) = feedback.next_if(|f| f.tick <= sp.tick) {
+            meter.feedback(f);
+        }
+    }
+    for f in feedback {
+        meter.feedback(f);
+    }
+    let last = d.setpoints.last()?;
+    let tick_hz = match d.setpoints.as_slice() {
+        [a, b, ..] if b.t_s > a.t_s => 1.0 / (b.t_s - a.t_s),
+        _ => 0.0,
+    };
+    let events = d.events.iter().filter(|e| e.run_id == run).filter_map(|e| e.to_event()).collect();
+    let end = End { t_s: last.t_s, gait_time: last.gait_time, travel_mm: last.travel_mm, tick: last.tick };
+    let opts = wavecrab_sim::RunOptions { tick_hz, cycles: last.gait_time.ceil().max(1.0) as u32 };
+    let mut report = build_report(scenario, opts, events, Vec::new(), end, 0, Default::default());
+    report.measured = Some(meter.finish());
+    wavecrab_sim::plot::measured_svg(&report)
 }
 
 /// Writes the plots of `file` into `out` (default: beside the recording, in
@@ -453,6 +490,11 @@ pub fn command(file: &Path, out: Option<&Path>) -> anyhow::Result<Vec<PathBuf>> 
     for name in PLOTS {
         let svg = render(name, &d).with_context(|| format!("plotting {name}"))?;
         let p = dir.join(name);
+        std::fs::write(&p, svg).with_context(|| format!("{}: cannot write", p.display()))?;
+        written.push(p);
+    }
+    if let Some(svg) = velocity(&d) {
+        let p = dir.join("velocity.svg");
         std::fs::write(&p, svg).with_context(|| format!("{}: cannot write", p.display()))?;
         written.push(p);
     }

@@ -241,6 +241,8 @@ fn plots_of_a_recorded_hollow_walk() {
         // The command says where it wrote.
         assert!(String::from_utf8_lossy(&out.stdout).contains(&dir.join(name).display().to_string()), "{}", text(&out));
     }
+    // The velocity plot is of world-frame ground only (the Section 8 walks).
+    assert!(!dir.join("velocity.svg").exists(), "no velocity plot for foothold cells");
     // The top views have equal axes: a millimetre is as long across as up.
     for (name, panel) in [("terrain.svg", 0), ("feet.svg", 1)] {
         let svg = std::fs::read_to_string(dir.join(name)).unwrap();

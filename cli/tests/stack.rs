@@ -133,6 +133,9 @@ fn lockstep_section8_walks_match_the_offline_simulator() {
         same_results(&v, &offline, 0.05);
         same_body_height(name, &rec, &offline);
         same_measurements(name, &v, &offline);
+        if name == "stairs-up" {
+            velocity_plot_of(&rec);
+        }
         assert!(!v["controls"].as_array().unwrap().is_empty(), "{name}: the stairs and slope call for controls");
         assert_eq!(v["summary"]["stop"], Value::Null, "{name}: {}", v["summary"]);
     }
@@ -182,6 +185,22 @@ fn same_measurements(name: &str, live: &Value, offline: &Value) {
     }
     let map = &m["terrain_map"];
     assert!(f(&map["footholds"]) >= 4.0 && f(&map["rms_error_mm"]) < 1.0, "{name}: terrain map {map}");
+}
+
+/// `wavecrab plot` of a Section 8 recording draws the measured velocity and height (as the
+/// paper's Figs 20 and 21), readable, with the measured mean.
+fn velocity_plot_of(rec: &Path) {
+    let dir = tmp("s8-plots");
+    let out = wavecrab().arg("plot").arg(rec).arg("--out-dir").arg(&dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let path = dir.join("velocity.svg");
+    assert!(String::from_utf8_lossy(&out.stdout).contains(&path.display().to_string()));
+    let svg = std::fs::read_to_string(&path).unwrap();
+    for label in ["mean 6.000 mm/s", "body height", "base plane under the body"] {
+        assert!(svg.contains(label), "velocity.svg has {label:?}");
+    }
+    let problems = wavecrab_testkit::svg_text_problems(&svg);
+    assert!(problems.is_empty(), "velocity.svg:\n{}", problems.join("\n"));
 }
 
 /// Two lockstep recordings hold the same walk from the first tick to the last: the same
