@@ -104,13 +104,17 @@ struct RunSummary<'a> {
     landings: Vec<wavecrab_messages::LandingHistogram>,
     landing_edges_mm: [f64; 8],
     landing_tolerance_mm: f64,
+    /// On world-frame ground: feedback samples the leg odometry could not use (lost on the
+    /// way; their steps are missing from `measured`'s travel).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    leg_odometry_gaps: Option<u64>,
 }
 
 /// Takes every setpoints and feedback sample that came in: the newest setpoints into `last`,
 /// both into the meter (setpoints first: feedback waits for the setpoints it answers).
 fn drain_motion(
     setpoints: &wavecrab_messages::ipc::Sub<Setpoints>,
-    feedback: &wavecrab_messages::ipc::Sub<Feedback>,
+    feedback: &Option<wavecrab_messages::ipc::Sub<Feedback>>,
     meter: &mut Option<crate::measure::LiveMeter>,
     last: &mut Setpoints,
 ) -> anyhow::Result<()> {
@@ -120,8 +124,8 @@ fn drain_motion(
         }
         *last = s;
     }
-    while let Some(f) = feedback.try_recv()? {
-        if let Some(m) = meter.as_mut() {
+    if let (Some(sub), Some(m)) = (feedback, meter.as_mut()) {
+        while let Some(f) = sub.try_recv()? {
             m.feedback(&f);
         }
     }
@@ -361,12 +365,15 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let events_sub = stack.observer::<GaitEvent>(Topic::GaitEvents)?;
     let setpoints_sub = stack.observer::<Setpoints>(Topic::Setpoints)?;
     // On world-frame ground: what the paper measured, from the setpoints and the feedback.
-    let feedback_sub = stack.observer::<Feedback>(Topic::Feedback)?;
     let mut meter = scenario
         .terrain
         .ground
         .is_declared()
         .then(|| crate::measure::LiveMeter::new(&scenario.params, scenario.terrain.clone()));
+    let feedback_sub = match meter {
+        Some(_) => Some(stack.observer::<Feedback>(Topic::Feedback)?),
+        None => None,
+    };
 
     let scen = scenario_path.display().to_string();
     let inst = instance.as_str();
@@ -624,6 +631,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         landings: coordinator.map_or(Vec::new(), |h| h.landings[..legs].to_vec()),
         landing_edges_mm: wavecrab_messages::LANDING_EDGES_MM,
         landing_tolerance_mm: coordinator.map_or(f64::NAN, |h| h.landing_tolerance_mm),
+        leg_odometry_gaps: odometry_gaps,
     };
     let text = crate::human_summary(&report);
     let mut human = text;

@@ -183,6 +183,8 @@ fn same_measurements(name: &str, live: &Value, offline: &Value) {
         assert!((h - 350.0).abs() < 5.0, "{name}: cycle {}: body {h} mm above its supports", a["index"]);
         assert!((h - f(&b["body_above_ground_mm"])).abs() < 0.1, "{name}: {a} against {b}");
     }
+    // Samples an observer lost are counted, not hidden (a loaded machine may lose some).
+    assert!(live["leg_odometry_gaps"].as_u64().is_some(), "{name}: the odometry's gaps are reported");
     let map = &m["terrain_map"];
     assert!(f(&map["footholds"]) >= 4.0 && f(&map["rms_error_mm"]) < 1.0, "{name}: terrain map {map}");
 }
