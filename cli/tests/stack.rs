@@ -424,6 +424,17 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     let rejected = wavecrab().args(["ctl", "--instance", instance, "speed", "500"]).output().unwrap();
     assert_eq!(rejected.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&rejected.stderr).contains("eq 8"));
+    // A crab angle is refused with its reason, the scenario file's own: at 30 deg this
+    // robot's 500 mm stroke leaves its working area; at 2 deg it would walk, but a change
+    // while walking is not built yet.
+    let outside = wavecrab().args(["ctl", "--instance", instance, "crab-angle", "30"]).output().unwrap();
+    let err = String::from_utf8_lossy(&outside.stderr);
+    assert_eq!(outside.status.code(), Some(1), "{err}");
+    assert!(err.contains("at 30 deg the stroke 500.000 mm leaves the working area"), "{err}");
+    let stable = wavecrab().args(["ctl", "--instance", instance, "crab-angle", "2"]).output().unwrap();
+    let err = String::from_utf8_lossy(&stable.stderr);
+    assert_eq!(stable.status.code(), Some(1), "{err}");
+    assert!(err.contains("2 deg is statically stable") && err.contains("not built yet"), "{err}");
     assert!(child.wait().unwrap().success());
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["summary"]["stop"], "operator");

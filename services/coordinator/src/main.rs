@@ -697,10 +697,16 @@ fn serve_commands(
                         Err(e) => CommandReply::new(false, &e.to_string()),
                         Ok(()) => send(&tx, Apply::Speed(c.value), &format!("speed {} mm/s from the next cycle boundary", c.value)),
                     },
-                    command_kind::SET_CRAB_ANGLE => CommandReply::new(
-                        false,
-                        "changing the crab angle while running is not supported yet: restart the coordinator with the new crab-angle-deg",
-                    ),
+                    command_kind::SET_CRAB_ANGLE => match params.check_crab_angle(c.value) {
+                        Err(e) => CommandReply::new(false, &format!("crab angle refused: {e}")),
+                        Ok(m) => CommandReply::new(
+                            false,
+                            &format!(
+                                "{} deg is statically stable for this robot (flat-ground LSM at least {m:.1} mm), but changing the crab angle while walking is not built yet: stop, then restart the coordinator with crab-angle-deg = {}",
+                                c.value, c.value
+                            ),
+                        ),
+                    },
                     k => CommandReply::new(false, &format!("unknown command kind {k}")),
                 }
             };

@@ -157,6 +157,31 @@ impl GaitParams {
         Ok(())
     }
 
+    /// Whether the gait could walk at crab angle `deg` (degrees) with this robot and stroke:
+    /// the stroke fits the working area at that angle (eq 4) and the wave gait is statically
+    /// stable there (its flat-ground LSM stays above 0). Gives that LSM's minimum, mm.
+    pub fn check_crab_angle(&self, deg: f64) -> Result<f64, String> {
+        if !deg.is_finite() {
+            return Err(format!("the crab angle must be a finite number of degrees, got {deg}"));
+        }
+        let alpha = geometry::normalise_angle(deg.to_radians());
+        let area_stroke = geometry::stroke_of_area(alpha, Vec2::from(self.working_area_mm));
+        if self.stroke_mm > area_stroke + 1e-9 {
+            return Err(format!(
+                "at {deg} deg the stroke {:.3} mm leaves the working area, whose stroke there is {area_stroke:.3} mm (eq 4)",
+                self.stroke_mm
+            ));
+        }
+        let (m, leg, lifting) = crate::Gait::new(Self { crab_angle_rad: alpha, ..*self }).flat_min_lsm();
+        if m <= 0.0 {
+            let at = if lifting { format!("fs{leg}") } else { format!("ft{leg}") };
+            return Err(format!(
+                "at {deg} deg the wave gait is not statically stable: on flat ground its longitudinal stability margin falls to {m:.3} mm (at {at})"
+            ));
+        }
+        Ok(m)
+    }
+
     /// Half the number of legs, n.
     pub fn half_legs(&self) -> usize {
         self.legs / 2
@@ -453,6 +478,20 @@ mod tests {
         assert!(e.to_string().starts_with("u.toml:2:1: gait.duty"), "{e}");
         let e = GaitParams::from_toml_str("[gait]\nlegs = \"four\"\n", "t.toml").unwrap_err();
         assert!(e.to_string().starts_with("t.toml:2:8:"), "{e}");
+    }
+
+    #[test]
+    fn a_crab_angle_asked_for_while_running_is_checked_as_the_file_is() {
+        let p = GaitParams::section7();
+        let m = p.check_crab_angle(0.0).unwrap();
+        assert!((m - crate::Gait::new(p).flat_min_lsm().0).abs() < 1e-9);
+        // Where the file would be refused, the command is, for the same reason.
+        let file =
+            GaitParams::from_toml_str("[gait]\nstroke-mm = 450.0\ncrab-angle-deg = -24.0\n", "c.toml").unwrap_err();
+        let p450 = GaitParams::from_toml_str("[gait]\nstroke-mm = 450.0\n", "c.toml").unwrap();
+        let e = p450.check_crab_angle(-24.0).unwrap_err();
+        assert!(e.contains("not statically stable") && file.to_string().contains("not statically stable"), "{e}");
+        assert!(p.check_crab_angle(f64::NAN).unwrap_err().contains("finite"));
     }
 
     #[test]
