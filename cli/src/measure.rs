@@ -27,6 +27,8 @@ const STATES_KEPT: usize = 4096;
 const SUPPORT: u8 = 0;
 /// Leg state code of a foot in transfer.
 const TRANSFER: u8 = 1;
+/// Gait mode code of walking (the setpoints' `mode`).
+const WALKING: u8 = 0;
 /// Lost samples are bridged over at most this fraction of a transfer's duration ((1 - β) T):
 /// no foot lifts off and lands again within it, so a foot in support at both ends of the
 /// gap stood still in between.
@@ -44,8 +46,6 @@ struct State {
     /// The longest gap bridged from here, s.
     bridge_s: f64,
 }
-/// Gait mode code of walking (the setpoints' `mode`).
-const WALKING: u8 = 0;
 
 /// The measurements of a live run, fed from the setpoints and feedback topics.
 #[derive(Debug)]
@@ -54,7 +54,7 @@ pub struct LiveMeter {
     dir: Vec2,
     /// Height of the scenario's ground at the start, world z (mm below the body's start).
     ground_z0_mm: f64,
-    ground: Terrain,
+    terrain: Terrain,
     /// Recent setpoints, oldest first.
     states: VecDeque<State>,
     duty_factor: f64,
@@ -67,14 +67,14 @@ pub struct LiveMeter {
 }
 
 impl LiveMeter {
-    /// A meter for a robot walking with `params` on `ground` (a scenario's terrain with
+    /// A meter for a robot walking with `params` on `terrain` (a scenario's, with
     /// world-frame ground).
-    pub fn new(params: &GaitParams, ground: Terrain) -> Self {
+    pub fn new(params: &GaitParams, terrain: Terrain) -> Self {
         Self {
             legs: params.legs,
             dir: geometry::direction(params.crab_angle_rad),
             ground_z0_mm: -params.base_height_mm,
-            ground,
+            terrain,
             states: VecDeque::with_capacity(STATES_KEPT),
             duty_factor: params.duty_factor,
             last_state: [SUPPORT; MAX_LEGS],
@@ -102,7 +102,7 @@ impl LiveMeter {
             if sp.leg_state[i] == SUPPORT && self.last_state[i] != SUPPORT {
                 let f = sp.foot_mm[i];
                 let (x, y) = (f.x + self.dir.x * sp.travel_mm, f.y + self.dir.y * sp.travel_mm);
-                let ground = |x: f64, y: f64| self.ground_z0_mm + self.ground.ground.height_mm(x, y);
+                let ground = |x: f64, y: f64| self.ground_z0_mm + self.terrain.ground.height_mm(x, y);
                 self.series.foothold(error_to_surface(ground, x, y, f.z + sp.body_z_mm));
             }
         }
@@ -136,6 +136,11 @@ impl LiveMeter {
         }
         let newest = self.states.back().map_or(0, |s| s.tick);
         if self.measurement_tick(fb) > newest {
+            // Bounded: feedback whose setpoints never come is given up, oldest first.
+            if self.waiting.len() == STATES_KEPT {
+                self.waiting.pop_front();
+                self.gaps += 1;
+            }
             self.waiting.push_back(*fb);
         } else {
             self.apply(fb);
