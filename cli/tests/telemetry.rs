@@ -317,7 +317,13 @@ fn only_the_configured_interface_is_reachable() {
 }
 
 fn main() {
-    let args = libtest_mimic::Arguments::from_args();
+    let mut args = libtest_mimic::Arguments::from_args();
+    // One at a time: each test walks a real-time stack of its own, and the stalled-client
+    // test compares the coordinator's misses with its own run's figures without clients.
+    // Another test's stack starting or stopping on this machine's two cores in between
+    // would be load that neither window shares (a CI run failed so: 170 misses in the
+    // first window, 1480 in the second, while the other two tests' stacks came and went).
+    args.test_threads.get_or_insert(1);
     // SAFETY: geteuid() has no preconditions.
     let root = unsafe { libc::geteuid() } == 0;
     let ci = std::env::var_os("CI").is_some();
