@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 
 mod common;
-use common::{inst, scenario, tmp, wavecrab};
+use common::{inst, rank_p_value, scenario, tmp, wavecrab, MissBlocks};
 use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{process, Health, Setpoints, Topic, VERSION};
 
@@ -90,6 +90,13 @@ fn raw_subscriber(instance: &str, n: usize, hold_ms: u64) -> usize {
     got
 }
 
+/// Waits for a `top` view; whether it showed the coordinator's line (seen through the relay).
+fn top_showed_coordinator(t: Child) -> bool {
+    let out = t.wait_with_output().unwrap();
+    assert!(out.status.success(), "top: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).lines().any(|l| l.starts_with("coordinator") && !l.contains("not seen"))
+}
+
 fn top(instance: &str) -> Child {
     wavecrab()
         .args(["top", "--instance", instance, "--frames", "1", "--interval-ms", "300"])
@@ -116,61 +123,59 @@ fn fifty_observers_joining_and_leaving_add_no_allocation_to_any_control_tick() {
     let mut loops = Loops { sub: stack.observer::<Health>(Topic::Health).unwrap(), last: [None; 4] };
     // Past warm-up (allocation counting starts a few hundred ticks in).
     let a0 = loops.after(1500);
-    // Window A: nobody else watches.
-    std::thread::sleep(Duration::from_secs(6));
-    let a1 = loops.after(a0[0].tick);
-    // Window B: 50 observers, 25 `top` views and 25 raw subscribers, at random moments.
+    // 16 blocks, A B B A four times: A nobody else watches for a second; B a share of the
+    // 50 observers, 25 `top` views and 25 raw subscribers, come and go at random moments.
     let mut moments = Moments(0x9e37_79b9_7f4a_7c15 ^ u64::from(std::process::id()));
-    let mut tops: Vec<Child> = Vec::new();
-    let mut tops_done = 0;
-    let mut saw_coordinator = false;
-    let mut raw = Vec::new();
-    for n in 0..25 {
-        let (inst2, hold) = (instance.clone(), 20 + moments.next_ms(400));
-        raw.push(std::thread::spawn(move || raw_subscriber(&inst2, n, hold)));
-        tops.push(top(&instance));
-        std::thread::sleep(Duration::from_millis(moments.next_ms(300)));
-        loops.poll();
-        // At most three views at once.
-        while tops.len() >= 3 {
-            let out = tops.remove(0).wait_with_output().unwrap();
-            let text = String::from_utf8_lossy(&out.stdout).into_owned();
-            assert!(out.status.success(), "top: {}", String::from_utf8_lossy(&out.stderr));
-            saw_coordinator |= text.lines().any(|l| l.starts_with("coordinator") && !l.contains("not seen"));
-            tops_done += 1;
+    let mut blocks = MissBlocks::default();
+    let (mut tops_done, mut saw_coordinator, mut got) = (0, false, Vec::new());
+    let mut from = a0;
+    let mut next = 0;
+    for block in 0..16 {
+        let with = matches!(block % 4, 1 | 2);
+        if with {
+            // The k-th of the 8 B blocks takes its share of the 25 pairs.
+            let k = block / 2;
+            let share = 25 * (k + 1) / 8 - 25 * k / 8;
+            let mut tops: Vec<Child> = Vec::new();
+            let mut raw = Vec::new();
+            for _ in 0..share {
+                let (inst2, hold, n) = (instance.clone(), 20 + moments.next_ms(400), next);
+                next += 1;
+                raw.push(std::thread::spawn(move || raw_subscriber(&inst2, n, hold)));
+                tops.push(top(&instance));
+                std::thread::sleep(Duration::from_millis(moments.next_ms(300)));
+                loops.poll();
+                // At most three views at once.
+                while tops.len() >= 3 {
+                    saw_coordinator |= top_showed_coordinator(tops.remove(0));
+                    tops_done += 1;
+                }
+            }
+            for t in tops {
+                saw_coordinator |= top_showed_coordinator(t);
+                tops_done += 1;
+            }
+            got.extend(raw.into_iter().map(|h| h.join().unwrap()));
+        } else {
+            std::thread::sleep(Duration::from_secs(1));
         }
+        let to = loops.after(from[0].tick);
+        blocks.add(with, &from[0], &to[0]);
+        from = to;
     }
-    for t in tops {
-        let out = t.wait_with_output().unwrap();
-        assert!(out.status.success());
-        saw_coordinator |= String::from_utf8_lossy(&out.stdout).lines().any(|l| l.starts_with("coordinator"));
-        tops_done += 1;
-    }
-    let got: Vec<usize> = raw.into_iter().map(|h| h.join().unwrap()).collect();
-    assert_eq!(tops_done, 25);
+    assert_eq!((tops_done, got.len()), (25, 25));
     assert!(saw_coordinator, "top showed the coordinator through the relay");
     assert!(got.iter().all(|g| *g > 0), "every raw subscriber was served: {got:?}");
-    let b1 = loops.after(a1[0].tick);
 
     for (i, name) in ["coordinator", "servo-bridge", "contact-monitor"].iter().enumerate() {
         assert_eq!(
-            b1[i].loop_allocations, a0[i].loop_allocations,
+            from[i].loop_allocations, a0[i].loop_allocations,
             "{name}: no allocation in its ticks while 50 observers came and went"
         );
     }
     // Deadline misses: within the rate of the same run without observers (a join made
-    // inside a tick costs about a period, so 50 of them would show).
-    let rate_a = (a1[0].deadline_misses - a0[0].deadline_misses) as f64 / (a1[0].tick - a0[0].tick) as f64;
-    let ticks_b = (b1[0].tick - a1[0].tick) as f64;
-    let misses_b = (b1[0].deadline_misses - a1[0].deadline_misses) as f64;
-    let expected = rate_a * ticks_b;
-    let allowed = expected + 3.0 * expected.sqrt() + 10.0;
-    eprintln!(
-        "deadline misses: {} in {} ticks without observers, {misses_b} in {ticks_b} ticks with them (allowed {allowed:.1})",
-        a1[0].deadline_misses - a0[0].deadline_misses,
-        a1[0].tick - a0[0].tick
-    );
-    assert!(misses_b <= allowed, "{misses_b} misses with observers, {expected:.1} expected at the rate without");
+    // inside a tick costs about a period, so 50 of them would show in every B block).
+    blocks.assert_no_more_misses("50 observers");
 
     // The stack stops cleanly.
     // SAFETY: signalling a child process this test started.
@@ -180,4 +185,18 @@ fn fifty_observers_joining_and_leaving_add_no_allocation_to_any_control_tick() {
     use std::io::Read as _;
     run.stderr.take().unwrap().read_to_string(&mut err).unwrap();
     assert!(status.success(), "{err}");
+}
+
+#[test]
+fn the_rank_judgement_sees_a_load_in_every_block_and_not_a_burst_in_one() {
+    let quiet = [0.0, 0.5, 0.0, 4.0, 0.0, 0.1, 0.0, 0.9];
+    // One more miss per 1000 ticks in each block with the load: every one ranks on top.
+    let loaded: Vec<f64> = quiet.iter().map(|r| r + 5.0).collect();
+    assert!((rank_p_value(&loaded, &quiet) - 1.0 / 12870.0).abs() < 1e-12);
+    // A burst of the machine in one block with the load, the others like the quiet ones.
+    let burst = [0.0, 0.5, 0.0, 40.0, 0.0, 0.1, 0.0, 0.9];
+    assert!(rank_p_value(&burst, &quiet) > 0.1);
+    // The same figures on both sides: no evidence either way.
+    assert!(rank_p_value(&quiet, &quiet) > 0.4);
+    assert_eq!(rank_p_value(&[0.0; 8], &[0.0; 8]), 1.0);
 }

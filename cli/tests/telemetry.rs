@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{inst, repo, scenario, tmp, wavecrab};
+use common::{inst, repo, scenario, tmp, wavecrab, MissBlocks};
 use wavecrab_messages::ipc::{Stack, Sub};
 use wavecrab_messages::{process, Health, Setpoints, Topic, VERSION};
 
@@ -129,23 +129,18 @@ impl Healths {
         }
     }
 
+    /// A block of `ms` from the coordinator's health `from` on, into `blocks`; `from`
+    /// becomes its end.
+    fn block(&mut self, with: bool, from: &mut Health, blocks: &mut MissBlocks, ms: u64) {
+        std::thread::sleep(Duration::from_millis(ms));
+        let to = self.coordinator_past(from.tick);
+        blocks.add(with, from, &to);
+        *from = to;
+    }
+
     fn of(&self, p: u8) -> Health {
         self.last[p as usize].unwrap_or_default()
     }
-}
-
-/// Misses in `b` within the rate of window `a` (a join or a stall that reached the loop
-/// would cost periods, and show).
-fn misses_within_rate(a0: &Health, a1: &Health, b0: &Health, b1: &Health, what: &str) {
-    let rate = (a1.deadline_misses - a0.deadline_misses) as f64 / (a1.tick - a0.tick).max(1) as f64;
-    let expected = rate * (b1.tick - b0.tick) as f64;
-    let allowed = expected + 3.0 * expected.sqrt() + 10.0;
-    let got = (b1.deadline_misses - b0.deadline_misses) as f64;
-    eprintln!(
-        "{what}: {got} deadline misses in {} ticks, {expected:.1} expected (allowed {allowed:.1})",
-        b1.tick - b0.tick
-    );
-    assert!(got <= allowed, "{what}: {got} misses, {expected:.1} expected at the rate without it");
 }
 
 fn every_channel_with_its_schema_at_its_rate() {
@@ -156,14 +151,30 @@ fn every_channel_with_its_schema_at_its_rate() {
     let stack = Stack::open_with(&stack_run.instance, "telemetry-test", false).unwrap();
     let mut h = Healths::new(&stack);
     let a0 = h.coordinator_past(1500);
-    std::thread::sleep(Duration::from_secs(5));
-    let a1 = h.coordinator_past(a0.tick);
+    let url = format!("ws://{addr}");
+
+    // Deadline misses with a stalled client against the same run's without one, in blocks
+    // of 1.5 s: four times A, a stalled client (B B, from 1.5 s after it started), A.
+    let mut blocks = MissBlocks::default();
+    let mut from = a0;
+    for _ in 0..4 {
+        h.block(false, &mut from, &mut blocks, 1500);
+        let mut stalled = client(&[], &url, 5, &["stall"]).stdout(Stdio::null()).spawn().unwrap();
+        std::thread::sleep(Duration::from_millis(1500));
+        from = h.coordinator_past(from.tick);
+        h.block(true, &mut from, &mut blocks, 1500);
+        h.block(true, &mut from, &mut blocks, 1500);
+        let _ = stalled.wait();
+        from = h.coordinator_past(from.tick);
+        h.block(false, &mut from, &mut blocks, 1500);
+    }
+    blocks.assert_no_more_misses("a stalled client");
+    let a1 = h.coordinator_past(from.tick);
     let logger_dropped = h.of(process::LOGGER).dropped;
     let allocations = a1.loop_allocations;
 
     // A client that subscribes to everything and then stops reading, and beside it one that
     // checks every message against its channel's schema.
-    let url = format!("ws://{addr}");
     let mut stalled = client(&[], &url, 14, &["stall"]).stdout(Stdio::null()).spawn().unwrap();
     std::thread::sleep(Duration::from_secs(2));
     let out = client(&[], &url, 6, &["check"]).output().unwrap();
@@ -186,7 +197,6 @@ fn every_channel_with_its_schema_at_its_rate() {
     assert_eq!(r["mismatches"].as_array().unwrap().len(), 0, "{r}");
     let _ = stalled.wait();
     let b1 = h.coordinator_past(a1.tick);
-    misses_within_rate(&a0, &a1, &a1, &b1, "with a stalled and a reading client");
     assert_eq!(b1.loop_allocations, allocations, "the coordinator's ticks allocated nothing");
     assert_eq!(h.of(process::LOGGER).dropped, logger_dropped, "nothing lost on the control topics (recorded whole)");
 
@@ -194,11 +204,16 @@ fn every_channel_with_its_schema_at_its_rate() {
     let pid = common::pid_of(&stack_run.instance, "wavecrab-telemetry").expect("telemetry runs");
     // SAFETY: signalling a process of this test's own stack.
     unsafe { libc::kill(pid, libc::SIGKILL) };
-    let c0 = h.coordinator_past(b1.tick);
-    std::thread::sleep(Duration::from_secs(3));
-    let c1 = h.coordinator_past(c0.tick + 500);
-    misses_within_rate(&a0, &a1, &c0, &c1, "after kill -9 of the telemetry service");
-    assert_eq!(c1.loop_allocations, allocations);
+    // The walk goes on as before: 8 blocks of 0.75 s after the kill against the 8 without a
+    // client before it.
+    let mut from = h.coordinator_past(b1.tick);
+    let mut after = MissBlocks { without: blocks.without.clone(), with: Vec::new() };
+    for _ in 0..8 {
+        h.block(true, &mut from, &mut after, 750);
+    }
+    after.assert_no_more_misses("after kill -9 of the telemetry service");
+    assert_eq!(from.loop_allocations, allocations);
+    assert_eq!(from.ipc_errors, b1.ipc_errors, "no IPC call of the coordinator failed");
     assert!(TcpStream::connect(&addr).is_err(), "the killed service no longer listens");
     stack_run.stop();
 }

@@ -113,3 +113,76 @@ pub fn same_results(a: &Value, b: &Value, tol_mm: f64) {
         assert!((x["stroke_mm"].as_f64().unwrap() - y["stroke_mm"].as_f64().unwrap()).abs() < tol_mm, "{x} vs {y}");
     }
 }
+
+/// The coordinator's deadline misses in blocks of one run, each block with or without the
+/// load under test (observers, a stalled client). A shared VM misses ticks in bursts that
+/// come and go by themselves (0 to 47 misses in 6 s windows of one quiet run), so one
+/// window before against one window after judges the machine, not the load: the blocks
+/// alternate (A B B A …) and are compared by their ranks.
+#[derive(Default)]
+pub struct MissBlocks {
+    /// Misses per 1000 ticks of each block without the load.
+    pub without: Vec<f64>,
+    /// The same with it.
+    pub with: Vec<f64>,
+}
+
+impl MissBlocks {
+    /// Adds a block between two health samples of the coordinator.
+    pub fn add(&mut self, with: bool, from: &wavecrab_messages::Health, to: &wavecrab_messages::Health) {
+        let ticks = (to.tick - from.tick).max(1) as f64;
+        let rate = (to.deadline_misses - from.deadline_misses) as f64 * 1000.0 / ticks;
+        if with {
+            self.with.push(rate)
+        } else {
+            self.without.push(rate)
+        }
+    }
+
+    /// The load did not raise the miss rate: the blocks with it do not rank above those
+    /// without it (one-sided Mann-Whitney test, exact over every labelling of the blocks,
+    /// p below 0.001 fails). A join or a stall that reached the control loop costs it
+    /// periods in every block with the load, and ranks them all on top (p = 1/12870 for 8
+    /// and 8 blocks); a burst of the machine lands in either kind.
+    pub fn assert_no_more_misses(&self, what: &str) {
+        let p = rank_p_value(&self.with, &self.without);
+        eprintln!(
+            "{what}: deadline misses per 1000 ticks, blocks without: {:.2?}, with: {:.2?}: p = {p:.5}",
+            self.without, self.with
+        );
+        assert!(
+            p >= 0.001,
+            "{what}: the blocks with it miss more ticks than those without (p = {p:.5}): without {:.2?}, with {:.2?}",
+            self.without,
+            self.with
+        );
+    }
+}
+
+/// One-sided exact p-value that `hi` ranks above `lo`: the share of the ways to pick
+/// `hi.len()` of all the values whose rank sum (midranks for ties) is at least `hi`'s.
+pub fn rank_p_value(hi: &[f64], lo: &[f64]) -> f64 {
+    let all: Vec<f64> = hi.iter().chain(lo).copied().collect();
+    // Twice the midrank of each value, an integer.
+    let rank2 = |v: f64| -> usize {
+        let below = all.iter().filter(|x| **x < v).count();
+        let equal = all.iter().filter(|x| **x == v).count();
+        2 * below + equal + 1
+    };
+    let ranks: Vec<usize> = all.iter().map(|v| rank2(*v)).collect();
+    let observed: usize = hi.iter().map(|v| rank2(*v)).sum();
+    let k = hi.len();
+    let max_sum: usize = ranks.iter().sum();
+    // ways[j][s]: subsets of j values whose doubled rank sum is s.
+    let mut ways = vec![vec![0f64; max_sum + 1]; k + 1];
+    ways[0][0] = 1.0;
+    for r in &ranks {
+        for j in (1..=k).rev() {
+            for s in (*r..=max_sum).rev() {
+                ways[j][s] += ways[j - 1][s - r];
+            }
+        }
+    }
+    let total: f64 = ways[k].iter().sum();
+    ways[k][observed..].iter().sum::<f64>() / total
+}
