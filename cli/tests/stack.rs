@@ -431,6 +431,11 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     let err = String::from_utf8_lossy(&outside.stderr);
     assert_eq!(outside.status.code(), Some(1), "{err}");
     assert!(err.contains("at 30 deg the stroke 500.000 mm leaves the working area"), "{err}");
+    // At 20 deg the stroke fits, but the gait would tip: refused with the angles it walks at.
+    let tips = wavecrab().args(["ctl", "--instance", instance, "crab-angle", "20"]).output().unwrap();
+    let err = String::from_utf8_lossy(&tips.stderr);
+    assert_eq!(tips.status.code(), Some(1), "{err}");
+    assert!(err.contains("not statically stable") && err.contains("walks from -8.1 to 8.1 deg"), "{err}");
     let stable = wavecrab().args(["ctl", "--instance", instance, "crab-angle", "2"]).output().unwrap();
     let err = String::from_utf8_lossy(&stable.stderr);
     assert_eq!(stable.status.code(), Some(1), "{err}");

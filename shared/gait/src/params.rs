@@ -176,10 +176,40 @@ impl GaitParams {
         if m <= 0.0 {
             let at = if lifting { format!("fs{leg}") } else { format!("ft{leg}") };
             return Err(format!(
-                "at {deg} deg the wave gait is not statically stable: on flat ground its longitudinal stability margin falls to {m:.3} mm (at {at})"
+                "at {deg} deg the wave gait is not statically stable: its flat-ground LSM falls to {m:.1} mm (at {at}){}",
+                self.stable_range_text()
             ));
         }
         Ok(m)
+    }
+
+    /// The crab angles around straight ahead (0) at which this robot walks with this stroke,
+    /// degrees, found in steps of 0.1°: the stroke fits the working area (eq 4) and the flat-
+    /// ground LSM of the wave gait stays above 0. `None` when 0 itself fails.
+    ///
+    /// The wave gait's lift-off order is fixed, so a crab angle beyond the direction of a
+    /// support diagonal (atan(P_y / P_x) for a quadruped, legs 1 and 4 through the centre of
+    /// gravity) puts the centre outside the three-leg support when the diagonal's third leg
+    /// lifts: the margin jumps below 0 there rather than shrinking to it.
+    pub fn stable_crab_range_deg(&self) -> Option<(f64, f64)> {
+        let walks = |deg: f64| {
+            let alpha = geometry::normalise_angle(deg.to_radians());
+            self.stroke_mm <= geometry::stroke_of_area(alpha, Vec2::from(self.working_area_mm)) + 1e-9
+                && crate::Gait::new(Self { crab_angle_rad: alpha, ..*self }).flat_min_lsm().0 > 0.0
+        };
+        if !walks(0.0) {
+            return None;
+        }
+        let edge = |sign: f64| (1..=900).map(|k| sign * f64::from(k) / 10.0).take_while(|d| walks(*d)).last();
+        Some((edge(-1.0).unwrap_or(0.0), edge(1.0).unwrap_or(0.0)))
+    }
+
+    /// "; stable from A to B deg" for a refusal, or nothing when no range is found.
+    fn stable_range_text(&self) -> String {
+        match self.stable_crab_range_deg() {
+            Some((lo, hi)) => format!("; this robot walks from {lo:.1} to {hi:.1} deg"),
+            None => String::new(),
+        }
     }
 
     /// Half the number of legs, n.
@@ -354,7 +384,12 @@ impl GaitParams {
                 span,
                 key,
                 format!(
-                    "the wave gait is not statically stable: on flat ground its longitudinal stability margin falls to {m:.3} mm (at {at}); raise duty-factor or reduce the crab angle"
+                    "the wave gait is not statically stable: on flat ground its longitudinal stability margin falls to {m:.3} mm (at {at}); raise duty-factor or reduce the crab angle{}",
+                    if raw.crab_angle_deg.is_some() {
+                        Self { crab_angle_rad: 0.0, ..params }.stable_range_text()
+                    } else {
+                        String::new()
+                    }
                 ),
             );
             return Err(ConfigErrors(v.errors));
@@ -492,6 +527,27 @@ mod tests {
         let e = p450.check_crab_angle(-24.0).unwrap_err();
         assert!(e.contains("not statically stable") && file.to_string().contains("not statically stable"), "{e}");
         assert!(p.check_crab_angle(f64::NAN).unwrap_err().contains("finite"));
+    }
+
+    #[test]
+    fn the_paper_robot_crabs_only_up_to_its_support_diagonal() {
+        // P = [700, 100]: legs 1 and 4 lie on a line through the centre at atan(100/700) =
+        // 8.13 deg. Up to there the Section 7 margin holds; beyond it the gait tips.
+        let p = GaitParams::section7();
+        let (lo, hi) = p.stable_crab_range_deg().unwrap();
+        let diagonal = (100.0f64 / 700.0).atan().to_degrees();
+        assert!((hi - diagonal).abs() < 0.1 && (lo + diagonal).abs() < 0.1, "{lo} {hi} vs {diagonal}");
+        assert!(p.check_crab_angle(8.0).is_ok());
+        let e = p.check_crab_angle(20.0).unwrap_err();
+        assert!(e.contains("walks from -8.1 to 8.1 deg"), "{e}");
+        // The whole refusal fits a command reply.
+        assert!(format!("crab angle refused: {e}").len() <= 192, "{e}");
+        // A wider robot crabs further: its diagonal is at atan(500/700) = 35.5 deg.
+        let wide =
+            GaitParams::from_toml_str("[gait]\npitch-mm = [700.0, 500.0]\nstroke-mm = 300.0\n", "w.toml").unwrap();
+        let (_, hi) = wide.stable_crab_range_deg().unwrap();
+        assert!(hi > 30.0, "{hi}");
+        assert!(wide.check_crab_angle(30.0).is_ok());
     }
 
     #[test]
