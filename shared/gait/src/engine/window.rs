@@ -142,7 +142,7 @@ impl Engine {
             stats: EngineStats::default(),
         };
         let c = e.committed;
-        e.fill(&c, 0.0);
+        fill(&mut e.out, e.gait.legs, &c, 0.0);
         debug_assert_eq!(e.out.setpoints_mm, initial_pose(params));
         e
     }
@@ -278,8 +278,7 @@ impl Engine {
         self.scratch.clear();
         let pending = &self.pending[..self.pending_len];
         self.present.advance(t_now, f64::INFINITY, pending, &mut used, &mut self.scratch);
-        let now = self.present;
-        self.fill(&now, t_now);
+        fill(&mut self.out, self.gait.legs, &self.present, t_now);
         // The gait's mode, stroke and period are decisions: publish the committed ones, so a
         // touch-down awaiting its report never shows as a one-tick hollow control.
         let c = &self.committed;
@@ -289,12 +288,14 @@ impl Engine {
         self.out.tick = self.tick;
         &self.out
     }
+}
 
-    fn fill(&mut self, core: &Core, t: f64) {
-        let o = &mut self.out;
+/// The output of `legs` legs at time `t` of `core` (the present), into `o`.
+fn fill(o: &mut TickOutput, legs: usize, core: &Core, t: f64) {
+    {
         o.t_s = t;
         o.gait_time = core.gait_time_at(t);
-        for i in 0..self.gait.legs {
+        for i in 0..legs {
             o.setpoints_mm[i] = core.foot(i, t);
             o.leg_state[i] = core.leg_state(i);
             o.local_phase[i] = core.local_phase(i, t);
