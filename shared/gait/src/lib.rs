@@ -41,5 +41,5 @@ pub use engine::{
 pub use gait::Gait;
 pub use geometry::{Vec2, Vec3};
 pub use params::{BasePlane, GaitParams, RawGait, SpeedError};
-pub use reposition::{RepositionError, RepositionPlan, Walk};
+pub use reposition::{CrabChange, CrabChangeError, RepositionError, RepositionPlan, Walk};
 pub use sensor::SensorModel;

@@ -114,3 +114,50 @@ fn a_walk_up_stairs_with_altitude_control_allocates_nothing() {
     assert!(controls >= 4, "the stairs call for controls, saw {controls}");
     assert_eq!(allocs, 0, "heap allocations inside the control loop");
 }
+
+#[test]
+fn a_crab_angle_change_on_the_simulated_robot_allocates_nothing_and_lands_on_time() {
+    // The feet find real ground (the plant's contacts, not assumed): stop, reposition to
+    // the 5 deg pose, walk on; from the request on, this thread allocates nothing.
+    let params = GaitParams::section7();
+    let mut walk = wavecrab_gait::Walk::new(params, 1000.0, 1, None).unwrap();
+    let gait = *walk.engine().gait();
+    // Feet that follow their setpoints within the axis speed limits (as the Section 7 runs).
+    let limits = PlantLimits { vxy_max_mm_s: 100.0, vz_max_mm_s: 50.0, accel_max_mm_s2: None };
+    let start = walk.output().setpoints_mm;
+    let mut plant = Plant::new(&gait, Terrain::flat(120.0), limits, &start[..4]);
+    let dt = walk.engine().dt_s();
+    let mut contacts = wavecrab_sim::plant::Contacts::default();
+    let mut step = |walk: &mut wavecrab_gait::Walk, contacts: &mut wavecrab_sim::plant::Contacts| {
+        let out = *walk.step(contacts.as_slice());
+        *contacts = plant.step(out.t_s - dt, dt, &out.setpoints_mm[..4]);
+        out
+    };
+    let mut holes_before = 0;
+    while walk.output().gait_time < 1.3 {
+        let out = step(&mut walk, &mut contacts);
+        holes_before +=
+            out.events.as_slice().iter().filter(|e| matches!(e.kind, wavecrab_gait::EventKind::NoContact)).count();
+    }
+    assert_eq!(holes_before, 0, "flat ground");
+    let before = ALLOCS.load(Ordering::SeqCst);
+    COUNTING.with(|c| c.set(true));
+    walk.request_crab_angle(5.0).unwrap();
+    let (mut repositioned, mut walked_after, mut holes) = (false, 0u64, 0);
+    for _ in 0..400_000 {
+        let out = step(&mut walk, &mut contacts);
+        repositioned |= out.mode == wavecrab_gait::GaitMode::Repositioning;
+        if repositioned && out.mode == wavecrab_gait::GaitMode::Walking {
+            walked_after += 1;
+        }
+        holes += out.events.as_slice().iter().filter(|e| matches!(e.kind, wavecrab_gait::EventKind::NoContact)).count();
+        if walked_after > 2 * (params.period_s * 1000.0) as u64 {
+            break;
+        }
+    }
+    COUNTING.with(|c| c.set(false));
+    assert_eq!(ALLOCS.load(Ordering::SeqCst) - before, 0, "heap allocations across the change");
+    assert!(repositioned && walked_after > 0, "stopped, repositioned, walked on");
+    assert_eq!(walk.engine().gait().p.crab_angle_rad, 5f64.to_radians());
+    assert_eq!(holes, 0, "on flat ground every transfer at the new angle finds the ground on time");
+}

@@ -185,6 +185,17 @@ impl Engine {
         self.rebuild_present = true;
     }
 
+    /// Whether a transfer without a contact report is taken as an on-time touch-down
+    /// ([`Engine::assume_ground`]).
+    pub fn assumes_ground(&self) -> bool {
+        self.committed.assume_ground
+    }
+
+    /// Whether the gait holds in a four-leg stance after an operator stop.
+    pub fn halted_by_operator(&self) -> bool {
+        matches!(self.committed.mode, Mode::Halted(StopReason::Operator))
+    }
+
     /// Resumes after an operator stop; false (and nothing changes) when the gait is not
     /// stopped by the operator.
     pub fn request_start(&mut self) -> bool {
