@@ -31,6 +31,7 @@ pub mod reposition;
 pub mod sensor;
 pub mod stability;
 pub mod timing;
+pub mod walk;
 
 /// Most legs a gait may have (2n ≤ 8).
 pub const MAX_LEGS: usize = 8;
@@ -41,5 +42,6 @@ pub use engine::{
 pub use gait::Gait;
 pub use geometry::{Vec2, Vec3};
 pub use params::{BasePlane, GaitParams, RawGait, SpeedError};
-pub use reposition::{CrabChange, CrabChangeError, RepositionError, RepositionPlan, Walk};
+pub use reposition::{RepositionError, RepositionPlan};
 pub use sensor::SensorModel;
+pub use walk::{CrabChange, CrabChangeError, Walk};
