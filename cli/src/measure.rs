@@ -62,6 +62,9 @@ pub struct LiveMeter {
     waiting: VecDeque<Feedback>,
     prev: Option<(u64, f64, [Vec3; MAX_LEGS], [u8; MAX_LEGS])>,
     body_mm: Vec3,
+    /// The body's path along its direction of travel (each stretch along the crab angle
+    /// then in force), mm.
+    along_mm: f64,
     gaps: u64,
     series: Series,
 }
@@ -81,6 +84,7 @@ impl LiveMeter {
             waiting: VecDeque::new(),
             prev: None,
             body_mm: Vec3::zeros(),
+            along_mm: 0.0,
             gaps: 0,
             series: Series::default(),
         }
@@ -101,12 +105,13 @@ impl LiveMeter {
         for i in 0..legs {
             if sp.leg_state[i] == SUPPORT && self.last_state[i] != SUPPORT {
                 let f = sp.foot_mm[i];
-                let (x, y) = (f.x + self.dir.x * sp.travel_mm, f.y + self.dir.y * sp.travel_mm);
+                let (x, y) = (f.x + sp.body_xy_mm[0], f.y + sp.body_xy_mm[1]);
                 let ground = |x: f64, y: f64| self.ground_z0_mm + self.terrain.ground.height_mm(x, y);
                 self.series.foothold(error_to_surface(ground, x, y, f.z + sp.body_z_mm));
             }
         }
         self.last_state = sp.leg_state;
+        self.dir = geometry::direction(sp.crab_angle_rad);
         if self.states.len() == STATES_KEPT {
             self.states.pop_front();
         }
@@ -211,7 +216,9 @@ impl LiveMeter {
                     }
                 }
                 if n > 0 {
-                    self.body_mm -= moved / n as f64;
+                    let step = moved / n as f64;
+                    self.body_mm -= step;
+                    self.along_mm -= step.x * self.dir.x + step.y * self.dir.y;
                 } else {
                     self.gaps += 1;
                 }
@@ -221,7 +228,7 @@ impl LiveMeter {
         }
         self.prev = Some((k, t, feet, state));
         let b = self.body_mm;
-        self.series.body(t, b.x * self.dir.x + b.y * self.dir.y, b.z, plane.z_at(b.xy()));
+        self.series.body(t, self.along_mm, b.z, plane.z_at(b.xy()));
         let stance_walking = mode == WALKING && (0..legs).all(|i| state[i] == SUPPORT);
         if let Some(index) = self.series.cycle_end(gait_time, stance_walking) {
             if let Some(p) = Plane::fit(&feet[..legs]) {

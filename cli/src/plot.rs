@@ -39,7 +39,6 @@ const LEG_COLORS: [RGBColor; 8] = [
 struct Data {
     name: String,
     legs: usize,
-    crab_angle_rad: f64,
     /// Depth of the base plane below the body, mm (heights are drawn relative to it).
     base_height_mm: f64,
     setpoints: Vec<Setpoints>,
@@ -318,19 +317,19 @@ struct Foothold {
 }
 
 fn footholds(d: &Data) -> Vec<Foothold> {
-    let travel_at = |tick: u64| -> f64 {
+    // Where the body stood in the world at a tick (the setpoints' world position).
+    let body_at = |tick: u64| -> [f64; 2] {
         let i = d.setpoints.partition_point(|s| s.tick < tick);
-        d.setpoints.get(i.min(d.setpoints.len().saturating_sub(1))).map(|s| s.travel_mm).unwrap_or(0.0)
+        d.setpoints.get(i.min(d.setpoints.len().saturating_sub(1))).map(|s| s.body_xy_mm).unwrap_or([0.0; 2])
     };
-    let (cos, sin) = (d.crab_angle_rad.cos(), d.crab_angle_rad.sin());
     let mut out = Vec::new();
     for b in &d.contacts {
         for e in &b.events[..(b.count as usize).min(b.events.len())] {
-            let travel = travel_at(b.tick);
+            let body = body_at(b.tick);
             out.push(Foothold {
                 leg: e.leg,
-                x_mm: e.pos_mm.x + travel * cos,
-                y_mm: e.pos_mm.y + travel * sin,
+                x_mm: e.pos_mm.x + body[0],
+                y_mm: e.pos_mm.y + body[1],
                 // Relative to the base plane: the heights scenario files give.
                 z_mm: e.pos_mm.z + d.base_height_mm,
                 hole: e.kind == contact_kind::NO_CONTACT,
@@ -414,7 +413,6 @@ fn data(rec: &Recording) -> anyhow::Result<Data> {
         Scenario::from_toml_str(&h.scenario_toml, "header scenario").ok()
     };
     let params = scenario.as_ref().map(|s| s.params);
-    let crab_angle_rad = params.map_or(0.0, |p| p.crab_angle_rad);
     let base_height_mm = params.map_or(wavecrab_gait::GaitParams::section7().base_height_mm, |p| p.base_height_mm);
     // The first coordinator run (a restart begins another, with its own ticks).
     let runs = crate::replay::runs(rec)?;
@@ -430,7 +428,6 @@ fn data(rec: &Recording) -> anyhow::Result<Data> {
     Ok(Data {
         name: h.scenario_name.clone(),
         legs,
-        crab_angle_rad,
         base_height_mm,
         setpoints,
         feedback: rec.decode("feedback")?,

@@ -229,9 +229,12 @@ pub fn check(rec: &Recording, run: u64) -> Outcome {
                     walk.engine_mut().request_start();
                 }
                 command_kind::STOP => walk.engine_mut().request_stop(),
-                command_kind::ASSUME_GROUND => walk.engine_mut().assume_ground(value != 0.0),
+                command_kind::ASSUME_GROUND => walk.assume_ground(value != 0.0),
                 command_kind::SET_SPEED => {
                     let _ = walk.engine_mut().request_speed(value);
+                }
+                command_kind::SET_CRAB_ANGLE => {
+                    let _ = walk.request_crab_angle(value);
                 }
                 k => bail!("tick {}: unknown command kind {k} in the recording", sp.tick),
             }

@@ -2,7 +2,7 @@
 //! iceoryx2 shared memory. Each test uses its own instance, so they run in parallel.
 
 use std::path::{Path, PathBuf};
-use std::process::Output;
+use std::process::{Output, Stdio};
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
@@ -425,21 +425,16 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     assert_eq!(rejected.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&rejected.stderr).contains("eq 8"));
     // A crab angle is refused with its reason, the scenario file's own: at 30 deg this
-    // robot's 500 mm stroke leaves its working area; at 2 deg it would walk, but a change
-    // while walking is not built yet.
+    // robot's 500 mm stroke leaves its working area; at 20 deg it fits, but the gait would
+    // tip: refused with the angles it walks at.
     let outside = wavecrab().args(["ctl", "--instance", instance, "crab-angle", "30"]).output().unwrap();
     let err = String::from_utf8_lossy(&outside.stderr);
     assert_eq!(outside.status.code(), Some(1), "{err}");
     assert!(err.contains("at 30 deg the stroke 500.000 mm leaves the working area"), "{err}");
-    // At 20 deg the stroke fits, but the gait would tip: refused with the angles it walks at.
     let tips = wavecrab().args(["ctl", "--instance", instance, "crab-angle", "20"]).output().unwrap();
     let err = String::from_utf8_lossy(&tips.stderr);
     assert_eq!(tips.status.code(), Some(1), "{err}");
     assert!(err.contains("not statically stable") && err.contains("walks from -8.1 to 8.1 deg"), "{err}");
-    let stable = wavecrab().args(["ctl", "--instance", instance, "crab-angle", "2"]).output().unwrap();
-    let err = String::from_utf8_lossy(&stable.stderr);
-    assert_eq!(stable.status.code(), Some(1), "{err}");
-    assert!(err.contains("2 deg is statically stable") && err.contains("not built yet"), "{err}");
     assert!(child.wait().unwrap().success());
     let v: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["summary"]["stop"], "operator");
@@ -464,6 +459,75 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
     let last = samples(&rec, "setpoints").pop().unwrap();
     assert_eq!(last["mode"], 3, "halted");
     assert_eq!(last["leg_state"].as_array().unwrap()[..4], [0, 0, 0, 0], "all four legs on the ground");
+}
+
+/// `ctl crab-angle` while walking: the robot stops at a four-leg stance, moves its feet to
+/// the new angle's pose one at a time, and walks on along the new direction, statically
+/// stable throughout; the recording replays identically.
+#[test]
+fn a_crab_angle_change_while_walking_stops_repositions_and_walks_on() {
+    let instance = &inst("t-crab");
+    let json = tmp("t-crab.json");
+    let rec = tmp("t-crab.mcap");
+    let mut child = wavecrab()
+        .args(["run", "--no-rt", "--time-scale", "20", "--cycles", "2", "--instance", instance, "--json"])
+        .arg(&json)
+        .arg("--record")
+        .arg(&rec)
+        .arg("--scenario")
+        .arg(scenario("flat"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let start = Instant::now();
+    let reply = loop {
+        let out = wavecrab().args(["ctl", "--instance", instance, "crab-angle", "5"]).output().unwrap();
+        if out.status.success() {
+            break String::from_utf8_lossy(&out.stdout).into_owned();
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "no coordinator: {}", String::from_utf8_lossy(&out.stderr));
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    assert!(reply.contains("stopping at the next four-leg stance"), "{reply}");
+    assert!(child.wait().unwrap().success());
+
+    let sps = samples(&rec, "setpoints");
+    let alpha = 5f64.to_radians();
+    let f = |v: &Value, k: &str| v[k].as_f64().unwrap();
+    let modes: Vec<u64> = sps.iter().map(|s| s["mode"].as_u64().unwrap()).collect();
+    let halt = modes.iter().rposition(|m| *m == 3).expect("halted at a stance");
+    let first_reposition = halt + 1;
+    assert_eq!(modes[first_reposition], 4, "repositions after the stance: {:?}", &modes[halt..halt + 3]);
+    let resumed = first_reposition + modes[first_reposition..].iter().position(|m| *m == 0).expect("walks on");
+    assert!(modes[first_reposition..resumed].iter().all(|m| *m == 4));
+    assert!(sps[..=halt].iter().all(|s| f(s, "crab_angle_rad") == 0.0));
+    assert!(sps[resumed..].iter().all(|s| (f(s, "crab_angle_rad") - alpha).abs() < 1e-12));
+    // Statically stable at every tick: at least three feet down, the body's centre inside.
+    let mut last_travel = 0.0;
+    for s in &sps {
+        let state = s["leg_state"].as_array().unwrap();
+        let feet: Vec<wavecrab_gait::Vec2> = (0..4)
+            .filter(|&i| state[i] == 0)
+            .map(|i| wavecrab_gait::Vec2::new(f(&s["foot_mm"][i], "x"), f(&s["foot_mm"][i], "y")))
+            .collect();
+        let margin = wavecrab_gait::reposition::static_margin(&feet);
+        assert!(margin > 0.0, "tick {}: static margin {margin} with feet {feet:?}", s["tick"]);
+        assert!(f(s, "travel_mm") >= last_travel - 1e-9, "the travel goes on");
+        last_travel = f(s, "travel_mm");
+    }
+    // The body travels along 5 deg from the resumption on, and not before the stance.
+    let xy = |s: &Value| (s["body_xy_mm"][0].as_f64().unwrap(), s["body_xy_mm"][1].as_f64().unwrap());
+    let ((x0, y0), (x1, y1)) = (xy(&sps[resumed]), xy(sps.last().unwrap()));
+    assert!(x1 - x0 > 100.0, "walked on: {x0} -> {x1}");
+    assert!(((y1 - y0).atan2(x1 - x0) - alpha).abs() < 1e-6, "direction {}", (y1 - y0).atan2(x1 - x0).to_degrees());
+    assert!(xy(&sps[halt]).1.abs() < 1e-9, "straight ahead before the change");
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let events = v["events"].as_array().unwrap();
+    assert!(!events.iter().any(|e| e["kind"] == "no_contact"), "every foot found the flat ground on time");
+    let (code, out) = replay(&rec, &["--check"]);
+    assert_eq!(code, Some(0), "{out}");
+    assert!(out.contains("identical:"), "{out}");
 }
 
 /// The only test on the default instance: `run`, `top` and `ctl` agree on it without

@@ -97,6 +97,8 @@ enum Apply {
     Start,
     Stop,
     Speed(f64),
+    /// Degrees.
+    CrabAngle(f64),
 }
 
 fn run(args: Args) -> anyhow::Result<ExitCode> {
@@ -310,6 +312,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let feedback_timeout_ticks =
         args.feedback_timeout_periods.max((0.1 * args.tick_hz * args.time_scale).ceil() as u64);
     let mut fault_stopped = false;
+    let mut crab_failure_reported = false;
     let mut operator_stopped = false;
     // An IPC call of the loop failed (counted): the gait stops at the next four-leg stance and
     // stays stopped until the coordinator is restarted; the loop goes on (the bridge keeps
@@ -450,6 +453,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                     let _ = walk.engine_mut().request_speed(v);
                     (command_kind::SET_SPEED, v)
                 }
+                Apply::CrabAngle(deg) => {
+                    // Checked by the command server already (the same check).
+                    let _ = walk.request_crab_angle(deg);
+                    crab_failure_reported = false;
+                    (command_kind::SET_CRAB_ANGLE, deg)
+                }
             };
             applied.0[n_applied] = kind;
             applied.1[n_applied] = value;
@@ -472,7 +481,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if let (Some(why), true) = (stop_for, room) {
             ipc_stopped |= why == reason::IPC_FAILED;
             fault_stopped = true;
-            walk.engine_mut().assume_ground(true);
+            walk.assume_ground(true);
             walk.engine_mut().request_stop();
             applied.0[n_applied] = command_kind::ASSUME_GROUND;
             applied.1[n_applied] = 1.0;
@@ -482,7 +491,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             heartbeat.set_reason(why);
         } else if stop_for.is_none() && watch_feedback && !silent && fault_stopped && !ipc_stopped && room {
             fault_stopped = false;
-            walk.engine_mut().assume_ground(false);
+            walk.assume_ground(false);
             applied.0[n_applied] = command_kind::ASSUME_GROUND;
             applied.1[n_applied] = 0.0;
             n_applied += 1;
@@ -498,7 +507,18 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if tick == warmup_ticks {
             alloc_count::start_counting_this_thread();
         }
-        let out = walk.step(&inputs[..n]);
+        walk.step(&inputs[..n]);
+        if let wavecrab_gait::CrabChange::Failed(alpha, e) = walk.crab_change() {
+            // Once per refused change (an exceptional path, like an IPC failure).
+            if !crab_failure_reported {
+                tracing::warn!(
+                    "crab angle {:.1} deg not carried out: {e}; holding in the stance (ctl start walks on at the old angle)",
+                    alpha.to_degrees()
+                );
+                crab_failure_reported = true;
+            }
+        }
+        let out = walk.output();
         tick = out.tick;
         let mut sp = Setpoints::from_output(out);
         sp.run_id = run_id;
@@ -517,7 +537,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             && (args.end_cycles.is_some_and(|c| out.gait_time > c)
                 || args.end_time_s.is_some_and(|t| out.t_s >= t)
                 || ((args.end_cycles.is_some() || args.end_time_s.is_some())
-                    && out.mode == wavecrab_gait::GaitMode::Halted))
+                    && out.mode == wavecrab_gait::GaitMode::Halted
+                    && !matches!(walk.crab_change(), wavecrab_gait::CrabChange::Pending(_))))
         {
             end_tick = Some(tick + latency as u64);
         }
@@ -699,11 +720,12 @@ fn serve_commands(
                     },
                     command_kind::SET_CRAB_ANGLE => match params.check_crab_angle(c.value) {
                         Err(e) => CommandReply::new(false, &format!("crab angle refused: {e}")),
-                        Ok(m) => CommandReply::new(
-                            false,
+                        Ok(m) => send(
+                            &tx,
+                            Apply::CrabAngle(c.value),
                             &format!(
-                                "{} deg is statically stable for this robot (flat-ground LSM at least {m:.1} mm), but changing the crab angle while walking is not built yet: stop, then restart the coordinator with crab-angle-deg = {}",
-                                c.value, c.value
+                                "crab angle {} deg (flat-ground LSM at least {m:.1} mm): stopping at the next four-leg stance, then the feet move to its pose one at a time and the gait walks on",
+                                c.value
                             ),
                         ),
                     },

@@ -81,11 +81,10 @@ impl Footholds {
     }
 }
 
-/// Where the body is in the world frame, mm: the distance walked along the crab direction,
-/// and its height above its start.
-pub fn body_offset_mm(g: &Geometry, sp: &Setpoints) -> [f64; 3] {
-    let d = geometry::direction(g.crab_angle_rad);
-    [sp.travel_mm * d.x, sp.travel_mm * d.y, sp.body_z_mm]
+/// Where the body is in the world frame, mm (the setpoints' world position of the body
+/// origin: along each crab direction walked, and its height above its start).
+pub fn body_offset_mm(_g: &Geometry, sp: &Setpoints) -> [f64; 3] {
+    [sp.body_xy_mm[0], sp.body_xy_mm[1], sp.body_z_mm]
 }
 
 const SUPPORT: Color = Color { r: 0.20, g: 0.70, b: 0.30, a: 1.0 };
@@ -237,7 +236,14 @@ mod tests {
         let params = GaitParams::section7();
         let g = Geometry::of(&params);
         let pose = wavecrab_gait::engine::initial_pose(params);
-        let mut sp = Setpoints { legs: 4, tick: 42, travel_mm: 100.0, lsm_mm: 12.5, ..Setpoints::default() };
+        let mut sp = Setpoints {
+            legs: 4,
+            tick: 42,
+            travel_mm: 100.0,
+            body_xy_mm: [100.0, 0.0],
+            lsm_mm: 12.5,
+            ..Setpoints::default()
+        };
         for i in 0..4 {
             sp.foot_mm[i] = pose[i].into();
         }

@@ -69,6 +69,9 @@ pub struct Walk {
     offset_s: f64,
     /// Travel of the segments before this one, mm.
     travel_offset_mm: f64,
+    /// Where the body was in the world (the walk's start frame) when this segment began:
+    /// the segment's engine counts its world frame from there, mm.
+    origin_mm: Vec3,
     tick_hz: f64,
     latency_ticks: u32,
     /// Body speed of the last walking tick (an operator's speed carries over a change).
@@ -107,6 +110,7 @@ impl Walk {
             segment_tick: 0,
             offset_s,
             travel_offset_mm: 0.0,
+            origin_mm: Vec3::zeros(),
             tick_hz,
             latency_ticks,
             walking_speed_mm_s: params.speed_mm_s,
@@ -126,6 +130,15 @@ impl Walk {
             self.engine.request_stop();
         }
         Ok(())
+    }
+
+    /// [`Engine::assume_ground`]; going blind (on) also drops a crab-angle change that is
+    /// still pending: the feet are never repositioned without feedback.
+    pub fn assume_ground(&mut self, on: bool) {
+        self.engine.assume_ground(on);
+        if on && matches!(self.crab, CrabChange::Pending(_)) {
+            self.crab = CrabChange::None;
+        }
     }
 
     /// Where the last crab-angle change stands.
@@ -156,6 +169,7 @@ impl Walk {
             let _ = engine.request_speed(self.walking_speed_mm_s);
         }
         self.travel_offset_mm = self.out.travel_mm;
+        self.origin_mm = Vec3::new(self.out.body_xy_mm[0], self.out.body_xy_mm[1], self.out.body_z_mm);
         self.engine = engine;
         self.plan = plan;
         self.segment_tick = self.tick;
@@ -231,6 +245,13 @@ impl Walk {
         out.tick += self.segment_tick + r;
         out.t_s += self.offset_s;
         out.travel_mm += self.travel_offset_mm;
+        // The segment's world frame is the walk's, moved to where the body stood when it
+        // began (the body does not turn: only its direction of travel does).
+        let o = self.origin_mm;
+        out.body_xy_mm = [out.body_xy_mm[0] + o.x, out.body_xy_mm[1] + o.y];
+        out.body_z_mm += o.z;
+        let g = out.base_plane.grad;
+        out.base_plane.z0_mm += o.z - g[0] * o.x - g[1] * o.y;
         for e in out.events.as_mut_slice() {
             e.t_s += self.offset_s;
         }

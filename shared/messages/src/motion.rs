@@ -43,8 +43,15 @@ pub struct Setpoints {
     pub speed_mm_s: f64,
     /// LSM, mm.
     pub lsm_mm: f64,
-    /// Body travel since start, mm.
+    /// Body travel since start, mm (a path length: it goes on across a crab-angle change).
     pub travel_mm: f64,
+    /// World x and y of the body origin, mm (the world frame is the body frame at the
+    /// start; the body keeps its heading, the crab angle turns its direction of travel).
+    #[serde(default)]
+    pub body_xy_mm: [f64; 2],
+    /// The crab angle the gait walks at, rad (changed by `ctl crab-angle`).
+    #[serde(default)]
+    pub crab_angle_rad: f64,
     /// Body height: world z of the body's origin above its start pose, mm (altitude
     /// control; 0 while the base plane stays fixed). Foot targets stay in the body frame.
     #[serde(default)]
@@ -66,7 +73,7 @@ pub struct Setpoints {
     /// Engine inputs of this tick, for replay: operator commands applied before it was
     /// computed ([`command_kind`], 0 for none), in order.
     pub commands_applied: [u8; 4],
-    /// Values of `commands_applied` (mm/s for a speed).
+    /// Values of `commands_applied` (mm/s for a speed, degrees for a crab angle).
     pub command_values: [f64; 4],
     /// The coordinator run that computed them (its start time, ns since the Unix epoch): a
     /// restarted coordinator counts ticks from 1 again under a new run.
@@ -141,6 +148,8 @@ impl Setpoints {
             speed_mm_s: out.speed_mm_s,
             lsm_mm: out.lsm_mm,
             travel_mm: out.travel_mm,
+            body_xy_mm: out.body_xy_mm,
+            crab_angle_rad: out.crab_angle_rad,
             body_z_mm: out.body_z_mm,
             base_plane_z0_mm: out.base_plane.z0_mm,
             base_plane_grad: out.base_plane.grad,

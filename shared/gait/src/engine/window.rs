@@ -53,8 +53,13 @@ pub struct TickOutput {
     pub speed_mm_s: f64,
     /// LSM at `t_s`, mm.
     pub lsm_mm: f64,
-    /// Body travel since the start along the direction of motion, mm.
+    /// Body travel since the start along the direction of motion, mm (a path length: it
+    /// goes on across a crab-angle change).
     pub travel_mm: f64,
+    /// World x and y of the body origin, mm (the body frame at the start).
+    pub body_xy_mm: [f64; 2],
+    /// The crab angle the gait walks at, rad.
+    pub crab_angle_rad: f64,
     /// Body height above where it started (world z of the body origin), mm: altitude
     /// control's doing (0 with the fixed base plane).
     pub body_z_mm: f64,
@@ -133,6 +138,8 @@ impl Engine {
                 speed_mm_s: 0.0,
                 lsm_mm: 0.0,
                 travel_mm: 0.0,
+                body_xy_mm: [0.0; 2],
+                crab_angle_rad: params.crab_angle_rad,
                 body_z_mm: 0.0,
                 base_plane: super::plane::Plane::level(-params.base_height_mm),
                 mode: GaitMode::Walking,
@@ -320,6 +327,9 @@ fn fill(o: &mut TickOutput, legs: usize, core: &Core, t: f64) {
         o.speed_mm_s = speed;
         o.lsm_mm = core.lsm_at(t);
         o.travel_mm = core.travel_at(t);
+        let d = core.g.dir * o.travel_mm;
+        o.body_xy_mm = [d.x, d.y];
+        o.crab_angle_rad = core.g.p.crab_angle_rad;
         o.body_z_mm = core.body_z_at(t);
         o.base_plane = core.base_plane();
         o.mode = core.mode();
