@@ -24,7 +24,7 @@ pub mod command_kind {
     pub const STOP: u8 = 2;
     /// Set the body speed, mm/s, at the next cycle boundary.
     pub const SET_SPEED: u8 = 3;
-    /// Set the crab angle, degrees (while stopped).
+    /// Set the crab angle, degrees: stop at the next four-leg stance, reposition, walk on.
     pub const SET_CRAB_ANGLE: u8 = 4;
     /// Not an operator command, recorded as an engine input: contact feedback lost (value 1)
     /// or back (value 0); see `Engine::assume_ground`.
