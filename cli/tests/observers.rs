@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use iceoryx2::prelude::*;
 
 mod common;
-use common::{inst, rank_p_value, scenario, tmp, wavecrab, MissBlocks};
+use common::{inst, rank_p_value, run_flat, tmp, wavecrab, MissBlocks};
 use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{process, Health, Setpoints, Topic, VERSION};
 
@@ -110,11 +110,7 @@ fn top(instance: &str) -> Child {
 fn fifty_observers_joining_and_leaving_add_no_allocation_to_any_control_tick() {
     let instance = inst("t-observers");
     let rec = tmp("t-observers.mcap");
-    let mut run = wavecrab()
-        .args(["run", "--duration-s", "300", "--instance", &instance, "--record"])
-        .arg(&rec)
-        .arg("--scenario")
-        .arg(scenario("flat"))
+    let mut run = run_flat(&["--duration-s", "300", "--instance", &instance], &rec)
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()

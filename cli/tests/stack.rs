@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{inst, pids_of, same_results, scenario, sim, tmp, wait_for_stack, wavecrab};
+use common::{inst, pids_of, run_flat, same_results, scenario, sim, tmp, wait_for_stack, wavecrab};
 
 fn run(args: &[&str], instance: &str) -> (Output, Value, PathBuf) {
     let json = tmp(&format!("{instance}.json"));
@@ -386,20 +386,22 @@ fn real_time_o_type_walks_with_the_lockstep_controls() {
     }
 }
 
+/// A flat walk at 20x the wall clock for operator commands (`extra` flags besides), on
+/// instance `t-NAME`: (instance, JSON report, recording, the running front door).
+fn operator_walk(name: &str, extra: &[&str]) -> (String, PathBuf, PathBuf, std::process::Child) {
+    let instance = inst(&format!("t-{name}"));
+    let (json, rec) = (tmp(&format!("t-{name}.json")), tmp(&format!("t-{name}.mcap")));
+    let json_s = json.display().to_string();
+    let mut args = vec!["--no-rt", "--time-scale", "20", "--instance", &instance, "--json", &json_s];
+    args.extend(extra);
+    let child = run_flat(&args, &rec).stdout(Stdio::null()).spawn().unwrap();
+    (instance, json, rec, child)
+}
+
 #[test]
 fn an_operator_stop_ends_in_a_four_leg_stance() {
-    let instance = &inst("t-stop");
-    let json = tmp("t-stop.json");
-    let rec = tmp("t-stop.mcap");
-    let mut child = wavecrab()
-        .args(["run", "--no-rt", "--time-scale", "20", "--instance", instance, "--json"])
-        .arg(&json)
-        .arg("--record")
-        .arg(&rec)
-        .arg("--scenario")
-        .arg(scenario("flat"))
-        .spawn()
-        .unwrap();
+    let (instance, json, rec, mut child) = operator_walk("stop", &[]);
+    let instance = &instance;
     // Wait for the coordinator's command service (a harmless command), let the robot walk
     // into a three-leg phase, then ask for the stop.
     let start = Instant::now();
@@ -466,20 +468,8 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
 /// stable throughout; the recording replays identically.
 #[test]
 fn a_crab_angle_change_while_walking_stops_repositions_and_walks_on() {
-    let instance = &inst("t-crab");
-    let json = tmp("t-crab.json");
-    let rec = tmp("t-crab.mcap");
-    let mut child = wavecrab()
-        .args(["run", "--no-rt", "--time-scale", "20", "--cycles", "2", "--instance", instance, "--json"])
-        .arg(&json)
-        .arg("--record")
-        .arg(&rec)
-        .arg("--scenario")
-        .arg(scenario("flat"))
-        .stdout(Stdio::null())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let (instance, json, rec, mut child) = operator_walk("crab", &["--cycles", "2"]);
+    let instance = &instance;
     let start = Instant::now();
     let reply = loop {
         let out = wavecrab().args(["ctl", "--instance", instance, "crab-angle", "5"]).output().unwrap();

@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{inst, repo, scenario, tmp, wavecrab, MissBlocks};
+use common::{inst, repo, run_flat, scenario, tmp, MissBlocks};
 use wavecrab_messages::ipc::{Stack, Sub};
 use wavecrab_messages::{process, Health, Setpoints, Topic, VERSION};
 
@@ -47,15 +47,9 @@ struct Walking {
 impl Walking {
     fn start(name: &str, listen: &str) -> Self {
         let instance = inst(name);
-        let run = wavecrab()
-            .args(["run", "--duration-s", "600", "--instance", &instance, "--telemetry", listen, "--record"])
-            .arg(tmp(&format!("{name}.mcap")))
-            .arg("--scenario")
-            .arg(scenario("flat"))
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .spawn()
-            .unwrap();
+        let args = ["--duration-s", "600", "--instance", &instance, "--telemetry", listen];
+        let run =
+            run_flat(&args, &tmp(&format!("{name}.mcap"))).stdout(Stdio::null()).stderr(Stdio::null()).spawn().unwrap();
         Self { run, instance }
     }
 

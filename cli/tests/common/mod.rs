@@ -35,6 +35,13 @@ pub fn service_exe(service: &str) -> PathBuf {
     bin_dir().join(format!("wavecrab-{service}"))
 }
 
+/// `wavecrab run ARGS --record REC --scenario flat`, to be spawned.
+pub fn run_flat(args: &[&str], rec: &std::path::Path) -> Command {
+    let mut c = wavecrab();
+    c.arg("run").args(args).arg("--record").arg(rec).arg("--scenario").arg(scenario("flat"));
+    c
+}
+
 pub fn scenario(name: &str) -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("..").join("scenarios").join(format!("{name}.toml"))
 }
