@@ -402,7 +402,7 @@ pub fn export_foxglove(file: &Path, out: &Path) -> anyhow::Result<bool> {
                 if sp.t_s - last_scene_t_s >= 0.04 - 1e-9 {
                     last_scene_t_s = sp.t_s;
                     scene_ch.log_with_meta(&scene::scene(&geometry, &sp, last_fb.as_ref(), &found, m.log_ns), meta);
-                    tf_ch.log_with_meta(&scene::transforms(&geometry, &sp, m.log_ns), meta);
+                    tf_ch.log_with_meta(&scene::transforms(&sp, m.log_ns), meta);
                     scenes += 1;
                 }
             }

@@ -294,7 +294,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             if sent_sp % SCENE_EVERY == 1 || SCENE_EVERY == 1 {
                 let ns = unix_ns();
                 ch_scene.log(&scene::scene(&geometry, &s, last_fb.as_ref(), &found, ns));
-                ch_tf.log(&scene::transforms(&geometry, &s, ns));
+                ch_tf.log(&scene::transforms(&s, ns));
                 *sent.entry("/scene".into()).or_default() += 1;
                 *sent.entry("/tf".into()).or_default() += 1;
             }

@@ -23,8 +23,6 @@ pub struct Geometry {
     pub legs: usize,
     /// Each leg's hip (its working area's centre), body frame, mm.
     pub hips_mm: [Vec2; MAX_LEGS],
-    /// Crab angle, rad.
-    pub crab_angle_rad: f64,
     /// Body size (length, width, height), mm.
     pub body_mm: [f64; 3],
 }
@@ -39,12 +37,7 @@ impl Geometry {
             *h = geometry::leg_centre(i, n, pitch);
         }
         let length = params.pitch_mm[0] * (n.max(2) - 1) as f64;
-        Self {
-            legs: params.legs,
-            hips_mm,
-            crab_angle_rad: params.crab_angle_rad,
-            body_mm: [length.max(100.0), (params.pitch_mm[1] * 0.6).max(60.0), 60.0],
-        }
+        Self { legs: params.legs, hips_mm, body_mm: [length.max(100.0), (params.pitch_mm[1] * 0.6).max(60.0), 60.0] }
     }
 }
 
@@ -62,7 +55,7 @@ impl Footholds {
 
     /// Notes the feet that touched down in `sp` (a leg whose state turned to support).
     pub fn note(&mut self, g: &Geometry, sp: &Setpoints) {
-        let offset = body_offset_mm(g, sp);
+        let offset = body_offset_mm(sp);
         for i in 0..g.legs.min(sp.legs as usize) {
             if sp.leg_state[i] == 0 && self.last_state[i] != 0 {
                 let f = sp.foot_mm[i];
@@ -83,7 +76,7 @@ impl Footholds {
 
 /// Where the body is in the world frame, mm (the setpoints' world position of the body
 /// origin: along each crab direction walked, and its height above its start).
-pub fn body_offset_mm(_g: &Geometry, sp: &Setpoints) -> [f64; 3] {
+pub fn body_offset_mm(sp: &Setpoints) -> [f64; 3] {
     [sp.body_xy_mm[0], sp.body_xy_mm[1], sp.body_z_mm]
 }
 
@@ -215,8 +208,8 @@ pub fn scene(g: &Geometry, sp: &Setpoints, fb: Option<&Feedback>, found: &Footho
 }
 
 /// `world` to `body` at the tick of `sp`, stamped `ns`.
-pub fn transforms(g: &Geometry, sp: &Setpoints, ns: u64) -> FrameTransforms {
-    let o = body_offset_mm(g, sp);
+pub fn transforms(sp: &Setpoints, ns: u64) -> FrameTransforms {
+    let o = body_offset_mm(sp);
     FrameTransforms {
         transforms: vec![FrameTransform {
             timestamp: stamp(ns),
@@ -279,7 +272,7 @@ mod tests {
         let p = *found.points().last().unwrap();
         assert_eq!(found.points().count(), before + 1);
         assert!((p.x - (sp.foot_mm[1].x + 100.0)).abs() < 1e-9, "walked 100 mm along x: {p:?}");
-        let t = transforms(&g, &sp, 0);
+        let t = transforms(&sp, 0);
         assert!((t.transforms[0].translation.unwrap().x - 0.1).abs() < 1e-12);
     }
 
@@ -288,7 +281,7 @@ mod tests {
         // Up a stair: the body has climbed 10 mm, the feet stay in the body frame.
         let (g, mut sp) = walking();
         sp.body_z_mm = 10.0;
-        let t = transforms(&g, &sp, 0);
+        let t = transforms(&sp, 0);
         let up = t.transforms[0].translation.unwrap();
         assert!((up.z - 0.010).abs() < 1e-12, "body frame at {up:?}");
         let mut found = Footholds::default();
