@@ -42,6 +42,6 @@ pub use engine::{
 pub use gait::Gait;
 pub use geometry::{Vec2, Vec3};
 pub use params::{BasePlane, GaitParams, RawGait, SpeedError};
-pub use reposition::{RepositionError, RepositionPlan};
+pub use reposition::{RepositionError, RepositionPlan, RepositionPlanner};
 pub use sensor::SensorModel;
 pub use walk::{CrabChange, CrabChangeError, Walk};

@@ -87,44 +87,42 @@ impl core::fmt::Display for RepositionError {
 
 impl std::error::Error for RepositionError {}
 
-/// Body shift (every foot on the ground moved by it) that lets `leg` be lifted: the
-/// shortest on a 5 mm grid within 150 mm that gives the remaining support a static margin of
-/// [`LIFT_MARGIN_MM`] while every foot, and the leg's target (shifted too), stays in its
-/// working volume; failing that, the one with the widest margin. `None`: no shift keeps the
-/// feet in their working volumes.
-fn best_shift(gait: &Gait, pose: &[Vec3; MAX_LEGS], leg: usize, target: Vec3) -> Option<(Vec2, f64)> {
+/// Body shifts tried before a leg is lifted: a square grid of this pitch, mm ...
+const STEP_MM: f64 = 5.0;
+/// ... reaching this many steps each way (150 mm).
+const STEPS: i32 = 30;
+const SIDE: usize = 2 * STEPS as usize + 1;
+/// Body shifts one search for a lift tries (every cell of the grid).
+pub const GRID_CELLS: usize = SIDE * SIDE;
+
+/// Cells skipped (known not to beat the best found) in the time of one evaluated.
+const SKIPS_PER_CELL: usize = 4;
+
+/// The body shift of grid cell `c`, x-major.
+fn cell_shift(c: usize) -> Vec2 {
+    let ix = (c / SIDE) as i32 - STEPS;
+    let iy = (c % SIDE) as i32 - STEPS;
+    Vec2::new(ix as f64 * STEP_MM, iy as f64 * STEP_MM)
+}
+
+/// Static margin of the support without `leg` once the body has shifted by `d` (every foot
+/// on the ground moved by it), or `None` when a foot, or the leg's target (shifted too),
+/// would leave its working volume.
+fn shifted_margin(gait: &Gait, pose: &[Vec3; MAX_LEGS], leg: usize, target: Vec3, d: Vec2) -> Option<f64> {
     let legs = gait.legs;
-    const STEP_MM: f64 = 5.0;
-    const STEPS: i32 = 30;
-    let mut best: Option<(Vec2, f64)> = None;
-    for ix in -STEPS..=STEPS {
-        for iy in -STEPS..=STEPS {
-            let d = Vec2::new(ix as f64 * STEP_MM, iy as f64 * STEP_MM);
-            let moved = |p: Vec3| Vec3::new(p.x + d.x, p.y + d.y, p.z);
-            if !(0..legs).all(|i| gait.in_working_volume(i, moved(pose[i])))
-                || !gait.in_working_volume(leg, moved(target))
-            {
-                continue;
-            }
-            let mut s = [Vec2::zeros(); MAX_LEGS];
-            let mut n = 0;
-            for (k, p) in pose.iter().enumerate().take(legs) {
-                if k != leg {
-                    s[n] = moved(*p).xy();
-                    n += 1;
-                }
-            }
-            let m = static_margin(&s[..n]);
-            let better = match best {
-                None => true,
-                Some((bd, bm)) => preferred((d, m), (bd, bm)),
-            };
-            if better {
-                best = Some((d, m));
-            }
+    let moved = |p: Vec3| Vec3::new(p.x + d.x, p.y + d.y, p.z);
+    if !(0..legs).all(|i| gait.in_working_volume(i, moved(pose[i]))) || !gait.in_working_volume(leg, moved(target)) {
+        return None;
+    }
+    let mut s = [Vec2::zeros(); MAX_LEGS];
+    let mut n = 0;
+    for (k, p) in pose.iter().enumerate().take(legs) {
+        if k != leg {
+            s[n] = moved(*p).xy();
+            n += 1;
         }
     }
-    best
+    Some(static_margin(&s[..n]))
 }
 
 /// Whether body shift `a` (shift, margin) is better than `b`: reaching [`LIFT_MARGIN_MM`]
@@ -136,6 +134,12 @@ fn preferred(a: (Vec2, f64), b: (Vec2, f64)) -> bool {
         (false, false) => a.1 > b.1,
         (false, true) => false,
     }
+}
+
+/// Whether no shift of length `d_mm` can be preferred to `best` (it reaches the margin goal
+/// with a shift no longer): such a cell need not be evaluated.
+fn cannot_beat(d_mm: f64, best: Option<(Vec2, f64)>) -> bool {
+    best.is_some_and(|(bd, bm)| bm >= LIFT_MARGIN_MM && d_mm >= bd.norm() - 1e-9)
 }
 
 /// Most segments of a plan: per leg a body shift, a lift, a carry and a descent, then the
@@ -177,14 +181,42 @@ pub struct RepositionPlan {
     ticks: u64,
 }
 
-impl RepositionPlan {
-    /// Plans the moves from `start_mm` (one position per leg; `on_ground` per leg) at
-    /// `tick_hz`. A leg in the air is put down first, at its place in the initial pose.
-    /// Then each leg off its initial position by more than [`START_TOLERANCE_MM`] moves in
-    /// the gait's lift-off order: the body first shifts over the support triangle of the
-    /// other legs (to a static margin of [`LIFT_MARGIN_MM`]), the leg is lifted by the
-    /// clearance, carried and put down. At the end the body shifts back, all feet on the
-    /// ground. Feet move at the gait's speed limits, the body at its walking speed.
+/// A [`RepositionPlan`] being made, a bounded number of body shifts at a time
+/// ([`RepositionPlanner::step`]), so that planning inside a control loop never takes a whole
+/// tick: a whole plan tries up to [`GRID_CELLS`] shifts per candidate lift. Allocation-free
+/// and deterministic, so the tick at which a plan is ready replays.
+#[derive(Debug, Clone, Copy)]
+pub struct RepositionPlanner {
+    params: GaitParams,
+    gait: Gait,
+    tick_hz: f64,
+    target: [Vec3; MAX_LEGS],
+    plan: RepositionPlan,
+    /// The feet after the moves planned so far.
+    pose: [Vec3; MAX_LEGS],
+    /// Body shift so far: every foot on the ground sits this far from where it would be
+    /// with the body unshifted.
+    shift: Vec3,
+    todo: [bool; MAX_LEGS],
+    left: usize,
+    /// The legs in the gait's lift-off order.
+    order: [usize; MAX_LEGS],
+    /// The search for the next lift: the candidate (index into `order`) and the grid cell
+    /// it is at, the best shift of that candidate so far, and the best lift of the
+    /// candidates searched (leg, shift, margin).
+    cand: usize,
+    cell: usize,
+    leg_best: Option<(Vec2, f64)>,
+    best: Option<(usize, Vec2, f64)>,
+    /// Set once the plan is made (then `plan` is it) or refused.
+    done: Option<Result<(), RepositionError>>,
+    /// Body shifts evaluated so far.
+    evaluated: u64,
+}
+
+impl RepositionPlanner {
+    /// Starts planning the moves from `start_mm` (one position per leg; `on_ground` per leg)
+    /// at `tick_hz`; see [`RepositionPlan::new`]. What is quick to check is checked here.
     pub fn new(
         params: GaitParams,
         tick_hz: f64,
@@ -201,72 +233,15 @@ impl RepositionPlan {
             }
             pose[i] = *p;
         }
-        let mut plan = Self {
+        let plan = RepositionPlan {
             start: pose,
             segments: [Segment { from: pose, to: pose, ticks: 0, lifted: None }; MAX_SEGMENTS],
             n: 0,
             ticks: 0,
         };
-        let top_z = params.min_foot_z_mm + params.working_height_mm;
-        let v_z = params.vz_mm_s.min(params.vz_max_mm_s);
-        let ticks_for = |d_mm: f64, v_mm_s: f64| (d_mm.abs() / v_mm_s * tick_hz - 1e-9).ceil().max(0.0) as u64;
-        let push =
-            |plan: &mut Self, to: [Vec3; MAX_LEGS], lifted: Option<usize>, v_mm_s: f64, from: &mut [Vec3; MAX_LEGS]| {
-                let d = (0..legs).map(|i| (to[i] - from[i]).norm()).fold(0.0, f64::max);
-                let ticks = ticks_for(d, v_mm_s);
-                if ticks > 0 {
-                    plan.segments[plan.n] = Segment { from: *from, to, ticks, lifted };
-                    plan.n += 1;
-                    plan.ticks += ticks;
-                }
-                *from = to;
-            };
-        // Body shift so far: every foot on the ground sits `shift` away from where it would
-        // be with the body unshifted.
-        let mut shift = Vec3::zeros();
-        let step_leg = |plan: &mut Self, pose: &mut [Vec3; MAX_LEGS], leg: usize, shift: Vec3| {
-            let (from, to) = (pose[leg], target[leg] + shift);
-            if !gait.in_working_volume(leg, to) {
-                return Err(RepositionError::OutOfReach { leg: leg + 1 });
-            }
-            let lift_z = (from.z.max(to.z) + params.clearance_mm).min(top_z).max(from.z.max(to.z));
-            let mut p = *pose;
-            p[leg].z = lift_z;
-            push(plan, p, Some(leg), v_z, pose);
-            p[leg] = Vec3::new(to.x, to.y, lift_z);
-            push(plan, p, Some(leg), params.vxy_max_mm_s, pose);
-            p[leg] = to;
-            push(plan, p, Some(leg), v_z, pose);
-            Ok(())
-        };
         let mut todo = [false; MAX_LEGS];
         for i in 0..legs {
             todo[i] = (pose[i] - target[i]).norm() > START_TOLERANCE_MM;
-        }
-        // A foot in the air first: the others are what carries the robot now.
-        for leg in 0..legs {
-            if !on_ground.get(leg).copied().unwrap_or(true) {
-                step_leg(&mut plan, &mut pose, leg, shift)?;
-                todo[leg] = false;
-            }
-        }
-        let support = |pose: &[Vec3; MAX_LEGS], without: Option<usize>| {
-            let mut s = [Vec2::zeros(); MAX_LEGS];
-            let mut n = 0;
-            for (k, p) in pose.iter().enumerate().take(legs) {
-                if Some(k) != without {
-                    s[n] = p.xy();
-                    n += 1;
-                }
-            }
-            (s, n)
-        };
-        if todo.iter().any(|t| *t) {
-            let (s, n) = support(&pose, None);
-            let m = static_margin(&s[..n]);
-            if m <= 0.0 {
-                return Err(RepositionError::Unstable { margin_mm: m });
-            }
         }
         // In the gait's lift-off order, starting after leg 1 (just placed in the initial pose).
         let mut order = [0usize; MAX_LEGS];
@@ -279,51 +254,201 @@ impl RepositionPlan {
             let lb = (gait.phase[*b] + beta).rem_euclid(1.0);
             la.total_cmp(&lb)
         });
-        let mut left = todo.iter().filter(|t| **t).count();
-        while left > 0 {
-            // The leg to lift next: the one whose lift needs the shortest body shift to reach
-            // the margin goal (ties: the gait's lift-off order); failing that, the one that
-            // gets the widest margin.
-            let mut best: Option<(usize, Vec2, f64, bool)> = None;
-            for &leg in order.iter().take(legs).filter(|&&l| todo[l]) {
-                let Some((d, m)) = best_shift(&gait, &pose, leg, target[leg] + shift) else {
-                    continue;
-                };
-                let reaches = m >= LIFT_MARGIN_MM;
-                let better = match best {
-                    None => true,
-                    Some((_, bd, bm, _)) => preferred((d, m), (bd, bm)),
-                };
-                if better {
-                    best = Some((leg, d, m, reaches));
-                }
+        let mut p = Self {
+            params,
+            gait,
+            tick_hz,
+            target,
+            plan,
+            pose,
+            shift: Vec3::zeros(),
+            todo,
+            left: 0,
+            order,
+            cand: 0,
+            cell: 0,
+            leg_best: None,
+            best: None,
+            done: None,
+            evaluated: 0,
+        };
+        // A foot in the air first: the others are what carries the robot now.
+        for leg in 0..legs {
+            if !on_ground.get(leg).copied().unwrap_or(true) {
+                p.step_leg(leg)?;
+                p.todo[leg] = false;
             }
-            let Some((leg, d, m, _)) = best else {
-                return Err(RepositionError::OutOfReach {
-                    leg: order.iter().take(legs).find(|&&l| todo[l]).map_or(0, |l| l + 1),
-                });
-            };
+        }
+        p.left = p.todo.iter().filter(|t| **t).count();
+        if p.left > 0 {
+            let mut s = [Vec2::zeros(); MAX_LEGS];
+            for (k, q) in p.pose.iter().enumerate().take(legs) {
+                s[k] = q.xy();
+            }
+            let m = static_margin(&s[..legs]);
             if m <= 0.0 {
                 return Err(RepositionError::Unstable { margin_mm: m });
             }
-            if d.norm() > 0.0 {
-                let mut p = pose;
-                for q in p.iter_mut().take(legs) {
-                    q.x += d.x;
-                    q.y += d.y;
-                }
-                shift += Vec3::new(d.x, d.y, 0.0);
-                push(&mut plan, p, None, params.speed_mm_s, &mut pose);
+        }
+        Ok(p)
+    }
+
+    /// Every foot to `to`, at `v_mm_s` for the foot that moves farthest.
+    fn push(&mut self, to: [Vec3; MAX_LEGS], lifted: Option<usize>, v_mm_s: f64) {
+        let legs = self.params.legs;
+        let d = (0..legs).map(|i| (to[i] - self.pose[i]).norm()).fold(0.0, f64::max);
+        let ticks = (d.abs() / v_mm_s * self.tick_hz - 1e-9).ceil().max(0.0) as u64;
+        if ticks > 0 {
+            let plan = &mut self.plan;
+            plan.segments[plan.n] = Segment { from: self.pose, to, ticks, lifted };
+            plan.n += 1;
+            plan.ticks += ticks;
+        }
+        self.pose = to;
+    }
+
+    /// Lifts `leg` by the clearance, carries it over its place in the initial pose (with the
+    /// body's present shift) and puts it down there.
+    fn step_leg(&mut self, leg: usize) -> Result<(), RepositionError> {
+        let params = self.params;
+        let (from, to) = (self.pose[leg], self.target[leg] + self.shift);
+        if !self.gait.in_working_volume(leg, to) {
+            return Err(RepositionError::OutOfReach { leg: leg + 1 });
+        }
+        let top_z = params.min_foot_z_mm + params.working_height_mm;
+        let v_z = params.vz_mm_s.min(params.vz_max_mm_s);
+        let lift_z = (from.z.max(to.z) + params.clearance_mm).min(top_z).max(from.z.max(to.z));
+        let mut p = self.pose;
+        p[leg].z = lift_z;
+        self.push(p, Some(leg), v_z);
+        p[leg] = Vec3::new(to.x, to.y, lift_z);
+        self.push(p, Some(leg), params.vxy_max_mm_s);
+        p[leg] = to;
+        self.push(p, Some(leg), v_z);
+        Ok(())
+    }
+
+    /// The lift the search chose: the body shifts (all feet on the ground), the leg steps.
+    fn apply_best(&mut self) -> Result<(), RepositionError> {
+        let legs = self.params.legs;
+        let Some((leg, d, m)) = self.best else {
+            let first = self.order.iter().take(legs).find(|&&l| self.todo[l]).map_or(0, |l| l + 1);
+            return Err(RepositionError::OutOfReach { leg: first });
+        };
+        if m <= 0.0 {
+            return Err(RepositionError::Unstable { margin_mm: m });
+        }
+        if d.norm() > 0.0 {
+            let mut p = self.pose;
+            for q in p.iter_mut().take(legs) {
+                q.x += d.x;
+                q.y += d.y;
             }
-            step_leg(&mut plan, &mut pose, leg, shift)?;
-            todo[leg] = false;
-            left -= 1;
+            self.shift += Vec3::new(d.x, d.y, 0.0);
+            self.push(p, None, self.params.speed_mm_s);
         }
-        // Shift back: every foot on the ground, where the gait starts.
-        if shift.norm() > 0.0 {
-            push(&mut plan, target, None, params.speed_mm_s, &mut pose);
+        self.step_leg(leg)?;
+        self.todo[leg] = false;
+        self.left -= 1;
+        (self.cand, self.cell, self.leg_best, self.best) = (0, 0, None, None);
+        Ok(())
+    }
+
+    /// Body shifts evaluated so far (each skipped one counts as a quarter in
+    /// [`RepositionPlanner::step`]'s budget, not here).
+    pub fn evaluated(&self) -> u64 {
+        self.evaluated
+    }
+
+    /// Plans on for at most `cells` body shifts evaluated. `None`: not done yet; then the plan, or why
+    /// there is none (and the same answer on every later call).
+    ///
+    /// The next leg to lift is the one whose lift needs the shortest body shift to reach
+    /// [`LIFT_MARGIN_MM`] (ties: the gait's lift-off order); failing that, the one that gets
+    /// the widest margin. A leg's shift is the shortest on a 5 mm grid within 150 mm that
+    /// reaches the margin while every foot, and the leg's target (shifted too), stays in its
+    /// working volume; failing that, the one with the widest margin.
+    pub fn step(&mut self, cells: usize) -> Option<Result<RepositionPlan, RepositionError>> {
+        let legs = self.params.legs;
+        let mut budget = cells.saturating_mul(SKIPS_PER_CELL);
+        loop {
+            if let Some(r) = self.done {
+                return Some(r.map(|()| self.plan));
+            }
+            if self.left == 0 {
+                // Shift back: every foot on the ground, where the gait starts.
+                if self.shift.norm() > 0.0 {
+                    self.push(self.target, None, self.params.speed_mm_s);
+                }
+                self.done = Some(Ok(()));
+                continue;
+            }
+            if self.cand == legs {
+                if let Err(e) = self.apply_best() {
+                    self.done = Some(Err(e));
+                }
+                continue;
+            }
+            let leg = self.order[self.cand];
+            if !self.todo[leg] {
+                self.cand += 1;
+                continue;
+            }
+            if self.cell == GRID_CELLS {
+                if let Some((d, m)) = self.leg_best {
+                    if self.best.is_none_or(|(_, bd, bm)| preferred((d, m), (bd, bm))) {
+                        self.best = Some((leg, d, m));
+                    }
+                }
+                (self.cand, self.cell, self.leg_best) = (self.cand + 1, 0, None);
+                continue;
+            }
+            let d = cell_shift(self.cell);
+            // A shift no shorter than one already reaching the goal (this leg's, or another
+            // leg's) is never chosen: skipped, at a quarter of an evaluation's cost.
+            let n = d.norm();
+            let skip = cannot_beat(n, self.leg_best) || cannot_beat(n, self.best.map(|(_, bd, bm)| (bd, bm)));
+            let cost = if skip { 1 } else { SKIPS_PER_CELL };
+            if budget < cost {
+                return None;
+            }
+            budget -= cost;
+            self.cell += 1;
+            if skip {
+                continue;
+            }
+            self.evaluated += 1;
+            let target = self.target[leg] + self.shift;
+            if let Some(m) = shifted_margin(&self.gait, &self.pose, leg, target, d) {
+                if self.leg_best.is_none_or(|b| preferred((d, m), b)) {
+                    self.leg_best = Some((d, m));
+                }
+            }
         }
-        Ok(plan)
+    }
+}
+
+impl RepositionPlan {
+    /// Plans the moves from `start_mm` (one position per leg; `on_ground` per leg) at
+    /// `tick_hz`, in one go ([`RepositionPlanner`] plans a slice at a time). A leg in the
+    /// air is put down first, at its place in the initial pose. Then each leg off its
+    /// initial position by more than [`START_TOLERANCE_MM`] moves, in the order
+    /// [`RepositionPlanner::step`] gives: the body first shifts over the support triangle of
+    /// the other legs (to a static margin of [`LIFT_MARGIN_MM`]), the leg is lifted by the
+    /// clearance, carried and put down. At the end the body shifts back, all feet on the
+    /// ground. Feet move at the gait's speed limits, the body at its walking speed.
+    pub fn new(
+        params: GaitParams,
+        tick_hz: f64,
+        start_mm: &[Vec3],
+        on_ground: &[bool],
+    ) -> Result<Self, RepositionError> {
+        let mut planner = RepositionPlanner::new(params, tick_hz, start_mm, on_ground)?;
+        loop {
+            if let Some(r) = planner.step(usize::MAX) {
+                return r;
+            }
+        }
     }
 
     /// The pose it starts from.
@@ -478,6 +603,57 @@ mod tests {
             tried += 1;
         }
         assert!(tried > 10);
+    }
+
+    #[test]
+    fn a_plan_made_a_slice_at_a_time_is_the_plan_made_in_one_go() {
+        // Poses of the walking gait with every foot displaced, planned for the gait at 0 and
+        // at 5 deg: the sliced search stops and resumes mid-grid, mid-candidate and between
+        // lifts, and must choose the same moves.
+        let base = GaitParams::section7();
+        let tick_hz = 100.0;
+        let mut e = Engine::new(base, tick_hz, 1);
+        let (mut compared, mut sliced_steps) = (0, 0);
+        for k in 1..=(base.period_s * tick_hz) as u64 {
+            let out = *e.step(&[]);
+            if k % 20 != 0 {
+                continue;
+            }
+            let on_ground: Vec<bool> = (0..base.legs).map(|i| out.leg_state[i] == LegState::Support).collect();
+            let mut pose = out.setpoints_mm;
+            for (i, q) in pose.iter_mut().enumerate().take(base.legs) {
+                q.x += ((k as f64 * 1.7 + i as f64 * 3.1).sin()) * 40.0;
+                q.y += ((k as f64 * 0.9 + i as f64).cos()) * 40.0;
+            }
+            for p in [base, GaitParams { crab_angle_rad: 5f64.to_radians(), ..base }] {
+                let whole = RepositionPlan::new(p, tick_hz, &pose[..p.legs], &on_ground);
+                let mut planner = RepositionPlanner::new(p, tick_hz, &pose[..p.legs], &on_ground).unwrap();
+                let budget = 37;
+                let sliced = loop {
+                    let before = planner.evaluated();
+                    let r = planner.step(budget);
+                    assert!(planner.evaluated() - before <= budget as u64, "a step evaluates at most its budget");
+                    sliced_steps += 1;
+                    if let Some(r) = r {
+                        break r;
+                    }
+                };
+                let (whole, sliced) = (whole.unwrap(), sliced.unwrap());
+                assert_eq!(whole.ticks(), sliced.ticks(), "tick {k}");
+                assert!(whole.order().eq(sliced.order()), "tick {k}");
+                for t in 0..=whole.ticks() {
+                    assert_eq!(whole.at(t).0, sliced.at(t).0, "tick {k}, plan tick {t}");
+                    assert_eq!(whole.at(t).1, sliced.at(t).1);
+                }
+                // Done: the same plan again, nothing more evaluated.
+                let n = planner.evaluated();
+                assert!(planner.step(budget).is_some_and(|r| r.unwrap().ticks() == whole.ticks()));
+                assert_eq!(planner.evaluated(), n);
+                compared += 1;
+            }
+        }
+        assert!(compared >= 8);
+        assert!(sliced_steps > 100 * compared, "the searches took many slices: {sliced_steps}");
     }
 
     #[test]

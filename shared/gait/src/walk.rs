@@ -5,12 +5,18 @@
 use crate::engine::{initial_pose, ContactReport, Engine, GaitMode, LegState, TickOutput};
 use crate::geometry::Vec3;
 use crate::params::GaitParams;
-use crate::reposition::{RepositionError, RepositionPlan};
+use crate::reposition::{RepositionError, RepositionPlan, RepositionPlanner};
 use crate::MAX_LEGS;
 
 /// Feet of a four-leg stance farther than this from the base plane (z = -H0 in the body
 /// frame) make a crab-angle change wait for ground sensing, mm.
 pub const FLAT_STANCE_MM: f64 = 1.0;
+
+/// Body shifts a crab-angle change's reposition search evaluates per tick
+/// ([`RepositionPlanner::step`]): the planning is spread over the ticks of the stance (about
+/// 0.1 s at 1 kHz), so that no tick of the control loop takes more than some 15 us for it.
+/// In one tick, a whole plan took up to 1.7 ms here, more than a 1 kHz period.
+pub const PLAN_CELLS_PER_TICK: usize = 128;
 
 /// Where a crab-angle change asked of a [`Walk`] stands.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -77,6 +83,8 @@ pub struct Walk {
     /// Body speed of the last walking tick (an operator's speed carries over a change).
     walking_speed_mm_s: f64,
     crab: CrabChange,
+    /// The reposition of a pending crab-angle change, being planned in the stance.
+    planner: Option<RepositionPlanner>,
     out: TickOutput,
 }
 
@@ -115,6 +123,7 @@ impl Walk {
             latency_ticks,
             walking_speed_mm_s: params.speed_mm_s,
             crab: CrabChange::None,
+            planner: None,
             out,
         })
     }
@@ -126,6 +135,7 @@ impl Walk {
     pub fn request_crab_angle(&mut self, deg: f64) -> Result<(), String> {
         self.engine.gait().p.check_crab_angle(deg)?;
         self.crab = CrabChange::Pending(crate::geometry::normalise_angle(deg.to_radians()));
+        self.planner = None;
         if !self.engine.halted_by_operator() {
             self.engine.request_stop();
         }
@@ -138,6 +148,7 @@ impl Walk {
         self.engine.assume_ground(on);
         if on && matches!(self.crab, CrabChange::Pending(_)) {
             self.crab = CrabChange::None;
+            self.planner = None;
         }
     }
 
@@ -146,21 +157,34 @@ impl Walk {
         self.crab
     }
 
-    /// At a four-leg stance: a new segment at crab angle `alpha` (radians), from the feet
-    /// where they stand. Allocation-free.
-    fn change_crab_angle(&mut self, alpha: f64) -> Result<(), CrabChangeError> {
-        let old = self.engine.gait().p;
-        let p = GaitParams { crab_angle_rad: alpha, ..old };
+    /// At a four-leg stance: plans, [`PLAN_CELLS_PER_TICK`] body shifts a tick, the
+    /// reposition from the feet where they stand to crab angle `alpha`'s (radians) initial
+    /// pose. `None`: not done yet. Allocation-free.
+    fn plan_crab_angle(&mut self, alpha: f64) -> Option<Result<RepositionPlan, CrabChangeError>> {
+        let p = GaitParams { crab_angle_rad: alpha, ..self.engine.gait().p };
         let legs = p.legs;
-        let feet = self.out.setpoints_mm;
-        for (i, f) in feet.iter().enumerate().take(legs) {
-            let off_mm = f.z + p.base_height_mm;
-            if off_mm.abs() > FLAT_STANCE_MM {
-                return Err(CrabChangeError::Uneven { leg: i + 1, off_mm });
+        if self.planner.is_none() {
+            let feet = self.out.setpoints_mm;
+            for (i, f) in feet.iter().enumerate().take(legs) {
+                let off_mm = f.z + p.base_height_mm;
+                if off_mm.abs() > FLAT_STANCE_MM {
+                    return Some(Err(CrabChangeError::Uneven { leg: i + 1, off_mm }));
+                }
+            }
+            match RepositionPlanner::new(p, self.tick_hz, &feet[..legs], &[true; MAX_LEGS][..legs]) {
+                Ok(planner) => self.planner = Some(planner),
+                Err(e) => return Some(Err(CrabChangeError::Reposition(e))),
             }
         }
-        let plan = RepositionPlan::new(p, self.tick_hz, &feet[..legs], &[true; MAX_LEGS][..legs])
-            .map_err(CrabChangeError::Reposition)?;
+        let done = self.planner.as_mut()?.step(PLAN_CELLS_PER_TICK)?;
+        self.planner = None;
+        Some(done.map_err(CrabChangeError::Reposition))
+    }
+
+    /// A new segment at crab angle `alpha` (radians) from the stance, with `plan` to the
+    /// new angle's initial pose. Allocation-free.
+    fn change_crab_angle(&mut self, alpha: f64, plan: RepositionPlan) {
+        let p = GaitParams { crab_angle_rad: alpha, ..self.engine.gait().p };
         let mut engine = Engine::new(p, self.tick_hz, self.latency_ticks);
         engine.assume_ground(self.engine.assumes_ground());
         if (self.walking_speed_mm_s - p.speed_mm_s).abs() > 1e-9 {
@@ -178,7 +202,6 @@ impl Walk {
             self.out.mode = GaitMode::Repositioning;
             self.out.speed_mm_s = 0.0;
         }
-        Ok(())
     }
 
     /// The reposition plan.
@@ -209,13 +232,21 @@ impl Walk {
     /// One tick. While repositioning, contact reports are not the gait's and are ignored;
     /// after it, their times are shifted into the engine's time base. Allocation-free.
     pub fn step(&mut self, contacts: &[ContactReport]) -> &TickOutput {
-        // A crab-angle change starts at the tick after the one that reached the stance.
+        // A crab-angle change is planned from the tick after the one that reached the stance
+        // (the robot holds it meanwhile) and starts at the tick its plan is ready.
         if let CrabChange::Pending(alpha) = self.crab {
             if self.tick - self.segment_tick > self.plan.ticks() && self.engine.halted_by_operator() {
-                self.crab = match self.change_crab_angle(alpha) {
-                    Ok(()) => CrabChange::None,
-                    Err(e) => CrabChange::Failed(alpha, e),
-                };
+                match self.plan_crab_angle(alpha) {
+                    None => {}
+                    Some(Ok(plan)) => {
+                        self.change_crab_angle(alpha, plan);
+                        self.crab = CrabChange::None;
+                    }
+                    Some(Err(e)) => self.crab = CrabChange::Failed(alpha, e),
+                }
+            } else {
+                // Walking again (an operator's start): planned afresh at the next stance.
+                self.planner = None;
             }
         }
         self.tick += 1;
@@ -333,6 +364,52 @@ mod tests {
             assert!((a - alpha).abs() < 1e-6, "support feet move along 5 deg, not {}", a.to_degrees());
         }
         assert_eq!(w.engine().gait().p.crab_angle_rad, alpha);
+    }
+
+    #[test]
+    fn a_change_is_planned_over_several_ticks_of_the_stance_and_afresh_after_a_start() {
+        let p = GaitParams::section7();
+        let tick_hz = 1000.0;
+        let mut w = Walk::new(p, tick_hz, 1, None).unwrap();
+        w.engine_mut().assume_ground(true);
+        for _ in 0..(p.period_s * tick_hz / 3.0) as u64 {
+            w.step(&[]);
+        }
+        w.request_crab_angle(5.0).unwrap();
+        let halted = |w: &mut Walk| {
+            for _ in 0..(2.0 * p.period_s * tick_hz) as u64 {
+                if w.step(&[]).mode == GaitMode::Halted {
+                    return *w.output();
+                }
+            }
+            panic!("no stance reached");
+        };
+        let first = halted(&mut w);
+        for _ in 0..5 {
+            assert_eq!(w.step(&[]).mode, GaitMode::Halted, "planning, holding the stance");
+            assert_eq!(w.output().setpoints_mm, first.setpoints_mm);
+        }
+        assert!(matches!(w.crab_change(), CrabChange::Pending(_)));
+        // An operator's start before the plan is ready: the gait walks on at the old angle,
+        // and the change waits for the next stance, planned from there.
+        w.engine_mut().request_start();
+        for _ in 0..(p.period_s * tick_hz / 4.0) as u64 {
+            assert_ne!(w.step(&[]).mode, GaitMode::Repositioning);
+        }
+        assert_eq!(w.engine().gait().p.crab_angle_rad, 0.0);
+        w.engine_mut().request_stop();
+        let second = halted(&mut w);
+        assert_ne!(second.setpoints_mm, first.setpoints_mm, "a different stance");
+        let mut planning_ticks = 0;
+        while w.step(&[]).mode == GaitMode::Halted {
+            planning_ticks += 1;
+            assert!(planning_ticks < 10_000, "the plan is made");
+        }
+        assert_eq!(w.output().mode, GaitMode::Repositioning);
+        assert!(planning_ticks > 10, "spread over the stance's ticks: {planning_ticks}");
+        assert_eq!(w.plan().start(), second.setpoints_mm, "planned from where the robot stands now");
+        assert_eq!(w.crab_change(), CrabChange::None);
+        assert_eq!(w.engine().gait().p.crab_angle_rad, 5f64.to_radians());
     }
 
     #[test]
