@@ -216,7 +216,13 @@ pub struct RepositionPlanner {
 
 impl RepositionPlanner {
     /// Starts planning the moves from `start_mm` (one position per leg; `on_ground` per leg)
-    /// at `tick_hz`; see [`RepositionPlan::new`]. What is quick to check is checked here.
+    /// at `tick_hz`; what is quick to check is checked here. A leg in the air is put down
+    /// first, at its place in the initial pose. Then each leg off its initial position by
+    /// more than [`START_TOLERANCE_MM`] moves, in the order [`RepositionPlanner::step`]
+    /// gives: the body first shifts over the support triangle of the other legs (to a static
+    /// margin of [`LIFT_MARGIN_MM`]), the leg is lifted by the clearance, carried and put
+    /// down. At the end the body shifts back, all feet on the ground. Feet move at the gait's
+    /// speed limits, the body at its walking speed.
     pub fn new(
         params: GaitParams,
         tick_hz: f64,
@@ -354,6 +360,15 @@ impl RepositionPlanner {
         Ok(())
     }
 
+    /// The whole plan, in one go.
+    pub fn plan(mut self) -> Result<RepositionPlan, RepositionError> {
+        loop {
+            if let Some(r) = self.step(usize::MAX) {
+                return r;
+            }
+        }
+    }
+
     /// Body shifts evaluated so far (each skipped one counts as a quarter in
     /// [`RepositionPlanner::step`]'s budget, not here).
     pub fn evaluated(&self) -> u64 {
@@ -429,28 +444,6 @@ impl RepositionPlanner {
 }
 
 impl RepositionPlan {
-    /// Plans the moves from `start_mm` (one position per leg; `on_ground` per leg) at
-    /// `tick_hz`, in one go ([`RepositionPlanner`] plans a slice at a time). A leg in the
-    /// air is put down first, at its place in the initial pose. Then each leg off its
-    /// initial position by more than [`START_TOLERANCE_MM`] moves, in the order
-    /// [`RepositionPlanner::step`] gives: the body first shifts over the support triangle of
-    /// the other legs (to a static margin of [`LIFT_MARGIN_MM`]), the leg is lifted by the
-    /// clearance, carried and put down. At the end the body shifts back, all feet on the
-    /// ground. Feet move at the gait's speed limits, the body at its walking speed.
-    pub fn new(
-        params: GaitParams,
-        tick_hz: f64,
-        start_mm: &[Vec3],
-        on_ground: &[bool],
-    ) -> Result<Self, RepositionError> {
-        let mut planner = RepositionPlanner::new(params, tick_hz, start_mm, on_ground)?;
-        loop {
-            if let Some(r) = planner.step(usize::MAX) {
-                return r;
-            }
-        }
-    }
-
     /// The pose it starts from.
     pub fn start(&self) -> [Vec3; MAX_LEGS] {
         self.start
@@ -626,7 +619,7 @@ mod tests {
                 q.y += ((k as f64 * 0.9 + i as f64).cos()) * 40.0;
             }
             for p in [base, GaitParams { crab_angle_rad: 5f64.to_radians(), ..base }] {
-                let whole = RepositionPlan::new(p, tick_hz, &pose[..p.legs], &on_ground);
+                let whole = RepositionPlanner::new(p, tick_hz, &pose[..p.legs], &on_ground).and_then(|p| p.plan());
                 let mut planner = RepositionPlanner::new(p, tick_hz, &pose[..p.legs], &on_ground).unwrap();
                 let budget = 37;
                 let sliced = loop {

@@ -99,8 +99,8 @@ impl Walk {
     ) -> Result<Self, RepositionError> {
         let target = initial_pose(params);
         let plan = match start {
-            Some((pose, on_ground)) => RepositionPlan::new(params, tick_hz, pose, on_ground)?,
-            None => RepositionPlan::new(params, tick_hz, &target[..params.legs], &[])?,
+            Some((pose, on_ground)) => RepositionPlanner::new(params, tick_hz, pose, on_ground)?.plan()?,
+            None => RepositionPlanner::new(params, tick_hz, &target[..params.legs], &[])?.plan()?,
         };
         let engine = Engine::new(params, tick_hz, latency_ticks);
         let mut out = *engine.output();
