@@ -67,6 +67,10 @@ pub struct Series {
     body_height: Vec<[f64; 3]>,
     cycle_heights: Vec<CycleHeight>,
     cycle: u32,
+    /// Cycles of the segments before this one (a crab-angle change starts the gait time
+    /// again from 0), and the last gait time seen.
+    cycles_before: u32,
+    last_gait_time: f64,
     pending_cycle: Option<u32>,
     map_sq_mm2: f64,
     map_max_mm: f64,
@@ -94,9 +98,16 @@ impl Series {
     /// The cycle that ends at this instant, if one does. A cycle ends when its gait time is
     /// up and its last foot has landed: at the first instant after that with every foot in
     /// support and the gait walking (`stance_walking`; not waiting over a hole, nor letting
-    /// the body settle after one).
+    /// the body settle after one). Cycles are numbered on across a new segment of the walk
+    /// (the gait time starting again from 0 after a crab-angle change).
     pub fn cycle_end(&mut self, gait_time: f64, stance_walking: bool) -> Option<u32> {
-        let cycle = gait_time.floor().max(0.0) as u32;
+        // A drop of half a cycle or more: a correction of a speculated present is a few
+        // ticks' worth; a segment that began with less than that has no cycle to count on.
+        if gait_time < self.last_gait_time - 0.5 {
+            self.cycles_before = self.cycle;
+        }
+        self.last_gait_time = gait_time;
+        let cycle = self.cycles_before + gait_time.floor().max(0.0) as u32;
         if cycle > self.cycle {
             self.cycle = cycle;
             self.pending_cycle = Some(cycle);
@@ -234,4 +245,36 @@ fn above_supports(plant: &Plant) -> Option<f64> {
     }
     let body = plant.body_mm();
     (k >= 3).then(|| Plane::fit(&pts[..k])).flatten().map(|p| body.z - p.z_at(body.xy()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Series;
+
+    /// The cycle ends `cycle_end` reports over a walk sampled every 0.05 of a cycle, with a
+    /// four-leg stance in the last tenth of each.
+    fn ends(s: &mut Series, from: f64, cycles: u32) -> Vec<u32> {
+        let mut out = Vec::new();
+        for k in 0..=(cycles * 20) {
+            let g = from + k as f64 * 0.05;
+            if let Some(i) = s.cycle_end(g, g.fract() < 0.1 + 1e-9) {
+                out.push(i);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn cycles_are_numbered_on_after_the_gait_time_starts_again() {
+        let mut s = Series::default();
+        assert_eq!(ends(&mut s, 0.0, 3), [1, 2, 3]);
+        // A crab-angle change: halted at gait time 3, then a new segment from 0.
+        assert_eq!(s.cycle_end(3.0, false), None);
+        assert_eq!(ends(&mut s, 0.0, 2), [4, 5]);
+        // A pause within a segment (the same gait time), or a gait time corrected a little
+        // backwards, changes nothing.
+        assert_eq!(ends(&mut s, 2.0, 1), [6]);
+        assert_eq!(ends(&mut s, 2.9, 1), []);
+        assert_eq!(ends(&mut s, 3.85, 1), [7]);
+    }
 }
