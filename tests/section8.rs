@@ -100,3 +100,26 @@ fn a_step_higher_than_the_legs_reach_stops_the_robot_on_four_legs_with_the_numbe
     }
     assert!(r.summary.distance_mm < 900.0, "it stopped before the step");
 }
+
+#[test]
+fn the_section8_walks_give_the_same_results_at_500_hz_1_khz_and_2_khz() {
+    // Whether a landing is on time or a hole rests on when the foot landed, not on the tick
+    // it was seen at: the same cycles, controls and minima at every rate.
+    for name in ["stairs-up", "slope-then-stairs-down"] {
+        let base = simulate(name, 1000.0);
+        assert!(!base.controls.is_empty(), "{name}: the stairs call for controls");
+        for hz in [500.0, 2000.0] {
+            let r = simulate(name, hz);
+            assert_eq!(r.cycles.len(), base.cycles.len(), "{name} at {hz} Hz");
+            for (a, b) in r.cycles.iter().zip(&base.cycles) {
+                assert_eq!(a.min_lsm_event, b.min_lsm_event, "{name} at {hz} Hz, cycle {}", a.index);
+                assert!((a.min_lsm_mm - b.min_lsm_mm).abs() < 0.05, "{name} at {hz} Hz: {a:?} against {b:?}");
+            }
+            let kinds = |r: &Report| r.controls.iter().map(|c| (c.kind, c.leg, c.cycle, c.steps)).collect::<Vec<_>>();
+            assert_eq!(kinds(&r), kinds(&base), "{name} at {hz} Hz: the same controls");
+            for (a, b) in r.controls.iter().zip(&base.controls) {
+                assert!((a.stroke_mm - b.stroke_mm).abs() < 0.05, "{name} at {hz} Hz: {a:?} against {b:?}");
+            }
+        }
+    }
+}

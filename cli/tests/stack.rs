@@ -123,13 +123,17 @@ fn sim_cycles(name: &str, cycles: u32, tick_hz: u32) -> Value {
 fn lockstep_section8_walks_match_the_offline_simulator() {
     // World-frame ground and altitude control through the live stack: the fake bridge's robot
     // stands on the stairs and the slope, the coordinator's base plane follows its supports.
-    for (name, hz) in [("stairs-up", 500), ("slope-then-stairs-down", 1000)] {
-        let args = ["--lockstep", "--cycles", "2", "--tick-hz", &hz.to_string(), "--scenario"];
+    // slope-then-stairs-down walks its whole 10 cycles: at cycle 8 a foot lands 0.02 mm below
+    // its tread, after its transfer's end, which the stack's longer contact latency window
+    // once judged otherwise than the simulator's (decision: late-landing).
+    for (name, hz, cycles) in [("stairs-up", 500, 2), ("slope-then-stairs-down", 1000, 10)] {
+        let cycles_arg = cycles.to_string();
+        let args = ["--lockstep", "--cycles", &cycles_arg, "--tick-hz", &hz.to_string(), "--scenario"];
         let path = scenario(name);
         let mut all: Vec<&str> = args.to_vec();
         all.push(path.to_str().unwrap());
         let (_, v, rec) = run(&all, &inst(&format!("t-s8-{hz}")));
-        let offline = sim_cycles(name, 2, hz);
+        let offline = sim_cycles(name, cycles, hz);
         same_results(&v, &offline, 0.05);
         same_body_height(name, &rec, &offline);
         same_measurements(name, &v, &offline);

@@ -220,10 +220,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         ));
     }
     tracing::info!(
-        "contact reports are applied exactly up to {latency} ticks late (feedback {} sample(s) late every {} tick(s), debounce {debounce}); landings within {:.4} mm of a transfer's planned end are on time",
+        "contact reports are applied exactly up to {latency} ticks late (feedback {} sample(s) late every {} tick(s), debounce {debounce}); landings from {:.4} mm above to {:.4} mm below a transfer's planned end are on time",
         sensor.delay_samples,
         sensor.every_ticks,
-        params.touchdown_tolerance_mm
+        params.touchdown_tolerance_mm,
+        params.touchdown_tolerance_mm.max(wavecrab_gait::gait::LATE_LANDING_MM)
     );
     let run_id = wavecrab_messages::wall_ns();
     // Where the robot stands: a restarted coordinator walks on from there.

@@ -27,9 +27,20 @@ pub struct Gait {
     pub stroke_bounds_mm: (f64, f64),
     /// Body travel per unit of gait time, v0 T0 = R0 / β, mm.
     pub travel_per_cycle_mm: f64,
-    /// A touch-down this close in time to the planned end of a transfer is on time, s.
+    /// A touch-down this much before the planned end of a transfer is on time, s (the
+    /// landing tolerance at v_z).
     pub on_time_s: f64,
+    /// A touch-down up to this much after the planned end is on time too, s: the landing
+    /// tolerance, at least [`LATE_LANDING_MM`], at v_z. Later, the transfer ended in a hole.
+    /// Bounded, so that the verdict depends on when the foot landed, never on how late its
+    /// report came within the latency window (so not on the tick rate either).
+    pub late_s: f64,
 }
+
+/// Least descent below a transfer's planned end within which a touch-down is still on time,
+/// mm: far above how precisely sampled feedback times a landing (tens of microseconds, a
+/// micrometre of descent), far below any hole worth hollow control.
+pub const LATE_LANDING_MM: f64 = 0.05;
 
 impl Gait {
     /// Derives the gait constants.
@@ -65,6 +76,7 @@ impl Gait {
             ),
             travel_per_cycle_mm: p.speed_mm_s * p.period_s,
             on_time_s: p.touchdown_tolerance_mm / p.vz_mm_s,
+            late_s: p.touchdown_tolerance_mm.max(LATE_LANDING_MM) / p.vz_mm_s,
         }
     }
 

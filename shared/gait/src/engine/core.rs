@@ -436,13 +436,16 @@ impl Core {
         }
     }
 
-    /// Effective time of contact report `c` for the current leg state.
+    /// Effective time of contact report `c` for the current leg state: a touch-down on time
+    /// (within the landing tolerance before the planned end, or [`Gait::late_s`] after it)
+    /// counts at the end itself.
     pub(crate) fn contact_time(&self, c: &ContactReport) -> f64 {
         let i = c.leg as usize - 1;
         match self.legs[i] {
             Leg::Transfer { g_end, .. } => {
                 let t_end = self.t_of_g(g_end);
-                if c.t_s >= t_end - self.g.on_time_s {
+                // On time up to late_s after the end (decision: late-landing, docs/decisions.md).
+                if c.t_s >= t_end - self.g.on_time_s && c.t_s <= t_end + self.g.late_s {
                     t_end
                 } else {
                     c.t_s
@@ -543,7 +546,7 @@ impl Core {
                 break;
             }
             if let Next::TransferEnd(_) = next {
-                if t_e + self.g.on_time_s > horizon {
+                if t_e + self.g.late_s > horizon {
                     // A touch-down report may still come for this instant.
                     return;
                 }

@@ -19,8 +19,13 @@ impl Core {
         let before = self.lsm_at(t);
         let early_mm = (t_end - c.t_s) * p.vz_mm_s;
         if t >= t_end - 1e-12 {
-            // On time: placed exactly where the transfer ends.
-            self.touch_down(i, plan.end_mm, t, g_end + beta, g_end + 1.0, 0.0);
+            // On time: placed where the transfer ends, or, reported after its end, where the
+            // foot found the ground below it.
+            let mut end = plan.end_mm;
+            if c.t_s > t_end {
+                end.z = end.z.min(c.pos_mm.z);
+            }
+            self.touch_down(i, end, t, g_end + beta, g_end + 1.0, 0.0);
             let after = self.lsm_at(t);
             let kind = EventKind::TouchDown { early: false, early_mm };
             events.push(self.event(t, i + 1, kind, before, after));

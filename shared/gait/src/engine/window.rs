@@ -380,3 +380,69 @@ mod blind_tests {
         assert_eq!(e.output().mode, GaitMode::Walking);
     }
 }
+
+#[cfg(test)]
+mod late_report_tests {
+    use super::*;
+    use crate::engine::EventKind;
+
+    /// Walks one cycle at 1 kHz with latency window `latency` on flat ground where every
+    /// foot lands at its transfer's planned end, except leg `leg`'s first transfer, which
+    /// finds the ground `late_mm` below it. Each report reaches the engine at the tick of
+    /// the landing, so a longer window has it in hand before the transfer's end is decided.
+    /// The events of that leg's first landing.
+    fn first_landing(latency: u32, leg: usize, late_mm: f64) -> Vec<EventKind> {
+        let p = GaitParams::section7();
+        let tick_hz = 1000.0;
+        let mut e = Engine::new(p, tick_hz, latency);
+        // (delivery tick, report), and per leg whether its first transfer is done.
+        let mut queue: Vec<(u64, ContactReport)> = Vec::new();
+        let mut armed = [None::<(f64, f64)>; MAX_LEGS];
+        let mut first_done = false;
+        let mut kinds = Vec::new();
+        for k in 1..=(p.period_s * tick_hz) as u64 {
+            let now: Vec<ContactReport> = queue.iter().filter(|(d, _)| *d == k).map(|(_, c)| *c).collect();
+            let out = *e.step(&now);
+            for ev in out.events.as_slice() {
+                if ev.leg as usize == leg + 1 && !first_done {
+                    kinds.push(ev.kind);
+                    first_done |= matches!(ev.kind, EventKind::TouchDown { .. } | EventKind::Contact);
+                }
+            }
+            for i in 0..p.legs {
+                if out.leg_state[i] != LegState::Transfer {
+                    armed[i] = None;
+                    continue;
+                }
+                let (t_end, z_end) = (out.landing_t_s[i], out.landing_z_mm[i]);
+                if armed[i].is_none() && t_end.is_finite() {
+                    let d_mm = if i == leg { late_mm } else { 0.0 };
+                    armed[i] = Some((t_end + d_mm / p.vz_mm_s, z_end - d_mm));
+                    let (t_c, z_c) = armed[i].unwrap();
+                    let xy = out.setpoints_mm[i];
+                    let report = ContactReport { leg: i as u8 + 1, t_s: t_c, pos_mm: Vec3::new(xy.x, xy.y, z_c) };
+                    queue.push((((t_c * tick_hz).ceil() as u64).max(k + 1), report));
+                }
+            }
+        }
+        assert!(first_done, "leg {} landed: {kinds:?}", leg + 1);
+        kinds
+    }
+
+    #[test]
+    fn a_late_report_is_judged_by_when_the_foot_landed_not_by_when_the_report_came() {
+        let leg = 1;
+        for latency in [1, 4, 32] {
+            // Ground 0.02 mm below the planned end (0.6 ms late at v_z): on time, in every
+            // window, and no hollow control.
+            let k = first_landing(latency, leg, 0.02);
+            assert!(matches!(k.last(), Some(EventKind::TouchDown { early: false, .. })), "window {latency}: {k:?}");
+            assert!(!k.iter().any(|k| matches!(k, EventKind::NoContact)), "window {latency}: {k:?}");
+            // 0.5 mm below (14 ms late): a hole, in every window, even the one that has the
+            // report in hand when the end is decided.
+            let k = first_landing(latency, leg, 0.5);
+            assert!(k.iter().any(|k| matches!(k, EventKind::NoContact)), "window {latency}: {k:?}");
+            assert!(matches!(k.last(), Some(EventKind::Contact)), "window {latency}: {k:?}");
+        }
+    }
+}
