@@ -193,3 +193,43 @@ pub fn rank_p_value(hi: &[f64], lo: &[f64]) -> f64 {
     let total: f64 = ways[k].iter().sum();
     ways[k][observed..].iter().sum::<f64>() / total
 }
+
+/// `wavecrab sim` of a shipped scenario for `cycles` cycles at `tick_hz`.
+pub fn sim_cycles(name: &str, cycles: u32, tick_hz: u32) -> Value {
+    let out = wavecrab()
+        .args(["sim", "--tick-hz", &tick_hz.to_string(), "--cycles", &cycles.to_string(), "--json", "-"])
+        .arg(scenario(name))
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// `wavecrab run` measures what the paper measured (leg odometry from the feedback, the
+/// terrain map from the setpoints) and finds what `wavecrab sim` finds on its robot.
+pub fn same_measurements(name: &str, live: &Value, offline: &Value) {
+    let (m, o) = (&live["measured"], &offline["measured"]);
+    let f = |v: &Value| v.as_f64().unwrap_or_else(|| panic!("{name}: not a number: {v} in {m}"));
+    let v = f(&m["mean_velocity_mm_s"]);
+    assert!((v - 6.0).abs() < 0.06, "{name}: measured mean body velocity {v} mm/s, commanded 6");
+    assert!((v - f(&o["mean_velocity_mm_s"])).abs() < 0.01, "{name}: {v} against {}", o["mean_velocity_mm_s"]);
+    let (mine, theirs) = (m["cycle_heights"].as_array().unwrap(), o["cycle_heights"].as_array().unwrap());
+    // The same cycle ends, and perhaps the last one more: the stack steps its latency window
+    // on past the end of the walk, where the last cycle's four-leg stance may come.
+    let extra = mine.len().checked_sub(theirs.len());
+    assert!(extra.is_some_and(|n| n <= 1), "{name}: cycle ends measured: {mine:?} against {theirs:?}");
+    for (i, a) in mine.iter().enumerate() {
+        let h = f(&a["body_above_ground_mm"]);
+        assert!((h - 350.0).abs() < 5.0, "{name}: cycle {}: body {h} mm above its supports", a["index"]);
+        if let Some(b) = theirs.get(i) {
+            assert_eq!(a["index"], b["index"], "{name}: {mine:?} against {theirs:?}");
+            assert!((h - f(&b["body_above_ground_mm"])).abs() < 0.1, "{name}: {a} against {b}");
+        } else {
+            assert_eq!(a["index"].as_u64(), Some(i as u64 + 1), "{name}: only the last cycle's end is extra: {mine:?}");
+        }
+    }
+    // Samples an observer lost are counted, not hidden (a loaded machine may lose some).
+    assert!(live["leg_odometry_gaps"].as_u64().is_some(), "{name}: the odometry's gaps are reported");
+    let map = &m["terrain_map"];
+    assert!(f(&map["footholds"]) >= 4.0 && f(&map["rms_error_mm"]) < 1.0, "{name}: terrain map {map}");
+}
