@@ -20,10 +20,11 @@ impl Core {
         let early_mm = (t_end - c.t_s) * p.vz_mm_s;
         if t >= t_end - 1e-12 {
             // On time: placed where the transfer ends, or, reported after its end, where the
-            // foot found the ground below it.
+            // foot found the ground below it (never below the working volume, whatever the
+            // reading says).
             let mut end = plan.end_mm;
             if c.t_s > t_end {
-                end.z = end.z.min(c.pos_mm.z);
+                end.z = c.pos_mm.z.max(p.min_foot_z_mm + self.body_z_at(t)).min(end.z);
             }
             self.touch_down(i, end, t, g_end + beta, g_end + 1.0, 0.0);
             let after = self.lsm_at(t);
