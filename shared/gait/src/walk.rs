@@ -13,9 +13,10 @@ use crate::MAX_LEGS;
 pub const FLAT_STANCE_MM: f64 = 1.0;
 
 /// Body shifts a crab-angle change's reposition search evaluates per tick
-/// ([`RepositionPlanner::step`]): the planning is spread over the ticks of the stance (about
-/// 0.1 s at 1 kHz), so that no tick of the control loop takes more than some 15 us for it.
-/// In one tick, a whole plan took up to 1.7 ms here, more than a 1 kHz period.
+/// ([`RepositionPlanner::step`]): the planning is spread over the ticks of the stance (some
+/// 0.2 s at 1 kHz), so that no tick of the control loop takes more than tens of
+/// microseconds for it. In one tick, a whole plan took up to 1.7 ms, more than a 1 kHz
+/// period.
 pub const PLAN_CELLS_PER_TICK: usize = 128;
 
 /// Where a crab-angle change asked of a [`Walk`] stands.
