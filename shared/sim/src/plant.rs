@@ -255,7 +255,7 @@ impl Plant {
             // target asks for.
             let above = body_z + new[i].z - self.anchor_mm[i].z;
             let wants = body_z + setpoints[i].z - self.anchor_mm[i].z;
-            if wants > self.lift_mm && above > 0.0 {
+            if self.leaves_ground(above, wants) {
                 self.on_ground[i] = false;
                 self.foothold[i] += 1;
             } else {
@@ -288,6 +288,14 @@ impl Plant {
             }
         }
         out
+    }
+
+    /// Whether a loaded foot `above_mm` over its ground at the new body height, its target
+    /// `wants_mm` over it, leaves the ground. The foot that sets the body's height is 0 over
+    /// its ground only up to rounding (world and body-frame heights of opposite signs): it
+    /// stays, or a robot standing on one foot would float off it.
+    fn leaves_ground(&self, above_mm: f64, wants_mm: f64) -> bool {
+        wants_mm > self.lift_mm && above_mm > EPS_MM
     }
 
     /// First fraction `u` of the world segment `a → b` at which the foot meets the ground,
@@ -442,5 +450,28 @@ mod tests {
         assert!((c[0].t_s - 0.0016).abs() < 1e-12, "{}", c[0].t_s);
         assert!((c[0].pos_mm.z - start[0].z).abs() < 1e-9);
         assert!(p.on_ground()[0]);
+    }
+
+    #[test]
+    fn the_foot_that_carries_the_body_is_not_taken_for_lifted_by_rounding() {
+        // On a staircase a foot's ground (world frame) and its target (body frame) can have
+        // opposite signs; the body height is set by the foot pushing most, as in a step.
+        let (p, _) = plant(None);
+        let mut rng = 0x9e37_79b9_7f4a_7c15u64;
+        let mut draw = || {
+            rng ^= rng << 13;
+            rng ^= rng >> 7;
+            rng ^= rng << 17;
+            (rng >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for _ in 0..10_000 {
+            let anchor_z = 500.0 * draw();
+            let new_z = -150.0 - 300.0 * draw();
+            let body_z = anchor_z - new_z;
+            let above = body_z + new_z - anchor_z;
+            // Its target jumped up faster than the leg follows: it wants up, but carries the body.
+            assert!(!p.leaves_ground(above, 0.25), "anchor {anchor_z}, foot {new_z}: above by {above}");
+        }
+        assert!(p.leaves_ground(1e-6, 0.25), "a foot really above its ground leaves it");
     }
 }
