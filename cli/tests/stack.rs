@@ -1,5 +1,7 @@
 //! The multi-process stack, started through `wavecrab run` with the real binaries over real
-//! iceoryx2 shared memory. Each test uses its own instance, so they run in parallel.
+//! iceoryx2 shared memory. Each test uses its own instance, so they run in parallel; but a
+//! lockstep walk runs flat out on both cores, and beside it a paced walk's logger falls
+//! behind and drops samples (5836 of 212698 in one run), so the two kinds take turns.
 
 use std::path::{Path, PathBuf};
 use std::process::{Output, Stdio};
@@ -11,6 +13,20 @@ mod common;
 use common::{
     inst, pids_of, run_flat, same_measurements, same_results, scenario, sim, sim_cycles, tmp, wait_for_stack, wavecrab,
 };
+
+/// Paced walks (real time, or a multiple of it) share the machine with each other; a
+/// lockstep walk has it to itself.
+static MACHINE: std::sync::RwLock<()> = std::sync::RwLock::new(());
+
+/// For a paced walk: shared with other paced walks.
+fn paced() -> std::sync::RwLockReadGuard<'static, ()> {
+    MACHINE.read().unwrap_or_else(|e| e.into_inner())
+}
+
+/// For lockstep walks: the machine alone.
+fn flat_out() -> std::sync::RwLockWriteGuard<'static, ()> {
+    MACHINE.write().unwrap_or_else(|e| e.into_inner())
+}
 
 fn run(args: &[&str], instance: &str) -> (Output, Value, PathBuf) {
     let json = tmp(&format!("{instance}.json"));
@@ -71,6 +87,7 @@ fn contact_events(rec: &Path) -> Vec<Value> {
 
 #[test]
 fn lockstep_hollows_matches_the_offline_simulator() {
+    let _turn = flat_out();
     let (_, v, rec) = run(&["--lockstep", "--scenario", scenario("hollows").to_str().unwrap()], &inst("t-hollows"));
     same_results(&v, &sim("hollows"), 0.05);
     assert_eq!(v["mode"], "lockstep");
@@ -96,6 +113,7 @@ fn lockstep_hollows_matches_the_offline_simulator() {
 
 #[test]
 fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
+    let _turn = flat_out();
     let (_, a, rec_a) = run(&["--lockstep", "--scenario", scenario("o-type").to_str().unwrap()], &inst("t-otype-a"));
     same_results(&a, &sim("o-type"), 0.05);
     // A protrusion: early contact of leg 2 reported by the monitor, then protrusion control.
@@ -112,6 +130,7 @@ fn lockstep_o_type_matches_the_offline_simulator_and_repeats_exactly() {
 
 #[test]
 fn lockstep_section8_walks_match_the_offline_simulator() {
+    let _turn = flat_out();
     // World-frame ground and altitude control through the live stack: the fake bridge's robot
     // stands on the stairs and the slope, the coordinator's base plane follows its supports.
     for (name, hz) in [("stairs-up", 500), ("slope-then-stairs-down", 1000)] {
@@ -218,6 +237,7 @@ fn same_streams(rec_a: &Path, rec_b: &Path) {
 
 #[test]
 fn lockstep_flat_and_hollows_repeat_exactly() {
+    let _turn = flat_out();
     for name in ["flat", "hollows"] {
         let mut recs = Vec::new();
         for run_name in ["a", "b"] {
@@ -328,6 +348,7 @@ fn an_altered_contact_event_is_found_by_replay(rec: &Path) {
 
 #[test]
 fn lockstep_flat_walk() {
+    let _turn = flat_out();
     let (_, v, rec) = run(&["--lockstep", "--scenario", scenario("flat").to_str().unwrap()], &inst("t-flat"));
     assert!(v["controls"].as_array().unwrap().is_empty());
     assert!((v["cycles"][0]["min_lsm_mm"].as_f64().unwrap() - 12.987).abs() < 0.01);
@@ -339,6 +360,7 @@ fn lockstep_flat_walk() {
 
 #[test]
 fn real_time_o_type_walks_with_the_lockstep_controls() {
+    let _turn = paced();
     let (_, rt, _) =
         run(&["--time-scale", "1", "--scenario", scenario("o-type").to_str().unwrap()], &inst("t-otype-rt"));
     assert_eq!(rt["mode"], "real_time");
@@ -370,6 +392,7 @@ fn operator_walk(name: &str, extra: &[&str]) -> (String, PathBuf, PathBuf, std::
 
 #[test]
 fn an_operator_stop_ends_in_a_four_leg_stance() {
+    let _turn = paced();
     let (instance, json, rec, mut child) = operator_walk("stop", &[]);
     let instance = &instance;
     // Wait for the coordinator's command service (a harmless command), let the robot walk
@@ -438,6 +461,7 @@ fn an_operator_stop_ends_in_a_four_leg_stance() {
 /// stable throughout; the recording replays identically.
 #[test]
 fn a_crab_angle_change_while_walking_stops_repositions_and_walks_on() {
+    let _turn = paced();
     let (instance, json, rec, mut child) = operator_walk("crab", &["--cycles", "2"]);
     let instance = &instance;
     let start = Instant::now();
@@ -494,6 +518,7 @@ fn a_crab_angle_change_while_walking_stops_repositions_and_walks_on() {
 /// `--instance`, and `run` says which it is when it starts.
 #[test]
 fn a_bare_run_is_on_the_instance_top_and_ctl_default_to() {
+    let _turn = flat_out();
     let out = wavecrab()
         .args(["run", "--lockstep", "--cycles", "1", "--record"])
         .arg(tmp("t-default.mcap"))
@@ -540,6 +565,7 @@ fn an_existing_recording_is_never_overwritten() {
 
 #[test]
 fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
+    let _turn = paced();
     let instance = &inst("t-kill");
     let mut child = wavecrab()
         .args(["run", "--no-rt", "--instance", instance, "--record"])
@@ -559,9 +585,13 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     let _ = child.wait();
     std::thread::sleep(Duration::from_millis(200));
     assert!(!wavecrab_messages::ipc::nodes_of(instance).is_empty(), "kill -9 leaves dead nodes behind");
-    // A second run on the same instance cleans them up and walks.
+    // A second run on the same instance cleans them up and walks (in lockstep: on its turn).
+    drop(_turn);
+    let turn = flat_out();
     let (_, v, _) = run(&["--lockstep", "--cycles", "1", "--scenario", scenario("flat").to_str().unwrap()], instance);
     assert!(v["summary"]["completed"].as_bool().unwrap());
+    drop(turn);
+    let _turn = paced();
     // SIGTERM to a running stack: everything exits and nothing is left.
     let child = wavecrab()
         .args(["run", "--no-rt", "--instance", instance, "--record"])
@@ -592,6 +622,7 @@ fn top_tick(screen: &str) -> Option<u64> {
 
 #[test]
 fn top_shows_a_running_stack_in_a_terminal_and_updates() {
+    let _turn = paced();
     let instance = &inst("t-top");
     let mut child = wavecrab()
         .args(["run", "--no-rt", "--instance", instance, "--record"])
