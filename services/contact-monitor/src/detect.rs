@@ -4,6 +4,9 @@
 
 use wavecrab_messages::{contact_kind, ContactBatch, ContactEvent, Feedback, PointMm, Setpoints, MAX_LEGS, VERSION};
 
+/// Samples that confirm a change unless configured otherwise (`--debounce`).
+pub const DEFAULT_DEBOUNCE: u32 = 2;
+
 /// Detection settings.
 #[derive(Debug, Clone, Copy)]
 pub struct Settings {

@@ -22,7 +22,7 @@ struct Args {
     #[arg(long, default_value_t = 20.0)]
     force_threshold_n: f64,
     /// Consecutive samples that confirm a touch-down or a lift.
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = detect::DEFAULT_DEBOUNCE)]
     debounce: u32,
     /// Tracking error that means a foot landed, mm (0: off).
     #[arg(long, default_value_t = 2.0)]

@@ -125,3 +125,10 @@ proptest! {
         assert_no_adaptation(&events, &contacts);
     }
 }
+
+#[test]
+fn the_offline_simulator_models_the_monitors_default_debounce() {
+    // `wavecrab sim` delays each touch-down by the confirmation of this debounce, so that its
+    // walks are the live stack's in lockstep.
+    assert_eq!(detect::DEFAULT_DEBOUNCE, wavecrab_gait::sensor::DEFAULT_DEBOUNCE);
+}

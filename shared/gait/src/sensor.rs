@@ -17,6 +17,10 @@ use toml::Spanned;
 use crate::params::Validator;
 use wavecrab_diag::ConfigErrors;
 
+/// The contact monitor's default debounce, samples: a touch-down is confirmed by the second
+/// sample that reads it (the offline simulator models a stack with this setting).
+pub const DEFAULT_DEBOUNCE: u32 = 2;
+
 /// Documented bounds of a sensor model (the property tests draw from them).
 pub mod bounds {
     /// Largest foot compliance, mm.

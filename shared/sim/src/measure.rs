@@ -5,7 +5,7 @@
 //! stay as they are.
 
 use serde::Serialize;
-use wavecrab_gait::{ContactReport, GaitMode, Plane, TickOutput, Vec3, MAX_LEGS};
+use wavecrab_gait::{ContactReport, GaitMode, LegState, Plane, TickOutput, Vec3, MAX_LEGS};
 
 use crate::plant::Plant;
 
@@ -147,7 +147,9 @@ pub struct Meter {
 impl Meter {
     /// Records one tick: the engine's output after it and the plant's contacts in it.
     pub fn tick(&mut self, out: &TickOutput, plant: &Plant, contacts: &[ContactReport], dir: [f64; 2]) {
-        for c in contacts {
+        // Landings only: a support foot that hovered a few micrometres (its body carried by
+        // another foot) and came down again found no new foothold.
+        for c in contacts.iter().filter(|c| out.leg_state[c.leg as usize - 1] != LegState::Support) {
             // The map: where the engine believes the foot stands (its body height and
             // travel), against the true ground at that point.
             let travel = out.travel_mm - out.speed_mm_s * (out.t_s - c.t_s).max(0.0);
@@ -168,7 +170,10 @@ impl Meter {
         let body = plant.body_mm();
         let plane: Plane = out.base_plane;
         self.series.body(out.t_s, body.x * dir[0] + body.y * dir[1], body.z, plane.z_at(body.xy()));
-        let stance = (0..plant.feet().len()).all(|i| plant.support_world_mm(i).is_some());
+        // A four-leg stance as the engine has it (as `wavecrab run` reads it): a foot that
+        // pushed on for the tick before its touch-down was confirmed carries the body alone,
+        // the others micrometres above their ground.
+        let stance = out.leg_state[..plant.feet().len()].iter().all(|s| *s == LegState::Support);
         if let Some(index) = self.series.cycle_end(out.gait_time, stance && out.mode == GaitMode::Walking) {
             if let Some(h) = above_supports(plant) {
                 self.series.cycle_height(index, h);
@@ -214,42 +219,40 @@ fn error_to_ground(plant: &Plant, x: f64, y: f64, z: f64) -> f64 {
 }
 
 /// How far height `z` at world (x, y) is from the surface of the ground `ground_z_mm(x, y)`
-/// (world z, mm): at a riser or a wall (the ground jumps within 0.01 mm) any height between
-/// its foot and its top is on the surface.
+/// (world z, mm): its height above (or below) the ground there, unless a riser or a wall
+/// that spans height `z` stands nearer, horizontally: then the distance to that face (to the
+/// next of 0.01, 0.02, 0.05, ... 2 mm). A foot that met a riser's face is mapped on it within
+/// the odometry's error along the travel, which puts it a few micrometres on either side.
 pub fn error_to_surface(ground_z_mm: impl Fn(f64, f64) -> f64, x: f64, y: f64, z: f64) -> f64 {
-    const EPS_MM: f64 = 0.01;
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for (dx, dy) in [(0.0, 0.0), (EPS_MM, 0.0), (-EPS_MM, 0.0), (0.0, EPS_MM), (0.0, -EPS_MM)] {
-        let g = ground_z_mm(x + dx, y + dy);
-        lo = lo.min(g);
-        hi = hi.max(g);
-    }
-    if hi - lo < 1e-6 || z < lo {
-        z - lo
-    } else if z > hi {
-        z - hi
-    } else {
-        0.0
-    }
-}
-
-/// Body height above the plane through the support feet (true ground), at the body's x, y.
-fn above_supports(plant: &Plant) -> Option<f64> {
-    let mut pts = [Vec3::zeros(); MAX_LEGS];
-    let mut k = 0;
-    for i in 0..plant.feet().len() {
-        if let Some(p) = plant.support_world_mm(i) {
-            pts[k] = p;
-            k += 1;
+    const RADII_MM: [f64; 8] = [0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0];
+    let g = ground_z_mm(x, y);
+    let vertical = z - g;
+    for r in RADII_MM.into_iter().take_while(|r| *r < vertical.abs()) {
+        for (dx, dy) in [(r, 0.0), (-r, 0.0), (0.0, r), (0.0, -r)] {
+            // The ground jumps across height z within r: a face that high is that near.
+            if (z - ground_z_mm(x + dx, y + dy)) * vertical <= 0.0 {
+                return r.copysign(vertical);
+            }
         }
     }
+    vertical
+}
+
+/// Body height above the plane through the support feet (where they truly are, on their
+/// ground or micrometres above it), at the body's x, y.
+fn above_supports(plant: &Plant) -> Option<f64> {
+    let mut pts = [Vec3::zeros(); MAX_LEGS];
     let body = plant.body_mm();
+    let k = plant.feet().len();
+    for (p, f) in pts.iter_mut().zip(plant.feet()) {
+        *p = body + f;
+    }
     (k >= 3).then(|| Plane::fit(&pts[..k])).flatten().map(|p| body.z - p.z_at(body.xy()))
 }
 
 #[cfg(test)]
 mod tests {
-    use super::Series;
+    use super::{error_to_surface, Series};
 
     /// The cycle ends `cycle_end` reports over a walk sampled every 0.05 of a cycle, with a
     /// four-leg stance in the last tenth of each.
@@ -276,5 +279,20 @@ mod tests {
         assert_eq!(ends(&mut s, 2.0, 1), [6]);
         assert_eq!(ends(&mut s, 2.9, 1), []);
         assert_eq!(ends(&mut s, 3.85, 1), [7]);
+    }
+
+    #[test]
+    fn a_point_beside_a_riser_is_as_far_from_the_ground_as_from_its_face() {
+        // A 10 mm riser at x = 100.
+        let ground = |x: f64, _y: f64| if x < 100.0 { 0.0 } else { 10.0 };
+        assert_eq!(error_to_surface(ground, 99.995, 0.0, 5.0), 0.01);
+        assert_eq!(error_to_surface(ground, 100.004, 0.0, 5.0), -0.01);
+        assert_eq!(error_to_surface(ground, 99.9, 0.0, 5.0), 0.1);
+        assert_eq!(error_to_surface(ground, 90.0, 0.0, 5.0), 5.0);
+        // Nearer to the tread than to the face: the height above the tread.
+        assert_eq!(error_to_surface(ground, 99.5, 0.0, 0.3), 0.3);
+        assert!((error_to_surface(ground, 101.0, 0.0, 9.8) + 0.2).abs() < 1e-12);
+        // Flat ground: the height difference.
+        assert!((error_to_surface(|_, _| 3.0, 0.0, 0.0, 3.25) - 0.25).abs() < 1e-12);
     }
 }

@@ -25,6 +25,15 @@ impl Contacts {
     pub fn as_slice(&self) -> &[ContactReport] {
         &self.items[..self.len]
     }
+
+    /// Each touch-down as a contact monitor reads it from the feedback after the step: at
+    /// the contact's time (a timestamped edge), but where the foot is at the step's end (the
+    /// body moved on after the contact).
+    pub fn as_sampled(&mut self, plant: &Plant) {
+        for c in &mut self.items[..self.len] {
+            c.pos_mm = plant.feet()[c.leg as usize - 1];
+        }
+    }
 }
 
 /// The simulated legs.

@@ -5,8 +5,12 @@ use serde::Serialize;
 use wavecrab_gait::engine::EngineStats;
 use wavecrab_gait::{Engine, Event, EventKind, GaitMode, GaitParams, LegState, StopReason, MAX_LEGS};
 
-use crate::plant::Plant;
+use crate::plant::{Contacts, Plant};
 use crate::scenario::Scenario;
+use wavecrab_gait::sensor::{SensorModel, DEFAULT_DEBOUNCE};
+
+/// Steps of touch-downs kept for their confirmation (more than the confirmation delay).
+const CONFIRM_RING: usize = 8;
 
 /// How to run a scenario.
 #[derive(Debug, Clone, Copy)]
@@ -182,7 +186,18 @@ fn sample_label(k: &EventKind) -> Option<&'static str> {
 /// Runs a scenario and reports what happened.
 pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
     let params = scenario.params;
-    let mut engine = Engine::new(params, opts.tick_hz, 1);
+    // The plant's touch-downs reach the engine as the live stack's contact monitor reports
+    // them from an ideal sensor: the edge's time, the foot's position in the sample that
+    // shows it, and confirmed by the debounce's further samples. The stack's physics then
+    // match: a foot goes on pushing on the ground until its report is in (decision:
+    // sim-confirmation).
+    let model = SensorModel::IDEAL;
+    let confirm = model.confirmation_ticks(DEFAULT_DEBOUNCE) as usize;
+    let mut reports = [Contacts::default(); CONFIRM_RING];
+    assert!(confirm < CONFIRM_RING);
+    // Reports come in `confirm` ticks after the step that made them: the window covers that.
+    let window = confirm as u32;
+    let mut engine = Engine::new(params, opts.tick_hz, window);
     let gait = *engine.gait();
     let legs = gait.legs;
     let dt = engine.dt_s();
@@ -194,14 +209,15 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
     let mut span_state = first.leg_state;
     let mut outside = 0u64;
     let limit_s = (opts.cycles as f64 + 1.0) * params.period_s * 4.0 + 120.0;
-    let mut contacts = crate::plant::Contacts::default();
+    let mut contacts = Contacts::default();
     let mut finish_tick: Option<u64> = None;
     let mut meter = plant.is_world().then(crate::measure::Meter::default);
     let dir = [gait.dir.x, gait.dir.y];
     let mut end;
+    let mut steps = 0usize;
     loop {
         // Borrow the output: it is large (its event buffer), copying it per tick is waste.
-        let out = engine.step(contacts.as_slice());
+        let out = engine.step(reports[(steps + CONFIRM_RING + 1 - confirm) % CONFIRM_RING].as_slice());
         if let Some(m) = meter.as_mut() {
             m.tick(out, &plant, contacts.as_slice(), dir);
         }
@@ -219,13 +235,17 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
         end = End { t_s: out.t_s, gait_time: out.gait_time, travel_mm: out.travel_mm, tick: out.tick };
         let past_end = out.gait_time > opts.cycles as f64 + 1e-6 || out.mode == GaitMode::Halted;
         if past_end && finish_tick.is_none() {
-            finish_tick = Some(out.tick + 2);
+            finish_tick = Some(out.tick + window as u64);
         }
         if finish_tick.is_some_and(|f| out.tick >= f) || out.t_s > limit_s {
             break;
         }
         let t0 = out.t_s - dt;
         contacts = plant.step(t0, dt, &out.setpoints_mm[..legs]);
+        steps += 1;
+        let mut seen = contacts;
+        seen.as_sampled(&plant);
+        reports[steps % CONFIRM_RING] = seen;
     }
     for i in 0..legs {
         phases.push(PhaseSpan { leg: i as u8 + 1, state: span_state[i], from_s: span_start[i], to_s: end.t_s });
