@@ -121,11 +121,6 @@ impl Plant {
         self.body_mm
     }
 
-    /// Where each loaded foot stands, world frame, mm (`None` for a foot in the air).
-    pub fn support_world_mm(&self, i: usize) -> Option<Vec3> {
-        self.on_ground[i].then(|| if self.world { self.anchor_mm[i] } else { self.body_mm + self.foot_mm[i] })
-    }
-
     /// Whether the ground is world-frame (stairs, ramps, ...) rather than foothold cells.
     pub fn is_world(&self) -> bool {
         self.world
