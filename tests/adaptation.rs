@@ -7,7 +7,7 @@ use wavecrab_sim::{run, RunOptions, Scenario};
 fn sim(src: &str) -> wavecrab_sim::Report {
     let s = Scenario::from_toml_str(src, "inline.toml").unwrap_or_else(|e| panic!("{e}"));
     let cycles = s.cycles;
-    run(&s, RunOptions { tick_hz: 1000.0, cycles })
+    run(&s, RunOptions::new(1000.0, cycles))
 }
 
 #[test]

@@ -20,5 +20,5 @@ pub fn scenario(name: &str) -> Scenario {
 pub fn simulate(name: &str, tick_hz: f64) -> Report {
     let s = scenario(name);
     let cycles = s.cycles;
-    run(&s, RunOptions { tick_hz, cycles })
+    run(&s, RunOptions::new(tick_hz, cycles))
 }

@@ -59,7 +59,7 @@ fn the_base_plane_follows_the_slope_and_the_gait_stays_periodic_on_it() {
     // no foot lands off it, so no control runs.
     let mut s = scenario("slope-then-stairs-down");
     s.terrain.ground.features.truncate(1);
-    let r = wavecrab_sim::run(&s, wavecrab_sim::RunOptions { tick_hz: 1000.0, cycles: 4 });
+    let r = wavecrab_sim::run(&s, wavecrab_sim::RunOptions::new(1000.0, 4));
     assert!(r.summary.completed, "{:?}", r.summary.stop);
     let late: Vec<_> = r.controls.iter().filter(|c| c.cycle >= 4).collect();
     assert!(late.is_empty(), "controls on the uniform slope: {late:?}");

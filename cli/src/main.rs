@@ -41,6 +41,12 @@ enum Command {
         /// Locomotion cycles (default: the scenario's, else 3).
         #[arg(long)]
         cycles: Option<u32>,
+        /// Fresh feedback samples the modelled contact monitor needs to confirm a touch-down,
+        /// N from 1 to 50: a touch-down reaches the gait engine N - 1 ticks after the step
+        /// that made it, as in a stack run with the same `--debounce` (default: the
+        /// monitor's, 2).
+        #[arg(long)]
+        debounce: Option<u32>,
         /// Write the JSON report to PATH, or to standard output with `-`.
         #[arg(long, value_name = "PATH|-")]
         json: Option<String>,
@@ -316,8 +322,8 @@ fn main() -> ExitCode {
                 }
             }
         }
-        Command::Sim { file, scenario, tick_hz, cycles, json, plot } => {
-            match sim(&file.or(scenario).unwrap_or_default(), tick_hz, cycles, json, plot) {
+        Command::Sim { file, scenario, tick_hz, cycles, debounce, json, plot } => {
+            match sim(&file.or(scenario).unwrap_or_default(), tick_hz, cycles, debounce, json, plot) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(SimError::Input(msg)) => {
                     eprintln!("{msg}");
@@ -375,6 +381,7 @@ fn sim(
     path: &Path,
     tick_hz: Option<f64>,
     cycles: Option<u32>,
+    debounce: Option<u32>,
     json: Option<String>,
     plot: Option<PathBuf>,
 ) -> Result<(), SimError> {
@@ -387,7 +394,8 @@ fn sim(
     if cycles == 0 || cycles > 250 {
         return Err(SimError::Input(format!("--cycles must be from 1 to 250, got {cycles}")));
     }
-    let report = run(&scenario, RunOptions { tick_hz, cycles });
+    let debounce = run::checked_debounce(debounce).map_err(SimError::Input)?;
+    let report = run(&scenario, RunOptions { tick_hz, cycles, debounce });
     let to_stdout = json.as_deref() == Some("-");
     let summary = human_summary(&report);
     if to_stdout {

@@ -461,7 +461,7 @@ fn velocity(d: &Data) -> Option<String> {
     };
     let events = d.events.iter().filter(|e| e.run_id == run).filter_map(|e| e.to_event()).collect();
     let end = End { t_s: last.t_s, gait_time: last.gait_time, travel_mm: last.travel_mm, tick: last.tick };
-    let opts = wavecrab_sim::RunOptions { tick_hz, cycles: last.gait_time.ceil().max(1.0) as u32 };
+    let opts = wavecrab_sim::RunOptions::new(tick_hz, last.gait_time.ceil().max(1.0) as u32);
     let mut report = build_report(scenario, opts, events, Vec::new(), end, 0, Default::default());
     report.measured = Some(meter.finish());
     wavecrab_sim::plot::measured_svg(&report)

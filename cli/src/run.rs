@@ -14,6 +14,18 @@ use wavecrab_messages::{process, reason, Feedback, GaitEvent, Health, Setpoints,
 use wavecrab_sim::runner::{build_report, End, Report};
 use wavecrab_sim::{RunOptions, Scenario};
 
+/// `--debounce`, checked: the contact monitor's bound, which the offline simulator models
+/// too (default: the monitor's).
+pub(crate) fn checked_debounce(debounce: Option<u32>) -> Result<u32, String> {
+    match debounce {
+        None => Ok(wavecrab_gait::sensor::DEFAULT_DEBOUNCE),
+        Some(d) if (1..=wavecrab_gait::sensor::MAX_DEBOUNCE).contains(&d) => Ok(d),
+        Some(d) => {
+            Err(format!("--debounce must be from 1 to {} samples, got {d}", wavecrab_gait::sensor::MAX_DEBOUNCE))
+        }
+    }
+}
+
 /// The built-in scenario: the paper's O-type terrain (Fig 18).
 pub(crate) const BUILT_IN: &str = include_str!("../../scenarios/o-type.toml");
 
@@ -272,11 +284,9 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             return Ok(ExitCode::from(2));
         }
     }
-    if let Some(d) = args.debounce {
-        if !(1..=50).contains(&d) {
-            eprintln!("--debounce must be from 1 to 50 samples, got {d}");
-            return Ok(ExitCode::from(2));
-        }
+    if let Err(e) = checked_debounce(args.debounce) {
+        eprintln!("{e}");
+        return Ok(ExitCode::from(2));
     }
     // A bad hardware description is refused before anything starts (no recording is made).
     let hw = match &args.hardware {
@@ -593,7 +603,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
     let end = End { t_s: last.t_s, gait_time: last.gait_time, travel_mm: last.travel_mm, tick: last.tick };
     let mut report =
-        build_report(&scenario, RunOptions { tick_hz, cycles }, events, Vec::new(), end, 0, Default::default());
+        build_report(&scenario, RunOptions::new(tick_hz, cycles), events, Vec::new(), end, 0, Default::default());
     let odometry_gaps = meter.as_ref().map(|m| m.gaps());
     report.measured = meter.map(crate::measure::LiveMeter::finish);
     let processes: Vec<ProcessSummary> =

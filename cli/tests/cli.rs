@@ -114,7 +114,7 @@ fn every_misspelt_key_of_a_scenario_is_named_with_its_table() {
 }
 
 #[test]
-fn negative_numbers_are_values_and_get_the_range_error() {
+fn negative_and_out_of_range_numbers_get_the_range_error() {
     let dir = wavecrab_testkit::scratch();
     for (args, msg) in [
         (vec!["run", "--time-scale", "-1"], "--time-scale must be above 0 and at most 1000, got -1"),
@@ -122,6 +122,9 @@ fn negative_numbers_are_values_and_get_the_range_error() {
         // The old spelling still works.
         (vec!["run", "--duration", "-3"], "--duration-s must be a positive number of seconds, got -3"),
         (vec!["sim", "--tick-hz", "-5"], "--tick-hz must be from 10 to 100000, got -5"),
+        // The offline simulator models the contact monitor's debounce over the monitor's range.
+        (vec!["sim", "--debounce", "0"], "--debounce must be from 1 to 50 samples, got 0"),
+        (vec!["run", "--debounce", "51"], "--debounce must be from 1 to 50 samples, got 51"),
     ] {
         let mut c = wavecrab();
         c.args(&args).current_dir(temp(&dir, ""));

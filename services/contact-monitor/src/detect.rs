@@ -7,6 +7,9 @@ use wavecrab_messages::{contact_kind, ContactBatch, ContactEvent, Feedback, Poin
 /// Samples that confirm a change unless configured otherwise (`--debounce`).
 pub const DEFAULT_DEBOUNCE: u32 = 2;
 
+/// The largest debounce accepted, samples.
+pub const MAX_DEBOUNCE: u32 = 50;
+
 /// Detection settings.
 #[derive(Debug, Clone, Copy)]
 pub struct Settings {

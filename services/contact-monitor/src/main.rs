@@ -53,8 +53,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             args.force_threshold_n
         ));
     }
-    if args.debounce == 0 || args.debounce > 50 {
-        return wavecrab_service::usage(format!("--debounce must be from 1 to 50, got {}", args.debounce));
+    if args.debounce == 0 || args.debounce > detect::MAX_DEBOUNCE {
+        return wavecrab_service::usage(format!(
+            "--debounce must be from 1 to {}, got {}",
+            detect::MAX_DEBOUNCE,
+            args.debounce
+        ));
     }
     if !(args.tracking_mm.is_finite() && args.tracking_mm >= 0.0) {
         return wavecrab_service::usage(format!("--tracking-mm must be 0 (off) or positive, got {}", args.tracking_mm));

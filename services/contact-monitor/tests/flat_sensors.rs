@@ -129,6 +129,7 @@ proptest! {
 #[test]
 fn the_offline_simulator_models_the_monitors_default_debounce() {
     // `wavecrab sim` delays each touch-down by the confirmation of this debounce, so that its
-    // walks are the live stack's in lockstep.
+    // walks are the live stack's in lockstep; `--debounce` takes the same range in both.
     assert_eq!(detect::DEFAULT_DEBOUNCE, wavecrab_gait::sensor::DEFAULT_DEBOUNCE);
+    assert_eq!(detect::MAX_DEBOUNCE, wavecrab_gait::sensor::MAX_DEBOUNCE);
 }

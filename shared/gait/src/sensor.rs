@@ -21,6 +21,10 @@ use wavecrab_diag::ConfigErrors;
 /// sample that reads it (the offline simulator models a stack with this setting).
 pub const DEFAULT_DEBOUNCE: u32 = 2;
 
+/// The largest debounce the contact monitor accepts, samples (and the offline simulator
+/// models).
+pub const MAX_DEBOUNCE: u32 = 50;
+
 /// Documented bounds of a sensor model (the property tests draw from them).
 pub mod bounds {
     /// Largest foot compliance, mm.

@@ -49,10 +49,10 @@ fn benches(c: &mut Criterion) {
     let s = o_type();
     let mut g = c.benchmark_group("scenario");
     g.sample_size(10).measurement_time(Duration::from_secs(5));
-    g.bench_function("o-type-3-cycles", |b| b.iter(|| black_box(run(&s, RunOptions { tick_hz: 1000.0, cycles: 3 }))));
+    g.bench_function("o-type-3-cycles", |b| b.iter(|| black_box(run(&s, RunOptions::new(1000.0, 3)))));
     let stairs = stairs_up();
     g.bench_function("stairs-up-10-cycles", |b| {
-        b.iter(|| black_box(run(&stairs, RunOptions { tick_hz: 1000.0, cycles: stairs.cycles })))
+        b.iter(|| black_box(run(&stairs, RunOptions::new(1000.0, stairs.cycles))))
     });
     g.finish();
 
@@ -83,17 +83,17 @@ fn benches(c: &mut Criterion) {
         },
         51,
     );
-    let report = run(&s, RunOptions { tick_hz: 1000.0, cycles: 3 });
+    let report = run(&s, RunOptions::new(1000.0, 3));
     let run_s = median(
         &mut || {
             let t = Instant::now();
-            black_box(run(&s, RunOptions { tick_hz: 1000.0, cycles: 3 }));
+            black_box(run(&s, RunOptions::new(1000.0, 3)));
             t.elapsed().as_secs_f64()
         },
         5,
     );
     let sim_s = report.summary.duration_s;
-    let stairs_opts = RunOptions { tick_hz: 1000.0, cycles: stairs.cycles };
+    let stairs_opts = RunOptions::new(1000.0, stairs.cycles);
     let stairs_sim_s = run(&stairs, stairs_opts).summary.duration_s;
     let stairs_run_s = median(
         &mut || {

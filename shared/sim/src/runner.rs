@@ -7,10 +7,11 @@ use wavecrab_gait::{Engine, Event, EventKind, GaitMode, GaitParams, LegState, St
 
 use crate::plant::{Contacts, Plant};
 use crate::scenario::Scenario;
-use wavecrab_gait::sensor::{SensorModel, DEFAULT_DEBOUNCE};
+use wavecrab_gait::sensor::{SensorModel, DEFAULT_DEBOUNCE, MAX_DEBOUNCE};
 
-/// Steps of touch-downs kept for their confirmation (more than the confirmation delay).
-const CONFIRM_RING: usize = 8;
+/// Steps of touch-downs kept for their confirmation (more than the longest confirmation
+/// delay, [`MAX_DEBOUNCE`] samples).
+const CONFIRM_RING: usize = MAX_DEBOUNCE as usize + 1;
 
 /// How to run a scenario.
 #[derive(Debug, Clone, Copy)]
@@ -19,6 +20,17 @@ pub struct RunOptions {
     pub tick_hz: f64,
     /// Locomotion cycles to run.
     pub cycles: u32,
+    /// Fresh samples the modelled contact monitor needs to confirm a touch-down, 1 to
+    /// [`MAX_DEBOUNCE`] (the stack's `--debounce`).
+    pub debounce: u32,
+}
+
+impl RunOptions {
+    /// `cycles` at `tick_hz`, touch-downs confirmed as by the contact monitor's default
+    /// debounce.
+    pub fn new(tick_hz: f64, cycles: u32) -> Self {
+        RunOptions { tick_hz, cycles, debounce: DEFAULT_DEBOUNCE }
+    }
 }
 
 /// Minimum LSM of one cycle.
@@ -188,11 +200,12 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
     let params = scenario.params;
     // The plant's touch-downs reach the engine as the live stack's contact monitor reports
     // them from an ideal sensor: the edge's time, the foot's position in the sample that
-    // shows it, and confirmed by the debounce's further samples. The stack's physics then
+    // shows it, and confirmed by the debounce's further samples (`opts.debounce`). The stack's physics then
     // match: a foot goes on pushing on the ground until its report is in (decision:
     // sim-confirmation).
     let model = SensorModel::IDEAL;
-    let confirm = model.confirmation_ticks(DEFAULT_DEBOUNCE) as usize;
+    assert!((1..=MAX_DEBOUNCE).contains(&opts.debounce), "debounce {} samples", opts.debounce);
+    let confirm = model.confirmation_ticks(opts.debounce) as usize;
     let mut reports = [Contacts::default(); CONFIRM_RING];
     assert!(confirm < CONFIRM_RING);
     // Reports come in `confirm` ticks after the step that made them: the window covers that.

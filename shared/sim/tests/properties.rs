@@ -84,7 +84,7 @@ proptest! {
             }
         });
         prop_assert!(min_lsm > 0.0, "flat LSM fell to {min_lsm}");
-        let r = run(&s, RunOptions { tick_hz: 200.0, cycles: 2 });
+        let r = run(&s, RunOptions::new(200.0, 2));
         prop_assert!(r.controls.is_empty());
         prop_assert_eq!(r.summary.setpoints_outside_volume, 0);
         prop_assert!(r.summary.completed);
@@ -98,7 +98,7 @@ proptest! {
     ) {
         let Some(p) = params(4, beta, 9.0, 450.0, alpha) else { return Ok(()); };
         let s = scenario(p, terrain, 3);
-        let r = run(&s, RunOptions { tick_hz: 200.0, cycles: 3 });
+        let r = run(&s, RunOptions::new(200.0, 3));
         prop_assert_eq!(r.summary.setpoints_outside_volume, 0);
         let stopped = r.events.iter().any(|e| e.kind == "stop");
         if !stopped {
@@ -130,7 +130,7 @@ proptest! {
             t.set(prot_leg, Some(&[1]), height);
         }
         let s = scenario(p, t, 3);
-        let r = run(&s, RunOptions { tick_hz: 200.0, cycles: 3 });
+        let r = run(&s, RunOptions::new(200.0, 3));
         prop_assert!(!r.controls.is_empty());
         // A hole and a protrusion together can leave no stable way on: the robot stops and
         // says so (a deadlock is reported, not walked through); the stroke then has no cycle
