@@ -66,6 +66,10 @@ pub struct LiveMeter {
     /// then in force), mm.
     along_mm: f64,
     gaps: u64,
+    /// Setpoints and feedback samples that never came (by their ticks and sequence).
+    lost: u64,
+    /// The feedback's sender and sequence number last seen.
+    last_feedback: Option<(u64, u64)>,
     series: Series,
 }
 
@@ -86,6 +90,8 @@ impl LiveMeter {
             body_mm: Vec3::zeros(),
             along_mm: 0.0,
             gaps: 0,
+            lost: 0,
+            last_feedback: None,
             series: Series::default(),
         }
     }
@@ -98,8 +104,18 @@ impl LiveMeter {
         self.gaps
     }
 
+    /// Setpoints and feedback samples that did not reach the meter (the logger's relay to
+    /// observers thins a backlog in real time); short losses are bridged
+    /// ([`LiveMeter::gaps`]).
+    pub fn lost(&self) -> u64 {
+        self.lost
+    }
+
     /// One setpoints sample, in tick order.
     pub fn setpoints(&mut self, sp: &Setpoints) {
+        if let Some(prev) = self.states.back().filter(|s| sp.tick > s.tick + 1) {
+            self.lost += sp.tick - prev.tick - 1;
+        }
         let legs = self.legs.min(sp.legs as usize);
         // A touch-down: the foot's world position as the engine has it (the terrain map).
         for i in 0..legs {
@@ -136,6 +152,16 @@ impl LiveMeter {
 
     /// One feedback sample (it waits for the setpoints of its measurement tick).
     pub fn feedback(&mut self, fb: &Feedback) {
+        match self.last_feedback {
+            Some((source, seq)) if source == fb.source_id => {
+                self.lost += fb.seq.saturating_sub(seq + 1);
+                // A sample sent again is no step back.
+                if fb.seq > seq {
+                    self.last_feedback = Some((source, fb.seq));
+                }
+            }
+            _ => self.last_feedback = Some((fb.source_id, fb.seq)),
+        }
         if fb.holding != 0 {
             return;
         }
@@ -258,7 +284,16 @@ mod tests {
             let t = k as f64 / 500.0;
             let mut sp =
                 Setpoints { tick: k, t_s: t, legs: 4, period_s: 20.0, travel_mm: v_mm_s * t, ..Setpoints::default() };
-            let mut fb = Feedback { tick: k, sample_tick: k, t_s: t, sample_t_s: t, legs: 4, ..Feedback::default() };
+            let mut fb = Feedback {
+                tick: k,
+                sample_tick: k,
+                t_s: t,
+                sample_t_s: t,
+                legs: 4,
+                source_id: 7,
+                seq: k,
+                ..Feedback::default()
+            };
             for i in 0..4 {
                 let p = PointMm { x: start[i].x - v_mm_s * t, y: start[i].y, z: start[i].z };
                 sp.foot_mm[i] = p;
@@ -276,6 +311,8 @@ mod tests {
     fn leg_odometry_measures_the_body_speed_and_bridges_short_losses() {
         let m = walk(6.0, 10_000, |k| (3000..3400).contains(&k));
         assert_eq!(m.gaps(), 0, "0.8 s lost, within a quarter of a 5 s transfer");
+        assert_eq!(m.lost(), 2 * 400, "bridged, but the lost setpoints and feedback are counted");
+        assert_eq!(walk(6.0, 10_000, |_| false).lost(), 0);
         let me = m.finish();
         assert!((me.mean_velocity_mm_s - 6.0).abs() < 1e-9, "{}", me.mean_velocity_mm_s);
         // A loss longer than a quarter transfer is not bridged: counted, and the travel

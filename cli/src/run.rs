@@ -10,7 +10,7 @@ use anyhow::Context;
 use serde::Serialize;
 use wavecrab_gait::Event;
 use wavecrab_messages::ipc::Stack;
-use wavecrab_messages::{process, reason, Feedback, GaitEvent, Health, Setpoints, Topic, VERSION};
+use wavecrab_messages::{process, reason, state, Feedback, GaitEvent, Health, Setpoints, Topic, VERSION};
 use wavecrab_sim::runner::{build_report, End, Report};
 use wavecrab_sim::{RunOptions, Scenario};
 
@@ -120,6 +120,11 @@ struct RunSummary<'a> {
     /// way; their steps are missing from `measured`'s travel).
     #[serde(skip_serializing_if = "Option::is_none")]
     leg_odometry_gaps: Option<u64>,
+    /// On world-frame ground: setpoints and feedback samples that did not reach the
+    /// measurements (in real time the logger relays the first and the newest samples of a
+    /// backlog to observers; a lockstep walk waits for this process, and loses none).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    measured_samples_lost: Option<u64>,
 }
 
 /// Takes every setpoints and feedback sample that came in: the newest setpoints into `last`,
@@ -384,6 +389,12 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         Some(_) => Some(stack.observer::<Feedback>(Topic::Feedback)?),
         None => None,
     };
+    // In lockstep nothing else paces the walk: the coordinator keeps within reach of what
+    // this process has read (its progress, on the health topic), so that the walk's gait
+    // events and measurements lose no sample however the machine shares its cores. Made
+    // before any service starts, so that no publisher joins a control loop.
+    let progress_pub = if args.lockstep { Some(stack.publisher::<Health>(Topic::Health)?) } else { None };
+    let mut progress = Health { version: VERSION, process: process::FRONT_DOOR, ..Health::default() };
 
     let scen = scenario_path.display().to_string();
     let inst = instance.as_str();
@@ -527,6 +538,11 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
             }
         }
         drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
+        if let Some(p) = progress_pub.as_ref().filter(|_| last.tick > progress.tick) {
+            progress.tick = last.tick;
+            progress.state = state::RUNNING;
+            p.send(&progress)?;
+        }
         while let Some(h) = health_sub.try_recv()? {
             if (h.process as usize) < health.len() {
                 health[h.process as usize] = Some(h);
@@ -605,6 +621,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     let mut report =
         build_report(&scenario, RunOptions::new(tick_hz, cycles), events, Vec::new(), end, 0, Default::default());
     let odometry_gaps = meter.as_ref().map(|m| m.gaps());
+    let samples_lost = meter.as_ref().map(|m| m.lost());
     report.measured = meter.map(crate::measure::LiveMeter::finish);
     let processes: Vec<ProcessSummary> =
         [process::COORDINATOR, process::SERVO_BRIDGE, process::CONTACT_MONITOR, process::LOGGER]
@@ -642,6 +659,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         landing_edges_mm: wavecrab_messages::LANDING_EDGES_MM,
         landing_tolerance_mm: coordinator.map_or(f64::NAN, |h| h.landing_tolerance_mm),
         leg_odometry_gaps: odometry_gaps,
+        measured_samples_lost: samples_lost,
     };
     let text = crate::human_summary(&report);
     let mut human = text;
@@ -659,6 +677,12 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         for l in crate::landings::lines(h, legs) {
             human.push_str(&format!("    {l}\n"));
         }
+    }
+    if let Some(lost) = samples_lost.filter(|n| *n > 0) {
+        human.push_str(&format!(
+            "  measurements: {lost} setpoints and feedback samples did not reach them (relayed to observers \
+             only in part while the logger caught up)\n"
+        ));
     }
     if let Some(gaps) = odometry_gaps.filter(|g| *g > 0) {
         human.push_str(&format!(

@@ -214,22 +214,18 @@ pub fn same_measurements(name: &str, live: &Value, offline: &Value) {
     assert!((v - 6.0).abs() < 0.06, "{name}: measured mean body velocity {v} mm/s, commanded 6");
     assert!((v - f(&o["mean_velocity_mm_s"])).abs() < 0.01, "{name}: {v} against {}", o["mean_velocity_mm_s"]);
     let (mine, theirs) = (m["cycle_heights"].as_array().unwrap(), o["cycle_heights"].as_array().unwrap());
-    // The same cycle ends, and perhaps the last one more: the stack steps its latency window
-    // on past the end of the walk, where the last cycle's four-leg stance may come.
-    let extra = mine.len().checked_sub(theirs.len());
-    assert!(extra.is_some_and(|n| n <= 1), "{name}: cycle ends measured: {mine:?} against {theirs:?}");
-    for (i, a) in mine.iter().enumerate() {
+    // The same cycle ends: both step their latency window on past the end of the walk, so
+    // the last cycle's four-leg stance is measured by both or by neither.
+    assert_eq!(mine.len(), theirs.len(), "{name}: cycle ends measured: {mine:?} against {theirs:?}");
+    for (a, b) in mine.iter().zip(theirs) {
         let h = f(&a["body_above_ground_mm"]);
         assert!((h - 350.0).abs() < 5.0, "{name}: cycle {}: body {h} mm above its supports", a["index"]);
-        if let Some(b) = theirs.get(i) {
-            assert_eq!(a["index"], b["index"], "{name}: {mine:?} against {theirs:?}");
-            assert!((h - f(&b["body_above_ground_mm"])).abs() < 0.1, "{name}: {a} against {b}");
-        } else {
-            assert_eq!(a["index"].as_u64(), Some(i as u64 + 1), "{name}: only the last cycle's end is extra: {mine:?}");
-        }
+        assert_eq!(a["index"], b["index"], "{name}: {mine:?} against {theirs:?}");
+        assert!((h - f(&b["body_above_ground_mm"])).abs() < 0.1, "{name}: {a} against {b}");
     }
-    // Samples an observer lost are counted, not hidden (a loaded machine may lose some).
-    assert!(live["leg_odometry_gaps"].as_u64().is_some(), "{name}: the odometry's gaps are reported");
+    // A lockstep walk waits for the front door: its measurements saw every sample.
+    assert_eq!(live["measured_samples_lost"], 0, "{name}: {}", live["leg_odometry_gaps"]);
+    assert_eq!(live["leg_odometry_gaps"], 0, "{name}: the odometry used every feedback sample");
     let map = &m["terrain_map"];
     assert!(f(&map["footholds"]) >= 4.0 && f(&map["rms_error_mm"]) < 1.0, "{name}: terrain map {map}");
 }

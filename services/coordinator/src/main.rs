@@ -199,9 +199,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
 
     drop(health_sub);
     // In lockstep nothing paces the walk but the stack: the coordinator keeps within
-    // LOGGER_LEAD ticks of what the logger has recorded (its health says), so that the
-    // recording loses nothing however the machine shares its cores.
-    let logger_watch = if args.lockstep { Some(stack.polled_subscriber::<Health>(Topic::Health)?) } else { None };
+    // LOGGER_LEAD ticks of what the logger has recorded and FRONT_DOOR_LEAD of what the front
+    // door has measured (their health says), so that neither the recording nor `run`'s
+    // measurements lose anything however the machine shares its cores.
+    let progress_sub = if args.lockstep { Some(stack.polled_subscriber::<Health>(Topic::Health)?) } else { None };
     let rt = match wavecrab_service::preflight(&args.rt) {
         Ok(r) => r,
         Err(code) => return Ok(code),
@@ -352,7 +353,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }};
     }
-    let (mut logger_tick, mut logger_seen, mut waiting_for_logger) = (0u64, Instant::now(), false);
+    let mut pacers = [Pacer::new(process::LOGGER, LOGGER_LEAD), Pacer::new(process::FRONT_DOOR, FRONT_DOOR_LEAD)];
     let result = loop {
         heartbeat.beat();
         if wavecrab_rt::terminated(&stop)
@@ -365,30 +366,19 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         let tick_start_ns;
         if args.lockstep {
             housekeep!();
-            if let Some(w) = &logger_watch {
-                let poll = |logger_tick: &mut u64, seen: &mut Instant| {
+            if let Some(w) = &progress_sub {
+                let poll = |pacers: &mut [Pacer; 2]| {
                     while let Ok(Some(h)) = w.try_recv() {
-                        if h.version == VERSION && h.process == process::LOGGER {
-                            *logger_tick = h.tick;
-                            *seen = Instant::now();
-                        }
+                        pacers.iter_mut().for_each(|p| p.heard(&h));
                     }
                 };
-                poll(&mut logger_tick, &mut logger_seen);
-                // A logger that has said nothing for a second (killed, restarting) is not
-                // waited for: the walk goes on, as in real time.
-                while logger_tick > 0
-                    && tick > logger_tick + LOGGER_LEAD / 2
-                    && (tick > logger_tick + LOGGER_LEAD || waiting_for_logger)
-                    && logger_seen.elapsed() < Duration::from_secs(1)
-                    && !wavecrab_rt::terminated(&stop)
-                {
-                    waiting_for_logger = true;
+                poll(&mut pacers);
+                // Every pacer is asked each time (`|`, not `||`): each keeps its own state.
+                while pacers.iter_mut().fold(false, |wait, p| p.holds(tick) | wait) && !wavecrab_rt::terminated(&stop) {
                     wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 200_000);
                     heartbeat.beat();
-                    poll(&mut logger_tick, &mut logger_seen);
+                    poll(&mut pacers);
                 }
-                waiting_for_logger = false;
             }
             // Tick k needs the contact monitor's batch for tick k-1.
             let mut waited = 0u32;
@@ -634,6 +624,44 @@ fn drain(
 /// Lockstep: the most ticks the coordinator runs ahead of the logger's recording (half the
 /// per-tick topics' buffer; the logger reports its progress every 512 ticks).
 const LOGGER_LEAD: u64 = 2048;
+
+/// Lockstep: the most ticks the coordinator runs ahead of what the front door has measured
+/// (half the observers' buffer of the logger's relay, which it reads; it reports its
+/// progress after each read).
+const FRONT_DOOR_LEAD: u64 = wavecrab_messages::ipc::OBSERVER_BUFFER as u64 / 2;
+
+/// Lockstep: a process the walk waits for, by the progress (tick) its health reports.
+struct Pacer {
+    process: u8,
+    lead: u64,
+    tick: u64,
+    seen: Instant,
+    waiting: bool,
+}
+
+impl Pacer {
+    fn new(process: u8, lead: u64) -> Self {
+        Pacer { process, lead, tick: 0, seen: Instant::now(), waiting: false }
+    }
+
+    fn heard(&mut self, h: &Health) {
+        if h.version == VERSION && h.process == self.process {
+            self.tick = h.tick;
+            self.seen = Instant::now();
+        }
+    }
+
+    /// Whether tick `tick` waits for this process: once more than `lead` ahead of it, until
+    /// back within half of that. One never heard from is not waited for, nor one silent for
+    /// a second (killed, restarting): the walk goes on, as in real time.
+    fn holds(&mut self, tick: u64) -> bool {
+        self.waiting = self.tick > 0
+            && tick > self.tick + self.lead / 2
+            && (tick > self.tick + self.lead || self.waiting)
+            && self.seen.elapsed() < Duration::from_secs(1);
+        self.waiting
+    }
+}
 
 /// The feet as the servo bridge reports them while it holds (a fresh bridge reports its
 /// start pose), and which of them bear load. `Err(code)`: stop with that exit status.

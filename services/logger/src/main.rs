@@ -69,7 +69,9 @@ fn main() -> ExitCode {
 /// A drain that took fewer samples than this waits 1 ms before the next.
 const BATCH: usize = 64;
 
-/// Samples of one topic relayed to observers per drain, at most (then only the newest).
+/// Samples of one topic relayed to observers per drain, at most (then only the newest), in
+/// real time. A lockstep walk waits for its front door (`run` reports what it has read), so
+/// there the observers get every sample.
 const RELAY_PER_DRAIN: usize = 64;
 
 struct Recorder {
@@ -83,6 +85,8 @@ struct Recorder {
     last_tick: u64,
     /// A forward to the observers failed (they miss samples; the recording does not).
     relay_failed: bool,
+    /// The coordinator run followed is in lockstep: observers get every sample.
+    relay_all: bool,
 }
 
 /// How a sample is recorded.
@@ -141,7 +145,7 @@ impl Recorder {
             // Observers are served while the logger keeps up; the recording comes first: when
             // it is behind (a long backlog in one drain), they get the first and the newest
             // samples of it, not all (an observer sees the gap in the ticks).
-            if n < RELAY_PER_DRAIN {
+            if self.relay_all || n < RELAY_PER_DRAIN {
                 self.relay_failed |= relay.forward(&s).is_err();
             } else {
                 last = Some(s);
@@ -258,6 +262,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         last_seq: BTreeMap::new(),
         last_tick: 0,
         relay_failed: false,
+        relay_all: false,
     };
     rec.out.fsync_every_flush(args.fsync)?;
     // Every channel is in the recording from the start, even one that never sees a sample.
@@ -314,7 +319,12 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         n +=
             rec.drain(Topic::GaitEvents, &events, &relay_events, |s| meta(s.publish_mono_ns, s.seq, s.run_id, s.seq))?;
         n += rec.drain(Topic::Health, &healths, &relay_health, |s| unsequenced(s.publish_mono_ns))?;
-        n += rec.drain(Topic::Config, &configs, &relay_config, |s| unsequenced(s.publish_mono_ns))?;
+        let lockstep = std::cell::Cell::new(None);
+        n += rec.drain(Topic::Config, &configs, &relay_config, |s| {
+            lockstep.set(Some(s.lockstep != 0));
+            unsequenced(s.publish_mono_ns)
+        })?;
+        rec.relay_all = lockstep.get().unwrap_or(rec.relay_all);
         if rec.relay_failed && !relay_warned {
             tracing::warn!(
                 "relaying to observers failed: top, run's summary and telemetry miss samples (the recording does not)"

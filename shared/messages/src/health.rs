@@ -15,6 +15,8 @@ pub mod process {
     pub const CONTACT_MONITOR: u8 = 3;
     /// The logger.
     pub const LOGGER: u8 = 4;
+    /// The front door (`wavecrab run`): in lockstep, how far it has measured the walk.
+    pub const FRONT_DOOR: u8 = 5;
     /// Name of a process code.
     pub fn name(code: u8) -> &'static str {
         match code {
@@ -22,6 +24,7 @@ pub mod process {
             SERVO_BRIDGE => "servo-bridge",
             CONTACT_MONITOR => "contact-monitor",
             LOGGER => "logger",
+            FRONT_DOOR => "run",
             _ => "unknown",
         }
     }

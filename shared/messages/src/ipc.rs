@@ -106,7 +106,7 @@ impl Stack {
         // Only the declared readers have a place: a reader that joins is connected by the
         // publisher's next send, inside a control tick (iceoryx2 0.9.3 updates connections
         // in every send), so observers read the logger's relay instead ([`Stack::observer`]).
-        self.pubsub_named(&topic.service(&self.instance), topic.reader_slots(), topic.buffer(), 4)
+        self.pubsub_named(&topic.service(&self.instance), topic.reader_slots(), topic.buffer(), topic.publishers())
     }
 
     fn pubsub_named<T: Debug + Copy + Default + ZeroCopySend + 'static>(

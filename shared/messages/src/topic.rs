@@ -11,7 +11,8 @@ pub enum Topic {
     Contacts,
     /// [`GaitEvent`], coordinator → logger, front door.
     GaitEvents,
-    /// [`Health`], every process → logger, front door.
+    /// [`Health`], every process → logger, front door; in lockstep also the front door's
+    /// progress → coordinator.
     Health,
     /// [`Command`] / [`CommandReply`], operator → coordinator.
     Commands,
@@ -57,9 +58,22 @@ impl Topic {
             Topic::Feedback => &["coordinator (start)", "coordinator", "contact-monitor", "logger"],
             Topic::Contacts => &["coordinator", "logger"],
             Topic::GaitEvents => &["logger"],
-            Topic::Health => &["coordinator (its start; in lockstep, the logger's progress)", "servo-bridge", "logger"],
+            Topic::Health => &[
+                "coordinator (its start; in lockstep, the logger's and the front door's progress)",
+                "servo-bridge",
+                "logger",
+            ],
             Topic::Commands => &["coordinator"],
             Topic::Config => &["servo-bridge", "logger"],
+        }
+    }
+
+    /// How many processes may publish on this topic's service at once: health has the four
+    /// services and, in lockstep, the front door (its progress); the others fewer.
+    pub fn publishers(self) -> usize {
+        match self {
+            Topic::Health => 5,
+            _ => 4,
         }
     }
 
