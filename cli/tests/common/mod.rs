@@ -212,7 +212,9 @@ pub fn same_measurements(name: &str, live: &Value, offline: &Value) {
     let f = |v: &Value| v.as_f64().unwrap_or_else(|| panic!("{name}: not a number: {v} in {m}"));
     let v = f(&m["mean_velocity_mm_s"]);
     assert!((v - 6.0).abs() < 0.06, "{name}: measured mean body velocity {v} mm/s, commanded 6");
-    assert!((v - f(&o["mean_velocity_mm_s"])).abs() < 0.01, "{name}: {v} against {}", o["mean_velocity_mm_s"]);
+    // The same robot's feet, every sample of them: the same figure (it was 0.016 mm/s off while
+    // `run` lost samples on the way).
+    assert!((v - f(&o["mean_velocity_mm_s"])).abs() < 1e-6, "{name}: {v} against {}", o["mean_velocity_mm_s"]);
     let (mine, theirs) = (m["cycle_heights"].as_array().unwrap(), o["cycle_heights"].as_array().unwrap());
     // The same cycle ends: both step their latency window on past the end of the walk, so
     // the last cycle's four-leg stance is measured by both or by neither.
