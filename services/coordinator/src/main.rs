@@ -773,3 +773,29 @@ fn send(tx: &crossbeam_channel::Sender<Apply>, a: Apply, ok: &str) -> CommandRep
         Err(_) => CommandReply::new(false, "the loop has too many commands pending; try again"),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn progress(process: u8, tick: u64) -> Health {
+        Health { version: VERSION, process, tick, ..Health::default() }
+    }
+
+    #[test]
+    fn a_lockstep_walk_waits_for_a_process_that_fell_a_lead_behind_until_half_of_it_is_made_up() {
+        let mut p = Pacer::new(process::FRONT_DOOR, 512);
+        assert!(!p.holds(100_000), "one never heard from is not waited for");
+        p.heard(&progress(process::LOGGER, 90_000));
+        p.heard(&Health { version: VERSION + 1, ..progress(process::FRONT_DOOR, 90_000) });
+        assert!(!p.holds(100_000), "only its own health, of this protocol, counts");
+        p.heard(&progress(process::FRONT_DOOR, 1000));
+        assert!(!p.holds(1512), "within its lead");
+        assert!(p.holds(1513), "more than its lead ahead");
+        p.heard(&progress(process::FRONT_DOOR, 1200));
+        assert!(p.holds(1513), "still more than half the lead ahead");
+        p.heard(&progress(process::FRONT_DOOR, 1257));
+        assert!(!p.holds(1513), "back within half of it");
+        assert!(!p.holds(1700), "and it waits again only past the whole lead");
+    }
+}
