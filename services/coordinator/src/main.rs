@@ -91,6 +91,9 @@ const DELIVERY_S: f64 = 0.02;
 
 use wavecrab_service::usage;
 
+mod pacer;
+use pacer::{Pacer, FRONT_DOOR_LEAD, LOGGER_LEAD};
+
 /// A command the loop applies (validated already).
 #[derive(Debug, Clone, Copy)]
 enum Apply {
@@ -621,48 +624,6 @@ fn drain(
     Ok(())
 }
 
-/// Lockstep: the most ticks the coordinator runs ahead of the logger's recording (half the
-/// per-tick topics' buffer; the logger reports its progress every 512 ticks).
-const LOGGER_LEAD: u64 = 2048;
-
-/// Lockstep: the most ticks the coordinator runs ahead of what the front door has measured
-/// (half the observers' buffer of the logger's relay, which it reads; it reports its
-/// progress after each read).
-const FRONT_DOOR_LEAD: u64 = wavecrab_messages::ipc::OBSERVER_BUFFER as u64 / 2;
-
-/// Lockstep: a process the walk waits for, by the progress (tick) its health reports.
-struct Pacer {
-    process: u8,
-    lead: u64,
-    tick: u64,
-    seen: Instant,
-    waiting: bool,
-}
-
-impl Pacer {
-    fn new(process: u8, lead: u64) -> Self {
-        Pacer { process, lead, tick: 0, seen: Instant::now(), waiting: false }
-    }
-
-    fn heard(&mut self, h: &Health) {
-        if h.version == VERSION && h.process == self.process {
-            self.tick = h.tick;
-            self.seen = Instant::now();
-        }
-    }
-
-    /// Whether tick `tick` waits for this process: once more than `lead` ahead of it, until
-    /// back within half of that. One never heard from is not waited for, nor one silent for
-    /// a second (killed, restarting): the walk goes on, as in real time.
-    fn holds(&mut self, tick: u64) -> bool {
-        self.waiting = self.tick > 0
-            && tick > self.tick + self.lead / 2
-            && (tick > self.tick + self.lead || self.waiting)
-            && self.seen.elapsed() < Duration::from_secs(1);
-        self.waiting
-    }
-}
-
 /// The feet as the servo bridge reports them while it holds (a fresh bridge reports its
 /// start pose), and which of them bear load. `Err(code)`: stop with that exit status.
 #[allow(clippy::type_complexity)]
@@ -771,31 +732,5 @@ fn send(tx: &crossbeam_channel::Sender<Apply>, a: Apply, ok: &str) -> CommandRep
     match tx.try_send(a) {
         Ok(()) => CommandReply::new(true, ok),
         Err(_) => CommandReply::new(false, "the loop has too many commands pending; try again"),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn progress(process: u8, tick: u64) -> Health {
-        Health { version: VERSION, process, tick, ..Health::default() }
-    }
-
-    #[test]
-    fn a_lockstep_walk_waits_for_a_process_that_fell_a_lead_behind_until_half_of_it_is_made_up() {
-        let mut p = Pacer::new(process::FRONT_DOOR, 512);
-        assert!(!p.holds(100_000), "one never heard from is not waited for");
-        p.heard(&progress(process::LOGGER, 90_000));
-        p.heard(&Health { version: VERSION + 1, ..progress(process::FRONT_DOOR, 90_000) });
-        assert!(!p.holds(100_000), "only its own health, of this protocol, counts");
-        p.heard(&progress(process::FRONT_DOOR, 1000));
-        assert!(!p.holds(1512), "within its lead");
-        assert!(p.holds(1513), "more than its lead ahead");
-        p.heard(&progress(process::FRONT_DOOR, 1200));
-        assert!(p.holds(1513), "still more than half the lead ahead");
-        p.heard(&progress(process::FRONT_DOOR, 1257));
-        assert!(!p.holds(1513), "back within half of it");
-        assert!(!p.holds(1700), "and it waits again only past the whole lead");
     }
 }
