@@ -394,7 +394,8 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     // events and measurements lose no sample however the machine shares its cores. Made
     // before any service starts, so that no publisher joins a control loop.
     let progress_pub = if args.lockstep { Some(stack.publisher::<Health>(Topic::Health)?) } else { None };
-    let mut progress = Health { version: VERSION, process: process::FRONT_DOOR, ..Health::default() };
+    let mut progress =
+        Health { version: VERSION, process: process::FRONT_DOOR, state: state::RUNNING, ..Health::default() };
 
     let scen = scenario_path.display().to_string();
     let inst = instance.as_str();
@@ -540,7 +541,6 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
         if let Some(p) = progress_pub.as_ref().filter(|_| last.tick > progress.tick) {
             progress.tick = last.tick;
-            progress.state = state::RUNNING;
             p.send(&progress)?;
         }
         while let Some(h) = health_sub.try_recv()? {
