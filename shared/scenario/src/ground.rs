@@ -73,6 +73,7 @@ fn along(dir: [f64; 2], x: f64, y: f64) -> f64 {
 
 impl Feature {
     /// Height this primitive adds at world (x, y), mm.
+    #[inline]
     pub fn height_mm(&self, x: f64, y: f64) -> f64 {
         match *self {
             Feature::Stairs { dir, start_mm, rise_mm, depth_mm, steps } => {
@@ -80,7 +81,9 @@ impl Feature {
                 if d < 0.0 {
                     0.0
                 } else {
-                    let n = ((d / depth_mm).floor() + 1.0).min(steps as f64);
+                    // d >= 0: truncation is the floor (and a single instruction, where
+                    // `floor` is a library call on the baseline x86-64 target).
+                    let n = (((d / depth_mm) as u64) as f64 + 1.0).min(steps as f64);
                     n * rise_mm
                 }
             }
@@ -103,8 +106,9 @@ impl Feature {
                 if !(0.0..=umax).contains(&u) || !(0.0..=vmax).contains(&v) {
                     return 0.0;
                 }
-                let i = (u.floor() as usize).min(nx.saturating_sub(2));
-                let j = (v.floor() as usize).min(ny.saturating_sub(2));
+                // u, v >= 0: the casts truncate, which is the floor.
+                let i = (u as usize).min(nx.saturating_sub(2));
+                let j = (v as usize).min(ny.saturating_sub(2));
                 let (fu, fv) = (u - i as f64, v - j as f64);
                 let at = |i: usize, j: usize| z_mm[(j.min(ny - 1)) * nx + i.min(nx - 1)];
                 let a = at(i, j) * (1.0 - fu) + at(i + 1, j) * fu;
@@ -124,6 +128,7 @@ pub struct Ground {
 
 impl Ground {
     /// Height of the ground at world (x, y), mm above the starting ground.
+    #[inline]
     pub fn height_mm(&self, x: f64, y: f64) -> f64 {
         self.features.iter().map(|f| f.height_mm(x, y)).sum()
     }

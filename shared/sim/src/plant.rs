@@ -26,12 +26,14 @@ impl Contacts {
         &self.items[..self.len]
     }
 
-    /// Each touch-down as a contact monitor reads it from the feedback after the step: at
-    /// the contact's time (a timestamped edge), but where the foot is at the step's end (the
-    /// body moved on after the contact).
-    pub fn as_sampled(&mut self, plant: &Plant) {
-        for c in &mut self.items[..self.len] {
-            c.pos_mm = plant.feet()[c.leg as usize - 1];
+    /// Sets these to `exact`'s touch-downs as a contact monitor reads them from the feedback
+    /// after the step: at the contact's time (a timestamped edge), but where the foot is at
+    /// the step's end (the body moved on after the contact). Copies only the touch-downs
+    /// there are (this runs every tick).
+    pub fn set_sampled(&mut self, exact: &Contacts, plant: &Plant) {
+        self.len = exact.len;
+        for (c, e) in self.items[..exact.len].iter_mut().zip(&exact.items[..exact.len]) {
+            *c = ContactReport { pos_mm: plant.feet()[e.leg as usize - 1], ..*e };
         }
     }
 }
@@ -66,6 +68,9 @@ pub struct Plant {
     body_mm: Vec3,
     /// Where each loaded foot stands, world frame, mm.
     anchor_mm: [Vec3; MAX_LEGS],
+    /// For a foot in the air on world-frame ground: its height above the ground at the end
+    /// of the last step, where its next step starts (a look-up of the ground saved per tick).
+    air_gap_mm: [Option<f64>; MAX_LEGS],
 }
 
 const EPS_MM: f64 = 1e-9;
@@ -91,6 +96,7 @@ impl Plant {
             world: false,
             body_mm: Vec3::zeros(),
             anchor_mm: [Vec3::zeros(); MAX_LEGS],
+            air_gap_mm: [None; MAX_LEGS],
         };
         p.world = p.terrain.ground.is_declared();
         for i in 0..gait.legs {
@@ -262,6 +268,7 @@ impl Plant {
             if self.leaves_ground(above, wants) {
                 self.on_ground[i] = false;
                 self.foothold[i] += 1;
+                self.air_gap_mm[i] = None;
             } else {
                 sum_xy += self.anchor_mm[i].xy() - new[i].xy();
                 n += 1.0;
@@ -278,7 +285,9 @@ impl Plant {
                 continue;
             }
             let (a, b) = (old_body + old_feet[i], body + new[i]);
-            match self.first_world_contact(a, b) {
+            let (contact, gap_b) = self.first_world_contact(a, b, self.air_gap_mm[i]);
+            self.air_gap_mm[i] = gap_b;
+            match contact {
                 Some((u, w)) => {
                     let body_at = old_body + (body - old_body) * u;
                     let pos = w - body_at;
@@ -307,17 +316,23 @@ impl Plant {
     /// face (the ground jumps above the foot) at the foot's height. A foot that starts at or
     /// below the ground meets it at once only when it is going down (rising out of a hole or
     /// off a riser is not a contact).
-    fn first_world_contact(&self, a: Vec3, b: Vec3) -> Option<(f64, Vec3)> {
-        let at = |u: f64| a + (b - a) * u;
+    ///
+    /// `gap_a_mm` is the foot's height above the ground at `a` when the last call found it
+    /// (at its `b`). With no contact, the second value is the height above the ground at
+    /// `b` when it was looked up (`None` with a contact: the foot is not in the air).
+    fn first_world_contact(&self, a: Vec3, b: Vec3, gap_a_mm: Option<f64>) -> (Option<(f64, Vec3)>, Option<f64>) {
+        // The segment's end is `b` itself, so that its gap is the next segment's start's.
+        let at = |u: f64| if u == 1.0 { b } else { a + (b - a) * u };
         let gap = |u: f64| {
             let p = at(u);
             p.z - self.world_ground_z_mm(p.x, p.y)
         };
-        if gap(0.0) <= EPS_MM {
-            return (b.z < a.z - 1e-12).then(|| (0.0, at(0.0)));
+        if gap_a_mm.unwrap_or_else(|| gap(0.0)) <= EPS_MM {
+            return ((b.z < a.z - 1e-12).then_some((0.0, a)), None);
         }
-        if gap(1.0) > EPS_MM {
-            return None;
+        let gap_b = gap(1.0);
+        if gap_b > EPS_MM {
+            return (None, Some(gap_b));
         }
         // Bisection: gap(lo) > 0, gap(hi) <= 0.
         let (mut lo, mut hi) = (0.0f64, 1.0f64);
@@ -336,7 +351,7 @@ impl Plant {
         let ground = self.world_ground_z_mm(p.x, p.y);
         // On a tread the foot meets the ground's height; against a riser it stops where it is.
         let z = if ground - p.z < 1e-6 { ground } else { p.z };
-        Some((hi, Vec3::new(p.x, p.y, z)))
+        (Some((hi, Vec3::new(p.x, p.y, z))), None)
     }
 
     /// First fraction `u` of the segment `a → b` at which the foot meets the ground, with

@@ -256,9 +256,7 @@ pub fn run(scenario: &Scenario, opts: RunOptions) -> Report {
         let t0 = out.t_s - dt;
         contacts = plant.step(t0, dt, &out.setpoints_mm[..legs]);
         steps += 1;
-        let mut seen = contacts;
-        seen.as_sampled(&plant);
-        reports[steps % CONFIRM_RING] = seen;
+        reports[steps % CONFIRM_RING].set_sampled(&contacts, &plant);
     }
     for i in 0..legs {
         phases.push(PhaseSpan { leg: i as u8 + 1, state: span_state[i], from_s: span_start[i], to_s: end.t_s });
