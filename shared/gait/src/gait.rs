@@ -82,9 +82,12 @@ impl Gait {
 
     /// Whether a foot setpoint of leg `leg` (0-based) lies in its largest working volume:
     /// the largest working area around C_i and z within [H_min, H_min + R_z]. NaN is outside.
+    #[inline]
     pub fn in_working_volume(&self, leg: usize, p: Vec3) -> bool {
         let tol = 1e-6;
-        p.iter().all(|c| c.is_finite())
+        p.x.is_finite()
+            && p.y.is_finite()
+            && p.z.is_finite()
             && geometry::in_area(p.xy(), self.centre_mm[leg], Vec2::from(self.p.max_working_area_mm), tol)
             && p.z >= self.p.min_foot_z_mm - tol
             && p.z <= self.p.min_foot_z_mm + self.p.working_height_mm + tol

@@ -106,6 +106,7 @@ pub fn rlp(centre_mm: Vec2, alpha_rad: f64, stroke_mm: f64) -> Vec2 {
 
 /// Whether `p` lies in the rectangle `area_mm` centred on `centre_mm` (body axes), with a
 /// tolerance of `tol_mm`.
+#[inline]
 pub fn in_area(p: Vec2, centre_mm: Vec2, area_mm: Vec2, tol_mm: f64) -> bool {
     let d = p - centre_mm;
     d.x.abs() <= area_mm.x / 2.0 + tol_mm && d.y.abs() <= area_mm.y / 2.0 + tol_mm

@@ -167,6 +167,31 @@ pub(crate) enum Next {
     LiftOff(usize),
 }
 
+/// How long [`Core::advance`] has nothing to do, as found by its last call (given no contact
+/// report and no change to the state from outside): a call up to `t_to` with contacts known
+/// up to `horizon` that [`Quiet::holds`] for processes no event, so it may be skipped
+/// ([`Core::stay_quiet`]). It saves the engine the search for the next event on most ticks.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Quiet {
+    /// The next event's time: nothing happens for a `t_to` below it.
+    t_to_below: f64,
+    /// For a transfer's end waiting for its contact report: nothing happens for a horizon
+    /// below this, whatever `t_to` (None: the horizon does not matter).
+    horizon_below: Option<f64>,
+}
+
+impl Quiet {
+    /// Nothing known: the next call must search.
+    pub(crate) const UNKNOWN: Quiet = Quiet { t_to_below: f64::NEG_INFINITY, horizon_below: None };
+
+    pub(crate) fn holds(&self, t_to: f64, horizon: f64) -> bool {
+        match self.horizon_below {
+            Some(h) => horizon < h,
+            None => t_to < self.t_to_below,
+        }
+    }
+}
+
 impl Core {
     /// The state at t = 0: every leg where its phase puts it, leg 1 just placed
     /// (decision: cycles, docs/decisions.md).
@@ -327,15 +352,28 @@ impl Core {
 
     /// Front and rear margins at time `t`, with support feet moved a further `extra_mm` back.
     pub(crate) fn margins_shifted(&self, t: f64, extra_mm: f64) -> (f64, f64) {
+        self.support_margins(|i| self.foot(i, t).xy() - self.g.dir * extra_mm)
+    }
+
+    /// Front and rear margins of the support polygon with support leg `i`'s foot at
+    /// `foot(i)`, body frame.
+    fn support_margins(&self, foot: impl Fn(usize) -> Vec2) -> (f64, f64) {
         let mut feet = [Vec2::zeros(); MAX_LEGS];
         let mut k = 0;
         for i in 0..self.g.legs {
             if matches!(self.legs[i], Leg::Support { .. }) {
-                feet[k] = self.foot(i, t).xy() - self.g.dir * extra_mm;
+                feet[k] = foot(i);
                 k += 1;
             }
         }
         stability::margins(&feet[..k], self.g.dir)
+    }
+
+    /// [`Core::lsm_at`] the instant whose setpoints are `feet_mm` (leg order), without
+    /// working them out again.
+    pub(crate) fn lsm_of_setpoints(&self, feet_mm: &[Vec3]) -> f64 {
+        let (front, rear) = self.support_margins(|i| feet_mm[i].xy());
+        front.min(rear)
     }
 
     /// LSM at time `t`, with support feet moved a further `extra_mm` back.
@@ -533,22 +571,34 @@ impl Core {
     /// up to `horizon`: the end of a transfer is not decided (contact or none) before
     /// `horizon` covers it, so the state may stop short of `t_to`; the next call goes on.
     /// Bit `k` of `consumed` marks `contacts[k]` as used.
-    pub fn advance(
+    /// Returns how long there is nothing more to do: [`Quiet::UNKNOWN`] while a contact is
+    /// left unused.
+    pub(crate) fn advance(
         &mut self,
         t_to: f64,
         horizon: f64,
         contacts: &[ContactReport],
         consumed: &mut u64,
         events: &mut EventBuf,
-    ) {
+    ) -> Quiet {
+        let quiet = |q: Quiet, consumed: u64| {
+            let all_used = (0..contacts.len()).all(|k| consumed & (1 << k) != 0);
+            if all_used {
+                q
+            } else {
+                Quiet::UNKNOWN
+            }
+        };
+        let mut next_t = f64::INFINITY;
         while let Some((t_e, next)) = self.next_event(contacts, *consumed) {
             if t_e > t_to {
+                next_t = t_e;
                 break;
             }
             if let Next::TransferEnd(_) = next {
                 if t_e + self.g.late_s > horizon {
                     // A touch-down report may still come for this instant.
-                    return;
+                    return quiet(Quiet { t_to_below: t_e, horizon_below: Some(t_e + self.g.late_s) }, *consumed);
                 }
             }
             let t_e = t_e.max(self.t);
@@ -574,6 +624,25 @@ impl Core {
             self.refresh_stability_deadline();
         }
         self.t = self.t.max(t_to);
+        quiet(Quiet { t_to_below: next_t, horizon_below: None }, *consumed)
+    }
+
+    /// What [`Core::advance`] up to `t_to` does when `q` (its last result) holds and no
+    /// contact is pending: the clock moves on, or waits for a report.
+    pub(crate) fn stay_quiet(&mut self, q: Quiet, t_to: f64, horizon: f64) {
+        debug_assert!(q.holds(t_to, horizon));
+        debug_assert!(
+            match self.next_event(&[], 0) {
+                None => true,
+                Some((t_e, next)) => {
+                    t_e > t_to || (matches!(next, Next::TransferEnd(_)) && t_e + self.g.late_s > horizon)
+                }
+            },
+            "a quiet state has an event due by {t_to}"
+        );
+        if q.horizon_below.is_none() {
+            self.t = self.t.max(t_to);
+        }
     }
 
     pub(crate) fn on_liftoff(&mut self, i: usize, t: f64, events: &mut EventBuf) {

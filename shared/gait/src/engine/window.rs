@@ -10,7 +10,7 @@
 
 use serde::Serialize;
 
-use super::core::{initial_pose, Core, GaitMode, LegState, Mode};
+use super::core::{initial_pose, Core, GaitMode, LegState, Mode, Quiet};
 use super::event::{ContactReport, EventBuf, StopReason};
 use crate::gait::Gait;
 use crate::geometry::Vec3;
@@ -92,9 +92,13 @@ pub struct Engine {
     latency_ticks: u32,
     tick: u64,
     committed: Core,
+    /// How long `committed` has nothing to do (reset by every change from outside).
+    committed_quiet: Quiet,
     /// The present, derived from `committed` and the pending contacts. While no contact is
     /// pending or new it stays valid: the committed state will take the same decisions.
     present: Core,
+    /// How long `present` has nothing to do.
+    present_quiet: Quiet,
     rebuild_present: bool,
     late_events: EventBuf,
     pending: [ContactReport; MAX_PENDING_CONTACTS],
@@ -117,7 +121,9 @@ impl Engine {
             latency_ticks: latency_ticks.min(MAX_LATENCY_TICKS),
             tick: 0,
             committed: core,
+            committed_quiet: Quiet::UNKNOWN,
             present: core,
+            present_quiet: Quiet::UNKNOWN,
             rebuild_present: false,
             late_events: EventBuf::default(),
             pending: [ContactReport { leg: 1, t_s: 0.0, pos_mm: Vec3::zeros() }; MAX_PENDING_CONTACTS],
@@ -180,6 +186,7 @@ impl Engine {
     pub fn request_stop(&mut self) {
         let t = self.tick as f64 * self.dt_s;
         self.committed.stop_request_t = Some(t);
+        self.committed_quiet = Quiet::UNKNOWN;
         self.rebuild_present = true;
     }
 
@@ -189,6 +196,7 @@ impl Engine {
     /// feedback returns.
     pub fn assume_ground(&mut self, on: bool) {
         self.committed.assume_ground = on;
+        self.committed_quiet = Quiet::UNKNOWN;
         self.rebuild_present = true;
     }
 
@@ -208,6 +216,7 @@ impl Engine {
     pub fn request_start(&mut self) -> bool {
         let t = self.tick as f64 * self.dt_s;
         let mut sink = EventBuf::default();
+        self.committed_quiet = Quiet::UNKNOWN;
         if !matches!(self.committed.mode, Mode::Halted(StopReason::Operator)) {
             // A stop that was asked for but not reached yet is simply cancelled.
             let had = self.committed.stop_request_t.take().is_some();
@@ -228,6 +237,7 @@ impl Engine {
         self.committed.g.p.check_speed(speed_mm_s)?;
         let t = self.tick as f64 * self.dt_s;
         self.committed.speed_request = Some((t, speed_mm_s));
+        self.committed_quiet = Quiet::UNKNOWN;
         self.rebuild_present = true;
         Ok(())
     }
@@ -272,7 +282,12 @@ impl Engine {
         self.late_events.clear();
         let mut consumed = 0u64;
         let pending = &self.pending[..self.pending_len];
-        self.committed.advance(horizon, horizon, pending, &mut consumed, &mut self.out.events);
+        if pending.is_empty() && self.committed_quiet.holds(horizon, horizon) {
+            self.committed.stay_quiet(self.committed_quiet, horizon, horizon);
+        } else {
+            self.committed_quiet =
+                self.committed.advance(horizon, horizon, pending, &mut consumed, &mut self.out.events);
+        }
         self.stats.events_dropped += self.out.events.dropped;
         self.out.events.dropped = 0;
         if consumed != 0 {
@@ -290,12 +305,17 @@ impl Engine {
         // pending (they may change a provisional decision), else the last present moved on.
         if arrived || self.pending_len > 0 || self.rebuild_present {
             self.present = self.committed;
+            self.present_quiet = Quiet::UNKNOWN;
             self.rebuild_present = false;
         }
         let mut used = 0u64;
         self.scratch.clear();
         let pending = &self.pending[..self.pending_len];
-        self.present.advance(t_now, f64::INFINITY, pending, &mut used, &mut self.scratch);
+        if pending.is_empty() && self.present_quiet.holds(t_now, f64::INFINITY) {
+            self.present.stay_quiet(self.present_quiet, t_now, f64::INFINITY);
+        } else {
+            self.present_quiet = self.present.advance(t_now, f64::INFINITY, pending, &mut used, &mut self.scratch);
+        }
         fill(&mut self.out, self.gait.legs, &self.present, t_now);
         // The gait's mode, stroke and period are decisions: publish the committed ones, so a
         // touch-down awaiting its report never shows as a one-tick hollow control.
@@ -325,7 +345,7 @@ fn fill(o: &mut TickOutput, legs: usize, core: &Core, t: f64) {
         let (period, speed) = core.period_and_speed();
         o.period_s = period;
         o.speed_mm_s = speed;
-        o.lsm_mm = core.lsm_at(t);
+        o.lsm_mm = core.lsm_of_setpoints(&o.setpoints_mm[..legs]);
         o.travel_mm = core.travel_at(t);
         let d = core.g.dir * o.travel_mm;
         o.body_xy_mm = [d.x, d.y];
