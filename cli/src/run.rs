@@ -149,6 +149,26 @@ fn drain_motion(
     Ok(())
 }
 
+/// Takes every gait event that came in (of this protocol version).
+fn drain_events(sub: &wavecrab_messages::ipc::Sub<GaitEvent>, events: &mut Vec<Event>) -> anyhow::Result<()> {
+    while let Some(e) = sub.try_recv()? {
+        if let Some(ev) = e.to_event().filter(|_| e.version == VERSION) {
+            events.push(ev);
+        }
+    }
+    Ok(())
+}
+
+/// Keeps the newest health sample of each process.
+fn drain_health(sub: &wavecrab_messages::ipc::Sub<Health>, health: &mut [Option<Health>]) -> anyhow::Result<()> {
+    while let Some(h) = sub.try_recv()? {
+        if let Some(slot) = health.get_mut(h.process as usize) {
+            *slot = Some(h);
+        }
+    }
+    Ok(())
+}
+
 /// One process's line of the summary: only what it measured.
 fn process_line(p: &ProcessSummary) -> String {
     let what = if p.process == process::name(process::LOGGER) {
@@ -186,9 +206,22 @@ pub(crate) struct Children {
 
 impl Children {
     pub(crate) fn stop_all(&mut self) {
+        self.stop(|_| true);
+    }
+
+    /// Stops every process but the logger, whose relay then still brings the health each
+    /// sent on its way out.
+    pub(crate) fn stop_all_but_logger(&mut self) {
+        self.stop(|name| name != "logger");
+    }
+
+    fn stop(&mut self, which: impl Fn(&str) -> bool) {
         // The last started first: in a stack the coordinator (nothing new is commanded), the
         // logger last (it records all).
-        for (_, c) in self.list.iter_mut().rev() {
+        for (_, c) in self.list.iter_mut().rev().filter(|(name, _)| which(name)) {
+            if let Ok(Some(_)) = c.try_wait() {
+                continue;
+            }
             // SAFETY: kill() with a pid we spawned and a valid signal number.
             unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
             let deadline = Instant::now() + Duration::from_secs(5);
@@ -533,21 +566,13 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         // Often enough that the observers' buffers (1024 samples) hold what comes in between,
         // also while the logger relays a backlog at once.
         std::thread::sleep(Duration::from_millis(5));
-        while let Some(e) = events_sub.try_recv()? {
-            if let Some(ev) = e.to_event().filter(|_| e.version == VERSION) {
-                events.push(ev);
-            }
-        }
+        drain_events(&events_sub, &mut events)?;
         drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
         if let Some(p) = progress_pub.as_ref().filter(|_| last.tick > progress.tick) {
             progress.tick = last.tick;
             p.send(&progress)?;
         }
-        while let Some(h) = health_sub.try_recv()? {
-            if (h.process as usize) < health.len() {
-                health[h.process as usize] = Some(h);
-            }
-        }
+        drain_health(&health_sub, &mut health)?;
         if wavecrab_rt::terminated(&stop) {
             eprintln!("\nwavecrab run: interrupted, stopping the stack");
             break;
@@ -603,19 +628,26 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     if tty {
         eprintln!();
     }
+    // The logger last, once its relay brought the health every other process sent on its way
+    // out (with its final tick count), or 3 s passed (a process that died sends none).
+    children.stop_all_but_logger();
+    let stopping = [process::COORDINATOR, process::SERVO_BRIDGE, process::CONTACT_MONITOR];
+    let deadline = Instant::now() + Duration::from_secs(3);
+    loop {
+        drain_events(&events_sub, &mut events)?;
+        drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
+        drain_health(&health_sub, &mut health)?;
+        let told = stopping.iter().all(|p| health[*p as usize].is_none_or(|h| h.state == state::STOPPING));
+        if told || Instant::now() >= deadline {
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
     children.stop_all();
-    // Final health samples sent on the way out.
+    // What the logger relayed on its own way out.
     std::thread::sleep(Duration::from_millis(50));
-    while let Some(h) = health_sub.try_recv()? {
-        if (h.process as usize) < health.len() {
-            health[h.process as usize] = Some(h);
-        }
-    }
-    while let Some(e) = events_sub.try_recv()? {
-        if let Some(ev) = e.to_event() {
-            events.push(ev);
-        }
-    }
+    drain_health(&health_sub, &mut health)?;
+    drain_events(&events_sub, &mut events)?;
     drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
     let end = End { t_s: last.t_s, gait_time: last.gait_time, travel_mm: last.travel_mm, tick: last.tick };
     let mut report =

@@ -354,6 +354,18 @@ fn lockstep_flat_walk() {
     assert!((v["cycles"][0]["min_lsm_mm"].as_f64().unwrap() - 12.987).abs() < 0.01);
     assert!((v["summary"]["mean_speed_mm_s"].as_f64().unwrap() - 9.0).abs() < 0.01);
     assert_eq!(v["processes"].as_array().unwrap().len(), 4);
+    // Each process's count is from the health it sent on its way out: in lockstep the bridge
+    // and the monitor answered every tick the coordinator sent (the last one perhaps not
+    // before the stop).
+    let ticks = |name: &str| {
+        let p = v["processes"].as_array().unwrap().iter().find(|p| p["process"] == name).unwrap();
+        p["ticks"].as_u64().unwrap()
+    };
+    let sent = ticks("coordinator");
+    for name in ["servo-bridge", "contact-monitor"] {
+        let t = ticks(name);
+        assert!(t <= sent && t + 1 >= sent, "{name}: {t} ticks of the coordinator's {sent}: {}", v["processes"]);
+    }
     assert!(wavecrab_messages::ipc::nodes_of(&inst("t-flat")).is_empty(), "every process left cleanly");
     replays_identically(&rec);
 }
