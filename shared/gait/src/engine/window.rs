@@ -2,9 +2,10 @@
 //!
 //! Contact reports reach the engine late (the plant or the contact monitor sees a touch-down
 //! only after it happened), so the engine keeps a *committed* [`Core`] at the horizon up to
-//! which all contacts are known and re-derives the current state from it every tick.
-//! Decisions therefore never depend on the tick rate or on reporting latency within the
-//! window.
+//! which all contacts are known, and derives the present from it again whenever a contact is
+//! new or pending (else the last present moves on). Decisions therefore never depend on the
+//! tick rate or on reporting latency within the window. A tick with nothing due and no contact
+//! pending does not search for the next event ([`Quiet`]).
 //!
 //! No heap allocation, no clock, no I/O.
 
