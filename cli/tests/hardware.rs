@@ -345,10 +345,18 @@ fn pty() -> (std::fs::File, String) {
     (f, format!("/dev/pts/{n}"))
 }
 
-/// The servo bridge alone on `hw` (O-type's gait), not real-time, its standard error piped.
-fn spawn_bridge(instance: &str, hw: &Path, extra: &[&str]) -> std::process::Child {
+/// How a test's bridge runs: at normal priority, or real time as deployed.
+const NOT_REAL_TIME: &[&str] = &["--priority", "0", "--no-mlock"];
+/// The shipped configuration's bridge (`deploy/etc/wavecrab.toml`): its loop under SCHED_FIFO
+/// at priority 81, memory locked; refused (exit 2) where real time is not granted.
+const AS_DEPLOYED: &[&str] = &["--priority", "81", "--require-rt"];
+
+/// The servo bridge alone on `hw` (O-type's gait), run as `rt` says, its standard error piped.
+fn spawn_bridge(instance: &str, hw: &Path, rt: &[&str], extra: &[&str]) -> std::process::Child {
     std::process::Command::new(service_exe("servo-bridge"))
-        .args(["--instance", instance, "--priority", "0", "--no-mlock", "--scenario"])
+        .args(["--instance", instance])
+        .args(rt)
+        .arg("--scenario")
         .arg(scenario("o-type"))
         .arg("--hardware")
         .arg(hw)
@@ -403,7 +411,7 @@ impl PtyRig {
     /// The servos with `faults`, the description with `bus_extra` in its bus table (its
     /// answer timeout as shipped: a loaded machine may make a cycle fail, never the bring-up
     /// or the shutdown, which wait longer), the bridge brought up.
-    fn start(name: &str, faults: Vec<wavecrab_servo::fault::Fault>, bus_extra: &str) -> Self {
+    fn start(name: &str, faults: Vec<wavecrab_servo::fault::Fault>, bus_extra: &str, rt: &[&str]) -> Self {
         use std::sync::atomic::AtomicBool;
         use std::sync::Arc;
         use wavecrab_emulator::{DynamixelBus, EmuServo, Ideal};
@@ -425,7 +433,7 @@ impl PtyRig {
             .replacen("max-failures = 5\n", &format!("max-failures = 5\n{bus_extra}\n"), 1);
         let hw = wavecrab_testkit::write(dir.path(), "pty.toml", &text);
         let instance = inst(name);
-        let mut bridge = spawn_bridge(&instance, &hw, &[]);
+        let mut bridge = spawn_bridge(&instance, &hw, rt, &[]);
         // Brought up (torque on) once its IPC node is open; then it holds, cycling the bus
         // every 20 ms.
         let mut pipe = bridge.stderr.take().unwrap();
@@ -453,7 +461,9 @@ impl PtyRig {
 #[test]
 fn dynamixel_servos_stop_by_their_bus_watchdog_when_the_bridge_is_killed() {
     use std::time::{Duration, Instant};
-    let mut rig = PtyRig::start("watchdog", Vec::new(), "");
+    // As deployed: a bridge at normal priority on a busy machine could pause long enough
+    // for the watchdog to trip while it is alive.
+    let mut rig = PtyRig::start("watchdog", Vec::new(), "", AS_DEPLOYED);
     std::thread::sleep(Duration::from_millis(200));
     let killed = Instant::now();
     rig.bridge.kill().unwrap();
@@ -500,7 +510,7 @@ fn wait_up(bridge: &mut std::process::Child, instance: &str) {
 
 #[test]
 fn sigterm_leaves_dynamixel_servos_with_their_torque_off_when_so_configured() {
-    let mut rig = PtyRig::start("sigterm-dxl", Vec::new(), "safe-state = \"torque-off\"");
+    let mut rig = PtyRig::start("sigterm-dxl", Vec::new(), "safe-state = \"torque-off\"", NOT_REAL_TIME);
     let status = terminate(&mut rig.bridge);
     let err = rig.stderr();
     assert!(status.success(), "a SIGTERM is a normal stop: {err}");
@@ -526,7 +536,7 @@ fn sigterm_puts_each_can_bus_in_its_safe_state_and_the_log_shows_the_frames() {
         );
         let hw = wavecrab_testkit::write(dir.path(), "hw.toml", &text);
         let instance = inst(&format!("sigterm-{name}"));
-        let mut bridge = spawn_bridge(&instance, &hw, &["--emulate"]);
+        let mut bridge = spawn_bridge(&instance, &hw, NOT_REAL_TIME, &["--emulate"]);
         wait_up(&mut bridge, &instance);
         let status = terminate(&mut bridge);
         let mut err = String::new();
@@ -591,7 +601,7 @@ fn late_answers_or_a_chattering_bus_never_stretch_a_bus_cycle_past_its_deadline(
             "late answers" => vec![Fault { device: 1, kind: FaultKind::DelayReply(3000), after: 9, count: 0 }],
             _ => Vec::new(),
         };
-        let mut rig = PtyRig::start(&format!("deadline-{}", case.len()), faults, "");
+        let mut rig = PtyRig::start(&format!("deadline-{}", case.len()), faults, "", AS_DEPLOYED);
         // Garbage: bytes on the line all the time, no packet in them.
         let chattering = Arc::new(AtomicBool::new(case == "garbage"));
         let ch = chattering.clone();
@@ -617,9 +627,11 @@ fn late_answers_or_a_chattering_bus_never_stretch_a_bus_cycle_past_its_deadline(
         // 1.6 ms of waits at most. Without the deadline every servo's wait and its retry's
         // would take a timeout each (12 x 2 x 300 us = 7.2 ms) in every failing cycle, and a
         // drain would never end while the bus chatters: the typical (median) cycle shows
-        // either. The hold's few dozen cycles make p99 their maximum, and a loaded machine's
-        // scheduling may stretch a rare one (5.8 ms seen on a clean-clone CI run), so only
-        // the maximum's gross bound is held beside the median.
+        // either. The bridge runs real time as deployed: at normal priority, a machine busy
+        // with other work stretched a cycle to 15 ms (a clean-clone CI run; 13 to 23 ms with
+        // busy processes at nice -10), however bounded its waits. The hold's few dozen cycles
+        // make p99 their maximum, and an interrupt or a kernel thread may still delay a
+        // rare one, so only the maximum's gross bound is held beside the median.
         assert!(
             h.bus_cycle_p50_ns < 2_000_000 && h.bus_cycle_max_ns < 10_000_000,
             "{case}: bus cycles p50 {} us, p99 {} us, max {} us",
@@ -696,7 +708,7 @@ impl<S: Send + 'static> CanRig<S> {
             ));
         }
         let instance = inst(&format!("slcan-{name}"));
-        let mut bridge = spawn_bridge(&instance, &hw, &[]);
+        let mut bridge = spawn_bridge(&instance, &hw, NOT_REAL_TIME, &[]);
         wait_up(&mut bridge, &instance);
         Self { bridge: Killed(bridge), instance, stop, buses, dir }
     }
