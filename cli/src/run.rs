@@ -215,6 +215,11 @@ impl Children {
         self.stop(|name| name != "logger");
     }
 
+    /// Whether the process `name` was started and has exited.
+    pub(crate) fn exited(&mut self, name: &str) -> bool {
+        self.list.iter_mut().any(|(n, c)| *n == name && matches!(c.try_wait(), Ok(Some(_))))
+    }
+
     fn stop(&mut self, which: impl Fn(&str) -> bool) {
         // The last started first: in a stack the coordinator (nothing new is commanded), the
         // logger last (it records all).
@@ -629,7 +634,8 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         eprintln!();
     }
     // The logger last, once its relay brought the health every other process sent on its way
-    // out (with its final tick count), or 3 s passed (a process that died sends none).
+    // out (with its final tick count), or 3 s passed (a process that died sends none), or the
+    // logger itself is gone (nothing more is relayed).
     children.stop_all_but_logger();
     let stopping = [process::COORDINATOR, process::SERVO_BRIDGE, process::CONTACT_MONITOR];
     let deadline = Instant::now() + Duration::from_secs(3);
@@ -638,7 +644,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
         drain_health(&health_sub, &mut health)?;
         let told = stopping.iter().all(|p| health[*p as usize].is_none_or(|h| h.state == state::STOPPING));
-        if told || Instant::now() >= deadline {
+        if told || Instant::now() >= deadline || children.exited("logger") {
             break;
         }
         std::thread::sleep(Duration::from_millis(5));

@@ -284,10 +284,14 @@ fn a_killed_logger_leaves_a_readable_file_with_everything_but_the_last_flush() {
         assert!(start.elapsed() < Duration::from_secs(30), "the front door noticed");
         std::thread::sleep(Duration::from_millis(50));
     };
+    // It stops the rest at once: it does not wait for health a dead logger can no longer
+    // relay (its 3 s allowance for the stopping processes' last words; 0.2 s here).
+    let took = start.elapsed();
     let mut err = String::new();
     std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
     assert!(!status.success(), "a dead logger fails the run");
     assert!(err.contains("logger exited unexpectedly"), "{err}");
+    assert!(took < Duration::from_secs(2), "the front door took {took:?} to stop after the logger died");
 
     let info = wavecrab().args(["log", "info"]).arg(&rec).output().unwrap();
     assert!(info.status.success(), "{}", text(&info));
