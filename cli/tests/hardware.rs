@@ -708,7 +708,9 @@ impl<S: Send + 'static> CanRig<S> {
             ));
         }
         let instance = inst(&format!("slcan-{name}"));
-        let mut bridge = spawn_bridge(&instance, &hw, NOT_REAL_TIME, &[]);
+        // As deployed: each of these tests tells the bridge's death by its devices' timeouts,
+        // which a bridge at normal priority pausing on a busy machine could trip while alive.
+        let mut bridge = spawn_bridge(&instance, &hw, AS_DEPLOYED, &[]);
         wait_up(&mut bridge, &instance);
         Self { bridge: Killed(bridge), instance, stop, buses, dir }
     }
