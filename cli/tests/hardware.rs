@@ -345,7 +345,7 @@ fn pty() -> (std::fs::File, String) {
     (f, format!("/dev/pts/{n}"))
 }
 
-/// How a test's bridge runs: at normal priority, or real time as deployed.
+/// A test's bridge at normal priority, its memory not locked.
 const NOT_REAL_TIME: &[&str] = &["--priority", "0", "--no-mlock"];
 /// The shipped configuration's bridge (`deploy/etc/wavecrab.toml`): its loop under SCHED_FIFO
 /// at priority 81, memory locked; refused (exit 2) where real time is not granted.
