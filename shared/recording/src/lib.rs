@@ -3,7 +3,8 @@
 //! The stack's recording format, written by the logger and read by `wavecrab log`, `replay`
 //! and `plot`:
 //!
-//! - an [MCAP](https://mcap.dev) file, LZ4-compressed chunks;
+//! - an [MCAP](https://mcap.dev) file, zstd-compressed chunks (older recordings: LZ4; both
+//!   read back);
 //! - one channel per topic, message encoding `json`, schema encoding `jsonschema` (the schema
 //!   is derived from the payload type, with its documentation, so viewers such as Foxglove
 //!   show every field by name and unit);
@@ -24,13 +25,14 @@
 
 use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{BufWriter, Seek, Write};
+use std::io::BufWriter;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use schemars::JsonSchema;
+
+mod mcap_out;
+use mcap_out::McapOut;
 use serde::{Deserialize, Serialize};
 
 /// Topic of the recording's header.
@@ -158,39 +160,15 @@ pub struct Writer {
     header: Header,
     rotation: Rotation,
     part: u32,
-    mcap: Option<mcap::Writer<Counting<BufWriter<File>>>>,
+    mcap: Option<McapOut<BufWriter<File>>>,
     part_started: Instant,
     channels: BTreeMap<String, Channel>,
     buf: Vec<u8>,
     files: Vec<PathBuf>,
-    written: Arc<AtomicU64>,
     /// A second handle of the current part's file, to fsync it.
     sync_file: Option<File>,
     /// fsync after every flush (off: a flush hands the data to the kernel only).
     fsync: bool,
-}
-
-/// Counts the bytes written through it (for rotation by size).
-struct Counting<W> {
-    inner: W,
-    written: Arc<AtomicU64>,
-}
-
-impl<W: Write> Write for Counting<W> {
-    fn write(&mut self, b: &[u8]) -> std::io::Result<usize> {
-        let n = self.inner.write(b)?;
-        self.written.fetch_add(n as u64, Ordering::Relaxed);
-        Ok(n)
-    }
-    fn flush(&mut self) -> std::io::Result<()> {
-        self.inner.flush()
-    }
-}
-
-impl<W: Seek> Seek for Counting<W> {
-    fn seek(&mut self, pos: std::io::SeekFrom) -> std::io::Result<u64> {
-        self.inner.seek(pos)
-    }
 }
 
 impl Writer {
@@ -209,7 +187,6 @@ impl Writer {
             channels: BTreeMap::new(),
             buf: Vec::with_capacity(4096),
             files: Vec::new(),
-            written: Arc::new(AtomicU64::new(0)),
             sync_file: None,
             fsync: false,
         };
@@ -225,19 +202,8 @@ impl Writer {
         let path = self.current();
         let file = File::create(&path).map_err(|e| error(&path, format!("cannot create: {e}")))?;
         self.sync_file = Some(file.try_clone().map_err(|e| error(&path, e))?);
-        self.written = Arc::new(AtomicU64::new(0));
-        let out = Counting { inner: BufWriter::with_capacity(1 << 20, file), written: self.written.clone() };
-        let mcap = mcap::WriteOptions::new()
-            .compression(Some(mcap::Compression::Lz4))
-            .chunk_size(Some(8 << 20))
-            // Message indexes cost an allocation per channel growth per chunk (a Vec per
-            // channel, rebuilt each chunk); readers find every message through the chunk
-            // indexes without them (they are optional in MCAP).
-            .emit_message_indexes(false)
-            .profile("")
-            .library(format!("wavecrab {}", env!("CARGO_PKG_VERSION")))
-            .create(out)
-            .map_err(|e| error(&path, e))?;
+        let library = format!("wavecrab {}", env!("CARGO_PKG_VERSION"));
+        let mcap = McapOut::new(BufWriter::with_capacity(1 << 20, file), "", &library).map_err(|e| error(&path, e))?;
         self.mcap = Some(mcap);
         self.part_started = Instant::now();
         // Every part is readable on its own: it holds each channel seen so far, even one that
@@ -271,7 +237,7 @@ impl Writer {
         let path = self.current();
         let mcap = self.mcap.as_mut().ok_or_else(|| error(&path, "the recording is closed"))?;
         let schema_id = mcap.add_schema(&schema_name, "jsonschema", &schema).map_err(|e| error(&path, e))?;
-        let id = mcap.add_channel(schema_id, &topic, "json", &BTreeMap::new()).map_err(|e| error(&path, e))?;
+        let id = mcap.add_channel(schema_id, &topic, "json").map_err(|e| error(&path, e))?;
         self.channels.insert(topic, Channel { id, count: 0, schema_name, schema });
         Ok(())
     }
@@ -301,7 +267,7 @@ impl Writer {
             log_time: log_ns,
             publish_time: publish_ns,
         };
-        mcap.write_to_known_channel(&header, &self.buf).map_err(|e| error(&path(), e))?;
+        mcap.write_message(&header, &self.buf).map_err(|e| error(&path(), e))?;
         Ok(())
     }
 
@@ -326,21 +292,19 @@ impl Writer {
         let Some(mcap) = self.mcap.as_mut() else {
             return Ok(());
         };
-        mcap.flush().map_err(|e| error(&part_path(base, part), e))?;
+        mcap.end_chunk().map_err(|e| error(&part_path(base, part), e))?;
         self.sync()
     }
 
     /// Bytes handed to the current part's file so far (complete chunks).
     pub fn bytes(&self) -> u64 {
-        self.written.load(Ordering::Relaxed)
+        self.mcap.as_ref().map_or(0, McapOut::position)
     }
 
     fn close_part(&mut self) -> Result<(), Error> {
         let path = self.current();
-        if let Some(mut m) = self.mcap.take() {
+        if let Some(m) = self.mcap.take() {
             m.finish().map_err(|e| error(&path, e))?;
-            let mut out = m.into_inner();
-            out.flush().map_err(|e| error(&path, e))?;
             self.sync()?;
         }
         Ok(())

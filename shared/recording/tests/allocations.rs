@@ -1,5 +1,5 @@
-//! The writer's heap allocations in steady state: none per message, a bounded number per
-//! chunk (the logger flushes a chunk every 100 ms, so a soak does not grow it).
+//! The writer's heap allocations in steady state: none per message and none per chunk (the
+//! logger ends a chunk every 100 ms, ten times a second).
 
 use std::path::Path;
 
@@ -44,16 +44,17 @@ fn allocations(path: &Path, chunks: u64, per_chunk: u64) -> u64 {
 }
 
 #[test]
-fn a_message_allocates_nothing_and_a_chunk_a_bounded_few() {
+fn neither_a_message_nor_a_chunk_allocates_in_a_steady_state() {
     let dir = wavecrab_testkit::scratch();
-    // A 100 ms chunk of the default walk holds about 300 samples; these are larger, so that
-    // the crate's CRC batching buffers reach their full size in both.
-    let small = allocations(&dir.path().join("small.mcap"), 10, 1000);
-    let large = allocations(&dir.path().join("large.mcap"), 10, 4000);
-    eprintln!("allocations over 10 chunks: {small} with 2000 messages each, {large} with 8000");
-    assert_eq!(small, large, "allocations grow with the messages, not only with the chunks");
-    // What stays is the mcap crate's own, per chunk: the CRC writers' batching buffers (built
-    // anew for each chunk), the LZ4 encoder's buffer and frame header, the chunk header's
-    // strings, the chunk index's growth.
-    assert!(large <= 10 * 25, "{} allocations per chunk", large as f64 / 10.0);
+    // A 100 ms chunk of the default walk holds about 300 samples; these are larger.
+    const CHUNKS: u64 = 40;
+    let small = allocations(&dir.path().join("small.mcap"), CHUNKS, 1000);
+    let large = allocations(&dir.path().join("large.mcap"), CHUNKS, 4000);
+    eprintln!("allocations over {CHUNKS} chunks: {small} with 2000 messages each, {large} with 8000");
+    // The writer keeps its chunk buffers and compressor from chunk to chunk: what is left is
+    // their growth by doubling when a chunk is larger than any before it (the tick numbers
+    // gain a digit), and the chunk index's: well under one allocation per ten chunks.
+    for (n, what) in [(small, "2000"), (large, "8000")] {
+        assert!(n * 10 <= CHUNKS, "{n} allocations over {CHUNKS} chunks of {what} messages");
+    }
 }

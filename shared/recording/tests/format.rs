@@ -174,3 +174,68 @@ fn not_an_mcap_file_is_named() {
     let e = read(&p).unwrap_err().to_string();
     assert!(e.contains("bad.mcap") && e.contains("not an MCAP file"), "{e}");
 }
+
+/// Every record the mcap crate's reader can check: each chunk's CRC, the data section's and
+/// the summary's, the closing magic, and a summary (statistics, chunk indexes) that finds
+/// every message again without the linear pass.
+#[test]
+fn a_finished_file_passes_every_check_of_the_mcap_reader() {
+    let dir = wavecrab_testkit::scratch();
+    let p = tmp(&dir, "checked.mcap");
+    let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
+    for t in 1..=600 {
+        w.write("setpoints", Some(t), 1000 + t, 900 + t, &setpoints(t)).unwrap();
+        if t % 100 == 0 {
+            w.flush().unwrap();
+        }
+    }
+    w.write("late", None, 5000, 5000, &setpoints(0)).unwrap();
+    w.finish().unwrap();
+    let buf = std::fs::read(&p).unwrap();
+
+    let mut reader = mcap::sans_io::LinearReader::new_with_options(
+        mcap::sans_io::LinearReaderOptions::default()
+            .with_validate_chunk_crcs(true)
+            .with_validate_data_section_crc(true)
+            .with_validate_summary_section_crc(true)
+            .with_check_finishes_after_end_magic(true),
+    );
+    let (mut rest, mut messages, mut footer) = (&buf[..], 0, false);
+    while let Some(event) = reader.next_event() {
+        match event.expect("the mcap reader finds nothing wrong") {
+            mcap::sans_io::LinearReadEvent::ReadRequest(need) => {
+                let n = need.min(rest.len());
+                reader.insert(n).copy_from_slice(&rest[..n]);
+                reader.notify_read(n);
+                rest = &rest[n..];
+            }
+            mcap::sans_io::LinearReadEvent::Record { opcode, .. } => {
+                messages += usize::from(opcode == mcap::records::op::MESSAGE);
+                footer |= opcode == mcap::records::op::FOOTER;
+            }
+        }
+    }
+    // The header message, 600 setpoints and the late one.
+    assert_eq!((messages, footer), (602, true));
+
+    let summary = mcap::Summary::read(&buf).unwrap().expect("a summary section");
+    let stats = summary.stats.as_ref().expect("statistics");
+    assert_eq!(stats.message_count, 602);
+    // The header message is stamped with the recording's start.
+    assert_eq!((stats.message_start_time, stats.message_end_time), (header().started_ns, 5000));
+    assert_eq!(stats.chunk_count as usize, summary.chunk_indexes.len());
+    assert!(summary.chunk_indexes.len() >= 7, "{} chunks", summary.chunk_indexes.len());
+    assert_eq!(summary.channels.len(), 3, "header, setpoints, late");
+    let mut through_index = Vec::new();
+    for index in &summary.chunk_indexes {
+        assert_eq!(index.compression, "zstd");
+        for m in summary.stream_chunk(&buf, index).unwrap() {
+            let m = m.unwrap();
+            assert!((index.message_start_time..=index.message_end_time).contains(&m.log_time));
+            through_index.push((m.channel.topic.clone(), m.sequence));
+        }
+    }
+    assert_eq!(through_index.len(), 602);
+    let sequences: Vec<u32> = through_index.iter().filter(|(t, _)| t == "setpoints").map(|(_, s)| *s).collect();
+    assert_eq!(sequences, (1..=600).collect::<Vec<u32>>());
+}
