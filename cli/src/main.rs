@@ -9,6 +9,7 @@ use clap::{Parser, Subcommand};
 use wavecrab_sim::{run, Report, RunOptions, Scenario};
 
 mod bench;
+mod children;
 mod landings;
 mod log;
 mod measure;

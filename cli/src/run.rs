@@ -14,6 +14,8 @@ use wavecrab_messages::{process, reason, state, Feedback, GaitEvent, Health, Set
 use wavecrab_sim::runner::{build_report, End, Report};
 use wavecrab_sim::{RunOptions, Scenario};
 
+pub(crate) use crate::children::{binary, Children};
+
 /// `--debounce`, checked: the contact monitor's bound, which the offline simulator models
 /// too (default: the monitor's).
 pub(crate) fn checked_debounce(debounce: Option<u32>) -> Result<u32, String> {
@@ -198,99 +200,10 @@ the gait stays exact, the setpoints of those ticks came late). Fewer with --time
     ))
 }
 
-/// Processes started by the front door, stopped (SIGTERM, then SIGKILL after 5 s) in the
-/// reverse of their start order when dropped.
-pub(crate) struct Children {
-    pub(crate) list: Vec<(&'static str, Child)>,
-}
-
-impl Children {
-    pub(crate) fn stop_all(&mut self) {
-        self.stop(|_| true);
-    }
-
-    /// Stops every process but the logger, whose relay then still brings the health each
-    /// sent on its way out.
-    pub(crate) fn stop_all_but_logger(&mut self) {
-        self.stop(|name| name != "logger");
-    }
-
-    /// Whether the process `name` was started and has exited.
-    pub(crate) fn exited(&mut self, name: &str) -> bool {
-        self.list.iter_mut().any(|(n, c)| *n == name && matches!(c.try_wait(), Ok(Some(_))))
-    }
-
-    fn stop(&mut self, which: impl Fn(&str) -> bool) {
-        // The last started first: in a stack the coordinator (nothing new is commanded), the
-        // logger last (it records all).
-        for (_, c) in self.list.iter_mut().rev().filter(|(name, _)| which(name)) {
-            if let Ok(Some(_)) = c.try_wait() {
-                continue;
-            }
-            // SAFETY: kill() with a pid we spawned and a valid signal number.
-            unsafe { libc::kill(c.id() as i32, libc::SIGTERM) };
-            let deadline = Instant::now() + Duration::from_secs(5);
-            while Instant::now() < deadline {
-                if let Ok(Some(_)) = c.try_wait() {
-                    break;
-                }
-                std::thread::sleep(Duration::from_millis(10));
-            }
-            if let Ok(None) = c.try_wait() {
-                let _ = c.kill();
-                let _ = c.wait();
-            }
-        }
-    }
-
-    /// The first process of the stack that exited. The telemetry service is not the
-    /// stack's: when it ends it is reported once and left out ([`Children::observer_ended`]).
-    pub(crate) fn dead(&mut self) -> Option<(&'static str, std::process::ExitStatus)> {
-        for (name, c) in &mut self.list {
-            if *name == "telemetry" {
-                continue;
-            }
-            if let Ok(Some(st)) = c.try_wait() {
-                return Some((name, st));
-            }
-        }
-        None
-    }
-
-    /// The telemetry service's exit status, once, if it ended (the walk goes on without it).
-    pub(crate) fn observer_ended(&mut self) -> Option<std::process::ExitStatus> {
-        let i = self.list.iter_mut().position(|(n, c)| *n == "telemetry" && matches!(c.try_wait(), Ok(Some(_))))?;
-        let (_, mut c) = self.list.remove(i);
-        c.try_wait().ok().flatten()
-    }
-}
-
-impl Drop for Children {
-    fn drop(&mut self) {
-        self.stop_all();
-    }
-}
-
 /// `YYYYMMDDTHHMMSSZ` of now (UTC).
 fn utc_stamp() -> String {
     let t = time::OffsetDateTime::now_utc();
     format!("{:04}{:02}{:02}T{:02}{:02}{:02}Z", t.year(), t.month() as u8, t.day(), t.hour(), t.minute(), t.second())
-}
-
-pub(crate) fn binary(name: &str) -> anyhow::Result<PathBuf> {
-    let me = std::env::current_exe().context("locating the wavecrab binary")?;
-    let dir = me.parent().context("the wavecrab binary has no folder")?;
-    // Integration tests run from target/*/deps: the binaries are one level up.
-    for d in [dir, dir.parent().unwrap_or(dir)] {
-        let p = d.join(name);
-        if p.exists() {
-            return Ok(p);
-        }
-    }
-    anyhow::bail!(
-        "{name} not found beside {}: build the workspace first (cargo build --release --workspace)",
-        me.display()
-    )
 }
 
 /// Runs the stack; exit 2 on bad input (nothing started).
@@ -634,16 +547,21 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         eprintln!();
     }
     // The logger last, once its relay brought the health every other process sent on its way
-    // out (with its final tick count), or 3 s passed (a process that died sends none), or the
-    // logger itself is gone (nothing more is relayed).
-    children.stop_all_but_logger();
+    // out (with its final tick count), or 3 s passed, or the logger itself is gone (nothing
+    // more is relayed). A process that had already failed (a crash, a kill) sends nothing on
+    // its way out: it is not waited for.
     let stopping = [process::COORDINATOR, process::SERVO_BRIDGE, process::CONTACT_MONITOR];
+    let silent = stopping.map(|p| children.failed(process::name(p)));
+    children.stop_all_but_logger();
     let deadline = Instant::now() + Duration::from_secs(3);
     loop {
         drain_events(&events_sub, &mut events)?;
         drain_motion(&setpoints_sub, &feedback_sub, &mut meter, &mut last)?;
         drain_health(&health_sub, &mut health)?;
-        let told = stopping.iter().all(|p| health[*p as usize].is_none_or(|h| h.state == state::STOPPING));
+        let told = stopping
+            .iter()
+            .zip(silent)
+            .all(|(p, silent)| silent || health[*p as usize].is_none_or(|h| h.state == state::STOPPING));
         if told || Instant::now() >= deadline || children.exited("logger") {
             break;
         }

@@ -258,6 +258,46 @@ fn plots_of_a_recorded_hollow_walk() {
 }
 
 #[test]
+fn a_killed_control_process_ends_the_run_at_once_with_a_complete_recording() {
+    let instance = &inst("r-kill-monitor");
+    let rec = tmp("r-kill-monitor.mcap");
+    let mut child = wavecrab()
+        .args(["run", "--no-rt", "--instance", instance, "--record"])
+        .arg(&rec)
+        .arg("--scenario")
+        .arg(scenario("flat"))
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    wait_for_stack(instance);
+    std::thread::sleep(Duration::from_secs(2));
+    let monitor = pid_of(instance, "wavecrab-contact-monitor").expect("contact monitor running");
+    // SAFETY: kill() with a pid read from /proc and a valid signal.
+    unsafe { libc::kill(monitor, libc::SIGKILL) };
+    let start = Instant::now();
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "the front door noticed");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    // The others are stopped and their last health relayed; a killed process has no last
+    // words to wait for (the 3 s allowance for them is not spent).
+    let took = start.elapsed();
+    let mut err = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
+    assert!(!status.success(), "a dead control process fails the run");
+    assert!(err.contains("contact-monitor exited unexpectedly"), "{err}");
+    assert!(took < Duration::from_secs(2), "the front door took {took:?} to stop after the monitor died");
+    // The logger outlived it and closed the file properly.
+    let r = wavecrab_recording::read(&rec).unwrap();
+    assert!(r.truncated.is_none(), "{:?}", r.truncated);
+    assert!(r.of("setpoints").count() > 300, "seconds of walking recorded");
+}
+
+#[test]
 fn a_killed_logger_leaves_a_readable_file_with_everything_but_the_last_flush() {
     let instance = &inst("r-kill");
     let rec = tmp("r-kill.mcap");
