@@ -67,6 +67,11 @@ pub fn fingerprint() -> Fingerprint {
         if let Some(active) = mode.split_whitespace().find(|w| w.starts_with('(')) {
             preemption.push_str(&format!(" {active}"));
         }
+    } else if let Some(mode) = read("/proc/cmdline").as_deref().and_then(boot_preempt) {
+        // Without debugfs, a dynamic kernel's mode is the boot parameter's, when one is given
+        // (`preempt=none` leaves a task in a system call unpreempted until it returns: a
+        // latency tail no priority removes).
+        preemption.push_str(&format!(" (preempt={mode})"));
     }
     Fingerprint {
         hostname,
@@ -82,8 +87,20 @@ pub fn fingerprint() -> Fingerprint {
     }
 }
 
+/// The `preempt=` parameter of a kernel command line (the words before `--`, which go to init).
+fn boot_preempt(cmdline: &str) -> Option<&str> {
+    cmdline.split_whitespace().take_while(|w| *w != "--").find_map(|w| w.strip_prefix("preempt="))
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_boot_preemption_mode_is_the_kernels_parameter_not_inits() {
+        assert_eq!(super::boot_preempt("quiet preempt=none panic=1 -- preempt=full"), Some("none"));
+        assert_eq!(super::boot_preempt("quiet -- preempt=full"), None);
+        assert_eq!(super::boot_preempt("root=/dev/sda1 preempt=voluntary\n"), Some("voluntary"));
+    }
+
     #[test]
     fn reads_this_machine() {
         let f = super::fingerprint();
