@@ -257,13 +257,23 @@ fn plots_of_a_recorded_hollow_walk() {
     assert!(texts.iter().any(|t| t.starts_with("hollow leg ")), "{texts:?}");
 }
 
-#[test]
-fn a_killed_control_process_ends_the_run_at_once_with_a_complete_recording() {
-    let instance = &inst("r-kill-monitor");
-    let rec = tmp("r-kill-monitor.mcap");
+/// What `wavecrab run` did when one of its processes was killed during a walk.
+struct KilledRun {
+    /// Wall clock of the kill, ns.
+    killed_ns: u64,
+    /// From the kill to the run's exit.
+    took: Duration,
+    status: std::process::ExitStatus,
+    stderr: String,
+}
+
+/// Walks the flat scenario recording to `rec`, kill -9s the process of `binary` after
+/// `after`, and waits for the front door to exit.
+fn kill_during_run(name: &str, rec: &Path, binary: &str, after: Duration) -> KilledRun {
+    let instance = &inst(name);
     let mut child = wavecrab()
         .args(["run", "--no-rt", "--instance", instance, "--record"])
-        .arg(&rec)
+        .arg(rec)
         .arg("--scenario")
         .arg(scenario("flat"))
         .stdout(std::process::Stdio::null())
@@ -271,10 +281,11 @@ fn a_killed_control_process_ends_the_run_at_once_with_a_complete_recording() {
         .spawn()
         .unwrap();
     wait_for_stack(instance);
-    std::thread::sleep(Duration::from_secs(2));
-    let monitor = pid_of(instance, "wavecrab-contact-monitor").expect("contact monitor running");
+    std::thread::sleep(after);
+    let pid = pid_of(instance, binary).unwrap_or_else(|| panic!("{binary} running"));
+    let killed_ns = wavecrab_messages::wall_ns();
     // SAFETY: kill() with a pid read from /proc and a valid signal.
-    unsafe { libc::kill(monitor, libc::SIGKILL) };
+    unsafe { libc::kill(pid, libc::SIGKILL) };
     let start = Instant::now();
     let status = loop {
         if let Some(st) = child.try_wait().unwrap() {
@@ -283,14 +294,21 @@ fn a_killed_control_process_ends_the_run_at_once_with_a_complete_recording() {
         assert!(start.elapsed() < Duration::from_secs(30), "the front door noticed");
         std::thread::sleep(Duration::from_millis(50));
     };
+    let took = start.elapsed();
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    KilledRun { killed_ns, took, status, stderr }
+}
+
+#[test]
+fn a_killed_control_process_ends_the_run_at_once_with_a_complete_recording() {
+    let rec = tmp("r-kill-monitor.mcap");
+    let run = kill_during_run("r-kill-monitor", &rec, "wavecrab-contact-monitor", Duration::from_secs(2));
     // The others are stopped and their last health relayed; a killed process has no last
     // words to wait for (the 3 s allowance for them is not spent).
-    let took = start.elapsed();
-    let mut err = String::new();
-    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
-    assert!(!status.success(), "a dead control process fails the run");
-    assert!(err.contains("contact-monitor exited unexpectedly"), "{err}");
-    assert!(took < Duration::from_secs(2), "the front door took {took:?} to stop after the monitor died");
+    assert!(!run.status.success(), "a dead control process fails the run");
+    assert!(run.stderr.contains("contact-monitor exited unexpectedly"), "{}", run.stderr);
+    assert!(run.took < Duration::from_secs(2), "the front door took {:?} to stop after the monitor died", run.took);
     // The logger outlived it and closed the file properly.
     let r = wavecrab_recording::read(&rec).unwrap();
     assert!(r.truncated.is_none(), "{:?}", r.truncated);
@@ -299,39 +317,14 @@ fn a_killed_control_process_ends_the_run_at_once_with_a_complete_recording() {
 
 #[test]
 fn a_killed_logger_leaves_a_readable_file_with_everything_but_the_last_flush() {
-    let instance = &inst("r-kill");
     let rec = tmp("r-kill.mcap");
-    let mut child = wavecrab()
-        .args(["run", "--no-rt", "--instance", instance, "--record"])
-        .arg(&rec)
-        .arg("--scenario")
-        .arg(scenario("flat"))
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    wait_for_stack(instance);
-    std::thread::sleep(Duration::from_secs(3));
-    let logger = pid_of(instance, "wavecrab-logger").expect("logger running");
-    let killed_ns = wavecrab_messages::wall_ns();
-    // SAFETY: kill() with a pid read from /proc and a valid signal.
-    unsafe { libc::kill(logger, libc::SIGKILL) };
-    let start = Instant::now();
-    let status = loop {
-        if let Some(st) = child.try_wait().unwrap() {
-            break st;
-        }
-        assert!(start.elapsed() < Duration::from_secs(30), "the front door noticed");
-        std::thread::sleep(Duration::from_millis(50));
-    };
+    let run = kill_during_run("r-kill", &rec, "wavecrab-logger", Duration::from_secs(3));
+    let killed_ns = run.killed_ns;
     // It stops the rest at once: it does not wait for health a dead logger can no longer
     // relay (its 3 s allowance for the stopping processes' last words; 0.2 s here).
-    let took = start.elapsed();
-    let mut err = String::new();
-    std::io::Read::read_to_string(child.stderr.as_mut().unwrap(), &mut err).unwrap();
-    assert!(!status.success(), "a dead logger fails the run");
-    assert!(err.contains("logger exited unexpectedly"), "{err}");
-    assert!(took < Duration::from_secs(2), "the front door took {took:?} to stop after the logger died");
+    assert!(!run.status.success(), "a dead logger fails the run");
+    assert!(run.stderr.contains("logger exited unexpectedly"), "{}", run.stderr);
+    assert!(run.took < Duration::from_secs(2), "the front door took {:?} to stop after the logger died", run.took);
 
     let info = wavecrab().args(["log", "info"]).arg(&rec).output().unwrap();
     assert!(info.status.success(), "{}", text(&info));
