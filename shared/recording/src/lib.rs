@@ -333,6 +333,14 @@ impl Writer {
     }
 }
 
+/// A writer dropped without [`Writer::finish`] (a process leaving on an error) still writes
+/// its open chunk and the summary: the file is complete, not cut.
+impl Drop for Writer {
+    fn drop(&mut self) {
+        let _ = self.close_part();
+    }
+}
+
 /// One message read back.
 #[derive(Debug, Clone)]
 pub struct Message {

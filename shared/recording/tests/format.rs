@@ -239,3 +239,19 @@ fn a_finished_file_passes_every_check_of_the_mcap_reader() {
     let sequences: Vec<u32> = through_index.iter().filter(|(t, _)| t == "setpoints").map(|(_, s)| *s).collect();
     assert_eq!(sequences, (1..=600).collect::<Vec<u32>>());
 }
+
+#[test]
+fn a_writer_dropped_without_finish_still_completes_its_file() {
+    let dir = wavecrab_testkit::scratch();
+    let p = tmp(&dir, "dropped.mcap");
+    {
+        let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
+        for t in 1..=30 {
+            w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
+        }
+        // No flush, no finish: the owner left on an error.
+    }
+    let r = read(&p).unwrap();
+    assert!(r.truncated.is_none(), "{:?}", r.truncated);
+    assert_eq!(r.of("setpoints").count(), 30, "the open chunk is written too");
+}
