@@ -517,6 +517,14 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             Err(e) => tracing::error!("safe state not confirmed: {e}"),
         }
     }
+    // The last health carries the final figures (the periodic one may be up to 100 ms old:
+    // the front door reports the tick count from this one).
+    health.tick = bridge.last_tick;
+    health.dropped = bridge.rejected;
+    health.reason = bridge.reason;
+    health.bus_errors = backend.bus_errors();
+    health.skipped_setpoints = bridge.skipped;
+    health.ipc_errors = bridge.ipc_errors;
     health.state = state::STOPPING;
     let _ = health_pub.send(&health);
     tracing::info!(
