@@ -375,8 +375,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let lost = rec.drops.total;
     let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
     tracing::info!("wrote {total} samples to {}, {lost} dropped", names.join(", "));
+    // The last health carries the final figures (the periodic one may be 100 ms old).
     health.state = state::STOPPING;
     health.dropped = lost;
+    health.tick = rec.last_tick;
+    health.iterations = total;
     if let Ok(sent) = health_pub.send_stamped(&health) {
         let _ = relay_health.forward(&sent);
     }
