@@ -517,14 +517,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             Err(e) => tracing::error!("safe state not confirmed: {e}"),
         }
     }
-    // The last health carries the final figures (the periodic one may be up to 100 ms old:
-    // the front door reports the tick count from this one).
+    // The final figures, for the front door's summary (the periodic ones may be 100 ms old).
     health.tick = bridge.last_tick;
     health.dropped = bridge.rejected;
     health.reason = bridge.reason;
     health.bus_errors = backend.bus_errors();
-    health.skipped_setpoints = bridge.skipped;
-    health.ipc_errors = bridge.ipc_errors;
     health.state = state::STOPPING;
     let _ = health_pub.send(&health);
     tracing::info!(

@@ -30,10 +30,10 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
 
 mod mcap_out;
 use mcap_out::McapOut;
-use serde::{Deserialize, Serialize};
 
 /// Topic of the recording's header.
 pub const HEADER_TOPIC: &str = "header";
