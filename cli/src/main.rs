@@ -111,8 +111,6 @@ enum Command {
         #[arg(long)]
         instance: String,
         #[arg(long)]
-        samples: usize,
-        #[arg(long)]
         cpu: usize,
         #[arg(long, default_value_t = 0)]
         priority: i32,
@@ -229,8 +227,8 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
-        Command::BenchPeer { transport, mode, instance, samples, cpu, priority } => {
-            match bench::peer::run(&transport, &mode, &instance, samples, cpu, priority) {
+        Command::BenchPeer { transport, mode, instance, cpu, priority } => {
+            match bench::peer::run(&transport, &mode, &instance, cpu, priority) {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
                     eprintln!("wavecrab bench-peer: {e:#}");

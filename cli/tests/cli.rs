@@ -314,6 +314,21 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
         }
     }
     assert!(ratios.contains_key("loop lateness p99, std::thread::sleep loop / bare loop"), "{ratios:?}");
+    // Every message of every round arrived and was measured: --quick sends 12 groups of 500
+    // per transport and mode, and a round that lost one fails the run instead.
+    for t in ["wavecrab", "iceoryx2", "uds"] {
+        for m in ["event", "poll"] {
+            assert_eq!(metrics[&format!("delivery.{t}.{m}")]["samples"], 6000, "delivery.{t}.{m}");
+        }
+    }
+    // The spin margin is judged in microseconds per group, with its range.
+    let spin = targets
+        .iter()
+        .find(|t| t["what"].as_str().unwrap().contains("spin margin, interleaved with the bare loop"))
+        .expect("the interleaved spin-margin target");
+    let r = spin["interval"].as_array().unwrap();
+    assert!(r[0].as_f64().unwrap() <= spin["measured"].as_f64().unwrap(), "{spin}");
+    assert_eq!(spin["limit"], 60.0, "{spin}");
 }
 
 #[test]

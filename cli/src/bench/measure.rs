@@ -1,8 +1,6 @@
 //! The measurements of `wavecrab bench`: each run beside its baseline.
 
 use std::collections::BTreeMap;
-use std::io::{BufRead, BufReader};
-use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
@@ -10,8 +8,8 @@ use anyhow::{bail, Context};
 use hdrhistogram::Histogram;
 use wavecrab_gait::{Engine, GaitParams};
 use wavecrab_messages::ipc::Stack;
-use wavecrab_messages::{mono_ns, process, ContactBatch, Feedback, Health, Setpoints, Topic};
-use wavecrab_rt::{now_ns, FixedRate, RtRequest};
+use wavecrab_messages::{process, ContactBatch, Feedback, Health, Setpoints, Topic};
+use wavecrab_rt::{now_ns, RtRequest};
 
 use super::*;
 
@@ -376,146 +374,85 @@ pub(super) fn stack_run(
     })
 }
 
-/// One block of a delivery measurement: this process sends `samples` setpoint-sized messages
-/// at 1 kHz, a peer process (`wavecrab bench-peer`) receives them and reports each latency, ns.
-pub(super) fn delivery(
-    transport: &str,
-    mode: &str,
-    samples: usize,
-    peer_cpu: usize,
-    send_cpu: usize,
-    priority: i32,
-) -> anyhow::Result<Vec<u64>> {
-    static BLOCK: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
-    let block = BLOCK.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-    let instance = format!("bp-{}-{block}-{transport}-{mode}", std::process::id());
-    let me = std::env::current_exe().context("locating wavecrab")?;
-    let mut child = Command::new(me)
-        .args(["bench-peer", "--transport", transport, "--mode", mode, "--instance", &instance])
-        .args(["--samples", &samples.to_string(), "--cpu", &peer_cpu.to_string()])
-        .args(["--priority", &priority.to_string()])
-        .stdin(Stdio::null())
-        .stdout(Stdio::piped())
-        .spawn()
-        .context("starting the bench peer")?;
-    let mut out = BufReader::new(child.stdout.take().context("peer stdout")?);
-    let mut line = String::new();
-    out.read_line(&mut line)?;
-    if line.trim() != "ready" {
-        let _ = child.kill();
-        bail!("bench peer ({transport}, {mode}) did not start: {line:?}");
-    }
-    let _ = core_affinity::set_for_current(core_affinity::CoreId { id: send_cpu });
-    let sender = peer::Sender::open(transport, &instance)?;
-    // Let the connection settle (first samples map shared memory).
-    std::thread::sleep(Duration::from_millis(200));
-    let mut rate = FixedRate::new(1000.0);
-    for i in 0..(samples + 50) as u64 {
-        rate.wait();
-        sender.send(i + 1)?;
-    }
-    line.clear();
-    let waited = Instant::now();
-    out.read_line(&mut line)?;
-    let _ = child.wait();
-    if line.trim().is_empty() {
-        bail!("bench peer ({transport}, {mode}) gave no result after {:?}", waited.elapsed());
-    }
-    serde_json::from_str(line.trim()).context("bench peer result")
+/// How a period of [`interleaved_loops`] is paced.
+#[derive(Clone, Copy)]
+enum Pacing {
+    /// `clock_nanosleep` to the absolute deadline (the bare loop).
+    Bare,
+    /// `std::thread::sleep` for what is left of the period (a relative sleep), the way most
+    /// robotics frameworks pace.
+    Sleep,
+    /// `clock_nanosleep` to the spin margin before the deadline, then a spin on the clock
+    /// (the technique of [`FixedRate::with_spin`]).
+    Spin,
 }
 
-/// Latencies of the transports in `order`, measured in `blocks` interleaved rounds (the order,
-/// then reversed: A B C C B A ...) of `block_n` messages each: slow drifts of a shared machine
-/// (another tenant, frequency, cache) then hit every transport alike. Per transport, the
-/// per-block samples, ns.
-pub(super) fn interleaved_delivery(
-    order: &[&'static str],
-    mode: &str,
-    blocks: usize,
-    block_n: usize,
-    peer_cpu: usize,
-    send_cpu: usize,
-    priority: i32,
-) -> anyhow::Result<BTreeMap<&'static str, Vec<Vec<u64>>>> {
-    let mut out: BTreeMap<&'static str, Vec<Vec<u64>>> = order.iter().map(|t| (*t, Vec::new())).collect();
-    for round in 0..blocks {
-        let mut this: Vec<&'static str> = order.to_vec();
-        if round % 2 == 1 {
-            this.reverse();
-        }
-        for t in this {
-            let samples = delivery(t, mode, block_n, peer_cpu, send_cpu, priority)?;
-            out.get_mut(t).expect("listed").push(samples);
-        }
-    }
-    Ok(out)
-}
-
-/// A fixed-rate loop paced the way most robotics frameworks pace: `std::thread::sleep` for
-/// what is left of the period (a relative sleep), each wake-up's lateness against its
-/// deadline, ns, for `n` periods.
-fn sleep_paced(hz: f64, n: u64, h: &mut Histogram<u64>) {
-    let period = Duration::from_secs_f64(1.0 / hz);
-    let mut next = Instant::now() + period;
-    for _ in 0..n {
-        let now = Instant::now();
-        if next > now {
-            std::thread::sleep(next - now);
-        }
-        let late = Instant::now().saturating_duration_since(next);
-        h.saturating_record((late.as_nanos() as u64).max(1));
-        next += period;
-    }
-}
-
-/// The loops of [`interleaved_loops`], each block's lateness.
+/// The loops of [`interleaved_loops`]: per group, each pacing's lateness.
 pub(super) struct Loops {
     pub(super) bare: Vec<Histogram<u64>>,
     pub(super) sleep: Vec<Histogram<u64>>,
     pub(super) spin: Vec<Histogram<u64>>,
-    /// Per block of the spin-margin loop, the share of the time it spun.
+    /// Per group, the share of the spin-paced periods' time spent spinning.
     pub(super) spin_share: Vec<f64>,
     pub(super) rt: wavecrab_rt::RtReport,
 }
 
-/// Three loops in `blocks` interleaved rounds of `block_s` each, on one thread (same rate,
-/// priority and core): the bare `clock_nanosleep` loop, a `std::thread::sleep` loop, and the
-/// `clock_nanosleep` loop with a spin margin of `spin_us` before each deadline.
-pub(super) fn interleaved_loops(hz: f64, blocks: usize, block_s: f64, spin_us: u64, req: &RtRequest) -> Loops {
+/// Three ways of pacing one fixed-rate loop at `hz`, interleaved period by period on one
+/// thread and one chain of absolute deadlines (same rate, priority and core): the bare
+/// `clock_nanosleep` loop, a `std::thread::sleep` loop, and `clock_nanosleep` with a spin
+/// margin of `spin_us` before the deadline. The period's pacing goes A B C C B A ..., so
+/// whatever a shared machine does (another tenant, a timer storm, frequency) hits the three
+/// alike within milliseconds. `groups` groups, each of `group_s` seconds of every pacing.
+pub(super) fn interleaved_loops(hz: f64, groups: usize, group_s: f64, spin_us: u64, req: &RtRequest) -> Loops {
     let req = *req;
     std::thread::scope(|s| {
         s.spawn(move || {
             let rt = wavecrab_rt::preflight(&req);
-            let n = (hz * block_s) as u64;
+            let period_ns = (1e9 / hz).round() as u64;
+            let spin_ns = (spin_us * 1000).min(period_ns / 2);
+            let n = (hz * group_s).max(1.0) as u64;
             let mut out = Loops { bare: Vec::new(), sleep: Vec::new(), spin: Vec::new(), spin_share: Vec::new(), rt };
-            for round in 0..blocks {
-                let mut order = [0, 1, 2];
-                if round % 2 == 1 {
-                    order.reverse();
-                }
-                for which in order {
-                    let mut h = histogram();
-                    match which {
-                        0 | 2 => {
-                            let spin = if which == 2 { spin_us * 1000 } else { 0 };
-                            let mut rate = FixedRate::with_spin(hz, spin);
-                            let t0 = Instant::now();
-                            for _ in 0..n {
-                                h.saturating_record(rate.wait().max(1));
-                            }
-                            if which == 2 {
-                                out.spin_share.push(rate.spun_ns() as f64 / t0.elapsed().as_nanos() as f64);
-                                out.spin.push(h);
-                            } else {
-                                out.bare.push(h);
+            const ORDER: [Pacing; 6] =
+                [Pacing::Bare, Pacing::Sleep, Pacing::Spin, Pacing::Spin, Pacing::Sleep, Pacing::Bare];
+            let mut next_ns = now_ns() + period_ns;
+            for _ in 0..groups {
+                let (mut bare, mut sleep, mut spin) = (histogram(), histogram(), histogram());
+                let mut spun_ns = 0;
+                for k in 0..3 * n {
+                    let pacing = ORDER[(k % 6) as usize];
+                    match pacing {
+                        Pacing::Bare => wavecrab_rt::sleep_until_ns(next_ns),
+                        Pacing::Sleep => {
+                            let now = now_ns();
+                            if next_ns > now {
+                                std::thread::sleep(Duration::from_nanos(next_ns - now));
                             }
                         }
-                        _ => {
-                            sleep_paced(hz, n, &mut h);
-                            out.sleep.push(h);
+                        Pacing::Spin => {
+                            wavecrab_rt::sleep_until_ns(next_ns - spin_ns);
+                            let from = now_ns();
+                            let mut now = from;
+                            while now < next_ns {
+                                std::hint::spin_loop();
+                                now = now_ns();
+                            }
+                            spun_ns += now - from;
                         }
                     }
+                    let late = now_ns().saturating_sub(next_ns);
+                    let h = match pacing {
+                        Pacing::Bare => &mut bare,
+                        Pacing::Sleep => &mut sleep,
+                        Pacing::Spin => &mut spin,
+                    };
+                    h.saturating_record(late.max(1));
+                    // After an overrun, on to the next deadline in the future (as FixedRate).
+                    next_ns += period_ns * (1 + late / period_ns);
                 }
+                out.spin_share.push(spun_ns as f64 / (spin.len().max(1) * period_ns) as f64);
+                out.bare.push(bare);
+                out.sleep.push(sleep);
+                out.spin.push(spin);
             }
             out
         })
@@ -524,220 +461,21 @@ pub(super) fn interleaved_loops(hz: f64, blocks: usize, block_s: f64, spin_us: u
     })
 }
 
-/// The receiving side of a delivery measurement, and the sending half it talks to.
-pub mod peer {
+#[cfg(test)]
+mod tests {
     use super::*;
-    use iceoryx2::prelude::*;
-    use std::os::unix::net::UnixDatagram;
 
-    fn uds_path(instance: &str) -> PathBuf {
-        std::env::temp_dir().join(format!("wavecrab-{instance}.sock"))
-    }
-
-    type RawPub = iceoryx2::port::publisher::Publisher<ipc::Service, Setpoints, ()>;
-    type RawSub = iceoryx2::port::subscriber::Subscriber<ipc::Service, Setpoints, ()>;
-
-    fn raw_node(instance: &str, who: &str) -> anyhow::Result<Node<ipc::Service>> {
-        wavecrab_messages::ipc::quiet_iceoryx2();
-        let name = NodeName::new(&format!("raw-{instance}-{who}")).map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        NodeBuilder::new()
-            .name(&name)
-            .signal_handling_mode(SignalHandlingMode::Disabled)
-            .create::<ipc::Service>()
-            .map_err(|e| anyhow::anyhow!("iceoryx2 node: {e:?}"))
-    }
-
-    fn raw_services(
-        node: &Node<ipc::Service>,
-        instance: &str,
-    ) -> anyhow::Result<(
-        iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Setpoints, ()>,
-        iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
-    )> {
-        let sn: ServiceName =
-            format!("raw/{instance}/setpoints").as_str().try_into().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let en: ServiceName =
-            format!("raw/{instance}/wakeup").as_str().try_into().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-        let ps = node
-            .service_builder(&sn)
-            .publish_subscribe::<Setpoints>()
-            .enable_safe_overflow(true)
-            .subscriber_max_buffer_size(wavecrab_messages::ipc::BUFFER)
-            .history_size(0)
-            // The same settings as the stack's setpoints service.
-            .max_publishers(4)
-            .max_subscribers(Topic::Setpoints.reader_slots())
-            .open_or_create()
-            .map_err(|e| anyhow::anyhow!("raw iceoryx2 service: {e:?}"))?;
-        let ev = node
-            .service_builder(&en)
-            .event()
-            .max_notifiers(8)
-            .max_listeners(Topic::Setpoints.reader_slots())
-            .open_or_create()
-            .map_err(|e| anyhow::anyhow!("raw iceoryx2 event: {e:?}"))?;
-        Ok((ps, ev))
-    }
-
-    /// The sending half.
-    pub enum Sender {
-        /// wavecrab's IPC layer.
-        Wavecrab {
-            /// Keeps the node alive.
-            _stack: Stack,
-            /// The publisher.
-            publisher: wavecrab_messages::ipc::Pub<Setpoints>,
-        },
-        /// iceoryx2 directly.
-        Raw {
-            /// Keeps the node alive.
-            _node: Node<ipc::Service>,
-            /// The publisher.
-            publisher: RawPub,
-            /// Its wake-up.
-            notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
-        },
-        /// A Unix datagram socket.
-        Uds(UnixDatagram, PathBuf),
-    }
-
-    impl Sender {
-        /// Connects to the peer of `instance`.
-        pub fn open(transport: &str, instance: &str) -> anyhow::Result<Self> {
-            Ok(match transport {
-                "wavecrab" => {
-                    let stack = Stack::open_with(instance, "bench-send", false)?;
-                    let publisher = stack.publisher::<Setpoints>(Topic::Setpoints)?;
-                    Sender::Wavecrab { _stack: stack, publisher }
-                }
-                "iceoryx2" => {
-                    let node = raw_node(instance, "send")?;
-                    let (ps, ev) = raw_services(&node, instance)?;
-                    let publisher = ps.publisher_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                    let notifier = ev.notifier_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                    Sender::Raw { _node: node, publisher, notifier }
-                }
-                _ => Sender::Uds(UnixDatagram::unbound()?, uds_path(instance)),
-            })
+    #[test]
+    fn the_interleaved_loops_give_every_pacing_the_same_periods_in_every_group() {
+        let req = RtRequest { fifo_priority: None, cpu: None, lock_memory: false, prefault_stack_bytes: 0 };
+        // 1 kHz, 3 groups of 20 ms of each pacing: 20 periods each per group.
+        let l = interleaved_loops(1000.0, 3, 0.02, 200, &req);
+        assert_eq!((l.bare.len(), l.sleep.len(), l.spin.len(), l.spin_share.len()), (3, 3, 3, 3));
+        for g in 0..3 {
+            assert_eq!((l.bare[g].len(), l.sleep[g].len(), l.spin[g].len()), (20, 20, 20), "group {g}");
+            // A 200 us margin of a 1 ms period: a spin starts at the wake-up, no earlier than
+            // the margin before its deadline, so it spins at most 20 % of the spin-paced time.
+            assert!(l.spin_share[g] > 0.0 && l.spin_share[g] <= 0.2 + 1e-9, "group {g}: {}", l.spin_share[g]);
         }
-
-        /// Sends message `seq`, stamped now.
-        pub fn send(&self, seq: u64) -> anyhow::Result<()> {
-            let sp = Setpoints { tick: seq, ..Setpoints::default() };
-            match self {
-                Sender::Wavecrab { publisher, .. } => publisher.send(&sp)?,
-                Sender::Raw { publisher, notifier, .. } => {
-                    let s = publisher.loan_uninit().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                    let mut v = sp;
-                    v.publish_mono_ns = mono_ns();
-                    s.write_payload(v).send().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                    notifier.notify().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                }
-                Sender::Uds(sock, path) => {
-                    // A datagram of the payload's size: the stamp, then zeros.
-                    let mut buf = [0u8; core::mem::size_of::<Setpoints>()];
-                    buf[..8].copy_from_slice(&mono_ns().to_le_bytes());
-                    buf[8..16].copy_from_slice(&seq.to_le_bytes());
-                    sock.send_to(&buf, path)?;
-                }
-            }
-            Ok(())
-        }
-    }
-
-    /// `wavecrab bench-peer`: receives `samples` messages (after 50 of warm-up) and prints
-    /// the latency of each, ns, as one JSON array.
-    pub fn run(
-        transport: &str,
-        mode: &str,
-        instance: &str,
-        samples: usize,
-        cpu: usize,
-        priority: i32,
-    ) -> anyhow::Result<()> {
-        let poll = mode == "poll";
-        // Woken: deployed like the servo bridge, at SCHED_FIFO. Busy-polling: pinned to its own
-        // core at normal priority (a FIFO task that never sleeps is throttled by the kernel's
-        // real-time bandwidth limit, 50 ms in every second by default).
-        let _ = wavecrab_rt::preflight(&RtRequest {
-            fifo_priority: (priority > 0 && !poll).then_some(priority),
-            cpu: poll.then_some(cpu),
-            lock_memory: false,
-            prefault_stack_bytes: 0,
-        });
-        let mut h: Vec<u64> = Vec::with_capacity(samples);
-        let want = samples as u64 + 50;
-        let mut got = 0u64;
-        fn record(got: &mut u64, publish_mono_ns: u64, h: &mut Vec<u64>) {
-            *got += 1;
-            if *got > 50 {
-                h.push(mono_ns().saturating_sub(publish_mono_ns).max(1));
-            }
-        }
-        let deadline = Instant::now() + Duration::from_secs(60);
-        match transport {
-            "wavecrab" => {
-                let stack = Stack::open_with(instance, "bench-recv", false)?;
-                let sub = if poll {
-                    stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?
-                } else {
-                    stack.subscriber::<Setpoints>(Topic::Setpoints)?
-                };
-                println!("ready");
-                while got < want && Instant::now() < deadline {
-                    if !poll {
-                        sub.wait(Duration::from_millis(100))?;
-                    }
-                    while let Some(s) = sub.try_recv()? {
-                        record(&mut got, s.publish_mono_ns, &mut h);
-                    }
-                }
-            }
-            "iceoryx2" => {
-                let node = raw_node(instance, "recv")?;
-                let (ps, ev) = raw_services(&node, instance)?;
-                let sub: RawSub = ps.subscriber_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?;
-                let listener = if poll {
-                    None
-                } else {
-                    Some(ev.listener_builder().create().map_err(|e| anyhow::anyhow!("{e:?}"))?)
-                };
-                println!("ready");
-                while got < want && Instant::now() < deadline {
-                    if let Some(l) = &listener {
-                        if let Ok(Some(_)) = l.timed_wait_one(Duration::from_millis(100)) {
-                            while let Ok(Some(_)) = l.try_wait_one() {}
-                        }
-                    }
-                    while let Ok(Some(s)) = sub.receive() {
-                        record(&mut got, s.payload().publish_mono_ns, &mut h);
-                    }
-                }
-            }
-            _ => {
-                let path = uds_path(instance);
-                let _ = std::fs::remove_file(&path);
-                let sock = UnixDatagram::bind(&path)?;
-                if poll {
-                    sock.set_nonblocking(true)?;
-                } else {
-                    sock.set_read_timeout(Some(Duration::from_millis(100)))?;
-                }
-                println!("ready");
-                let mut buf = [0u8; core::mem::size_of::<Setpoints>()];
-                while got < want && Instant::now() < deadline {
-                    if let Ok(n) = sock.recv(&mut buf) {
-                        if n >= 8 {
-                            let mut stamp = [0u8; 8];
-                            stamp.copy_from_slice(&buf[..8]);
-                            record(&mut got, u64::from_le_bytes(stamp), &mut h);
-                        }
-                    }
-                }
-                let _ = std::fs::remove_file(&path);
-            }
-        }
-        println!("{}", serde_json::to_string(&h)?);
-        Ok(())
     }
 }

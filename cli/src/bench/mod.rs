@@ -18,6 +18,7 @@
 //! - heap allocations per loop iteration and resident memory of each process.
 
 mod measure;
+pub mod peer;
 mod report;
 
 pub use report::{svg, table};
@@ -31,8 +32,8 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 use wavecrab_rt::RtRequest;
 
-pub use measure::peer;
-use measure::{engine_tick, interleaved_delivery, interleaved_loops, stack_run};
+use measure::{engine_tick, interleaved_loops, stack_run};
+use peer::interleaved_delivery;
 
 /// Receiver modes.
 pub const MODES: [&str; 2] = ["event", "poll"];
@@ -305,7 +306,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     // Interleaved blocks: (blocks, messages per block) for delivery, (blocks, s per block)
     // for the in-process loops.
     let (loop_s, compute_n) = if args.quick { (4.0, 20_000) } else { (30.0, 200_000) };
-    let (blocks, block_n, loop_blocks, loop_block_s) = if args.quick { (6, 300, 6, 0.5) } else { (20, 1000, 20, 1.5) };
+    let (blocks, block_n, loop_blocks, loop_block_s) =
+        if args.quick { (12, 500, 12, 0.25) } else { (20, 1000, 20, 1.5) };
     let req = RtRequest {
         fifo_priority: (args.priority > 0).then_some(args.priority),
         cpu: Some(cpu),
@@ -318,7 +320,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     eprintln!("wavecrab bench: engine tick ({compute_n} ticks)");
     metrics.insert("compute.engine_tick".to_owned(), Stats::of(&engine_tick(compute_n)));
     eprintln!(
-        "wavecrab bench: bare clock_nanosleep loop, std::thread::sleep loop and a {SPIN_US} us spin margin, {loop_blocks} interleaved blocks of {loop_block_s} s at {} Hz on CPU {cpu}",
+        "wavecrab bench: bare clock_nanosleep, std::thread::sleep and a {SPIN_US} us spin margin, interleaved period by period, {loop_blocks} groups of {loop_block_s} s each at {} Hz on CPU {cpu}",
         args.tick_hz
     );
     let loops = interleaved_loops(args.tick_hz, loop_blocks, loop_block_s, SPIN_US, &req);
@@ -327,18 +329,20 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     metrics.insert("loop.sleep".to_owned(), Stats::of(&merged(&loops.sleep)));
     metrics.insert("loop.spin".to_owned(), Stats::of(&merged(&loops.spin)));
     for (q, name) in [(0.5, "p50"), (0.99, "p99")] {
-        for (other, what) in [(&loops.sleep, "std::thread::sleep loop"), (&loops.spin, "spin-margin loop")] {
-            let r: Vec<f64> = loops
-                .bare
-                .iter()
-                .zip(other)
-                .map(|(b, s)| ratio(s.value_at_quantile(q) as f64, b.value_at_quantile(q) as f64))
-                .collect();
-            if let Some(sp) = Spread::of(&r) {
-                ratios.insert(format!("loop lateness {name}, {what} / bare loop"), sp);
-            }
+        let r: Vec<f64> = loops
+            .bare
+            .iter()
+            .zip(&loops.sleep)
+            .map(|(b, s)| ratio(s.value_at_quantile(q) as f64, b.value_at_quantile(q) as f64))
+            .collect();
+        if let Some(sp) = Spread::of(&r) {
+            ratios.insert(format!("loop lateness {name}, std::thread::sleep loop / bare loop"), sp);
         }
     }
+    // The spin margin's lateness is a few hundred nanoseconds, so its ratio to the bare
+    // loop's tens of microseconds is the clock's granularity; it is judged in microseconds,
+    // per group, against the 60 us target.
+    let spin_p99_us: Vec<f64> = loops.spin.iter().map(|h| h.value_at_quantile(0.99) as f64 / 1e3).collect();
     if let Some(sp) = Spread::of(&loops.spin_share) {
         ratios.insert("CPU share spun by the spin-margin loop".to_owned(), sp);
     }
@@ -355,7 +359,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let spin_cpu = spun.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
     let plain_cpu = stack.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
     for m in MODES {
-        eprintln!("wavecrab bench: delivery, {m}: {blocks} interleaved rounds of {block_n} messages per transport");
+        eprintln!("wavecrab bench: delivery, {m}: {blocks} groups of {block_n} messages per transport, in interleaved rounds of {} messages", peer::ROUND_N);
         let got = interleaved_delivery(&TRANSPORTS, m, blocks, block_n, cpu, send_cpu, args.priority)?;
         let block_stats: BTreeMap<&str, Vec<Stats>> =
             got.iter().map(|(t, bl)| (*t, bl.iter().map(|b| Stats::of(&histogram_of(b))).collect())).collect();
@@ -412,6 +416,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         let sp = ratios.get(&what).copied();
         targets.push(Target::spread(what, sp, 2.0, true));
     }
+    targets.push(Target::spread(
+        format!("loop lateness p99 with a {SPIN_US} us spin margin, interleaved with the bare loop, us"),
+        Spread::of(&spin_p99_us),
+        60.0,
+        false,
+    ));
     let lat = ratio(m("loop.coordinator").p99_us, m("loop.bare").p99_us);
     // One pair: the stack run is one block, not interleaved with the bare loop.
     targets.push(Target::at_most("loop lateness p99, coordinator / bare loop (one pair)", lat, 1.1));
