@@ -314,11 +314,11 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
         }
     }
     assert!(ratios.contains_key("loop lateness p99, std::thread::sleep loop / bare loop"), "{ratios:?}");
-    // Every message of every round arrived and was measured: --quick sends 12 groups of 500
+    // Every message of every round arrived and was measured: --quick sends 12 groups of 1000
     // per transport and mode, and a round that lost one fails the run instead.
     for t in ["wavecrab", "iceoryx2", "uds"] {
         for m in ["event", "poll"] {
-            assert_eq!(metrics[&format!("delivery.{t}.{m}")]["samples"], 6000, "delivery.{t}.{m}");
+            assert_eq!(metrics[&format!("delivery.{t}.{m}")]["samples"], 12_000, "delivery.{t}.{m}");
         }
     }
     // The spin margin is judged in microseconds per group, with its range.

@@ -9,7 +9,7 @@ use hdrhistogram::Histogram;
 use wavecrab_gait::{Engine, GaitParams};
 use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{process, ContactBatch, Feedback, Health, Setpoints, Topic};
-use wavecrab_rt::{now_ns, RtRequest};
+use wavecrab_rt::{now_ns, FixedRate, RtRequest};
 
 use super::*;
 
@@ -113,6 +113,8 @@ pub(super) fn memory(pid: u32) -> Memory {
 }
 
 pub(super) struct StackRun {
+    /// Stack runs merged into this one ([`StackRun::absorb`]).
+    pub(super) runs: usize,
     pub(super) soak: Vec<SoakSample>,
     pub(super) coordinator: Stats,
     pub(super) reaction: Histogram<u64>,
@@ -357,6 +359,7 @@ pub(super) fn stack_run(
         );
     }
     Ok(StackRun {
+        runs: 1,
         soak,
         coordinator: Stats {
             samples: coord.iterations,
@@ -372,6 +375,109 @@ pub(super) fn stack_run(
         monitor_stage,
         processes,
     })
+}
+
+/// The coordinator's loop with its stack against the bare loop, in `blocks` interleaved
+/// pairs (A B B A ...): a stack run of `block_s` seconds (A) and the bare `clock_nanosleep`
+/// loop for as long at the same rate, priority and core, in this process with nothing else
+/// of the stack running (B). The stack runs' other figures are merged over the blocks.
+pub(super) fn coordinator_blocks(
+    args: &BenchArgs,
+    blocks: usize,
+    block_s: f64,
+    cpu: usize,
+    req: &RtRequest,
+) -> anyhow::Result<CoordinatorBlocks> {
+    let mut runs: Vec<StackRun> = Vec::new();
+    let mut bare = Vec::new();
+    for i in 0..blocks {
+        for stack_first in [i % 2 == 0, i % 2 == 1] {
+            if stack_first {
+                runs.push(stack_run(args, block_s, cpu, None, 0)?);
+            } else {
+                bare.push(bare_block(args.tick_hz, block_s, req));
+            }
+        }
+    }
+    let coordinator: Vec<Stats> = runs.iter().map(|r| r.coordinator.clone()).collect();
+    let mut it = runs.into_iter();
+    let mut merged = it.next().context("no stack run")?;
+    for r in it {
+        merged.absorb(r);
+    }
+    // The coordinator reports percentiles, not its samples: over the blocks, the median of
+    // each percentile, and the largest maximum.
+    let median =
+        |f: fn(&Stats) -> f64| Spread::of(&coordinator.iter().map(f).collect::<Vec<_>>()).map_or(0.0, |s| s.median);
+    merged.coordinator = Stats {
+        samples: coordinator.iter().map(|s| s.samples).sum(),
+        p50_us: median(|s| s.p50_us),
+        p99_us: median(|s| s.p99_us),
+        p999_us: median(|s| s.p999_us),
+        max_us: coordinator.iter().map(|s| s.max_us).fold(0.0, f64::max),
+        cdf: Vec::new(),
+    };
+    Ok(CoordinatorBlocks { run: merged, coordinator, bare })
+}
+
+/// What [`coordinator_blocks`] measured.
+pub(super) struct CoordinatorBlocks {
+    /// The stack runs merged (the coordinator's percentiles: medians over the blocks).
+    pub(super) run: StackRun,
+    /// Per block, the coordinator's lateness.
+    pub(super) coordinator: Vec<Stats>,
+    /// Per block, the bare loop's.
+    pub(super) bare: Vec<Histogram<u64>>,
+}
+
+/// The bare `clock_nanosleep` loop at `hz` for `secs`, on a thread with `req`'s scheduling.
+fn bare_block(hz: f64, secs: f64, req: &RtRequest) -> Histogram<u64> {
+    let req = *req;
+    std::thread::scope(|s| {
+        s.spawn(move || {
+            let _ = wavecrab_rt::preflight(&req);
+            let mut rate = FixedRate::new(hz);
+            let mut h = histogram();
+            for _ in 0..(hz * secs).max(1.0) as u64 {
+                h.saturating_record(rate.wait().max(1));
+            }
+            h
+        })
+        .join()
+        .expect("bare loop thread")
+    })
+}
+
+impl StackRun {
+    /// Adds a later run's figures: histograms merged, loop iterations and allocations summed,
+    /// CPU shares averaged, resident memory at the start from the first run and at the end
+    /// from the last.
+    fn absorb(&mut self, later: StackRun) {
+        for (h, l) in [
+            (&mut self.reaction, &later.reaction),
+            (&mut self.reaction_work, &later.reaction_work),
+            (&mut self.reaction_wait, &later.reaction_wait),
+            (&mut self.monitor_stage, &later.monitor_stage),
+        ] {
+            h.add(l).expect("same bounds");
+        }
+        self.runs += later.runs;
+        for (name, l) in later.processes {
+            let Some(p) = self.processes.get_mut(&name) else {
+                self.processes.insert(name, l);
+                continue;
+            };
+            p.iterations += l.iterations;
+            p.loop_allocations += l.loop_allocations;
+            p.allocations_per_iteration = p.loop_allocations as f64 / p.iterations.max(1) as f64;
+            let n = (self.runs - later.runs) as f64;
+            p.cpu_share = (p.cpu_share * n + l.cpu_share * later.runs as f64) / self.runs as f64;
+            p.rss_end_kib = l.rss_end_kib;
+            p.private_end_kib = l.private_end_kib;
+            p.file_end_kib = l.file_end_kib;
+            p.shmem_end_kib = l.shmem_end_kib;
+        }
+    }
 }
 
 /// How a period of [`interleaved_loops`] is paced.

@@ -32,7 +32,7 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 use wavecrab_rt::RtRequest;
 
-use measure::{engine_tick, interleaved_loops, stack_run};
+use measure::{coordinator_blocks, engine_tick, interleaved_loops, stack_run};
 use peer::interleaved_delivery;
 
 /// Receiver modes.
@@ -307,7 +307,9 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     // for the in-process loops.
     let (loop_s, compute_n) = if args.quick { (4.0, 20_000) } else { (30.0, 200_000) };
     let (blocks, block_n, loop_blocks, loop_block_s) =
-        if args.quick { (12, 500, 12, 0.25) } else { (20, 1000, 20, 1.5) };
+        if args.quick { (12, 1000, 12, 0.25) } else { (20, 2000, 20, 1.5) };
+    // The coordinator against the bare loop: (block pairs, s per block).
+    let (coord_blocks, coord_block_s) = if args.quick { (8, 1.5) } else { (10, 3.0) };
     let req = RtRequest {
         fifo_priority: (args.priority > 0).then_some(args.priority),
         cpu: Some(cpu),
@@ -346,8 +348,22 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     if let Some(sp) = Spread::of(&loops.spin_share) {
         ratios.insert("CPU share spun by the spin-margin loop".to_owned(), sp);
     }
-    eprintln!("wavecrab bench: the coordinator's loop with the stack, {loop_s} s");
-    let stack = stack_run(args, loop_s, cpu, None, 0)?;
+    eprintln!(
+        "wavecrab bench: the coordinator's loop with the stack, {coord_blocks} runs of {coord_block_s} s interleaved with as many of the bare loop"
+    );
+    let blocks_run = coordinator_blocks(args, coord_blocks, coord_block_s, cpu, &req)?;
+    for (q, name) in [(0.5, "p50"), (0.99, "p99")] {
+        let r: Vec<f64> = blocks_run
+            .coordinator
+            .iter()
+            .zip(&blocks_run.bare)
+            .map(|(c, b)| ratio(if q < 0.9 { c.p50_us } else { c.p99_us }, b.value_at_quantile(q) as f64 / 1e3))
+            .collect();
+        if let Some(sp) = Spread::of(&r) {
+            ratios.insert(format!("loop lateness {name}, coordinator / bare loop"), sp);
+        }
+    }
+    let stack = blocks_run.run;
     metrics.insert("loop.coordinator".to_owned(), stack.coordinator);
     metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&stack.reaction));
     metrics.insert("reaction.ipc_and_compute".to_owned(), Stats::of(&stack.reaction_work));
@@ -359,7 +375,11 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let spin_cpu = spun.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
     let plain_cpu = stack.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
     for m in MODES {
-        eprintln!("wavecrab bench: delivery, {m}: {blocks} groups of {block_n} messages per transport, in interleaved rounds of {} messages", peer::ROUND_N);
+        eprintln!(
+            "wavecrab bench: delivery, {m}: {blocks} groups of {block_n} messages per transport at {} Hz, in interleaved rounds of {}",
+            peer::RATE_HZ,
+            peer::ROUND_N
+        );
         let got = interleaved_delivery(&TRANSPORTS, m, blocks, block_n, cpu, send_cpu, args.priority)?;
         let block_stats: BTreeMap<&str, Vec<Stats>> =
             got.iter().map(|(t, bl)| (*t, bl.iter().map(|b| Stats::of(&histogram_of(b))).collect())).collect();
@@ -422,9 +442,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         60.0,
         false,
     ));
-    let lat = ratio(m("loop.coordinator").p99_us, m("loop.bare").p99_us);
-    // One pair: the stack run is one block, not interleaved with the bare loop.
-    targets.push(Target::at_most("loop lateness p99, coordinator / bare loop (one pair)", lat, 1.1));
+    let what = "loop lateness p99, coordinator / bare loop";
+    targets.push(Target::spread(what, ratios.get(what).copied(), 1.1, false));
     targets.push(Target::at_most(
         format!(
             "coordinator loop lateness p99 with a {SPIN_US} us spin margin, us (CPU {:.1} % vs {:.1} % without)",
@@ -448,7 +467,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         period_us + ipc_p99,
     ));
     for (name, p) in &stack.processes {
-        targets.push(allocation_target(name, p, loop_s));
+        targets.push(allocation_target(name, p, coord_blocks as f64 * coord_block_s));
         targets.push(Target::at_most(format!("RSS at the end, {name}, MiB"), p.rss_end_kib as f64 / 1024.0, 16.0));
         targets.push(Target::at_most(
             format!("RSS at the end without the topics' shared memory, {name}, MiB"),

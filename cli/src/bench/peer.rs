@@ -15,9 +15,13 @@ use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{mono_ns, Setpoints, Topic};
 use wavecrab_rt::{FixedRate, RtRequest};
 
-/// Messages per round: one transport's turn, 50 ms at 1 kHz. Short turns keep the transports'
-/// measurements within tens of milliseconds of each other.
+/// Messages per round: one transport's turn, 25 ms at [`RATE_HZ`]. Short turns keep the
+/// transports' measurements within tens of milliseconds of each other.
 pub const ROUND_N: usize = 50;
+
+/// The rate messages are sent at, Hz: a control loop's (the stack runs at 500 Hz to 2 kHz),
+/// far below what any of the transports carries.
+pub const RATE_HZ: f64 = 2000.0;
 
 /// Warm-up messages per transport before the first round (the first samples map shared
 /// memory and fault in pages), not counted.
@@ -59,7 +63,7 @@ impl Peer {
         Ok(Self { transport, child, stdin, out, sender, seq: 0 })
     }
 
-    /// One round: the peer receives `n` messages sent at 1 kHz; their latencies, ns.
+    /// One round: the peer receives `n` messages sent at [`RATE_HZ`]; their latencies, ns.
     fn round(&mut self, n: usize) -> anyhow::Result<Vec<u64>> {
         let t = self.transport;
         let stdin = self.stdin.as_mut().context("peer stdin")?;
@@ -70,7 +74,7 @@ impl Peer {
         if line.trim() != "go" {
             bail!("bench peer ({t}) did not start its round: {line:?}");
         }
-        let mut rate = FixedRate::new(1000.0);
+        let mut rate = FixedRate::new(RATE_HZ);
         for _ in 0..n {
             rate.wait();
             self.seq += 1;
