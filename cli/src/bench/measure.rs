@@ -571,6 +571,49 @@ pub(super) fn interleaved_loops(hz: f64, groups: usize, group_s: f64, spin_us: u
 mod tests {
     use super::*;
 
+    fn run_of(iterations: u64, allocations: u64, cpu_share: f64, rss_kib: (u64, u64), reaction_ns: u64) -> StackRun {
+        let mut reaction = histogram();
+        reaction.record(reaction_ns).unwrap();
+        let figures = ProcessFigures {
+            iterations,
+            loop_allocations: allocations,
+            allocations_per_iteration: allocations as f64 / iterations as f64,
+            rss_start_kib: rss_kib.0,
+            cpu_share,
+            rss_end_kib: rss_kib.1,
+            private_end_kib: rss_kib.1 / 2,
+            file_end_kib: rss_kib.1 / 4,
+            shmem_end_kib: rss_kib.1 / 4,
+        };
+        StackRun {
+            runs: 1,
+            soak: Vec::new(),
+            coordinator: Stats::default(),
+            reaction,
+            reaction_work: histogram(),
+            reaction_wait: histogram(),
+            monitor_stage: histogram(),
+            processes: [("coordinator".to_owned(), figures)].into_iter().collect(),
+        }
+    }
+
+    #[test]
+    fn stack_runs_merge_into_sums_averages_and_the_last_memory() {
+        let mut m = run_of(1000, 0, 0.02, (30_000, 31_000), 50_000);
+        m.absorb(run_of(1000, 4, 0.04, (32_000, 33_000), 70_000));
+        m.absorb(run_of(2000, 0, 0.06, (34_000, 35_000), 90_000));
+        let c = &m.processes["coordinator"];
+        assert_eq!((m.runs, c.iterations, c.loop_allocations), (3, 4000, 4));
+        assert!((c.allocations_per_iteration - 0.001).abs() < 1e-12, "{}", c.allocations_per_iteration);
+        // The CPU share is the runs' mean; memory at the start is the first run's, at the
+        // end the last run's.
+        assert!((c.cpu_share - 0.04).abs() < 1e-12, "{}", c.cpu_share);
+        assert_eq!((c.rss_start_kib, c.rss_end_kib, c.private_end_kib), (30_000, 35_000, 17_500));
+        // Every reaction sample of every run is kept.
+        assert_eq!(m.reaction.len(), 3);
+        assert!(m.reaction.max() >= 89_000 && m.reaction.min() <= 50_100);
+    }
+
     #[test]
     fn the_interleaved_loops_give_every_pacing_the_same_periods_in_every_group() {
         let req = RtRequest { fifo_priority: None, cpu: None, lock_memory: false, prefault_stack_bytes: 0 };

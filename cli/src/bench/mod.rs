@@ -44,7 +44,7 @@ pub const SPIN_US: u64 = 200;
 /// Options of `wavecrab bench`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
-    /// A short run (under a minute): fewer samples, same measurements.
+    /// A short run (about 80 s): fewer samples, same measurements.
     #[arg(long)]
     pub quick: bool,
     /// Write the results as JSON to PATH, or to standard output with `-`.
