@@ -314,6 +314,12 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
         }
     }
     assert!(ratios.contains_key("loop lateness p99, std::thread::sleep loop / bare loop"), "{ratios:?}");
+    // The coordinator against the bare loop: --quick's eight block pairs, judged on their range.
+    let k = "loop lateness p99, coordinator / bare loop";
+    let r = &ratios[k];
+    assert_eq!(r["blocks"], 8, "{k}: {r}");
+    let t = targets.iter().find(|t| t["what"] == k).unwrap_or_else(|| panic!("target {k}"));
+    assert_eq!(t["interval"], serde_json::json!([r["q25"], r["q75"]]), "{k}: {t}");
     // Every message of every round arrived and was measured: --quick sends 12 groups of 1000
     // per transport and mode, and a round that lost one fails the run instead.
     for t in ["wavecrab", "iceoryx2", "uds"] {

@@ -303,8 +303,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         bail!("--cpu {cpu}: this machine has {cores} CPUs");
     }
     let send_cpu = if cores > 1 { (cpu + cores - 1) % cores } else { 0 };
-    // Interleaved blocks: (blocks, messages per block) for delivery, (blocks, s per block)
-    // for the in-process loops.
+    // Interleaved groups: (groups, messages per transport in each) for delivery, (groups, s
+    // of each pacing in each) for the in-process loops.
     let (loop_s, compute_n) = if args.quick { (4.0, 20_000) } else { (30.0, 200_000) };
     let (blocks, block_n, loop_blocks, loop_block_s) =
         if args.quick { (12, 1000, 12, 0.25) } else { (20, 2000, 20, 1.5) };
@@ -352,12 +352,14 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         "wavecrab bench: the coordinator's loop with the stack, {coord_blocks} runs of {coord_block_s} s interleaved with as many of the bare loop"
     );
     let blocks_run = coordinator_blocks(args, coord_blocks, coord_block_s, cpu, &req)?;
-    for (q, name) in [(0.5, "p50"), (0.99, "p99")] {
+    type Percentile = fn(&Stats) -> f64;
+    let at: [(f64, &str, Percentile); 2] = [(0.5, "p50", |s| s.p50_us), (0.99, "p99", |s| s.p99_us)];
+    for (q, name, coordinator_us) in at {
         let r: Vec<f64> = blocks_run
             .coordinator
             .iter()
             .zip(&blocks_run.bare)
-            .map(|(c, b)| ratio(if q < 0.9 { c.p50_us } else { c.p99_us }, b.value_at_quantile(q) as f64 / 1e3))
+            .map(|(c, b)| ratio(coordinator_us(c), b.value_at_quantile(q) as f64 / 1e3))
             .collect();
         if let Some(sp) = Spread::of(&r) {
             ratios.insert(format!("loop lateness {name}, coordinator / bare loop"), sp);
