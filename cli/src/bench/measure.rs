@@ -489,7 +489,7 @@ enum Pacing {
     /// robotics frameworks pace.
     Sleep,
     /// `clock_nanosleep` to the spin margin before the deadline, then a spin on the clock
-    /// (the technique of [`FixedRate::with_spin`]).
+    /// (`wavecrab_rt::sleep_then_spin_until_ns`, as [`FixedRate::with_spin`] paces).
     Spin,
 }
 
@@ -534,16 +534,7 @@ pub(super) fn interleaved_loops(hz: f64, groups: usize, group_s: f64, spin_us: u
                                 std::thread::sleep(Duration::from_nanos(next_ns - now));
                             }
                         }
-                        Pacing::Spin => {
-                            wavecrab_rt::sleep_until_ns(next_ns - spin_ns);
-                            let from = now_ns();
-                            let mut now = from;
-                            while now < next_ns {
-                                std::hint::spin_loop();
-                                now = now_ns();
-                            }
-                            spun_ns += now - from;
-                        }
+                        Pacing::Spin => spun_ns += wavecrab_rt::sleep_then_spin_until_ns(next_ns, spin_ns),
                     }
                     let late = now_ns().saturating_sub(next_ns);
                     let h = match pacing {

@@ -276,6 +276,23 @@ impl Lateness {
     }
 }
 
+/// Sleeps until `spin_ns` before monotonic time `deadline_ns` (absolute), then spins on the
+/// clock until the deadline (0: sleeps to the deadline). Returns the time spent spinning, ns.
+pub fn sleep_then_spin_until_ns(deadline_ns: u64, spin_ns: u64) -> u64 {
+    if spin_ns == 0 {
+        sleep_until_ns(deadline_ns);
+        return 0;
+    }
+    sleep_until_ns(deadline_ns.saturating_sub(spin_ns));
+    let from = now_ns();
+    let mut now = from;
+    while now < deadline_ns {
+        std::hint::spin_loop();
+        now = now_ns();
+    }
+    now - from
+}
+
 /// A fixed-rate loop: each [`FixedRate::wait`] sleeps to the next absolute deadline and
 /// accounts how late the wake-up was. After an overrun it skips to the next deadline in the
 /// future instead of bursting to catch up.
@@ -331,18 +348,7 @@ impl FixedRate {
     /// Sleeps until the next deadline (with a spin margin: sleeps to the margin, then spins);
     /// returns the lateness of this wake-up, ns.
     pub fn wait(&mut self) -> u64 {
-        if self.spin_ns == 0 {
-            sleep_until_ns(self.next_ns);
-        } else {
-            sleep_until_ns(self.next_ns - self.spin_ns);
-            let from = now_ns();
-            let mut now = from;
-            while now < self.next_ns {
-                std::hint::spin_loop();
-                now = now_ns();
-            }
-            self.spun_ns += now - from;
-        }
+        self.spun_ns += sleep_then_spin_until_ns(self.next_ns, self.spin_ns);
         let now = now_ns();
         let late = now.saturating_sub(self.next_ns);
         self.lateness.record(late);
