@@ -196,7 +196,7 @@ fn velocity_plot_of(rec: &Path) {
 
 /// Two lockstep recordings hold the same walk from the first tick to the last: the same
 /// number of ticks, and identical setpoint, contact and gait-event streams (one sample per
-/// tick: setpoints re-sent while nothing came back are the same sample; publication and tick-start stamps,
+/// tick: setpoints re-sent while nothing came back are the same sample; publication, tick-start and deadline stamps,
 /// run and process ids are each run's own).
 fn same_streams(rec_a: &Path, rec_b: &Path) {
     let strip = |v: Vec<Value>, topic: &str| -> Vec<Value> {
@@ -204,7 +204,7 @@ fn same_streams(rec_a: &Path, rec_b: &Path) {
         for s in v {
             let mut s = s.clone();
             let o = s.as_object_mut().unwrap();
-            for k in ["publish_mono_ns", "tick_start_mono_ns", "run_id", "source_id"] {
+            for k in ["publish_mono_ns", "tick_start_mono_ns", "tick_deadline_mono_ns", "run_id", "source_id"] {
                 o.remove(k);
             }
             if topic == "setpoints" && out.last().is_some_and(|l| l["tick"] == s["tick"]) {

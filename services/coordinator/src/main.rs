@@ -367,6 +367,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         }
         let mut n = 0;
         let tick_start_ns;
+        // Lockstep ticks have no clock deadline (0).
+        let mut tick_deadline_ns = 0;
         if args.lockstep {
             housekeep!();
             if let Some(w) = &progress_sub {
@@ -420,6 +422,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         } else {
             rate.wait();
             tick_start_ns = wavecrab_messages::mono_ns();
+            tick_deadline_ns = rate.last_deadline_ns();
             housekeep!();
             take_contacts!(n);
         }
@@ -520,6 +523,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         sp.commands_applied = applied.0;
         sp.command_values = applied.1;
         sp.tick_start_mono_ns = tick_start_ns;
+        sp.tick_deadline_mono_ns = tick_deadline_ns;
         if args.fault_ipc_after > 0 && tick == args.fault_ipc_after {
             let what = "scripted fault (--fault-ipc-after)".to_owned();
             ipc!(Err::<(), _>(wavecrab_messages::ipc::IpcError { service: setpoints_pub.name().to_owned(), what }));

@@ -31,7 +31,7 @@ use iceoryx2::prelude::*;
 pub use wavecrab_gait::MAX_LEGS;
 
 /// Protocol version carried by every payload; a process refuses samples of another version.
-pub const VERSION: u32 = 9;
+pub const VERSION: u32 = 10;
 /// A payload that can be published: the publisher stamps its publication time on the
 /// monotonic clock ([`mono_ns`]).
 pub trait Payload: core::fmt::Debug + Copy + Default + ZeroCopySend + 'static {

@@ -84,6 +84,11 @@ pub struct Setpoints {
     /// tick's compute and send.
     #[serde(default)]
     pub tick_start_mono_ns: u64,
+    /// The deadline the loop woke for at this tick, CLOCK_MONOTONIC ns; 0 in lockstep (the
+    /// ticks are paced by the contact batches, not by a clock). `tick_start_mono_ns` minus it
+    /// is the tick's wake-up lateness.
+    #[serde(default)]
+    pub tick_deadline_mono_ns: u64,
     /// Time of publication, CLOCK_MONOTONIC ns (set by the publisher; one clock for every
     /// process of the machine, so latencies between them are differences of these stamps).
     pub publish_mono_ns: u64,

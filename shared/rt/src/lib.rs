@@ -307,6 +307,7 @@ pub struct FixedRate {
     next_ns: u64,
     spin_ns: u64,
     spun_ns: u64,
+    last_deadline_ns: u64,
     /// Lateness so far.
     pub lateness: Lateness,
 }
@@ -326,8 +327,16 @@ impl FixedRate {
             next_ns: now_ns() + period_ns,
             spin_ns: spin_ns.min(period_ns / 2),
             spun_ns: 0,
+            last_deadline_ns: 0,
             lateness: Lateness::new(),
         }
+    }
+
+    /// The same loop with its first deadline at monotonic time `first_deadline_ns` (absolute),
+    /// so that it runs in a chosen phase to another loop of the same period.
+    pub fn starting_at(mut self, first_deadline_ns: u64) -> Self {
+        self.next_ns = first_deadline_ns;
+        self
     }
 
     /// Period, ns.
@@ -345,10 +354,17 @@ impl FixedRate {
         self.spun_ns
     }
 
+    /// The deadline the last [`FixedRate::wait`] woke for, CLOCK_MONOTONIC ns (0 before the
+    /// first).
+    pub fn last_deadline_ns(&self) -> u64 {
+        self.last_deadline_ns
+    }
+
     /// Sleeps until the next deadline (with a spin margin: sleeps to the margin, then spins);
     /// returns the lateness of this wake-up, ns.
     pub fn wait(&mut self) -> u64 {
         self.spun_ns += sleep_then_spin_until_ns(self.next_ns, self.spin_ns);
+        self.last_deadline_ns = self.next_ns;
         let now = now_ns();
         let late = now.saturating_sub(self.next_ns);
         self.lateness.record(late);
@@ -450,6 +466,23 @@ mod tests {
         let p = l.lateness.percentiles();
         assert_eq!(p.count, 50);
         assert!(p.p50_ns <= p.p99_ns && p.p99_ns <= p.max_ns);
+    }
+
+    #[test]
+    fn a_loop_started_at_a_deadline_keeps_its_phase_and_names_each_deadline_it_woke_for() {
+        let period = 1_000_000;
+        // Half a period out of phase with a chain of deadlines that began earlier.
+        let first = now_ns() + 5 * period + period / 2;
+        let mut l = FixedRate::new(1000.0).starting_at(first);
+        assert_eq!(l.last_deadline_ns(), 0);
+        for _ in 0..20 {
+            let late = l.wait();
+            let d = l.last_deadline_ns();
+            assert!(d >= first && (d - first).is_multiple_of(period), "deadline {d} off the chain from {first}");
+            // It woke at or after the deadline it names, by what it returned.
+            assert!(now_ns() >= d + late);
+        }
+        assert!(l.last_deadline_ns() >= first + 19 * period);
     }
 
     #[test]
