@@ -2,6 +2,7 @@
 
 use std::collections::BTreeMap;
 use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context};
@@ -113,9 +114,10 @@ pub(super) fn memory(pid: u32) -> Memory {
 }
 
 pub(super) struct StackRun {
-    /// Stack runs merged into this one ([`StackRun::absorb`]).
-    pub(super) runs: usize,
     pub(super) soak: Vec<SoakSample>,
+    /// With a phase to publish ([`stack_run`]): every tick's deadline and wake-up lateness
+    /// from the setpoints, ns.
+    pub(super) ticks: Vec<(u64, u64)>,
     pub(super) coordinator: Stats,
     pub(super) reaction: Histogram<u64>,
     /// The reaction's IPC and compute: feedback to its batch published, plus the tick's work
@@ -128,13 +130,16 @@ pub(super) struct StackRun {
 }
 
 /// The real coordinator with the bridge and the monitor, in real time; the reaction path is
-/// read from the publication stamps of the samples.
+/// read from the publication stamps of the samples. With `phase`, the coordinator's first
+/// tick deadline is stored there as soon as it is seen, and every tick's deadline and
+/// lateness is kept ([`StackRun::ticks`]).
 pub(super) fn stack_run(
     args: &BenchArgs,
     seconds: f64,
     cpu: usize,
     sample_every: Option<Duration>,
     spin_us: u64,
+    phase: Option<&AtomicU64>,
 ) -> anyhow::Result<StackRun> {
     let instance = format!("bench-{}-{spin_us}", std::process::id());
     let scen = std::env::temp_dir().join(format!("wavecrab-{instance}.toml"));
@@ -219,6 +224,7 @@ pub(super) fn stack_run(
     let mut monitor_stage = histogram();
     let mut batch_ns: BTreeMap<u64, u64> = BTreeMap::new();
     let mut through = 0u64;
+    let mut ticks = Vec::new();
     let mut soak = Vec::new();
     let mut last_sample = Instant::now();
     let started = Instant::now();
@@ -240,6 +246,10 @@ pub(super) fn stack_run(
             batch_ns.insert(b.tick, b.publish_mono_ns);
         }
         while let Some(s) = sp_sub.try_recv()? {
+            if let (Some(p), true) = (phase, s.tick_deadline_mono_ns > 0) {
+                let _ = p.compare_exchange(0, s.tick_deadline_mono_ns, Ordering::AcqRel, Ordering::Relaxed);
+                ticks.push((s.tick_deadline_mono_ns, s.tick_start_mono_ns.saturating_sub(s.tick_deadline_mono_ns)));
+            }
             // Every feedback tick whose batch this tick consumed for the first time.
             for k in (through + 1)..=s.contacts_through_tick {
                 if let Some(f) = feedback_ns.remove(&k) {
@@ -359,8 +369,8 @@ pub(super) fn stack_run(
         );
     }
     Ok(StackRun {
-        runs: 1,
         soak,
+        ticks,
         coordinator: Stats {
             samples: coord.iterations,
             p50_us: coord.lateness_p50_ns as f64 / 1e3,
@@ -377,107 +387,98 @@ pub(super) fn stack_run(
     })
 }
 
-/// The coordinator's loop with its stack against the bare loop, in `blocks` interleaved
-/// pairs (A B B A ...): a stack run of `block_s` seconds (A) and the bare `clock_nanosleep`
-/// loop for as long at the same rate, priority and core, in this process with nothing else
-/// of the stack running (B). The stack runs' other figures are merged over the blocks.
-pub(super) fn coordinator_blocks(
+/// The coordinator's loop with its stack against the bare loop, interleaved period by
+/// period: one stack run, and beside it, on the coordinator's core at its priority, the bare
+/// `clock_nanosleep` loop at the same rate, each of its deadlines half a period after one of
+/// the coordinator's (read from the setpoints' deadlines). Each wakes in the other's idle
+/// half, so the two meet the same machine at the same moments. After a second of warm-up,
+/// both loops' lateness is grouped by deadline into `groups` windows of `group_s` seconds.
+pub(super) fn coordinator_interleaved(
     args: &BenchArgs,
-    blocks: usize,
-    block_s: f64,
+    groups: usize,
+    group_s: f64,
     cpu: usize,
     req: &RtRequest,
-) -> anyhow::Result<CoordinatorBlocks> {
-    let mut runs: Vec<StackRun> = Vec::new();
-    let mut bare = Vec::new();
-    for i in 0..blocks {
-        for stack_first in [i % 2 == 0, i % 2 == 1] {
-            if stack_first {
-                runs.push(stack_run(args, block_s, cpu, None, 0)?);
-            } else {
-                bare.push(bare_block(args.tick_hz, block_s, req));
-            }
+) -> anyhow::Result<CoordinatorPairs> {
+    const WARMUP_S: f64 = 1.0;
+    let seconds = WARMUP_S + groups as f64 * group_s + 0.5;
+    let phase = AtomicU64::new(0);
+    let done = AtomicBool::new(false);
+    let capacity = (args.tick_hz * seconds * 1.2) as usize + 16;
+    let (run, bare) = std::thread::scope(|s| {
+        let bare = s.spawn(|| bare_beside(args.tick_hz, &phase, &done, req, capacity));
+        let run = stack_run(args, seconds, cpu, None, 0, Some(&phase));
+        done.store(true, Ordering::Release);
+        (run, bare.join().expect("bare loop thread"))
+    });
+    let run = run?;
+    let start_ns = phase.load(Ordering::Acquire) + (WARMUP_S * 1e9) as u64;
+    let group_ns = (group_s * 1e9) as u64;
+    let coordinator = by_window(&run.ticks, start_ns, group_ns, groups);
+    let bare = by_window(&bare, start_ns, group_ns, groups);
+    for (g, (c, b)) in coordinator.iter().zip(&bare).enumerate() {
+        if c.is_empty() || b.is_empty() {
+            bail!(
+                "group {g} of the coordinator against the bare loop holds {} coordinator ticks and {} bare periods",
+                c.len(),
+                b.len()
+            );
         }
     }
-    let coordinator: Vec<Stats> = runs.iter().map(|r| r.coordinator.clone()).collect();
-    let mut it = runs.into_iter();
-    let mut merged = it.next().context("no stack run")?;
-    for r in it {
-        merged.absorb(r);
-    }
-    // The coordinator reports percentiles, not its samples: over the blocks, the median of
-    // each percentile, and the largest maximum.
-    let median =
-        |f: fn(&Stats) -> f64| Spread::of(&coordinator.iter().map(f).collect::<Vec<_>>()).map_or(0.0, |s| s.median);
-    merged.coordinator = Stats {
-        samples: coordinator.iter().map(|s| s.samples).sum(),
-        p50_us: median(|s| s.p50_us),
-        p99_us: median(|s| s.p99_us),
-        p999_us: median(|s| s.p999_us),
-        max_us: coordinator.iter().map(|s| s.max_us).fold(0.0, f64::max),
-        cdf: Vec::new(),
-    };
-    Ok(CoordinatorBlocks { run: merged, coordinator, bare })
+    Ok(CoordinatorPairs { run, coordinator, bare })
 }
 
-/// What [`coordinator_blocks`] measured.
-pub(super) struct CoordinatorBlocks {
-    /// The stack runs merged (the coordinator's percentiles: medians over the blocks).
+/// What [`coordinator_interleaved`] measured.
+pub(super) struct CoordinatorPairs {
+    /// The stack run.
     pub(super) run: StackRun,
-    /// Per block, the coordinator's lateness.
-    pub(super) coordinator: Vec<Stats>,
-    /// Per block, the bare loop's.
+    /// Per group, the coordinator's wake-up lateness, ns.
+    pub(super) coordinator: Vec<Histogram<u64>>,
+    /// Per group, the bare loop's.
     pub(super) bare: Vec<Histogram<u64>>,
 }
 
-/// The bare `clock_nanosleep` loop at `hz` for `secs`, on a thread with `req`'s scheduling.
-fn bare_block(hz: f64, secs: f64, req: &RtRequest) -> Histogram<u64> {
-    let req = *req;
-    std::thread::scope(|s| {
-        s.spawn(move || {
-            let _ = wavecrab_rt::preflight(&req);
-            let mut rate = FixedRate::new(hz);
-            let mut h = histogram();
-            for _ in 0..(hz * secs).max(1.0) as u64 {
-                h.saturating_record(rate.wait().max(1));
-            }
-            h
-        })
-        .join()
-        .expect("bare loop thread")
-    })
+/// The bare `clock_nanosleep` loop at `hz` with `req`'s scheduling, half a period out of
+/// phase with the deadline stored in `phase` (waits for it), until `done`: each period's
+/// deadline and lateness, ns.
+fn bare_beside(hz: f64, phase: &AtomicU64, done: &AtomicBool, req: &RtRequest, capacity: usize) -> Vec<(u64, u64)> {
+    let _ = wavecrab_rt::preflight(req);
+    let mut first = phase.load(Ordering::Acquire);
+    while first == 0 {
+        if done.load(Ordering::Acquire) {
+            return Vec::new();
+        }
+        std::thread::sleep(Duration::from_millis(5));
+        first = phase.load(Ordering::Acquire);
+    }
+    let rate = FixedRate::new(hz);
+    let period = rate.period_ns();
+    // Half a period after one of the coordinator's deadlines, at least a period from now.
+    let soonest = now_ns() + period;
+    let mut first_ns = first + period / 2;
+    if first_ns < soonest {
+        first_ns += (soonest - first_ns).div_ceil(period) * period;
+    }
+    let mut rate = rate.starting_at(first_ns);
+    let mut out = Vec::with_capacity(capacity);
+    while !done.load(Ordering::Acquire) {
+        let late = rate.wait();
+        out.push((rate.last_deadline_ns(), late));
+    }
+    out
 }
 
-impl StackRun {
-    /// Adds a later run's figures: histograms merged, loop iterations and allocations summed,
-    /// CPU shares averaged, resident memory at the start from the first run and at the end
-    /// from the last.
-    fn absorb(&mut self, later: StackRun) {
-        for (h, l) in [
-            (&mut self.reaction, &later.reaction),
-            (&mut self.reaction_work, &later.reaction_work),
-            (&mut self.reaction_wait, &later.reaction_wait),
-            (&mut self.monitor_stage, &later.monitor_stage),
-        ] {
-            h.add(l).expect("same bounds");
-        }
-        self.runs += later.runs;
-        for (name, l) in later.processes {
-            let Some(p) = self.processes.get_mut(&name) else {
-                self.processes.insert(name, l);
-                continue;
-            };
-            p.iterations += l.iterations;
-            p.loop_allocations += l.loop_allocations;
-            p.allocations_per_iteration = p.loop_allocations as f64 / p.iterations.max(1) as f64;
-            let n = (self.runs - later.runs) as f64;
-            p.cpu_share = (p.cpu_share * n + l.cpu_share * later.runs as f64) / self.runs as f64;
-            p.rss_end_kib = l.rss_end_kib;
-            p.private_end_kib = l.private_end_kib;
-            p.file_end_kib = l.file_end_kib;
-            p.shmem_end_kib = l.shmem_end_kib;
+/// `(deadline, lateness)` pairs grouped by deadline into `groups` windows of `group_ns` from
+/// `start_ns`: each window's lateness histogram (pairs outside every window left out).
+fn by_window(ticks: &[(u64, u64)], start_ns: u64, group_ns: u64, groups: usize) -> Vec<Histogram<u64>> {
+    let mut out: Vec<Histogram<u64>> = (0..groups).map(|_| histogram()).collect();
+    for &(deadline, late) in ticks {
+        let Some(since) = deadline.checked_sub(start_ns) else { continue };
+        if let Some(h) = out.get_mut((since / group_ns.max(1)) as usize) {
+            h.saturating_record(late.max(1));
         }
     }
+    out
 }
 
 /// How a period of [`interleaved_loops`] is paced.
@@ -562,47 +563,21 @@ pub(super) fn interleaved_loops(hz: f64, groups: usize, group_s: f64, spin_us: u
 mod tests {
     use super::*;
 
-    fn run_of(iterations: u64, allocations: u64, cpu_share: f64, rss_kib: (u64, u64), reaction_ns: u64) -> StackRun {
-        let mut reaction = histogram();
-        reaction.record(reaction_ns).unwrap();
-        let figures = ProcessFigures {
-            iterations,
-            loop_allocations: allocations,
-            allocations_per_iteration: allocations as f64 / iterations as f64,
-            rss_start_kib: rss_kib.0,
-            cpu_share,
-            rss_end_kib: rss_kib.1,
-            private_end_kib: rss_kib.1 / 2,
-            file_end_kib: rss_kib.1 / 4,
-            shmem_end_kib: rss_kib.1 / 4,
-        };
-        StackRun {
-            runs: 1,
-            soak: Vec::new(),
-            coordinator: Stats::default(),
-            reaction,
-            reaction_work: histogram(),
-            reaction_wait: histogram(),
-            monitor_stage: histogram(),
-            processes: [("coordinator".to_owned(), figures)].into_iter().collect(),
-        }
-    }
-
     #[test]
-    fn stack_runs_merge_into_sums_averages_and_the_last_memory() {
-        let mut m = run_of(1000, 0, 0.02, (30_000, 31_000), 50_000);
-        m.absorb(run_of(1000, 4, 0.04, (32_000, 33_000), 70_000));
-        m.absorb(run_of(2000, 0, 0.06, (34_000, 35_000), 90_000));
-        let c = &m.processes["coordinator"];
-        assert_eq!((m.runs, c.iterations, c.loop_allocations), (3, 4000, 4));
-        assert!((c.allocations_per_iteration - 0.001).abs() < 1e-12, "{}", c.allocations_per_iteration);
-        // The CPU share is the runs' mean; memory at the start is the first run's, at the
-        // end the last run's.
-        assert!((c.cpu_share - 0.04).abs() < 1e-12, "{}", c.cpu_share);
-        assert_eq!((c.rss_start_kib, c.rss_end_kib, c.private_end_kib), (30_000, 35_000, 17_500));
-        // Every reaction sample of every run is kept.
-        assert_eq!(m.reaction.len(), 3);
-        assert!(m.reaction.max() >= 89_000 && m.reaction.min() <= 50_100);
+    fn ticks_are_grouped_by_their_deadline_into_windows_and_the_rest_left_out() {
+        let ms = 1_000_000;
+        // Deadlines every 2 ms from 0 to 38 ms, lateness = its index in us.
+        let ticks: Vec<(u64, u64)> = (0..20).map(|k| (k * 2 * ms, k * 1000 + 1000)).collect();
+        // Windows [10, 20) and [20, 30) ms: before, between and after are left out.
+        let g = by_window(&ticks, 10 * ms, 10 * ms, 2);
+        assert_eq!((g.len(), g[0].len(), g[1].len()), (2, 5, 5));
+        // The first window holds the deadlines 10..18 ms (indices 5..9), the second 20..28.
+        let same = |h: &Histogram<u64>, lo: u64, hi: u64| h.equivalent(h.min(), lo) && h.equivalent(h.max(), hi);
+        assert!(same(&g[0], 6000, 10_000), "{} {}", g[0].min(), g[0].max());
+        assert!(same(&g[1], 11_000, 15_000), "{} {}", g[1].min(), g[1].max());
+        // A window no deadline fell into is empty, and lateness 0 is kept as 1 ns.
+        let g = by_window(&[(5, 0)], 0, 10, 3);
+        assert_eq!((g[0].len(), g[1].len(), g[2].len(), g[0].max()), (1, 0, 0, 1));
     }
 
     #[test]

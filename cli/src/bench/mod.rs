@@ -2,9 +2,10 @@
 //! against, measured in the same invocation.
 //!
 //! - compute: one gait-engine tick (in this process);
-//! - loop lateness: a bare `clock_nanosleep(TIMER_ABSTIME)` loop and a `std::thread::sleep`
-//!   loop in this process (interleaved blocks), then the real coordinator (with the servo
-//!   bridge and contact monitor) at the same rate, priority and core;
+//! - loop lateness: a bare `clock_nanosleep(TIMER_ABSTIME)` loop, a `std::thread::sleep`
+//!   loop and a spin-margin loop in this process (interleaved period by period), then the
+//!   real coordinator (with the servo bridge and contact monitor) beside the bare loop at the
+//!   same rate, priority and core, half a period apart;
 //! - setpoint delivery across two processes: wavecrab's IPC layer, raw iceoryx2 with the same
 //!   payload, and a Unix-domain datagram socket, each with the receiver woken by an event and
 //!   busy-polling on its own core, in interleaved blocks;
@@ -32,7 +33,7 @@ use hdrhistogram::Histogram;
 use serde::Serialize;
 use wavecrab_rt::RtRequest;
 
-use measure::{coordinator_blocks, engine_tick, interleaved_loops, stack_run};
+use measure::{coordinator_interleaved, engine_tick, interleaved_loops, stack_run};
 use peer::interleaved_delivery;
 
 /// Receiver modes.
@@ -307,9 +308,9 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     // of each pacing in each) for the in-process loops.
     let (loop_s, compute_n) = if args.quick { (4.0, 20_000) } else { (30.0, 200_000) };
     let (blocks, block_n, loop_blocks, loop_block_s) =
-        if args.quick { (12, 1000, 12, 0.25) } else { (20, 2000, 20, 1.5) };
-    // The coordinator against the bare loop: (block pairs, s per block).
-    let (coord_blocks, coord_block_s) = if args.quick { (8, 1.5) } else { (10, 3.0) };
+        if args.quick { (12, 1500, 12, 0.5) } else { (20, 2000, 20, 1.5) };
+    // The coordinator beside the bare loop: (groups, s per group).
+    let (coord_groups, coord_group_s) = if args.quick { (12, 1.5) } else { (20, 3.0) };
     let req = RtRequest {
         fifo_priority: (args.priority > 0).then_some(args.priority),
         cpu: Some(cpu),
@@ -349,30 +350,29 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         ratios.insert("CPU share spun by the spin-margin loop".to_owned(), sp);
     }
     eprintln!(
-        "wavecrab bench: the coordinator's loop with the stack, {coord_blocks} runs of {coord_block_s} s interleaved with as many of the bare loop"
+        "wavecrab bench: the coordinator's loop with the stack beside the bare loop, half a period apart, {coord_groups} groups of {coord_group_s} s"
     );
-    let blocks_run = coordinator_blocks(args, coord_blocks, coord_block_s, cpu, &req)?;
-    type Percentile = fn(&Stats) -> f64;
-    let at: [(f64, &str, Percentile); 2] = [(0.5, "p50", |s| s.p50_us), (0.99, "p99", |s| s.p99_us)];
-    for (q, name, coordinator_us) in at {
-        let r: Vec<f64> = blocks_run
+    let pairs = coordinator_interleaved(args, coord_groups, coord_group_s, cpu, &req)?;
+    metrics.insert("loop.bare_beside_coordinator".to_owned(), Stats::of(&merged(&pairs.bare)));
+    for (q, name) in [(0.5, "p50"), (0.99, "p99")] {
+        let r: Vec<f64> = pairs
             .coordinator
             .iter()
-            .zip(&blocks_run.bare)
-            .map(|(c, b)| ratio(coordinator_us(c), b.value_at_quantile(q) as f64 / 1e3))
+            .zip(&pairs.bare)
+            .map(|(c, b)| ratio(c.value_at_quantile(q) as f64, b.value_at_quantile(q) as f64))
             .collect();
         if let Some(sp) = Spread::of(&r) {
             ratios.insert(format!("loop lateness {name}, coordinator / bare loop"), sp);
         }
     }
-    let stack = blocks_run.run;
+    let stack = pairs.run;
     metrics.insert("loop.coordinator".to_owned(), stack.coordinator);
     metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&stack.reaction));
     metrics.insert("reaction.ipc_and_compute".to_owned(), Stats::of(&stack.reaction_work));
     metrics.insert("reaction.wait_for_tick".to_owned(), Stats::of(&stack.reaction_wait));
     metrics.insert("reaction.feedback_to_contacts".to_owned(), Stats::of(&stack.monitor_stage));
     eprintln!("wavecrab bench: the coordinator's loop with a {SPIN_US} us spin margin (--spin-us), {loop_s} s");
-    let spun = stack_run(args, loop_s, cpu, None, SPIN_US)?;
+    let spun = stack_run(args, loop_s, cpu, None, SPIN_US, None)?;
     metrics.insert("loop.coordinator_spin".to_owned(), spun.coordinator.clone());
     let spin_cpu = spun.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
     let plain_cpu = stack.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
@@ -469,7 +469,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         period_us + ipc_p99,
     ));
     for (name, p) in &stack.processes {
-        targets.push(allocation_target(name, p, coord_blocks as f64 * coord_block_s));
+        targets.push(allocation_target(name, p, coord_groups as f64 * coord_group_s));
         targets.push(Target::at_most(format!("RSS at the end, {name}, MiB"), p.rss_end_kib as f64 / 1024.0, 16.0));
         targets.push(Target::at_most(
             format!("RSS at the end without the topics' shared memory, {name}, MiB"),
@@ -517,7 +517,7 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
     let seconds = minutes * 60.0;
     let every = Duration::from_secs_f64((seconds / 20.0).clamp(5.0, 60.0));
     eprintln!("wavecrab bench: soak, the stack in real time for {minutes} min at {} Hz on CPU {cpu}", args.tick_hz);
-    let run = stack_run(args, seconds, cpu, Some(every), 0)?;
+    let run = stack_run(args, seconds, cpu, Some(every), 0, None)?;
     let mut metrics = BTreeMap::new();
     metrics.insert("loop.coordinator".to_owned(), run.coordinator);
     metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&run.reaction));
