@@ -8,15 +8,15 @@
 //!   same rate, priority and core, half a period apart;
 //! - setpoint delivery across two processes: wavecrab's IPC layer, raw iceoryx2 with the same
 //!   payload, and a Unix-domain datagram socket, each with the receiver woken by an event and
-//!   busy-polling on its own core, in interleaved blocks;
-//!
-//! Ratios between two measurements are taken per block pair of the interleaved runs (A B B A
-//! ...), and reported as the median over the blocks with its interquartile range: a target
-//! is met when the whole range is within it, missed when the whole range is outside it, and
-//! undecided otherwise.
+//!   busy-polling on its own core, in interleaved rounds;
 //! - reaction across the three processes during the stack run: a feedback sample published,
 //!   its contact batch published, the setpoints computed with that batch published;
 //! - heap allocations per loop iteration and resident memory of each process.
+//!
+//! Ratios between two measurements are taken per group of interleaved rounds or periods, and
+//! reported as the median over the groups with its interquartile range: a target is met
+//! when the whole range is within it, missed when the whole range is outside it, and
+//! undecided otherwise.
 
 mod measure;
 pub mod peer;
@@ -45,7 +45,7 @@ pub const SPIN_US: u64 = 200;
 /// Options of `wavecrab bench`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
-    /// A short run (about 80 s): fewer samples, same measurements.
+    /// A short run (about 100 s): fewer samples, same measurements.
     #[arg(long)]
     pub quick: bool,
     /// Write the results as JSON to PATH, or to standard output with `-`.
