@@ -314,9 +314,9 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
         }
     }
     assert!(ratios.contains_key("loop lateness p99, std::thread::sleep loop / bare loop"), "{ratios:?}");
-    // The coordinator beside the bare loop: --quick's twelve groups of 1.5 s, judged on their
-    // range. At the default 500 Hz each group holds 750 of the bare loop's periods (fewer
-    // only by the periods an overrun skipped).
+    // The coordinator beside the bare loop: --quick's four stack runs of three groups of 1.5 s,
+    // judged on their range. At the default 500 Hz each group holds 750 of the bare loop's
+    // periods (fewer only by the periods an overrun skipped).
     let k = "loop lateness p99, coordinator / bare loop";
     let r = &ratios[k];
     assert_eq!(r["blocks"], 12, "{k}: {r}");

@@ -114,6 +114,8 @@ pub(super) fn memory(pid: u32) -> Memory {
 }
 
 pub(super) struct StackRun {
+    /// Stack runs merged into this one ([`StackRun::absorb`]).
+    pub(super) runs: usize,
     pub(super) soak: Vec<SoakSample>,
     /// With a phase to publish ([`stack_run`]): every tick's deadline and wake-up lateness
     /// from the setpoints, ns.
@@ -303,14 +305,16 @@ pub(super) fn stack_run(
                 soak.push(s);
             }
         }
-        let coord_done = matches!(procs.list[3].1.try_wait(), Ok(Some(_)));
-        if coord_done {
+        // One look at every process: the coordinator ends the run when its ticks are done,
+        // any other exit before that fails it (two looks would take a coordinator that ended
+        // between them for one that exited early).
+        let exits: Vec<(&str, Option<std::process::ExitStatus>)> =
+            procs.list.iter_mut().map(|(name, c)| (*name, c.try_wait().ok().flatten())).collect();
+        if exits.iter().any(|(name, st)| *name == "coordinator" && st.is_some()) {
             break;
         }
-        for (name, c) in procs.list.iter_mut() {
-            if let Ok(Some(st)) = c.try_wait() {
-                bail!("{name} exited during the benchmark ({st})");
-            }
+        if let Some((name, Some(st))) = exits.iter().find(|(_, st)| st.is_some()) {
+            bail!("{name} exited during the benchmark ({st})");
         }
         if started.elapsed() > limit {
             bail!("the stack run did not end within {limit:?}");
@@ -369,6 +373,7 @@ pub(super) fn stack_run(
         );
     }
     Ok(StackRun {
+        runs: 1,
         soak,
         ticks,
         coordinator: Stats {
@@ -388,18 +393,64 @@ pub(super) fn stack_run(
 }
 
 /// The coordinator's loop with its stack against the bare loop, interleaved period by
-/// period: one stack run, and beside it, on the coordinator's core at its priority, the bare
-/// `clock_nanosleep` loop at the same rate, each of its deadlines half a period after one of
-/// the coordinator's (read from the setpoints' deadlines). Each wakes in the other's idle
-/// half, so the two meet the same machine at the same moments. After a second of warm-up,
-/// both loops' lateness is grouped by deadline into `groups` windows of `group_s` seconds.
+/// period, in `runs` stack runs of `groups` windows of `group_s` seconds each.
+///
+/// In each run the bare `clock_nanosleep` loop runs beside the coordinator: on its core, at
+/// its priority and rate, each of its deadlines half a period after one of the
+/// coordinator's (read from the setpoints' deadlines). Each wakes in the other's idle half, so
+/// the two meet the same machine at the same moments. After a second of warm-up both loops'
+/// lateness is grouped by deadline. A run keeps one phase to the machine's periodic work (a
+/// kernel tick, the other processes' timers) from start to end; several runs give the groups
+/// several phases. The runs' other figures are merged ([`StackRun::absorb`]).
 pub(super) fn coordinator_interleaved(
     args: &BenchArgs,
+    runs: usize,
     groups: usize,
     group_s: f64,
     cpu: usize,
     req: &RtRequest,
 ) -> anyhow::Result<CoordinatorPairs> {
+    let mut merged: Option<StackRun> = None;
+    let mut per_run = Vec::new();
+    let mut coordinator = Vec::new();
+    let mut bare = Vec::new();
+    for _ in 0..runs {
+        let (run, c, b) = coordinator_beside_bare(args, groups, group_s, cpu, req)?;
+        per_run.push(run.coordinator.clone());
+        coordinator.extend(c);
+        bare.extend(b);
+        match &mut merged {
+            Some(m) => m.absorb(run),
+            None => merged = Some(run),
+        }
+    }
+    let mut run = merged.context("no stack run")?;
+    // The coordinator reports percentiles over its run, not its samples: over the runs, the
+    // median of each percentile, and the largest maximum.
+    let median =
+        |f: fn(&Stats) -> f64| Spread::of(&per_run.iter().map(f).collect::<Vec<_>>()).map_or(0.0, |s| s.median);
+    run.coordinator = Stats {
+        samples: per_run.iter().map(|s| s.samples).sum(),
+        p50_us: median(|s| s.p50_us),
+        p99_us: median(|s| s.p99_us),
+        p999_us: median(|s| s.p999_us),
+        max_us: per_run.iter().map(|s| s.max_us).fold(0.0, f64::max),
+        cdf: Vec::new(),
+    };
+    Ok(CoordinatorPairs { run, coordinator, bare })
+}
+
+/// One stack run of [`coordinator_interleaved`]: the run, and per window the coordinator's
+/// and the bare loop's lateness.
+type BesideRun = (StackRun, Vec<Histogram<u64>>, Vec<Histogram<u64>>);
+
+fn coordinator_beside_bare(
+    args: &BenchArgs,
+    groups: usize,
+    group_s: f64,
+    cpu: usize,
+    req: &RtRequest,
+) -> anyhow::Result<BesideRun> {
     const WARMUP_S: f64 = 1.0;
     let seconds = WARMUP_S + groups as f64 * group_s + 0.5;
     let phase = AtomicU64::new(0);
@@ -411,7 +462,7 @@ pub(super) fn coordinator_interleaved(
         done.store(true, Ordering::Release);
         (run, bare.join().expect("bare loop thread"))
     });
-    let run = run?;
+    let mut run = run?;
     let start_ns = phase.load(Ordering::Acquire) + (WARMUP_S * 1e9) as u64;
     let group_ns = (group_s * 1e9) as u64;
     let coordinator = by_window(&run.ticks, start_ns, group_ns, groups);
@@ -425,12 +476,13 @@ pub(super) fn coordinator_interleaved(
             );
         }
     }
-    Ok(CoordinatorPairs { run, coordinator, bare })
+    run.ticks = Vec::new();
+    Ok((run, coordinator, bare))
 }
 
 /// What [`coordinator_interleaved`] measured.
 pub(super) struct CoordinatorPairs {
-    /// The stack run.
+    /// The stack runs merged (the coordinator's percentiles: medians over the runs).
     pub(super) run: StackRun,
     /// Per group, the coordinator's wake-up lateness, ns.
     pub(super) coordinator: Vec<Histogram<u64>>,
@@ -479,6 +531,38 @@ fn by_window(ticks: &[(u64, u64)], start_ns: u64, group_ns: u64, groups: usize) 
         }
     }
     out
+}
+
+impl StackRun {
+    /// Adds a later run's figures: histograms merged, loop iterations and allocations summed,
+    /// CPU shares averaged, resident memory at the start from the first run and at the end
+    /// from the last.
+    fn absorb(&mut self, later: StackRun) {
+        for (h, l) in [
+            (&mut self.reaction, &later.reaction),
+            (&mut self.reaction_work, &later.reaction_work),
+            (&mut self.reaction_wait, &later.reaction_wait),
+            (&mut self.monitor_stage, &later.monitor_stage),
+        ] {
+            h.add(l).expect("same bounds");
+        }
+        self.runs += later.runs;
+        for (name, l) in later.processes {
+            let Some(p) = self.processes.get_mut(&name) else {
+                self.processes.insert(name, l);
+                continue;
+            };
+            p.iterations += l.iterations;
+            p.loop_allocations += l.loop_allocations;
+            p.allocations_per_iteration = p.loop_allocations as f64 / p.iterations.max(1) as f64;
+            let n = (self.runs - later.runs) as f64;
+            p.cpu_share = (p.cpu_share * n + l.cpu_share * later.runs as f64) / self.runs as f64;
+            p.rss_end_kib = l.rss_end_kib;
+            p.private_end_kib = l.private_end_kib;
+            p.file_end_kib = l.file_end_kib;
+            p.shmem_end_kib = l.shmem_end_kib;
+        }
+    }
 }
 
 /// How a period of [`interleaved_loops`] is paced.
@@ -562,6 +646,50 @@ pub(super) fn interleaved_loops(hz: f64, groups: usize, group_s: f64, spin_us: u
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn run_of(iterations: u64, allocations: u64, cpu_share: f64, rss_kib: (u64, u64), reaction_ns: u64) -> StackRun {
+        let mut reaction = histogram();
+        reaction.record(reaction_ns).unwrap();
+        let figures = ProcessFigures {
+            iterations,
+            loop_allocations: allocations,
+            allocations_per_iteration: allocations as f64 / iterations as f64,
+            rss_start_kib: rss_kib.0,
+            cpu_share,
+            rss_end_kib: rss_kib.1,
+            private_end_kib: rss_kib.1 / 2,
+            file_end_kib: rss_kib.1 / 4,
+            shmem_end_kib: rss_kib.1 / 4,
+        };
+        StackRun {
+            runs: 1,
+            soak: Vec::new(),
+            ticks: Vec::new(),
+            coordinator: Stats::default(),
+            reaction,
+            reaction_work: histogram(),
+            reaction_wait: histogram(),
+            monitor_stage: histogram(),
+            processes: [("coordinator".to_owned(), figures)].into_iter().collect(),
+        }
+    }
+
+    #[test]
+    fn stack_runs_merge_into_sums_averages_and_the_last_memory() {
+        let mut m = run_of(1000, 0, 0.02, (30_000, 31_000), 50_000);
+        m.absorb(run_of(1000, 4, 0.04, (32_000, 33_000), 70_000));
+        m.absorb(run_of(2000, 0, 0.06, (34_000, 35_000), 90_000));
+        let c = &m.processes["coordinator"];
+        assert_eq!((m.runs, c.iterations, c.loop_allocations), (3, 4000, 4));
+        assert!((c.allocations_per_iteration - 0.001).abs() < 1e-12, "{}", c.allocations_per_iteration);
+        // The CPU share is the runs' mean; memory at the start is the first run's, at the
+        // end the last run's.
+        assert!((c.cpu_share - 0.04).abs() < 1e-12, "{}", c.cpu_share);
+        assert_eq!((c.rss_start_kib, c.rss_end_kib, c.private_end_kib), (30_000, 35_000, 17_500));
+        // Every reaction sample of every run is kept.
+        assert_eq!(m.reaction.len(), 3);
+        assert!(m.reaction.max() >= 89_000 && m.reaction.min() <= 50_100);
+    }
 
     #[test]
     fn ticks_are_grouped_by_their_deadline_into_windows_and_the_rest_left_out() {

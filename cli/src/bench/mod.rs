@@ -309,8 +309,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let (loop_s, compute_n) = if args.quick { (4.0, 20_000) } else { (30.0, 200_000) };
     let (blocks, block_n, loop_blocks, loop_block_s) =
         if args.quick { (12, 1500, 12, 0.5) } else { (20, 2000, 20, 1.5) };
-    // The coordinator beside the bare loop: (groups, s per group).
-    let (coord_groups, coord_group_s) = if args.quick { (12, 1.5) } else { (20, 3.0) };
+    // The coordinator beside the bare loop: (stack runs, groups per run, s per group).
+    let (coord_runs, coord_groups, coord_group_s) = if args.quick { (4, 3, 1.5) } else { (5, 4, 3.0) };
     let req = RtRequest {
         fifo_priority: (args.priority > 0).then_some(args.priority),
         cpu: Some(cpu),
@@ -350,9 +350,9 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         ratios.insert("CPU share spun by the spin-margin loop".to_owned(), sp);
     }
     eprintln!(
-        "wavecrab bench: the coordinator's loop with the stack beside the bare loop, half a period apart, {coord_groups} groups of {coord_group_s} s"
+        "wavecrab bench: the coordinator's loop with the stack beside the bare loop, half a period apart, {coord_runs} stack runs of {coord_groups} groups of {coord_group_s} s"
     );
-    let pairs = coordinator_interleaved(args, coord_groups, coord_group_s, cpu, &req)?;
+    let pairs = coordinator_interleaved(args, coord_runs, coord_groups, coord_group_s, cpu, &req)?;
     metrics.insert("loop.bare_beside_coordinator".to_owned(), Stats::of(&merged(&pairs.bare)));
     for (q, name) in [(0.5, "p50"), (0.99, "p99")] {
         let r: Vec<f64> = pairs
@@ -469,7 +469,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         period_us + ipc_p99,
     ));
     for (name, p) in &stack.processes {
-        targets.push(allocation_target(name, p, coord_groups as f64 * coord_group_s));
+        targets.push(allocation_target(name, p, (coord_runs * coord_groups) as f64 * coord_group_s));
         targets.push(Target::at_most(format!("RSS at the end, {name}, MiB"), p.rss_end_kib as f64 / 1024.0, 16.0));
         targets.push(Target::at_most(
             format!("RSS at the end without the topics' shared memory, {name}, MiB"),
