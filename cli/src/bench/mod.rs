@@ -296,6 +296,13 @@ fn ratio(a: f64, b: f64) -> f64 {
     }
 }
 
+/// The ratio of two measurements' quantile `q`, group by group: its median and range.
+fn quantile_ratios(num: &[Histogram<u64>], den: &[Histogram<u64>], q: f64) -> Option<Spread> {
+    let r: Vec<f64> =
+        num.iter().zip(den).map(|(n, d)| ratio(n.value_at_quantile(q) as f64, d.value_at_quantile(q) as f64)).collect();
+    Spread::of(&r)
+}
+
 /// Runs every measurement.
 pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let cores = wavecrab_rt::fingerprint().cores;
@@ -332,13 +339,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     metrics.insert("loop.sleep".to_owned(), Stats::of(&merged(&loops.sleep)));
     metrics.insert("loop.spin".to_owned(), Stats::of(&merged(&loops.spin)));
     for (q, name) in [(0.5, "p50"), (0.99, "p99")] {
-        let r: Vec<f64> = loops
-            .bare
-            .iter()
-            .zip(&loops.sleep)
-            .map(|(b, s)| ratio(s.value_at_quantile(q) as f64, b.value_at_quantile(q) as f64))
-            .collect();
-        if let Some(sp) = Spread::of(&r) {
+        if let Some(sp) = quantile_ratios(&loops.sleep, &loops.bare, q) {
             ratios.insert(format!("loop lateness {name}, std::thread::sleep loop / bare loop"), sp);
         }
     }
@@ -355,13 +356,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let pairs = coordinator_interleaved(args, coord_runs, coord_groups, coord_group_s, cpu, &req)?;
     metrics.insert("loop.bare_beside_coordinator".to_owned(), Stats::of(&merged(&pairs.bare)));
     for (q, name) in [(0.5, "p50"), (0.99, "p99")] {
-        let r: Vec<f64> = pairs
-            .coordinator
-            .iter()
-            .zip(&pairs.bare)
-            .map(|(c, b)| ratio(c.value_at_quantile(q) as f64, b.value_at_quantile(q) as f64))
-            .collect();
-        if let Some(sp) = Spread::of(&r) {
+        if let Some(sp) = quantile_ratios(&pairs.coordinator, &pairs.bare, q) {
             ratios.insert(format!("loop lateness {name}, coordinator / bare loop"), sp);
         }
     }
