@@ -15,9 +15,12 @@ use wavecrab_messages::ipc::Stack;
 use wavecrab_messages::{mono_ns, Setpoints, Topic};
 use wavecrab_rt::{FixedRate, RtRequest};
 
-/// Messages per round: one transport's turn, 25 ms at [`RATE_HZ`]. Short turns keep the
-/// transports' measurements within tens of milliseconds of each other.
-pub const ROUND_N: usize = 50;
+/// Messages per round: one transport's turn, 5 ms at [`RATE_HZ`]. Short turns keep the
+/// transports' measurements within milliseconds of each other, so a burst of the machine's
+/// noise (a stall, another tenant's slice) reaches every transport rather than one: with
+/// turns of 50 messages (25 ms), woken delivery's per-group p99 ratios spread about three
+/// times as widely in `--quick` (interquartile range 0.36, against 0.08-0.15).
+pub const ROUND_N: usize = 10;
 
 /// The rate messages are sent at, Hz: a control loop's (the stack runs at 500 Hz to 2 kHz),
 /// far below what any of the transports carries.
