@@ -351,6 +351,18 @@ const NOT_REAL_TIME: &[&str] = &["--priority", "0", "--no-mlock"];
 /// at priority 81, memory locked; refused (exit 2) where real time is not granted.
 const AS_DEPLOYED: &[&str] = &["--priority", "81", "--require-rt"];
 
+/// Held by each test whose bridge runs real time as deployed (SCHED_FIFO 81) and whose
+/// assertions are about its timing (bus deadlines, device watchdogs): one at a time, so that
+/// they do not compete with each other for a core. Run side by side on two cores, two of
+/// them stalled a bridge by 100 ms (a watchdog tripped while it was alive, a bus cycle of
+/// 102 ms).
+static REAL_TIME_RIG: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn real_time_rig() -> std::sync::MutexGuard<'static, ()> {
+    // A test that failed holding it does not make the others fail.
+    REAL_TIME_RIG.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// The servo bridge alone on `hw` (O-type's gait), run as `rt` says, its standard error piped.
 fn spawn_bridge(instance: &str, hw: &Path, rt: &[&str], extra: &[&str]) -> std::process::Child {
     std::process::Command::new(service_exe("servo-bridge"))
@@ -405,6 +417,8 @@ struct PtyRig {
     /// The bridge's standard error, read as it comes (a full pipe would stall the bridge).
     stderr: Option<std::thread::JoinHandle<String>>,
     _dir: wavecrab_testkit::TempDir,
+    /// Last: released once the bridge is killed.
+    _serial: Option<std::sync::MutexGuard<'static, ()>>,
 }
 
 impl PtyRig {
@@ -417,6 +431,7 @@ impl PtyRig {
         use wavecrab_emulator::{DynamixelBus, EmuServo, Ideal};
         // The pty comes from the ptmx of the mounted /dev/pts, so that its slave is there by
         // path for the bridge to open.
+        let serial = (rt == AS_DEPLOYED).then(real_time_rig);
         let (master, port) = pty();
         let line = master.try_clone().unwrap();
         let servos = (0..4)
@@ -437,13 +452,14 @@ impl PtyRig {
         // Brought up (torque on) once its IPC node is open; then it holds, cycling the bus
         // every 20 ms.
         let mut pipe = bridge.stderr.take().unwrap();
-        let stderr = Some(std::thread::spawn(move || {
+        let mut stderr = Some(std::thread::spawn(move || {
             let mut err = String::new();
             let _ = std::io::Read::read_to_string(&mut pipe, &mut err);
             err
         }));
-        wait_up(&mut bridge, &instance);
-        Self { bridge: Killed(bridge), instance, line, stop, emulator, stderr, _dir: dir }
+        // The bridge has exited when this is called, so its pipe is closed and the reader ends.
+        wait_up(&mut bridge, &instance, |_| stderr.take().unwrap().join().unwrap());
+        Self { bridge: Killed(bridge), instance, line, stop, emulator, stderr, _dir: dir, _serial: serial }
     }
 
     /// The bridge's standard error, once it has exited.
@@ -483,6 +499,15 @@ fn dynamixel_servos_stop_by_their_bus_watchdog_when_the_bridge_is_killed() {
     }
 }
 
+/// The standard error of an exited `child` that nobody else reads.
+fn read_stderr(child: &mut std::process::Child) -> String {
+    let mut err = String::new();
+    if let Some(mut e) = child.stderr.take() {
+        let _ = std::io::Read::read_to_string(&mut e, &mut err);
+    }
+    err
+}
+
 /// Sends SIGTERM to `child` and waits for it to exit.
 fn terminate(child: &mut std::process::Child) -> std::process::ExitStatus {
     // SAFETY: kill(2) with the pid of a child this test spawned and has not yet reaped.
@@ -491,16 +516,14 @@ fn terminate(child: &mut std::process::Child) -> std::process::ExitStatus {
 }
 
 /// Waits until the bridge of `instance` has brought its buses up (its IPC node is open).
-fn wait_up(bridge: &mut std::process::Child, instance: &str) {
+/// Should it exit first, the test fails with what `stderr` gives back: the bridge's
+/// standard error, whoever is reading it.
+fn wait_up(bridge: &mut std::process::Child, instance: &str, stderr: impl FnOnce(&mut std::process::Child) -> String) {
     use std::time::{Duration, Instant};
     let t0 = Instant::now();
     while wavecrab_messages::ipc::nodes_of(instance).is_empty() {
-        if bridge.try_wait().unwrap().is_some() {
-            let mut err = String::new();
-            if let Some(mut e) = bridge.stderr.take() {
-                let _ = std::io::Read::read_to_string(&mut e, &mut err);
-            }
-            panic!("the bridge exited during bring-up:\n{err}");
+        if let Some(status) = bridge.try_wait().unwrap() {
+            panic!("the bridge exited during bring-up ({status}):\n{}", stderr(bridge));
         }
         assert!(t0.elapsed() < Duration::from_secs(30), "the bridge did not come up");
         std::thread::sleep(Duration::from_millis(20));
@@ -537,7 +560,7 @@ fn sigterm_puts_each_can_bus_in_its_safe_state_and_the_log_shows_the_frames() {
         let hw = wavecrab_testkit::write(dir.path(), "hw.toml", &text);
         let instance = inst(&format!("sigterm-{name}"));
         let mut bridge = spawn_bridge(&instance, &hw, NOT_REAL_TIME, &["--emulate"]);
-        wait_up(&mut bridge, &instance);
+        wait_up(&mut bridge, &instance, read_stderr);
         let status = terminate(&mut bridge);
         let mut err = String::new();
         std::io::Read::read_to_string(&mut bridge.stderr.take().unwrap(), &mut err).unwrap();
@@ -652,6 +675,8 @@ struct CanRig<S> {
     /// Per bus: its name and its devices' state as they ended.
     buses: Vec<(&'static str, std::thread::JoinHandle<Vec<S>>)>,
     dir: wavecrab_testkit::TempDir,
+    /// Last: released once the bridge is killed.
+    _serial: std::sync::MutexGuard<'static, ()>,
 }
 
 impl<S: Send + 'static> CanRig<S> {
@@ -667,6 +692,7 @@ impl<S: Send + 'static> CanRig<S> {
         use std::rc::Rc;
         use std::sync::atomic::AtomicBool;
         use std::sync::Arc;
+        let serial = real_time_rig();
         let dir = wavecrab_testkit::scratch();
         let mut text = std::fs::read_to_string(hardware(name)).unwrap();
         let mut masters = Vec::new();
@@ -711,8 +737,8 @@ impl<S: Send + 'static> CanRig<S> {
         // As deployed: each of these tests tells the bridge's death by its devices' timeouts,
         // which a bridge at normal priority pausing on a busy machine could trip while alive.
         let mut bridge = spawn_bridge(&instance, &hw, AS_DEPLOYED, &[]);
-        wait_up(&mut bridge, &instance);
-        Self { bridge: Killed(bridge), instance, stop, buses, dir }
+        wait_up(&mut bridge, &instance, read_stderr);
+        Self { bridge: Killed(bridge), instance, stop, buses, dir, _serial: serial }
     }
 
     /// Kills the bridge (SIGKILL: nothing it could send on its way out), waits `after`, and

@@ -573,6 +573,22 @@ mod tests {
     }
 
     #[test]
+    fn a_dynamixel_bring_up_sends_an_unanswered_instruction_again_and_names_a_silent_servo() {
+        // Servo 9's first answers are lost: the bring-up sends its unanswered ping again and
+        // brings it up (with one try it fails), and the bus walks with no error in a cycle.
+        let mut hw = hardware("rimho-dynamixel");
+        hw.buses[0].faults = vec![Fault { device: 9, kind: FaultKind::DropReply, after: 0, count: 2 }];
+        let mut b = open(hw).unwrap();
+        walk(&mut b, 20).unwrap();
+        assert_eq!(b.bus_errors(), 0, "{}", b.report());
+        // A servo that never answers fails the bring-up, named, after three tries.
+        let mut hw = hardware("rimho-dynamixel");
+        hw.buses[0].faults = vec![Fault { device: 9, kind: FaultKind::DropReply, after: 0, count: 0 }];
+        let e = open(hw).err().expect("a silent servo fails the bring-up");
+        assert!(e.contains("servo 9 does not answer (3 tries)"), "{e}");
+    }
+
+    #[test]
     fn dynamixel_reply_faults_are_counted_and_past_the_limit_end_in_safe_hold() {
         let mut hw = hardware("rimho-dynamixel");
         hw.buses[0].faults = vec![

@@ -10,6 +10,9 @@ use crate::dynamixel::{self, addr, Packet, PacketError, Parser, Received};
 use crate::hardware::Bus;
 use crate::kinematics::AXES;
 
+/// Tries of an unanswered bring-up or shutdown instruction ([`DxlBus::transact`]).
+const SETUP_TRIES: usize = 3;
+
 /// A Dynamixel bus.
 pub struct DxlBus {
     bus: BusState,
@@ -111,24 +114,34 @@ impl DxlBus {
         }
     }
 
-    /// One instruction to one servo and its status packet.
+    /// One instruction to one servo and its status packet. The instructions sent this way
+    /// (bring-up and shutdown) are idempotent, so one that is not answered is sent again, up
+    /// to [`SETUP_TRIES`] times in all: a lost or very late status packet (line noise, a USB
+    /// adapter's latency spike, a loaded host) does not fail a bring-up. The bus is drained
+    /// before each repeat, so that a late answer is counted, not taken for the repeat's.
     fn transact(&mut self, id: u8) -> Result<(), String> {
-        self.parser.reset();
-        self.send().map_err(|e| bus_err(&self.bus.name, e))?;
-        let deadline = Instant::now() + (self.timeout * 4).max(super::SETUP_WAIT);
-        while let Some(b) = self.next_byte(deadline) {
-            match self.parser.push(b, &mut self.rx) {
-                Some(Ok(())) if self.rx.id == id => {
-                    return match self.rx.error() & dynamixel::status_error::NUMBER {
-                        0 => Ok(()),
-                        e => Err(bus_err(&self.bus.name, format!("servo {id} answers with error {e}"))),
+        for attempt in 0..SETUP_TRIES {
+            if attempt > 0 {
+                self.unsettled = true;
+                self.drain(None);
+            }
+            self.parser.reset();
+            self.send().map_err(|e| bus_err(&self.bus.name, e))?;
+            let deadline = Instant::now() + (self.timeout * 4).max(super::SETUP_WAIT);
+            while let Some(b) = self.next_byte(deadline) {
+                match self.parser.push(b, &mut self.rx) {
+                    Some(Ok(())) if self.rx.id == id => {
+                        return match self.rx.error() & dynamixel::status_error::NUMBER {
+                            0 => Ok(()),
+                            e => Err(bus_err(&self.bus.name, format!("servo {id} answers with error {e}"))),
+                        }
                     }
+                    Some(Err(e)) => return Err(bus_err(&self.bus.name, format!("servo {id}: {e}"))),
+                    _ => {}
                 }
-                Some(Err(e)) => return Err(bus_err(&self.bus.name, format!("servo {id}: {e}"))),
-                _ => {}
             }
         }
-        Err(bus_err(&self.bus.name, format!("servo {id} does not answer")))
+        Err(bus_err(&self.bus.name, format!("servo {id} does not answer ({SETUP_TRIES} tries)")))
     }
 
     fn bring_up_servos(&mut self, present: &mut [[f64; AXES]; MAX_LEGS]) -> Result<(), String> {
