@@ -385,6 +385,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
                 std::thread::sleep(Duration::from_millis(1)); // it fails at once: do not spin
             }
         }
+        // The dead-man is judged as of this look at the setpoints: a bridge preempted after
+        // it (by a higher priority, or a kernel that does not preempt) has not missed
+        // setpoints that arrive meanwhile, and must not hold against a coordinator that
+        // walks on.
+        let looked = Instant::now();
         // Connect to peers that joined or restarted before handling anything (allocates,
         // counted apart from the loop's own allocations).
         let took_ns = ipc!(reconnect(&[&setpoints_sub, &config_sub, &health_sub, &feedback_pub, &health_pub]), 0);
@@ -468,7 +473,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }
         if let (Some(d), false) = (deadman, bridge.holding) {
-            if last_fresh.elapsed() > d {
+            if looked.saturating_duration_since(last_fresh) > d {
                 // Dead-man: the coordinator is gone or hung (or ended its run). Hold the last
                 // valid targets.
                 bridge.holding = true;
