@@ -73,6 +73,19 @@ impl Services {
         }
     }
 
+    /// Waits up to `timeout` for `service` to exit by itself; its exit status.
+    fn exited_within(&mut self, service: &str, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let start = Instant::now();
+        while start.elapsed() < timeout {
+            if let Some(st) = self.children.get_mut(service).unwrap().try_wait().unwrap() {
+                self.children.remove(service);
+                return Some(st);
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        None
+    }
+
     fn log(&self, service: &str) -> String {
         std::fs::read_to_string(tmp(&format!("{}-{service}.log", self.instance))).unwrap_or_default()
     }
@@ -436,6 +449,86 @@ fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_a
     let text = String::from_utf8_lossy(&out.stdout);
     assert!(out.status.success(), "{text}{}", String::from_utf8_lossy(&out.stderr));
     assert_eq!(text.matches("identical:").count(), 2, "both runs replay: {text}");
+}
+
+#[test]
+fn a_coordinator_whose_setpoints_the_bridge_refuses_after_a_hold_ends_and_a_new_run_walks() {
+    // A hang while a foot is in the air: the bridge holds and settles that foot to the ground
+    // (--settle-mm-s), so the walk the coordinator takes up again no longer starts from the
+    // held pose. Nothing that run sends can end the hold; it must end with an error, and a
+    // new run (systemd restarts it) walks from the measured pose.
+    let instance = inst("f-refused");
+    let scen = scenario("flat").display().to_string();
+    let rec = tmp("f-refused.mcap");
+    // 5x the wall clock: a 0.4 ms period, a 100 ms dead-man, a 200 ms feedback timeout.
+    let coordinator = args(&[
+        "--scenario",
+        &scen,
+        "--time-scale",
+        "5",
+        "--priority",
+        "0",
+        "--no-mlock",
+        "--feedback-timeout-periods",
+        "500",
+    ]);
+    let bridge = args(&["--scenario", &scen, "--deadman-periods", "250", "--settle-mm-s", "100"]);
+    let mut svc = Services::new(
+        &instance,
+        &[
+            logger(rec.as_path(), &scen),
+            ("servo-bridge", bridge),
+            ("contact-monitor", vec![]),
+            ("coordinator", coordinator),
+        ],
+    );
+    let watch = Watch::new(&instance);
+    svc.start_all(&watch);
+    let t = Duration::from_secs(30);
+    let run1 = watch.walking("the stack starts", 2500, t).run();
+
+    // Stop the coordinator at a moment when a foot is well off the ground (a stop shorter
+    // than the dead-man time otherwise, and the walk goes on).
+    let mut lifted = None;
+    for attempt in 0..60 {
+        svc.signal("coordinator", libc::SIGSTOP);
+        std::thread::sleep(Duration::from_millis(30));
+        let s = watch.now();
+        let fb = s.last_feedback.unwrap();
+        let ground = (0..4).map(|i| fb.foot_mm[i].z).fold(f64::INFINITY, f64::min);
+        let up = (0..4).find(|&i| fb.holding == 0 && fb.foot_mm[i].z > ground + 15.0 && fb.contact_force_n[i] < 1.0);
+        if up.is_some() {
+            lifted = up;
+            break;
+        }
+        svc.signal("coordinator", libc::SIGCONT);
+        std::thread::sleep(Duration::from_millis(23 + 7 * (attempt % 5)));
+    }
+    let leg = lifted.expect("a moment with a foot in the air, within 60 tries");
+    // The bridge holds, and the hold lowers that foot until it bears load.
+    watch.wait_for("the foot settles under the hold", t, |s| {
+        bridge_state(s) == Some((state::HOLDING, reason::NO_SETPOINTS))
+            && s.last_feedback.is_some_and(|f| f.holding == 1 && f.contact_force_n[leg] > 20.0)
+    });
+    svc.signal("coordinator", libc::SIGCONT);
+    watch.wait_for("the bridge refuses the setpoints that go on from the air", t, |s| {
+        bridge_state(s) == Some((state::HOLDING, reason::START_MISMATCH))
+    });
+    let st = svc.exited_within("coordinator", Duration::from_secs(20)).expect("the refused coordinator ends");
+    assert!(!st.success(), "it ends with an error (systemd restarts it on failure): {st}");
+    let log = svc.log("coordinator");
+    assert!(
+        log.contains("refuses this run's setpoints") && log.contains("setpoints do not start from the held pose"),
+        "it names the bridge's refusal: {log}"
+    );
+    // Restarted (as systemd does), a new run starts from the measured pose and walks; the
+    // bridge follows it.
+    svc.start("coordinator");
+    watch.wait_for("a second coordinator run", t, |s| s.runs.len() == 2);
+    let s = watch.walking("after the restart", 2500, Duration::from_secs(60));
+    assert_ne!(s.run(), run1);
+    assert_eq!(bridge_state(&s), Some((state::RUNNING, reason::NONE)));
+    assert!(s.bad_feedback == 0, "no NaN or wild foot in any feedback");
 }
 
 #[test]

@@ -89,6 +89,12 @@ fn main() -> ExitCode {
 /// Wall-clock allowance for a contact report's way from the bridge through the monitor, s.
 const DELIVERY_S: f64 = 0.02;
 
+/// Wall clock for which the servo bridge may hold the legs against this run's setpoints
+/// (they do not start from its held pose) before the coordinator ends with an error, s: a
+/// new run then starts from the measured pose (systemd restarts it). A bridge that held for
+/// a moment takes the run back at once when the walk has not moved on.
+const REFUSED_EXIT_S: f64 = 1.0;
+
 use wavecrab_service::usage;
 
 mod pacer;
@@ -201,11 +207,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         args.landing_tolerance_mm.unwrap_or(params.touchdown_tolerance_mm.max(bridge_tolerance_mm));
 
     drop(health_sub);
-    // In lockstep nothing paces the walk but the stack: the coordinator keeps within
-    // LOGGER_LEAD ticks of what the logger has recorded and FRONT_DOOR_LEAD of what the front
-    // door has measured (their health says), so that neither the recording nor `run`'s
-    // measurements lose anything however the machine shares its cores.
-    let progress_sub = if args.lockstep { Some(stack.polled_subscriber::<Health>(Topic::Health)?) } else { None };
+    // The stack's health, polled. In lockstep nothing paces the walk but the stack: the
+    // coordinator keeps within LOGGER_LEAD ticks of what the logger has recorded and
+    // FRONT_DOOR_LEAD of what the front door has measured (their health says), so that
+    // neither the recording nor `run`'s measurements lose anything however the machine
+    // shares its cores. In real time the bridge's health says whether it refuses this run's
+    // setpoints.
+    let health_in = stack.polled_subscriber::<Health>(Topic::Health)?;
     let rt = match wavecrab_service::preflight(&args.rt) {
         Ok(r) => r,
         Err(code) => return Ok(code),
@@ -317,6 +325,10 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let feedback_timeout_ticks =
         args.feedback_timeout_periods.max((0.1 * args.tick_hz * args.time_scale).ceil() as u64);
     let mut fault_stopped = false;
+    // The refused-setpoints watch (wall-clock runs): the bridge's last health named a start
+    // mismatch, and its last feedback of this run was a hold report; since which tick.
+    let (mut bridge_refuses, mut held_for_run, mut refused_since, mut refused) = (false, false, None::<u64>, false);
+    let refused_exit_ticks = (REFUSED_EXIT_S * args.tick_hz * args.time_scale).ceil() as u64;
     let mut crab_failure_reported = false;
     let mut operator_stopped = false;
     // An IPC call of the loop failed (counted): the gait stops at the next four-leg stance and
@@ -348,8 +360,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     macro_rules! housekeep {
         () => {{
-            let ports: [&dyn Port; 6] =
-                [&setpoints_pub, &events_pub, &health_pub, &config_pub, &contacts_sub, &feedback_sub];
+            let ports: [&dyn Port; 7] =
+                [&setpoints_pub, &events_pub, &health_pub, &config_pub, &contacts_sub, &feedback_sub, &health_in];
             match reconnect(&ports) {
                 Ok(ns) => reconnect_max_ns = reconnect_max_ns.max(ns),
                 Err(e) => ipc!(Err::<(), _>(e)),
@@ -371,19 +383,17 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         let mut tick_deadline_ns = 0;
         if args.lockstep {
             housekeep!();
-            if let Some(w) = &progress_sub {
-                let poll = |pacers: &mut [Pacer; 2]| {
-                    while let Ok(Some(h)) = w.try_recv() {
-                        pacers.iter_mut().for_each(|p| p.heard(&h));
-                    }
-                };
-                poll(&mut pacers);
-                // Every pacer is asked each time (`|`, not `||`): each keeps its own state.
-                while pacers.iter_mut().fold(false, |wait, p| p.holds(tick) | wait) && !wavecrab_rt::terminated(&stop) {
-                    wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 200_000);
-                    heartbeat.beat();
-                    poll(&mut pacers);
+            let poll = |pacers: &mut [Pacer; 2]| {
+                while let Ok(Some(h)) = health_in.try_recv() {
+                    pacers.iter_mut().for_each(|p| p.heard(&h));
                 }
+            };
+            poll(&mut pacers);
+            // Every pacer is asked each time (`|`, not `||`): each keeps its own state.
+            while pacers.iter_mut().fold(false, |wait, p| p.holds(tick) | wait) && !wavecrab_rt::terminated(&stop) {
+                wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 200_000);
+                heartbeat.beat();
+                poll(&mut pacers);
             }
             // Tick k needs the contact monitor's batch for tick k-1.
             let mut waited = 0u32;
@@ -425,8 +435,29 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             tick_deadline_ns = rate.last_deadline_ns();
             housekeep!();
             take_contacts!(n);
+            while let Ok(Some(h)) = health_in.try_recv() {
+                if h.version == VERSION && h.process == process::SERVO_BRIDGE {
+                    bridge_refuses = h.state == state::HOLDING && h.reason == reason::START_MISMATCH;
+                }
+            }
         }
-        while let Ok(Some(_)) = feedback_sub.try_recv() {}
+        while let Ok(Some(fb)) = feedback_sub.try_recv() {
+            if fb.version == VERSION && fb.run_id == run_id {
+                held_for_run = fb.holding != 0;
+            }
+        }
+        // The bridge holds the legs and refuses this run's setpoints: they no longer start
+        // from its held pose (it held while they did not reach it, and the walk went on).
+        // Nothing this run sends can end that; a new run starts from the measured pose.
+        if held_for_run && bridge_refuses {
+            let since = *refused_since.get_or_insert(tick);
+            if tick - since >= refused_exit_ticks {
+                refused = true;
+                break Ok(());
+            }
+        } else {
+            refused_since = None;
+        }
         // What the engine is given this tick is recorded with its setpoints (for replay).
         let mut applied = ([0u8; 4], [0.0f64; 4]);
         let mut n_applied = 0;
@@ -594,6 +625,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     let _ = commands.join();
     let _ = supervisor.join();
+    if refused {
+        anyhow::bail!(
+            "the servo bridge on instance `{}` has held the legs for {REFUSED_EXIT_S} s and refuses this run's setpoints (\"{}\"): they stopped reaching it for longer than its dead-man time while the walk went on; ending, so that a new coordinator run starts from the measured pose (systemd restarts it)",
+            args.common.instance,
+            reason::name(reason::START_MISMATCH)
+        );
+    }
     result.map(|_| ExitCode::SUCCESS)
 }
 
