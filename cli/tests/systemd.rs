@@ -366,6 +366,25 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
         .collect();
     assert!(counts.len() >= 5, "{top}");
     assert!(counts.iter().all(|n| *n == counts[0]), "no allocation in the coordinator's ticks: {counts:?}");
+    // What the recoveries took, for the record: the restarts per unit, and the coordinator
+    // runs the bridge refused after a hold (each ended with an error and was restarted).
+    let restarts: Vec<String> =
+        SERVICES.iter().map(|s| format!("{s} {}", c.prop(&format!("wavecrab-{s}.service"), "NRestarts"))).collect();
+    let (journal, _) = c.sh("journalctl --no-pager -u wavecrab-coordinator.service");
+    eprintln!(
+        "restarts: {}; coordinator runs refused by the bridge: {}",
+        restarts.join(", "),
+        journal.matches("refuses this run's setpoints").count()
+    );
+    // Why a unit restarted more often than it was killed, from its journal.
+    for s in SERVICES {
+        let unit = format!("wavecrab-{s}.service");
+        let n: u32 = c.prop(&unit, "NRestarts").parse().unwrap_or(0);
+        if n > 1 + (s == "coordinator") as u32 {
+            let (j, _) = c.sh(&format!("journalctl --no-pager -u {unit} | grep -v -e runuser -e pam_unix | tail -40"));
+            eprintln!("{unit} restarted {n} times:\n{j}");
+        }
+    }
     drop(c);
     assert!(nspawn_cgroups().is_empty(), "the container's cgroups are cleaned up: {:?}", nspawn_cgroups());
     assert!(!Path::new("/run/systemd/nspawn").exists());

@@ -157,11 +157,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let (cmd_tx, cmd_rx) = crossbeam_channel::bounded::<Apply>(16);
     let instance = args.common.instance.clone();
     let stop_cmd = stop.clone();
+    let bridge_watch = std::sync::Arc::new(BridgeWatch::default());
+    let watch_cmd = bridge_watch.clone();
     let commands = std::thread::Builder::new().name("commands".into()).spawn(move || {
         if let Err(e) = wavecrab_rt::housekeeping_thread() {
             tracing::warn!("command thread: {e}");
         }
-        if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd) {
+        if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd, &watch_cmd) {
             tracing::error!("command service stopped: {e}");
         }
     })?;
@@ -207,13 +209,16 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         args.landing_tolerance_mm.unwrap_or(params.touchdown_tolerance_mm.max(bridge_tolerance_mm));
 
     drop(health_sub);
-    // The stack's health, polled. In lockstep nothing paces the walk but the stack: the
-    // coordinator keeps within LOGGER_LEAD ticks of what the logger has recorded and
-    // FRONT_DOOR_LEAD of what the front door has measured (their health says), so that
-    // neither the recording nor `run`'s measurements lose anything however the machine
-    // shares its cores. In real time the bridge's health says whether it refuses this run's
-    // setpoints.
-    let health_in = stack.polled_subscriber::<Health>(Topic::Health)?;
+    // In lockstep nothing paces the walk but the stack: the coordinator keeps within
+    // LOGGER_LEAD ticks of what the logger has recorded and FRONT_DOOR_LEAD of what the front
+    // door has measured (their health says), so that neither the recording nor `run`'s
+    // measurements lose anything however the machine shares its cores. In real time the
+    // command thread reads the health topic instead (whether the bridge refuses this run's
+    // setpoints), so no health publisher that comes or goes is ever connected in a tick.
+    let progress_sub = if args.lockstep { Some(stack.polled_subscriber::<Health>(Topic::Health)?) } else { None };
+    if !args.lockstep {
+        bridge_watch.reading.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
     let rt = match wavecrab_service::preflight(&args.rt) {
         Ok(r) => r,
         Err(code) => return Ok(code),
@@ -326,8 +331,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         args.feedback_timeout_periods.max((0.1 * args.tick_hz * args.time_scale).ceil() as u64);
     let mut fault_stopped = false;
     // The refused-setpoints watch (wall-clock runs): the bridge's last health named a start
-    // mismatch, and its last feedback of this run was a hold report; since which tick.
-    let (mut bridge_refuses, mut held_for_run, mut refused_since, mut refused) = (false, false, None::<u64>, false);
+    // mismatch (the command thread reads it), and its last feedback of this run was a hold
+    // report; since which tick.
+    let (mut held_for_run, mut refused_since, mut refused) = (false, None::<u64>, false);
     let refused_exit_ticks = (REFUSED_EXIT_S * args.tick_hz * args.time_scale).ceil() as u64;
     let mut crab_failure_reported = false;
     let mut operator_stopped = false;
@@ -360,8 +366,8 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     }
     macro_rules! housekeep {
         () => {{
-            let ports: [&dyn Port; 7] =
-                [&setpoints_pub, &events_pub, &health_pub, &config_pub, &contacts_sub, &feedback_sub, &health_in];
+            let ports: [&dyn Port; 6] =
+                [&setpoints_pub, &events_pub, &health_pub, &config_pub, &contacts_sub, &feedback_sub];
             match reconnect(&ports) {
                 Ok(ns) => reconnect_max_ns = reconnect_max_ns.max(ns),
                 Err(e) => ipc!(Err::<(), _>(e)),
@@ -383,17 +389,19 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         let mut tick_deadline_ns = 0;
         if args.lockstep {
             housekeep!();
-            let poll = |pacers: &mut [Pacer; 2]| {
-                while let Ok(Some(h)) = health_in.try_recv() {
-                    pacers.iter_mut().for_each(|p| p.heard(&h));
-                }
-            };
-            poll(&mut pacers);
-            // Every pacer is asked each time (`|`, not `||`): each keeps its own state.
-            while pacers.iter_mut().fold(false, |wait, p| p.holds(tick) | wait) && !wavecrab_rt::terminated(&stop) {
-                wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 200_000);
-                heartbeat.beat();
+            if let Some(w) = &progress_sub {
+                let poll = |pacers: &mut [Pacer; 2]| {
+                    while let Ok(Some(h)) = w.try_recv() {
+                        pacers.iter_mut().for_each(|p| p.heard(&h));
+                    }
+                };
                 poll(&mut pacers);
+                // Every pacer is asked each time (`|`, not `||`): each keeps its own state.
+                while pacers.iter_mut().fold(false, |wait, p| p.holds(tick) | wait) && !wavecrab_rt::terminated(&stop) {
+                    wavecrab_rt::sleep_until_ns(wavecrab_rt::now_ns() + 200_000);
+                    heartbeat.beat();
+                    poll(&mut pacers);
+                }
             }
             // Tick k needs the contact monitor's batch for tick k-1.
             let mut waited = 0u32;
@@ -435,11 +443,6 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             tick_deadline_ns = rate.last_deadline_ns();
             housekeep!();
             take_contacts!(n);
-            while let Ok(Some(h)) = health_in.try_recv() {
-                if h.version == VERSION && h.process == process::SERVO_BRIDGE {
-                    bridge_refuses = h.state == state::HOLDING && h.reason == reason::START_MISMATCH;
-                }
-            }
         }
         while let Ok(Some(fb)) = feedback_sub.try_recv() {
             if fb.version == VERSION && fb.run_id == run_id {
@@ -449,7 +452,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         // The bridge holds the legs and refuses this run's setpoints: they no longer start
         // from its held pose (it held while they did not reach it, and the walk went on).
         // Nothing this run sends can end that; a new run starts from the measured pose.
-        if held_for_run && bridge_refuses {
+        if held_for_run && bridge_watch.refuses.load(std::sync::atomic::Ordering::Relaxed) {
             let since = *refused_since.get_or_insert(tick);
             if tick - since >= refused_exit_ticks {
                 refused = true;
@@ -711,13 +714,26 @@ fn measured_pose(
     }
 }
 
+/// What the command thread reads of the servo bridge's health for the loop.
+#[derive(Default)]
+struct BridgeWatch {
+    /// Set by the loop once it runs in real time: read the health topic (the loop's start-up
+    /// reader is gone by then, so the coordinator holds one reader place).
+    reading: std::sync::atomic::AtomicBool,
+    /// The bridge's last health: holding, refusing setpoints that do not start from the held
+    /// pose.
+    refuses: std::sync::atomic::AtomicBool,
+}
+
 fn serve_commands(
     instance: &str,
     params: GaitParams,
     tx: crossbeam_channel::Sender<Apply>,
     stop: &std::sync::atomic::AtomicBool,
+    bridge: &BridgeWatch,
 ) -> anyhow::Result<()> {
     use iceoryx2::prelude::*;
+    use std::sync::atomic::Ordering::Relaxed;
     let stack = Stack::open(instance, "coordinator-commands")?;
     let name = Topic::Commands.service(instance);
     let sn: ServiceName = name.as_str().try_into().map_err(|e| anyhow::anyhow!("{name}: {e:?}"))?;
@@ -736,8 +752,25 @@ fn serve_commands(
         }
     };
     let server = service.server_builder().create().map_err(|e| anyhow::anyhow!("iceoryx2 service `{name}`: {e:?}"))?;
+    let mut health: Option<wavecrab_messages::ipc::Sub<Health>> = None;
     while !wavecrab_rt::terminated(stop) {
         std::thread::sleep(Duration::from_millis(10));
+        if health.is_none() && bridge.reading.load(Relaxed) {
+            match stack.polled_subscriber::<Health>(Topic::Health) {
+                Ok(sub) => health = Some(sub),
+                Err(e) => {
+                    tracing::warn!("{e}: a bridge that refuses this run's setpoints is not noticed");
+                    bridge.reading.store(false, Relaxed);
+                }
+            }
+        }
+        if let Some(sub) = &health {
+            while let Some(h) = sub.try_recv()? {
+                if h.version == VERSION && h.process == process::SERVO_BRIDGE {
+                    bridge.refuses.store(h.state == state::HOLDING && h.reason == reason::START_MISMATCH, Relaxed);
+                }
+            }
+        }
         while let Some(req) = server.receive().map_err(|e| anyhow::anyhow!("{name}: {e:?}"))? {
             let c = *req.payload();
             let reply = if c.version != VERSION {

@@ -59,7 +59,7 @@ impl Topic {
             Topic::Contacts => &["coordinator", "logger"],
             Topic::GaitEvents => &["logger"],
             Topic::Health => &[
-                "coordinator (its start; in lockstep, the logger's and the front door's progress; in real time, whether the bridge refuses its run)",
+                "coordinator (its start; in lockstep, the logger's and the front door's progress; in real time, its command thread: whether the bridge refuses its run)",
                 "servo-bridge",
                 "logger",
             ],
