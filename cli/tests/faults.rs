@@ -721,6 +721,64 @@ fn a_dead_man_hold_settles_a_lifted_foot_to_the_ground() {
 }
 
 #[test]
+fn a_logger_behind_its_inflow_keeps_its_heartbeat_and_counts_what_it_lost() {
+    // Setpoints as fast as this process can send them, for 3 s: faster than the logger can
+    // encode them. It must go round its loop all the while (under systemd a loop that stops
+    // for 2 s is ended by the watchdog, and the recording's tail with it), and count what the
+    // buffers overwrote.
+    let instance = inst("f-behind");
+    let rec = tmp("f-behind.mcap");
+    let scen = scenario("flat").display().to_string();
+    let mut svc = Services::new(&instance, &[logger(rec.as_path(), &scen)]);
+    let watch = Watch::new(&instance);
+    svc.start("logger");
+    let t = Duration::from_secs(30);
+    watch.wait_for("the logger reports", t, |s| s.health_of(process::LOGGER).is_some());
+    let stop = Arc::new(AtomicBool::new(false));
+    let (stop2, inst2) = (stop.clone(), instance.clone());
+    let flood = std::thread::spawn(move || {
+        let stack = Stack::open_with(&inst2, "fault-flood", false).unwrap();
+        let sp_pub = stack.publisher::<Setpoints>(Topic::Setpoints).unwrap();
+        std::thread::sleep(Duration::from_millis(300));
+        let mut sp = Setpoints { version: VERSION, legs: 4, run_id: 42, ..Setpoints::default() };
+        while !stop2.load(Ordering::Relaxed) {
+            sp.tick += 1;
+            sp_pub.send(&sp).unwrap();
+        }
+        sp.tick
+    });
+    // The logger's health, as observers see it: the longest time without a new sample.
+    let start = Instant::now();
+    let (mut stamp, mut changed, mut longest) = (0u64, Instant::now(), Duration::ZERO);
+    while start.elapsed() < Duration::from_secs(4) {
+        if let Some(h) = watch.now().health_of(process::LOGGER) {
+            if h.publish_mono_ns != stamp {
+                stamp = h.publish_mono_ns;
+                longest = longest.max(changed.elapsed());
+                changed = Instant::now();
+            }
+        }
+        if start.elapsed() > Duration::from_millis(3300) {
+            stop.store(true, Ordering::Relaxed);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    longest = longest.max(changed.elapsed());
+    let sent = flood.join().unwrap();
+    let s = watch.wait_for("the logger counts what it lost", t, |s| {
+        s.health_of(process::LOGGER).is_some_and(|h| h.dropped > 0 && h.iterations > 1000)
+    });
+    let h = *s.health_of(process::LOGGER).unwrap();
+    eprintln!(
+        "{sent} setpoints sent; the logger recorded {} samples and counted {} lost; longest without its health: {longest:?}",
+        h.iterations, h.dropped
+    );
+    assert!(longest < Duration::from_millis(1500), "the logger's loop went round: {longest:?} without its health");
+    assert!(h.iterations + h.dropped >= sent, "every setpoint recorded or counted: {h:?}");
+    assert!(common::pid_of(&instance, "wavecrab-logger").is_some(), "the logger is alive");
+}
+
+#[test]
 fn a_flooded_topic_is_counted_and_the_walk_goes_on() {
     let instance = inst("f-flood");
     let scen = scenario("flat").display().to_string();

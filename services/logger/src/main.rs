@@ -69,6 +69,13 @@ fn main() -> ExitCode {
 /// A drain that took fewer samples than this waits 1 ms before the next.
 const BATCH: usize = 64;
 
+/// Samples of one topic taken per drain, at most. A logger that falls behind its inflow (a
+/// loaded machine, a fast loop rate) still goes round its loop, beating its heartbeat and
+/// sending its health, while the buffers overwrite what it cannot take (counted as lost
+/// from the senders' sequence numbers): it is never ended by its watchdog for being slow.
+/// A quarter of the per-tick topics' buffer depth ([`Topic::buffer`]).
+const DRAIN_MAX: usize = 1024;
+
 /// Samples of one topic relayed to observers per drain, at most (then only the newest), in
 /// real time. A lockstep walk waits for its front door (`run` reports what it has read), so
 /// there the observers get every sample.
@@ -141,7 +148,8 @@ impl Recorder {
     ) -> anyhow::Result<usize> {
         let mut n = 0;
         let mut last = None;
-        while let Some(s) = sub.try_recv()? {
+        while n < DRAIN_MAX {
+            let Some(s) = sub.try_recv()? else { break };
             // Observers are served while the logger keeps up; the recording comes first: when
             // it is behind (a long backlog in one drain), they get the first and the newest
             // samples of it, not all (an observer sees the gap in the ticks).
