@@ -376,13 +376,16 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
         restarts.join(", "),
         journal.matches("refuses this run's setpoints").count()
     );
-    // Why a unit restarted more often than it was killed, from its journal.
+    // No unit restarted but for the kills and the hang (a watchdog that ends a slow logger
+    // loses the recording's tail): the journal of one that did says why.
     for s in SERVICES {
         let unit = format!("wavecrab-{s}.service");
         let n: u32 = c.prop(&unit, "NRestarts").parse().unwrap_or(0);
-        if n > 1 + (s == "coordinator") as u32 {
-            let (j, _) = c.sh(&format!("journalctl --no-pager -u {unit} | grep -v -e runuser -e pam_unix | tail -40"));
-            eprintln!("{unit} restarted {n} times:\n{j}");
+        let expected = 1 + (s == "coordinator") as u32;
+        if n != expected {
+            let (j, _) =
+                c.sh(&format!("journalctl --no-pager -b -u {unit} | grep -v -e runuser -e pam_unix | tail -40"));
+            panic!("{unit} restarted {n} times, not {expected}:\n{j}");
         }
     }
     drop(c);
