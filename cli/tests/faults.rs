@@ -24,6 +24,22 @@ fn logger(rec: &Path, scen: &str) -> (&'static str, Vec<String>) {
     ("logger", args(&["--record", &rec.display().to_string(), "--scenario", scen]))
 }
 
+/// A coordinator at 5x the wall clock (a 0.4 ms period) with a 200 ms feedback timeout,
+/// at normal priority.
+fn coordinator_at_5x(scen: &str) -> Vec<String> {
+    args(&[
+        "--scenario",
+        scen,
+        "--time-scale",
+        "5",
+        "--priority",
+        "0",
+        "--no-mlock",
+        "--feedback-timeout-periods",
+        "500",
+    ])
+}
+
 fn args(list: &[&str]) -> Vec<String> {
     list.iter().map(|s| s.to_string()).collect()
 }
@@ -324,18 +340,8 @@ fn real_time_kill_9_and_hang_of_each_process_hold_the_legs_and_the_stack_walks_a
     let scen = scenario("flat").display().to_string();
     let rec1 = tmp("f-rt.mcap");
     let rec2 = tmp("f-rt-2.mcap");
-    // 5x the wall clock: a 0.4 ms period, a 100 ms dead-man and a 200 ms feedback timeout.
-    let coordinator: Vec<String> = args(&[
-        "--scenario",
-        &scen,
-        "--time-scale",
-        "5",
-        "--priority",
-        "0",
-        "--no-mlock",
-        "--feedback-timeout-periods",
-        "500",
-    ]);
+    // A 100 ms dead-man (250 of its periods) in the bridge, below.
+    let coordinator = coordinator_at_5x(&scen);
     let mut svc = Services::new(
         &instance,
         &[
@@ -460,18 +466,7 @@ fn a_coordinator_whose_setpoints_the_bridge_refuses_after_a_hold_ends_and_a_new_
     let instance = inst("f-refused");
     let scen = scenario("flat").display().to_string();
     let rec = tmp("f-refused.mcap");
-    // 5x the wall clock: a 0.4 ms period, a 100 ms dead-man, a 200 ms feedback timeout.
-    let coordinator = args(&[
-        "--scenario",
-        &scen,
-        "--time-scale",
-        "5",
-        "--priority",
-        "0",
-        "--no-mlock",
-        "--feedback-timeout-periods",
-        "500",
-    ]);
+    let coordinator = coordinator_at_5x(&scen);
     let bridge = args(&["--scenario", &scen, "--deadman-periods", "250", "--settle-mm-s", "100"]);
     let mut svc = Services::new(
         &instance,
