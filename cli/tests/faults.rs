@@ -971,6 +971,29 @@ fn after_a_stall_the_bridge_drives_the_newest_setpoint_and_counts_the_skipped() 
     let after = s.last_feedback.unwrap();
     assert_eq!(after.seq, before.seq + 1, "one cycle for the ten: the backlog was not driven");
     assert_eq!(s.health_of(process::SERVO_BRIDGE).unwrap().skipped_setpoints, 9);
+
+    // Stalled again, while a valid setpoint and then foreign samples (another protocol
+    // version, as a flood of them) arrive: the valid one is driven, the others rejected and
+    // counted.
+    let rejected = s.health_of(process::SERVO_BRIDGE).unwrap().dropped;
+    // SAFETY: as above.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGSTOP) }, 0);
+    std::thread::sleep(Duration::from_millis(50));
+    stand.send(31);
+    let junk = Setpoints { version: VERSION + 100, legs: 4, run_id: 9, tick: 32, ..Setpoints::default() };
+    for _ in 0..10 {
+        stand.publisher.send(&junk).unwrap();
+    }
+    std::thread::sleep(Duration::from_millis(50));
+    // SAFETY: as above.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGCONT) }, 0);
+    let s = watch.wait_for("the valid setpoint behind the foreign ones is driven", Duration::from_secs(10), |s| {
+        s.last_feedback.is_some_and(|f| f.tick == 31)
+            && s.health_of(process::SERVO_BRIDGE).is_some_and(|h| h.dropped >= rejected + 10)
+    });
+    let h = s.health_of(process::SERVO_BRIDGE).unwrap();
+    assert_eq!(h.dropped, rejected + 10, "each foreign sample counted once");
+    assert_eq!(h.skipped_setpoints, 9, "a foreign sample is not a skipped setpoint");
 }
 
 #[test]

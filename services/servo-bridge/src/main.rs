@@ -394,17 +394,27 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         // counted apart from the loop's own allocations).
         let took_ns = ipc!(reconnect(&[&setpoints_sub, &config_sub, &health_sub, &feedback_pub, &health_pub]), 0);
         reconnect_max_ns = reconnect_max_ns.max(took_ns);
+        let foreign = |s: &Setpoints| s.version != VERSION || s.legs as usize != legs;
         while let Some(mut sp) = ipc!(setpoints_sub.try_recv(), None) {
             if bridge.realtime {
-                // In real time only the newest setpoint counts: after a stall the backlog is
-                // skipped (and counted), never driven back to back. Lockstep answers every
-                // tick.
+                // In real time only the newest valid setpoint counts: after a stall the
+                // backlog is skipped (and counted), never driven back to back. A foreign
+                // sample (another protocol version, another robot) is rejected and counted,
+                // and never displaces a valid one. Lockstep answers every tick.
                 while let Some(newer) = ipc!(setpoints_sub.try_recv(), None) {
-                    bridge.skipped += 1;
+                    if foreign(&newer) {
+                        bridge.rejected += 1;
+                        continue;
+                    }
+                    if foreign(&sp) {
+                        bridge.rejected += 1;
+                    } else {
+                        bridge.skipped += 1;
+                    }
                     sp = newer;
                 }
             }
-            if sp.version != VERSION || sp.legs as usize != legs {
+            if foreign(&sp) {
                 bridge.rejected += 1;
                 continue;
             }
