@@ -121,7 +121,10 @@ impl Container {
     fn boot(root: &Path) -> Self {
         let log = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("nspawn-console.log");
         let nspawn = Command::new("systemd-nspawn")
-            .args(["-q", "--boot", "--register=no", "--keep-unit", "--console=pipe", "-D"])
+            // CAP_IPC_LOCK is not in a container's default capability set (and nspawn's own
+            // system call filter refuses mlockall without it); the robot's systemd has it, and
+            // the units hand it to their processes.
+            .args(["-q", "--boot", "--register=no", "--keep-unit", "--console=pipe", "--capability=CAP_IPC_LOCK", "-D"])
             .arg(root)
             .stdin(Stdio::null())
             .stdout(std::fs::File::create(&log).unwrap())
@@ -325,6 +328,11 @@ fn the_stack_runs_under_systemd_and_recovers_from_kills_and_a_hang() {
     assert!(chrt.contains("SCHED_FIFO") && chrt.contains(": 80"), "{chrt}");
     let (mask, _) = c.sh(&format!("taskset -p {pid}"));
     assert!(mask.trim().ends_with(": 2"), "pinned to CPU 1: {mask}");
+    // Memory locked in the three control processes, as their units' capabilities allow.
+    for s in ["coordinator", "servo-bridge", "contact-monitor"] {
+        let (j, _) = c.sh(&format!("journalctl --no-pager -b -u wavecrab-{s}.service | grep 'real time:'"));
+        assert!(j.contains("mlockall granted"), "{s}: {j}");
+    }
 
     // kill -9 of each service: systemd restarts it and the stack walks again.
     for s in SERVICES {
