@@ -623,7 +623,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let _ = supervisor.join();
     if refused {
         anyhow::bail!(
-            "the servo bridge on instance `{}` has held the legs for {REFUSED_EXIT_S} s and refuses this run's setpoints (\"{}\"): they stopped reaching it for longer than its dead-man time while the walk went on; ending, so that a new coordinator run starts from the measured pose (systemd restarts it)",
+            "the servo bridge on instance `{}` has held the legs for {REFUSED_EXIT_S} s and refuses this run's setpoints (\"{}\"): it held (setpoints that did not reach it for its dead-man time, or a hang) and the walk no longer starts where the legs are; ending, so that a new coordinator run starts from the measured pose (systemd restarts it)",
             args.common.instance,
             reason::name(reason::START_MISMATCH)
         );
