@@ -771,6 +771,12 @@ fn a_logger_behind_its_inflow_keeps_its_heartbeat_and_counts_what_it_lost() {
     assert!(longest < Duration::from_millis(1500), "the logger's loop went round: {longest:?} without its health");
     assert!(h.iterations + h.dropped >= sent, "every setpoint recorded or counted: {h:?}");
     assert!(common::pid_of(&instance, "wavecrab-logger").is_some(), "the logger is alive");
+    // The recording: every setpoint missing from it is counted in its drops, and the last
+    // one sent is there (the logger caught up once the flood ended).
+    drop(svc);
+    assert_eq!(nothing_lost_silently(&rec, false), vec![42]);
+    let sps: Vec<Setpoints> = wavecrab_recording::read(&rec).unwrap().decode("setpoints").unwrap();
+    assert_eq!(sps.last().map(|s| s.tick), Some(sent), "the flood's last setpoint is recorded");
 }
 
 #[test]
