@@ -45,7 +45,7 @@ pub const SPIN_US: u64 = 200;
 /// Options of `wavecrab bench`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct BenchArgs {
-    /// A short run (about 100 s): fewer samples, same measurements.
+    /// A short run (about 3 minutes): fewer samples, same measurements.
     #[arg(long)]
     pub quick: bool,
     /// Write the results as JSON to PATH, or to standard output with `-`.
