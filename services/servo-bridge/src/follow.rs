@@ -59,7 +59,6 @@ impl Bridge {
         }
     }
 
-    /// A backend error: a safe hold latches until the bridge is restarted.
     /// An IPC call failed inside the loop: counted, and the legs go to the safe hold (the
     /// buses keep cycling at the held targets) instead of the process ending with the
     /// torque on. Logged once.
@@ -73,6 +72,7 @@ impl Bridge {
         self.reason = reason::IPC_FAILED;
     }
 
+    /// A backend error: a safe hold latches until the bridge is restarted.
     pub(crate) fn fault(&mut self, e: &backend::BackendError, health: &mut Health) {
         if e.safe_hold {
             self.safe_hold = true;
