@@ -115,6 +115,23 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         priority: i32,
     },
+    /// One sending process of `wavecrab bench`'s delivery measurement.
+    #[command(hide = true)]
+    #[command(allow_negative_numbers = true)]
+    BenchSender {
+        #[arg(long)]
+        mode: String,
+        #[arg(long)]
+        groups: usize,
+        #[arg(long)]
+        group_n: usize,
+        #[arg(long)]
+        cpu: usize,
+        #[arg(long)]
+        send_cpu: usize,
+        #[arg(long, default_value_t = 0)]
+        priority: i32,
+    },
     /// Send an operator command to a running stack's coordinator.
     #[command(allow_negative_numbers = true)]
     Ctl {
@@ -232,6 +249,15 @@ fn main() -> ExitCode {
                 Ok(()) => ExitCode::SUCCESS,
                 Err(e) => {
                     eprintln!("wavecrab bench-peer: {e:#}");
+                    ExitCode::FAILURE
+                }
+            }
+        }
+        Command::BenchSender { mode, groups, group_n, cpu, send_cpu, priority } => {
+            match bench::peer::run_sender(&mode, groups, group_n, cpu, send_cpu, priority) {
+                Ok(()) => ExitCode::SUCCESS,
+                Err(e) => {
+                    eprintln!("wavecrab bench-sender: {e:#}");
                     ExitCode::FAILURE
                 }
             }

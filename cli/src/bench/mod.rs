@@ -34,7 +34,7 @@ use serde::Serialize;
 use wavecrab_rt::RtRequest;
 
 use measure::{coordinator_interleaved, engine_tick, interleaved_loops, stack_run};
-use peer::interleaved_delivery;
+use peer::delivery_in_sets;
 
 /// Receiver modes.
 pub const MODES: [&str; 2] = ["event", "poll"];
@@ -373,11 +373,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     let plain_cpu = stack.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
     for m in MODES {
         eprintln!(
-            "wavecrab bench: delivery, {m}: {blocks} groups of {block_n} messages per transport at {} Hz, in interleaved rounds of {}",
+            "wavecrab bench: delivery, {m}: {blocks} groups of {block_n} messages per transport at {} Hz, in interleaved rounds of {}, {} groups per sending process",
             peer::RATE_HZ,
-            peer::ROUND_N
+            peer::ROUND_N,
+            peer::SET_GROUPS
         );
-        let got = interleaved_delivery(&TRANSPORTS, m, blocks, block_n, cpu, send_cpu, args.priority)?;
+        let got = delivery_in_sets(m, blocks, block_n, cpu, send_cpu, args.priority)?;
         let block_stats: BTreeMap<&str, Vec<Stats>> =
             got.iter().map(|(t, bl)| (*t, bl.iter().map(|b| Stats::of(&histogram_of(b))).collect())).collect();
         for (t, bl) in &got {

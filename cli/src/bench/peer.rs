@@ -99,13 +99,79 @@ impl Peer {
     }
 }
 
+/// Groups of delivery rounds measured by one sending process. Each set runs in a sending
+/// process of its own (`wavecrab bench-sender`), started afresh with fresh receivers and
+/// fresh shared memory: a process's layout (its pages' placement in the caches, the
+/// segments' addresses) is drawn once per process, and on this VM one draw moved a whole
+/// run's busy-poll p50 ratio by 9 % while new receivers and senders in the same process did
+/// not. Several draws per run turn that into noise the median sees.
+pub const SET_GROUPS: usize = 4;
+
+/// [`interleaved_delivery`] of every transport in [`super::TRANSPORTS`], `groups` groups in
+/// sets of [`SET_GROUPS`], each set measured by its own sending process.
+pub(super) fn delivery_in_sets(
+    mode: &str,
+    groups: usize,
+    group_n: usize,
+    peer_cpu: usize,
+    send_cpu: usize,
+    priority: i32,
+) -> anyhow::Result<BTreeMap<&'static str, Vec<Vec<u64>>>> {
+    let me = std::env::current_exe().context("locating wavecrab")?;
+    let mut out: BTreeMap<&'static str, Vec<Vec<u64>>> = super::TRANSPORTS.iter().map(|t| (*t, Vec::new())).collect();
+    let mut left = groups;
+    while left > 0 {
+        let g = left.min(SET_GROUPS);
+        let run = Command::new(&me)
+            .args(["bench-sender", "--mode", mode, "--groups", &g.to_string(), "--group-n", &group_n.to_string()])
+            .args(["--cpu", &peer_cpu.to_string(), "--send-cpu", &send_cpu.to_string()])
+            .args(["--priority", &priority.to_string()])
+            .stdin(Stdio::null())
+            .stderr(Stdio::inherit())
+            .output()
+            .context("starting the bench sender")?;
+        if !run.status.success() {
+            bail!("bench sender ({mode}, {g} groups) failed: {}", run.status);
+        }
+        let mut got: BTreeMap<String, Vec<Vec<u64>>> =
+            serde_json::from_slice(&run.stdout).context("bench sender: its result")?;
+        for (t, all) in &mut out {
+            let set = got.remove(*t).with_context(|| format!("bench sender: no {t} latencies"))?;
+            if set.len() != g {
+                bail!("bench sender: {} of {g} groups of {t} latencies", set.len());
+            }
+            all.extend(set);
+        }
+        left -= g;
+    }
+    Ok(out)
+}
+
+/// `wavecrab bench-sender`: one set of [`delivery_in_sets`], printed as one JSON object
+/// (transport to groups of latencies, ns).
+pub fn run_sender(
+    mode: &str,
+    groups: usize,
+    group_n: usize,
+    peer_cpu: usize,
+    send_cpu: usize,
+    priority: i32,
+) -> anyhow::Result<()> {
+    if !super::MODES.contains(&mode) {
+        bail!("--mode {mode}: one of {:?}", super::MODES);
+    }
+    let got = interleaved_delivery(&super::TRANSPORTS, mode, groups, group_n, peer_cpu, send_cpu, priority)?;
+    println!("{}", serde_json::to_string(&got)?);
+    Ok(())
+}
+
 /// Latencies of the transports in `order`, ns: `groups` groups of `group_n` messages each
 /// per transport. The messages go in rounds of [`ROUND_N`], one transport after the other
 /// (the order, then reversed: A B C C B A ...), each to a receiving process that stays up for
-/// the whole measurement and waits, blocked, while it is not its turn. A shared machine's drifts
+/// the whole set and waits, blocked, while it is not its turn. A shared machine's drifts
 /// (another tenant, frequency, cache) then hit every transport alike, and a group's ratio
 /// compares samples taken within the same stretch of time.
-pub(super) fn interleaved_delivery(
+fn interleaved_delivery(
     order: &[&'static str],
     mode: &str,
     groups: usize,
