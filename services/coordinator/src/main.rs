@@ -152,14 +152,17 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let stop_cmd = stop.clone();
     let bridge_watch = std::sync::Arc::new(BridgeWatch::default());
     let watch_cmd = bridge_watch.clone();
-    let commands = std::thread::Builder::new().name("commands".into()).spawn(move || {
-        if let Err(e) = wavecrab_rt::housekeeping_thread() {
-            tracing::warn!("command thread: {e}");
-        }
-        if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd, &watch_cmd) {
-            tracing::error!("command service stopped: {e}");
-        }
-    })?;
+    let commands = std::thread::Builder::new()
+        .name("commands".into())
+        .stack_size(wavecrab_rt::HOUSEKEEPING_STACK_BYTES)
+        .spawn(move || {
+            if let Err(e) = wavecrab_rt::housekeeping_thread() {
+                tracing::warn!("command thread: {e}");
+            }
+            if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd, &watch_cmd) {
+                tracing::error!("command service stopped: {e}");
+            }
+        })?;
 
     // Wait until the servo bridge and the contact monitor are up: their first samples would
     // otherwise be lost and the first ticks walk blind.

@@ -131,6 +131,14 @@ fn set_fifo(priority: i32) -> Result<(), String> {
     }
 }
 
+/// Stack size of a service's housekeeping threads (supervisor, operator commands), bytes.
+/// A service that locks its memory (`mlockall(MCL_FUTURE)`) makes every page of a new
+/// thread's stack resident, and Rust's default stack is 2 MiB: two threads at that size
+/// would be a quarter of the coordinator's 16 MiB target. The command thread of a debug
+/// build overflows 512 KiB while it opens its ports and starts within 640 KiB; 1 MiB leaves
+/// room for every operator command of a debug build (the stack tests run them all).
+pub const HOUSEKEEPING_STACK_BYTES: usize = 1024 * 1024;
+
 /// Makes the calling thread a normal one beside a real-time loop: SCHED_OTHER, and off the
 /// loop's CPU when it inherited a pinning to a single CPU and the machine has others. For a
 /// process's supervisor and command threads, which must never delay the loop (threads

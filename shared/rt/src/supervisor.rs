@@ -59,7 +59,7 @@ pub fn spawn(
     is_fault: fn(u8) -> bool,
 ) -> std::io::Result<JoinHandle<()>> {
     let watchdog = sd_notify::watchdog_enabled();
-    std::thread::Builder::new().name("supervisor".into()).spawn(move || {
+    std::thread::Builder::new().name("supervisor".into()).stack_size(crate::HOUSEKEEPING_STACK_BYTES).spawn(move || {
         if let Err(e) = crate::housekeeping_thread() {
             tracing::warn!("{service}: supervisor thread: {e}");
         }
