@@ -188,7 +188,13 @@ pub(super) fn stack_run(
     let monitor_args = peer(-1);
     procs.list.push(("servo-bridge", spawn("wavecrab-servo-bridge", &str_refs(&bridge_args))?));
     procs.list.push(("contact-monitor", spawn("wavecrab-contact-monitor", &str_refs(&monitor_args))?));
-    let ticks = ((args.tick_hz * seconds) as u64).to_string();
+    let max_ticks = (args.tick_hz * seconds) as u64;
+    // Memory is read until the last half second of the run, while the whole stack is in its
+    // steady state: the coordinator's exit (its own segments unmapped, then the others
+    // unmapping its topics) would otherwise land in some runs' figures and not in others.
+    let rss_until_tick = max_ticks.saturating_sub((args.tick_hz * 0.5) as u64);
+    let mut last_tick = 0u64;
+    let ticks = max_ticks.to_string();
     let hz = args.tick_hz.to_string();
     let prio = args.priority.to_string();
     let cpu_s = cpu.to_string();
@@ -217,7 +223,7 @@ pub(super) fn stack_run(
     let mut rss_start: BTreeMap<&str, u64> = BTreeMap::new();
     let mut cpu_start: BTreeMap<&str, (Instant, u64)> = BTreeMap::new();
     let mut cpu_end: BTreeMap<&str, (Instant, u64)> = BTreeMap::new();
-    // The last memory figures read while each process ran (the coordinator ends the run).
+    // The last memory figures read before the run's last half second (see `rss_until_tick`).
     let mut rss_end: BTreeMap<&str, Memory> = BTreeMap::new();
     let mut feedback_ns: BTreeMap<u64, u64> = BTreeMap::new();
     let mut reaction = histogram();
@@ -248,6 +254,7 @@ pub(super) fn stack_run(
             batch_ns.insert(b.tick, b.publish_mono_ns);
         }
         while let Some(s) = sp_sub.try_recv()? {
+            last_tick = last_tick.max(s.tick);
             if let (Some(p), true) = (phase, s.tick_deadline_mono_ns > 0) {
                 let _ = p.compare_exchange(0, s.tick_deadline_mono_ns, Ordering::AcqRel, Ordering::Relaxed);
                 ticks.push((s.tick_deadline_mono_ns, s.tick_start_mono_ns.saturating_sub(s.tick_deadline_mono_ns)));
@@ -281,7 +288,7 @@ pub(super) fn stack_run(
                 if let Some(t) = Some(cpu_ticks(c.id())).filter(|t| *t > 0) {
                     cpu_end.insert(name, (Instant::now(), t));
                 }
-                if let Some(m) = Some(memory(c.id())).filter(|m| m.rss_kib > 0) {
+                if let Some(m) = Some(memory(c.id())).filter(|m| m.rss_kib > 0 && last_tick < rss_until_tick) {
                     rss_end.insert(name, m);
                 }
             }
@@ -323,18 +330,15 @@ pub(super) fn stack_run(
             bail!("the coordinator did not come up within 20 s");
         }
     }
-    for (name, c) in &procs.list {
-        if let Some(m) = Some(memory(c.id())).filter(|m| m.rss_kib > 0) {
-            rss_end.insert(name, m);
-        }
-    }
     std::thread::sleep(Duration::from_millis(150));
     while let Some(h) = health_sub.try_recv()? {
         if (h.process as usize) < last.len() {
             last[h.process as usize] = Some(h);
         }
     }
-    // The coordinator has exited: its RSS is the last one read while it ran.
+    // Every process's RSS at the end is the last one read before the run's last half second.
+    // Read later, one run gave the bridge and the monitor 8 MiB less at the end than at the
+    // start (the coordinator's topics unmapped) and another the coordinator no topics at all.
     drop(procs);
     let _ = std::fs::remove_file(&scen);
     let _ = std::fs::remove_file(&rec);
