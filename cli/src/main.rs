@@ -118,20 +118,7 @@ enum Command {
     /// One sending process of `wavecrab bench`'s delivery measurement.
     #[command(hide = true)]
     #[command(allow_negative_numbers = true)]
-    BenchSender {
-        #[arg(long)]
-        mode: String,
-        #[arg(long)]
-        groups: usize,
-        #[arg(long)]
-        group_n: usize,
-        #[arg(long)]
-        cpu: usize,
-        #[arg(long)]
-        send_cpu: usize,
-        #[arg(long, default_value_t = 0)]
-        priority: i32,
-    },
+    BenchSender(bench::peer::Delivery),
     /// Send an operator command to a running stack's coordinator.
     #[command(allow_negative_numbers = true)]
     Ctl {
@@ -253,15 +240,13 @@ fn main() -> ExitCode {
                 }
             }
         }
-        Command::BenchSender { mode, groups, group_n, cpu, send_cpu, priority } => {
-            match bench::peer::run_sender(&mode, groups, group_n, cpu, send_cpu, priority) {
-                Ok(()) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("wavecrab bench-sender: {e:#}");
-                    ExitCode::FAILURE
-                }
+        Command::BenchSender(d) => match bench::peer::run_sender(&d) {
+            Ok(()) => ExitCode::SUCCESS,
+            Err(e) => {
+                eprintln!("wavecrab bench-sender: {e:#}");
+                ExitCode::FAILURE
             }
-        }
+        },
         Command::Top(args) => match top::run(&args) {
             Ok(()) => ExitCode::SUCCESS,
             Err(e) => {

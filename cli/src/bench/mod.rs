@@ -378,7 +378,15 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
             peer::ROUND_N,
             peer::SET_GROUPS
         );
-        let got = delivery_in_sets(m, blocks, block_n, cpu, send_cpu, args.priority)?;
+        let plan = peer::Delivery {
+            mode: (*m).to_owned(),
+            groups: blocks,
+            group_n: block_n,
+            peer_cpu: cpu,
+            send_cpu,
+            priority: args.priority,
+        };
+        let got = delivery_in_sets(&plan)?;
         let block_stats: BTreeMap<&str, Vec<Stats>> =
             got.iter().map(|(t, bl)| (*t, bl.iter().map(|b| Stats::of(&histogram_of(b))).collect())).collect();
         for (t, bl) in &got {

@@ -107,31 +107,47 @@ impl Peer {
 /// not. Several draws per run turn that into noise the median sees.
 pub const SET_GROUPS: usize = 4;
 
-/// [`interleaved_delivery`] of every transport in [`super::TRANSPORTS`], `groups` groups in
-/// sets of [`SET_GROUPS`], each set measured by its own sending process.
-pub(super) fn delivery_in_sets(
-    mode: &str,
-    groups: usize,
-    group_n: usize,
-    peer_cpu: usize,
-    send_cpu: usize,
-    priority: i32,
-) -> anyhow::Result<BTreeMap<&'static str, Vec<Vec<u64>>>> {
+/// What one delivery measurement runs: the arguments of `wavecrab bench-sender`.
+#[derive(Clone, Debug, clap::Args)]
+pub struct Delivery {
+    /// How the receivers wait: `event` (woken) or `poll` (busy-polling).
+    #[arg(long)]
+    pub mode: String,
+    /// Groups of latencies per transport.
+    #[arg(long)]
+    pub groups: usize,
+    /// Messages per group and transport.
+    #[arg(long)]
+    pub group_n: usize,
+    /// CPU of the receiving processes.
+    #[arg(long = "cpu")]
+    pub peer_cpu: usize,
+    /// CPU of the sending process.
+    #[arg(long)]
+    pub send_cpu: usize,
+    /// SCHED_FIFO priority of the receivers (0: none).
+    #[arg(long, default_value_t = 0)]
+    pub priority: i32,
+}
+
+/// [`interleaved_delivery`] of every transport in [`super::TRANSPORTS`], `d.groups` groups
+/// in sets of [`SET_GROUPS`], each set measured by its own sending process.
+pub(super) fn delivery_in_sets(d: &Delivery) -> anyhow::Result<BTreeMap<&'static str, Vec<Vec<u64>>>> {
     let me = std::env::current_exe().context("locating wavecrab")?;
     let mut out: BTreeMap<&'static str, Vec<Vec<u64>>> = super::TRANSPORTS.iter().map(|t| (*t, Vec::new())).collect();
-    let mut left = groups;
+    let mut left = d.groups;
     while left > 0 {
         let g = left.min(SET_GROUPS);
         let run = Command::new(&me)
-            .args(["bench-sender", "--mode", mode, "--groups", &g.to_string(), "--group-n", &group_n.to_string()])
-            .args(["--cpu", &peer_cpu.to_string(), "--send-cpu", &send_cpu.to_string()])
-            .args(["--priority", &priority.to_string()])
+            .args(["bench-sender", "--mode", &d.mode, "--groups", &g.to_string(), "--group-n", &d.group_n.to_string()])
+            .args(["--cpu", &d.peer_cpu.to_string(), "--send-cpu", &d.send_cpu.to_string()])
+            .args(["--priority", &d.priority.to_string()])
             .stdin(Stdio::null())
             .stderr(Stdio::inherit())
             .output()
             .context("starting the bench sender")?;
         if !run.status.success() {
-            bail!("bench sender ({mode}, {g} groups) failed: {}", run.status);
+            bail!("bench sender ({}, {g} groups) failed: {}", d.mode, run.status);
         }
         let mut got: BTreeMap<String, Vec<Vec<u64>>> =
             serde_json::from_slice(&run.stdout).context("bench sender: its result")?;
@@ -149,18 +165,11 @@ pub(super) fn delivery_in_sets(
 
 /// `wavecrab bench-sender`: one set of [`delivery_in_sets`], printed as one JSON object
 /// (transport to groups of latencies, ns).
-pub fn run_sender(
-    mode: &str,
-    groups: usize,
-    group_n: usize,
-    peer_cpu: usize,
-    send_cpu: usize,
-    priority: i32,
-) -> anyhow::Result<()> {
-    if !super::MODES.contains(&mode) {
-        bail!("--mode {mode}: one of {:?}", super::MODES);
+pub fn run_sender(d: &Delivery) -> anyhow::Result<()> {
+    if !super::MODES.contains(&d.mode.as_str()) {
+        bail!("--mode {}: one of {:?}", d.mode, super::MODES);
     }
-    let got = interleaved_delivery(&super::TRANSPORTS, mode, groups, group_n, peer_cpu, send_cpu, priority)?;
+    let got = interleaved_delivery(&super::TRANSPORTS, d)?;
     println!("{}", serde_json::to_string(&got)?);
     Ok(())
 }
@@ -171,29 +180,21 @@ pub fn run_sender(
 /// the whole set and waits, blocked, while it is not its turn. A shared machine's drifts
 /// (another tenant, frequency, cache) then hit every transport alike, and a group's ratio
 /// compares samples taken within the same stretch of time.
-fn interleaved_delivery(
-    order: &[&'static str],
-    mode: &str,
-    groups: usize,
-    group_n: usize,
-    peer_cpu: usize,
-    send_cpu: usize,
-    priority: i32,
-) -> anyhow::Result<BTreeMap<&'static str, Vec<Vec<u64>>>> {
-    let _ = core_affinity::set_for_current(core_affinity::CoreId { id: send_cpu });
+fn interleaved_delivery(order: &[&'static str], d: &Delivery) -> anyhow::Result<BTreeMap<&'static str, Vec<Vec<u64>>>> {
+    let _ = core_affinity::set_for_current(core_affinity::CoreId { id: d.send_cpu });
     let mut peers = Vec::new();
     for t in order {
-        peers.push(Peer::start(t, mode, peer_cpu, priority)?);
+        peers.push(Peer::start(t, &d.mode, d.peer_cpu, d.priority)?);
     }
     // Let the connections settle, then warm each path up.
     std::thread::sleep(Duration::from_millis(200));
     for p in &mut peers {
         p.round(WARM_UP_N)?;
     }
-    let rounds = group_n.div_ceil(ROUND_N).max(1);
+    let rounds = d.group_n.div_ceil(ROUND_N).max(1);
     let mut out: BTreeMap<&'static str, Vec<Vec<u64>>> = order.iter().map(|t| (*t, Vec::new())).collect();
     let mut k = 0usize;
-    for _ in 0..groups {
+    for _ in 0..d.groups {
         let mut group: Vec<Vec<u64>> = vec![Vec::with_capacity(rounds * ROUND_N); peers.len()];
         for _ in 0..rounds {
             let mut idx: Vec<usize> = (0..peers.len()).collect();
