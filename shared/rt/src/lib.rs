@@ -136,7 +136,8 @@ fn set_fifo(priority: i32) -> Result<(), String> {
 /// thread's stack resident, and Rust's default stack is 2 MiB: two threads at that size
 /// would be a quarter of the coordinator's 16 MiB target. The command thread of a debug
 /// build overflows 512 KiB while it opens its ports and starts within 640 KiB; 1 MiB leaves
-/// room for every operator command of a debug build (the stack tests run them all).
+/// room beside that for serving operator commands (the stack tests send a debug build stop,
+/// speed and crab-angle).
 pub const HOUSEKEEPING_STACK_BYTES: usize = 1024 * 1024;
 
 /// Makes the calling thread a normal one beside a real-time loop: SCHED_OTHER, and off the
