@@ -92,7 +92,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     if let Err(code) = wavecrab_service::preflight(&args.rt) {
         return Ok(code);
     }
-    let (heartbeat, supervisor) = wavecrab_service::supervise("contact-monitor", &stop)?;
+    let (heartbeat, supervisor) = wavecrab_service::supervise(&stop)?;
     // An IPC call of the loop failed: counted, and no contact batch is sent from then on (a
     // lost batch could hide a touch-down), so the coordinator's feedback watch stops the gait
     // at the next four-leg stance. The process goes on, reporting why, until restarted.

@@ -152,17 +152,11 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let stop_cmd = stop.clone();
     let bridge_watch = std::sync::Arc::new(BridgeWatch::default());
     let watch_cmd = bridge_watch.clone();
-    let commands = std::thread::Builder::new()
-        .name("commands".into())
-        .stack_size(wavecrab_rt::HOUSEKEEPING_STACK_BYTES)
-        .spawn(move || {
-            if let Err(e) = wavecrab_rt::housekeeping_thread() {
-                tracing::warn!("command thread: {e}");
-            }
-            if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd, &watch_cmd) {
-                tracing::error!("command service stopped: {e}");
-            }
-        })?;
+    let commands = wavecrab_rt::spawn_housekeeping("commands", move || {
+        if let Err(e) = serve_commands(&instance, params, cmd_tx, &stop_cmd, &watch_cmd) {
+            tracing::error!("command service stopped: {e}");
+        }
+    })?;
 
     // Wait until the servo bridge and the contact monitor are up: their first samples would
     // otherwise be lost and the first ticks walk blind.
@@ -292,7 +286,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         publish_mono_ns: 0,
     };
     config_pub.send(&config)?;
-    let (heartbeat, supervisor) = wavecrab_service::supervise("coordinator", &stop)?;
+    let (heartbeat, supervisor) = wavecrab_service::supervise(&stop)?;
     let config_every = (args.tick_hz.round() as u64).max(1);
     let mut event_seq: u64 = 0;
     let mut rate = FixedRate::with_spin(args.tick_hz * args.time_scale, args.spin_us.saturating_mul(1000));

@@ -292,8 +292,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let mut reported_tick = 0u64;
     let mut last_reconnect = Instant::now() - Duration::from_secs(1);
     let heartbeat = wavecrab_rt::supervisor::Heartbeat::new();
-    let supervisor =
-        wavecrab_rt::supervisor::spawn("logger", heartbeat.clone(), stop.clone(), |_| "recording", |_| true)?;
+    let supervisor = wavecrab_rt::supervisor::spawn(heartbeat.clone(), stop.clone(), |_| "recording", |_| true)?;
     heartbeat.ready();
     loop {
         heartbeat.beat();

@@ -258,7 +258,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let health_sub = stack.polled_subscriber::<Health>(Topic::Health)?;
     let mut coordinator_stopped = false;
     tracing::info!("backend {} on instance `{}`", backend.name(), args.common.instance);
-    let (heartbeat, supervisor) = wavecrab_service::supervise("servo-bridge", &stop)?;
+    let (heartbeat, supervisor) = wavecrab_service::supervise(&stop)?;
 
     let legs = gait.legs;
     // What the coordinator sizes its contact latency window and landing tolerance from.

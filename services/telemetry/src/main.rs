@@ -224,7 +224,7 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if addr.ip().is_loopback() { "this machine only" } else { "reachable on that interface" },
         if args.allow_commands { "offered" } else { "not offered: read-only" }
     );
-    let (heartbeat, supervisor) = wavecrab_service::supervise("telemetry", &stop)?;
+    let (heartbeat, supervisor) = wavecrab_service::supervise(&stop)?;
 
     let mut status = Status { client_queue: args.client_queue, commands: args.allow_commands, ..Status::default() };
     let (mut d_sp, mut d_fb, mut d_cb) = (Decimate::new(), Decimate::new(), Decimate::new());

@@ -140,6 +140,22 @@ fn set_fifo(priority: i32) -> Result<(), String> {
 /// speed and crab-angle).
 pub const HOUSEKEEPING_STACK_BYTES: usize = 1024 * 1024;
 
+/// Starts a housekeeping thread named `name`: a [`HOUSEKEEPING_STACK_BYTES`] stack, made a
+/// normal thread beside the loop ([`housekeeping_thread`]) before `body` runs. A failure to
+/// leave the loop's policy or CPU is logged, not fatal: the thread still does its work.
+pub fn spawn_housekeeping<T: Send + 'static>(
+    name: &str,
+    body: impl FnOnce() -> T + Send + 'static,
+) -> std::io::Result<std::thread::JoinHandle<T>> {
+    let label = name.to_owned();
+    std::thread::Builder::new().name(label.clone()).stack_size(HOUSEKEEPING_STACK_BYTES).spawn(move || {
+        if let Err(e) = housekeeping_thread() {
+            tracing::warn!("{label} thread: {e}");
+        }
+        body()
+    })
+}
+
 /// Makes the calling thread a normal one beside a real-time loop: SCHED_OTHER, and off the
 /// loop's CPU when it inherited a pinning to a single CPU and the machine has others. For a
 /// process's supervisor and command threads, which must never delay the loop (threads

@@ -48,21 +48,17 @@ impl Heartbeat {
     }
 }
 
-/// Starts the supervisor thread of `service`: it sends `READY=1` once the loop is ready,
+/// Starts the supervisor thread of a service: it sends `READY=1` once the loop is ready,
 /// `WATCHDOG=1` at half the watchdog period while the heartbeat moves, logs reason changes
 /// (named by `describe`), and ends when `stop` is set, sending `STOPPING=1`.
 pub fn spawn(
-    service: &'static str,
     heartbeat: Arc<Heartbeat>,
     stop: Arc<AtomicBool>,
     describe: fn(u8) -> &'static str,
     is_fault: fn(u8) -> bool,
 ) -> std::io::Result<JoinHandle<()>> {
     let watchdog = sd_notify::watchdog_enabled();
-    std::thread::Builder::new().name("supervisor".into()).stack_size(crate::HOUSEKEEPING_STACK_BYTES).spawn(move || {
-        if let Err(e) = crate::housekeeping_thread() {
-            tracing::warn!("{service}: supervisor thread: {e}");
-        }
+    crate::spawn_housekeeping("supervisor", move || {
         let every = watchdog.map(|w| w / 2).unwrap_or(Duration::from_millis(100)).min(Duration::from_millis(100));
         let mut told_ready = false;
         let mut last_beats = 0u64;

@@ -85,16 +85,12 @@ pub fn open(instance: &str, name: &str) -> anyhow::Result<Started> {
     Ok(Started { stop, stack })
 }
 
-/// Starts the supervisor thread of control process `name` (systemd readiness, watchdog and
+/// Starts the supervisor thread of a control process (systemd readiness, watchdog and
 /// status from the loop's heartbeat, health reasons named by [`wavecrab_messages::reason`])
 /// and declares the process ready.
-pub fn supervise(
-    name: &'static str,
-    stop: &Arc<AtomicBool>,
-) -> anyhow::Result<(Arc<Heartbeat>, std::thread::JoinHandle<()>)> {
+pub fn supervise(stop: &Arc<AtomicBool>) -> anyhow::Result<(Arc<Heartbeat>, std::thread::JoinHandle<()>)> {
     let heartbeat = Heartbeat::new();
     let supervisor = wavecrab_rt::supervisor::spawn(
-        name,
         heartbeat.clone(),
         stop.clone(),
         wavecrab_messages::reason::name,
