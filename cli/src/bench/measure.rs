@@ -134,7 +134,8 @@ pub(super) struct StackRun {
 /// The real coordinator with the bridge and the monitor, in real time; the reaction path is
 /// read from the publication stamps of the samples. With `phase`, the coordinator's first
 /// tick deadline is stored there as soon as it is seen, and every tick's deadline and
-/// lateness is kept ([`StackRun::ticks`]).
+/// lateness is kept ([`StackRun::ticks`]). With `tick_phase_us`, the coordinator ticks that
+/// far into each period (`--tick-phase-us`).
 pub(super) fn stack_run(
     args: &BenchArgs,
     seconds: f64,
@@ -142,6 +143,7 @@ pub(super) fn stack_run(
     sample_every: Option<Duration>,
     spin_us: u64,
     phase: Option<&AtomicU64>,
+    tick_phase_us: Option<u64>,
 ) -> anyhow::Result<StackRun> {
     let instance = format!("bench-{}-{spin_us}", std::process::id());
     let scen = std::env::temp_dir().join(format!("wavecrab-{instance}.toml"));
@@ -199,26 +201,25 @@ pub(super) fn stack_run(
     let prio = args.priority.to_string();
     let cpu_s = cpu.to_string();
     let spin_s = spin_us.to_string();
-    procs.list.push((
-        "coordinator",
-        spawn(
-            "wavecrab-coordinator",
-            &[
-                "--scenario",
-                &scen_s,
-                "--tick-hz",
-                &hz,
-                "--max-ticks",
-                &ticks,
-                "--priority",
-                &prio,
-                "--cpu",
-                &cpu_s,
-                "--spin-us",
-                &spin_s,
-            ],
-        )?,
-    ));
+    let mut coordinator_args = vec![
+        "--scenario",
+        &scen_s,
+        "--tick-hz",
+        &hz,
+        "--max-ticks",
+        &ticks,
+        "--priority",
+        &prio,
+        "--cpu",
+        &cpu_s,
+        "--spin-us",
+        &spin_s,
+    ];
+    let tick_phase_s = tick_phase_us.map(|p| p.to_string());
+    if let Some(p) = &tick_phase_s {
+        coordinator_args.extend(["--tick-phase-us", p]);
+    }
+    procs.list.push(("coordinator", spawn("wavecrab-coordinator", &coordinator_args)?));
     let mut last: [Option<Health>; 5] = [None; 5];
     let mut rss_start: BTreeMap<&str, u64> = BTreeMap::new();
     let mut cpu_start: BTreeMap<&str, (Instant, u64)> = BTreeMap::new();
@@ -404,8 +405,10 @@ pub(super) fn stack_run(
 /// coordinator's (read from the setpoints' deadlines). Each wakes in the other's idle half, so
 /// the two meet the same machine at the same moments. After a second of warm-up both loops'
 /// lateness is grouped by deadline. A run keeps one phase to the machine's periodic work (a
-/// kernel tick, the other processes' timers) from start to end; several runs give the groups
-/// several phases. The runs' other figures are merged ([`StackRun::absorb`]).
+/// kernel tick, the other processes' timers) from start to end, so the runs' phases are
+/// chosen, spread evenly over the period (the coordinator's `--tick-phase-us`): run r ticks
+/// r/runs of a period into each period of the monotonic clock, and every bench measures the
+/// same phases. The runs' other figures are merged ([`StackRun::absorb`]).
 pub(super) fn coordinator_interleaved(
     args: &BenchArgs,
     runs: usize,
@@ -418,8 +421,10 @@ pub(super) fn coordinator_interleaved(
     let mut per_run = Vec::new();
     let mut coordinator = Vec::new();
     let mut bare = Vec::new();
-    for _ in 0..runs {
-        let (run, c, b) = coordinator_beside_bare(args, groups, group_s, cpu, req)?;
+    let period_us = 1e6 / args.tick_hz;
+    for r in 0..runs {
+        let tick_phase_us = (period_us * r as f64 / runs as f64) as u64;
+        let (run, c, b) = coordinator_beside_bare(args, groups, group_s, cpu, req, tick_phase_us)?;
         per_run.push(run.coordinator.clone());
         coordinator.extend(c);
         bare.extend(b);
@@ -454,6 +459,7 @@ fn coordinator_beside_bare(
     group_s: f64,
     cpu: usize,
     req: &RtRequest,
+    tick_phase_us: u64,
 ) -> anyhow::Result<BesideRun> {
     const WARMUP_S: f64 = 1.0;
     let seconds = WARMUP_S + groups as f64 * group_s + 0.5;
@@ -462,12 +468,20 @@ fn coordinator_beside_bare(
     let capacity = (args.tick_hz * seconds * 1.2) as usize + 16;
     let (run, bare) = std::thread::scope(|s| {
         let bare = s.spawn(|| bare_beside(args.tick_hz, &phase, &done, req, capacity));
-        let run = stack_run(args, seconds, cpu, None, 0, Some(&phase));
+        let run = stack_run(args, seconds, cpu, None, 0, Some(&phase), Some(tick_phase_us));
         done.store(true, Ordering::Release);
         (run, bare.join().expect("bare loop thread"))
     });
     let mut run = run?;
-    let start_ns = phase.load(Ordering::Acquire) + (WARMUP_S * 1e9) as u64;
+    let first_ns = phase.load(Ordering::Acquire);
+    let period_ns = (1e9 / args.tick_hz).round() as u64;
+    if first_ns % period_ns != tick_phase_us * 1000 {
+        bail!(
+            "the coordinator's first tick deadline lies {} us into its period, not the {tick_phase_us} us of its --tick-phase-us",
+            (first_ns % period_ns) as f64 / 1e3
+        );
+    }
+    let start_ns = first_ns + (WARMUP_S * 1e9) as u64;
     let group_ns = (group_s * 1e9) as u64;
     let coordinator = by_window(&run.ticks, start_ns, group_ns, groups);
     let bare = by_window(&bare, start_ns, group_ns, groups);
@@ -597,7 +611,8 @@ pub(super) struct Loops {
 /// `clock_nanosleep` loop, a `std::thread::sleep` loop, and `clock_nanosleep` with a spin
 /// margin of `spin_us` before the deadline. The period's pacing goes A B C C B A ..., so
 /// whatever a shared machine does (another tenant, a timer storm, frequency) hits the three
-/// alike within milliseconds. `groups` groups, each of `group_s` seconds of every pacing.
+/// alike within milliseconds. `groups` groups, each of `group_s` seconds of every pacing,
+/// group g with its deadlines g/groups of a period into each period of the monotonic clock.
 pub(super) fn interleaved_loops(hz: f64, groups: usize, group_s: f64, spin_us: u64, req: &RtRequest) -> Loops {
     let req = *req;
     std::thread::scope(|s| {
@@ -610,7 +625,13 @@ pub(super) fn interleaved_loops(hz: f64, groups: usize, group_s: f64, spin_us: u
             const ORDER: [Pacing; 6] =
                 [Pacing::Bare, Pacing::Sleep, Pacing::Spin, Pacing::Spin, Pacing::Sleep, Pacing::Bare];
             let mut next_ns = now_ns() + period_ns;
-            for _ in 0..groups {
+            for g in 0..groups {
+                // Each group at its own phase to the monotonic clock, spread evenly over the
+                // period: the loops' lateness depends on where their deadlines fall against
+                // the machine's periodic work (the kernel's tick), which a free-running start
+                // would leave to chance.
+                let phase_ns = period_ns * g as u64 / groups.max(1) as u64;
+                next_ns = wavecrab_rt::next_at_phase_ns(next_ns.max(now_ns() + period_ns), period_ns, phase_ns);
                 let (mut bare, mut sleep, mut spin) = (histogram(), histogram(), histogram());
                 let mut spun_ns = 0;
                 for k in 0..3 * n {

@@ -367,7 +367,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     metrics.insert("reaction.wait_for_tick".to_owned(), Stats::of(&stack.reaction_wait));
     metrics.insert("reaction.feedback_to_contacts".to_owned(), Stats::of(&stack.monitor_stage));
     eprintln!("wavecrab bench: the coordinator's loop with a {SPIN_US} us spin margin (--spin-us), {loop_s} s");
-    let spun = stack_run(args, loop_s, cpu, None, SPIN_US, None)?;
+    let spun = stack_run(args, loop_s, cpu, None, SPIN_US, None, None)?;
     metrics.insert("loop.coordinator_spin".to_owned(), spun.coordinator.clone());
     let spin_cpu = spun.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
     let plain_cpu = stack.processes.get("coordinator").map_or(0.0, |p| p.cpu_share);
@@ -521,7 +521,7 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
     let seconds = minutes * 60.0;
     let every = Duration::from_secs_f64((seconds / 20.0).clamp(5.0, 60.0));
     eprintln!("wavecrab bench: soak, the stack in real time for {minutes} min at {} Hz on CPU {cpu}", args.tick_hz);
-    let run = stack_run(args, seconds, cpu, Some(every), 0, None)?;
+    let run = stack_run(args, seconds, cpu, Some(every), 0, None, None)?;
     let mut metrics = BTreeMap::new();
     metrics.insert("loop.coordinator".to_owned(), run.coordinator);
     metrics.insert("reaction.feedback_to_setpoints".to_owned(), Stats::of(&run.reaction));

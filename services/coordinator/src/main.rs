@@ -80,6 +80,13 @@ struct Args {
     /// at most half the period; 0: off).
     #[arg(long, default_value_t = 0)]
     spin_us: u64,
+    /// In real time: put each tick's deadline this many microseconds into a period of the
+    /// monotonic clock (ticks fall on multiples of the period plus this), so that the loop's
+    /// phase to the machine's other fixed-rate work (the kernel's tick, a bus cycle) is chosen
+    /// rather than set by when the coordinator started; less than one period (default: the
+    /// first tick one period after the start).
+    #[arg(long)]
+    tick_phase_us: Option<u64>,
 }
 
 fn main() -> ExitCode {
@@ -130,6 +137,13 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         if v.is_some_and(|v| !(v.is_finite() && v > 0.0)) {
             return usage(format!("{flag} must be a positive number, got {}", v.unwrap_or_default()));
         }
+    }
+    let period_us = 1e6 / (args.tick_hz * args.time_scale);
+    if let Some(phase) = args.tick_phase_us.filter(|&p| p as f64 >= period_us) {
+        return usage(format!(
+            "--tick-phase-us must be less than the period ({period_us:.0} us at {} Hz), got {phase}",
+            args.tick_hz * args.time_scale
+        ));
     }
     if let Some(code) = wavecrab_service::validated("coordinator") {
         return Ok(code);
@@ -290,6 +304,9 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     let config_every = (args.tick_hz.round() as u64).max(1);
     let mut event_seq: u64 = 0;
     let mut rate = FixedRate::with_spin(args.tick_hz * args.time_scale, args.spin_us.saturating_mul(1000));
+    if let Some(phase_us) = args.tick_phase_us {
+        rate = rate.at_phase(phase_us * 1000);
+    }
     let mut health = Health {
         version: VERSION,
         process: process::COORDINATOR,

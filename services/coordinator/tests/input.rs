@@ -18,12 +18,20 @@ fn a_malformed_scenario_exits_2_naming_file_line_and_key() {
 #[test]
 fn bad_flags_exit_2() {
     let scenario = concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios/flat.toml");
-    for args in [["--tick-hz", "0"], ["--instance", "Bad Name"], ["--time-scale", "-1"]] {
+    for args in [
+        ["--tick-hz", "0"],
+        ["--instance", "Bad Name"],
+        ["--time-scale", "0"],
+        // A phase of a whole period (500 Hz, the default rate: 2000 us) or more.
+        ["--tick-phase-us", "2000"],
+    ] {
         let out = Command::new(env!("CARGO_BIN_EXE_wavecrab-coordinator"))
             .args(["--scenario", scenario])
             .args(args)
             .output()
             .unwrap();
-        assert_eq!(out.status.code(), Some(2), "{args:?}: {}", String::from_utf8_lossy(&out.stderr));
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{args:?}: {err}");
+        assert!(err.contains(args[0]), "{args:?}: the error names the flag: {err}");
     }
 }

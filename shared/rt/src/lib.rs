@@ -318,6 +318,19 @@ pub fn sleep_then_spin_until_ns(deadline_ns: u64, spin_ns: u64) -> u64 {
     now - from
 }
 
+/// The first instant at or after `after_ns` that lies `phase_ns` (modulo the period) into a
+/// period of `period_ns` counted from CLOCK_MONOTONIC's zero.
+pub fn next_at_phase_ns(after_ns: u64, period_ns: u64, phase_ns: u64) -> u64 {
+    let period = period_ns.max(1);
+    let phase = phase_ns % period;
+    let base = after_ns - after_ns % period + phase;
+    if base >= after_ns {
+        base
+    } else {
+        base + period
+    }
+}
+
 /// A fixed-rate loop: each [`FixedRate::wait`] sleeps to the next absolute deadline and
 /// accounts how late the wake-up was. After an overrun it skips to the next deadline in the
 /// future instead of bursting to catch up.
@@ -362,6 +375,15 @@ impl FixedRate {
     pub fn starting_at(mut self, first_deadline_ns: u64) -> Self {
         self.next_ns = first_deadline_ns;
         self
+    }
+
+    /// The same loop with its deadlines `phase_ns` into each period of CLOCK_MONOTONIC (the
+    /// first one at least a period from now): its phase to the machine's other fixed-rate
+    /// clocks (the kernel's tick, a bus cycle) is then chosen, not set by when it started.
+    /// A phase of a period or more is taken modulo the period.
+    pub fn at_phase(self, phase_ns: u64) -> Self {
+        let first = next_at_phase_ns(now_ns() + self.period_ns, self.period_ns, phase_ns);
+        self.starting_at(first)
     }
 
     /// Period, ns.
@@ -508,6 +530,29 @@ mod tests {
             assert!(now_ns() >= d + late);
         }
         assert!(l.last_deadline_ns() >= first + 19 * period);
+    }
+
+    #[test]
+    fn a_loop_at_a_phase_wakes_for_deadlines_that_far_into_each_period() {
+        // The next instant at a phase: never before the given time, less than a period after.
+        for (after, phase, want) in [
+            (10_000, 300, 10_300),
+            (10_300, 300, 10_300),
+            (10_301, 300, 11_300),
+            (10_999, 0, 11_000),
+            (10_000, 1_250, 10_250),
+        ] {
+            assert_eq!(next_at_phase_ns(after, 1_000, phase), want, "after {after}, phase {phase}");
+        }
+        let period = 1_000_000;
+        let start = now_ns();
+        let mut l = FixedRate::new(1000.0).at_phase(250_000);
+        for _ in 0..10 {
+            l.wait();
+            assert_eq!(l.last_deadline_ns() % period, 250_000);
+        }
+        // The first deadline was at least a period after the loop was made.
+        assert!(l.last_deadline_ns() >= start + 10 * period);
     }
 
     #[test]
