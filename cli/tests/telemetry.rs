@@ -96,6 +96,29 @@ fn report(out: &Output) -> Value {
     serde_json::from_str(line).unwrap_or(Value::Null)
 }
 
+/// A telemetry service the test started beside a walking stack; killed when dropped.
+struct Served(Child);
+
+impl Served {
+    fn start(instance: &str, listen: &str) -> Self {
+        let child = Command::new(common::service_exe("telemetry"))
+            .args(["--instance", instance, "--listen", listen, "--scenario"])
+            .arg(scenario("flat"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        Self(child)
+    }
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
 /// The newest health of every process, through the logger's relay.
 struct Healths {
     sub: Sub<Health>,
@@ -194,21 +217,37 @@ fn every_channel_with_its_schema_at_its_rate() {
     assert_eq!(b1.loop_allocations, allocations, "the coordinator's ticks allocated nothing");
     assert_eq!(h.of(process::LOGGER).dropped, logger_dropped, "nothing lost on the control topics (recorded whole)");
 
-    // kill -9 of the telemetry service: the walk goes on as before.
-    let pid = common::pid_of(&stack_run.instance, "wavecrab-telemetry").expect("telemetry runs");
-    // SAFETY: signalling a process of this test's own stack.
-    unsafe { libc::kill(pid, libc::SIGKILL) };
-    // The walk goes on as before: 8 blocks of 0.75 s after the kill against the 8 without a
-    // client before it.
+    // kill -9 of the telemetry service costs the walk nothing. Eight rounds: a block of
+    // 0.75 s with the service serving, kill -9, a block of 0.75 s from the kill on; between
+    // rounds (outside the blocks) the test starts the service again. Interleaved, so that a
+    // burst of the machine, which on a shared VM lasts seconds, lands in either kind: a
+    // window after a single kill, against one measured half a minute before it, failed so.
+    let mut kills = MissBlocks::default();
+    let mut served: Option<Served> = None;
+    let mut addr = addr;
     let mut from = h.coordinator_past(b1.tick);
-    let mut after = MissBlocks { without: blocks.without.clone(), with: Vec::new() };
-    for _ in 0..8 {
-        h.block(true, &mut from, &mut after, 750);
+    for round in 0..8 {
+        h.block(false, &mut from, &mut kills, 750);
+        let pid = match &served {
+            Some(s) => s.0.id() as i32,
+            None => common::pid_of(&stack_run.instance, "wavecrab-telemetry").expect("telemetry runs"),
+        };
+        // SAFETY: signalling a process of this test's own stack.
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+        h.block(true, &mut from, &mut kills, 750);
+        drop(served.take());
+        assert!(TcpStream::connect(&addr).is_err(), "the killed service no longer listens on {addr}");
+        if round < 7 {
+            addr = format!("127.0.0.1:{}", free_port());
+            served = Some(Served::start(&stack_run.instance, &addr));
+            stack_run.reachable(&addr);
+            std::thread::sleep(Duration::from_millis(250));
+            from = h.coordinator_past(from.tick);
+        }
     }
-    after.assert_no_more_misses("after kill -9 of the telemetry service");
+    kills.assert_no_more_misses("kill -9 of the telemetry service");
     assert_eq!(from.loop_allocations, allocations);
     assert_eq!(from.ipc_errors, b1.ipc_errors, "no IPC call of the coordinator failed");
-    assert!(TcpStream::connect(&addr).is_err(), "the killed service no longer listens");
     stack_run.stop();
 }
 
