@@ -85,6 +85,44 @@ pub struct RunArgs {
     /// 127.0.0.1: this machine only). Read-only: no operator commands.
     #[arg(long, value_name = "[ADDR:]PORT")]
     pub telemetry: Option<String>,
+    /// CPU of the coordinator's loop (default: the last this process may use); the servo
+    /// bridge and the contact monitor go on another. Nothing is pinned in lockstep, with
+    /// --no-rt, or where only one CPU is allowed.
+    #[arg(long)]
+    pub cpu: Option<usize>,
+}
+
+/// SCHED_FIFO priorities of a real-time run, as deployed (deploy/etc/wavecrab.toml): the
+/// bridge above the coordinator and the monitor below it. Threads of one FIFO priority do
+/// not preempt each other, so with one priority for all three a loop that woke on a CPU
+/// where another was running waited for it.
+pub(crate) const COORDINATOR_PRIORITY: i32 = 80;
+/// The servo bridge's priority (see [`COORDINATOR_PRIORITY`]).
+pub(crate) const BRIDGE_PRIORITY: i32 = 81;
+/// The contact monitor's priority (see [`COORDINATOR_PRIORITY`]).
+pub(crate) const MONITOR_PRIORITY: i32 = 79;
+
+/// Where the real-time loops of a run are pinned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Placement {
+    /// The coordinator's CPU.
+    pub coordinator: Option<usize>,
+    /// The servo bridge's and the contact monitor's CPU: never the coordinator's.
+    pub peers: Option<usize>,
+}
+
+/// The coordinator on `cpu` (default: the last of `allowed`, the CPUs this process may
+/// use), the bridge and the monitor on the first other allowed CPU. With one allowed CPU
+/// (and no `cpu`) nothing is pinned. A `cpu` not allowed is an error naming the allowed ones.
+pub(crate) fn placement(allowed: &[usize], cpu: Option<usize>) -> Result<Placement, String> {
+    let coordinator = match cpu {
+        Some(c) if allowed.contains(&c) => Some(c),
+        Some(c) => return Err(format!("--cpu {c}: this process may run on CPUs {allowed:?} only")),
+        None if allowed.len() > 1 => allowed.iter().max().copied(),
+        None => None,
+    };
+    let peers = coordinator.and_then(|c| allowed.iter().copied().filter(|o| *o != c).min());
+    Ok(Placement { coordinator, peers })
 }
 
 #[derive(Serialize)]
@@ -244,6 +282,15 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         eprintln!("{e}");
         return Ok(ExitCode::from(2));
     }
+    let rt = !(args.lockstep || args.no_rt);
+    let place = match placement(&wavecrab_rt::allowed_cpus(), args.cpu) {
+        Ok(p) if rt => p,
+        Ok(_) => Placement { coordinator: None, peers: None },
+        Err(e) => {
+            eprintln!("{e}");
+            return Ok(ExitCode::from(2));
+        }
+    };
     // A bad hardware description is refused before anything starts (no recording is made).
     let hw = match &args.hardware {
         Some(h) => match wavecrab_servo::hardware::Hardware::load(h) {
@@ -373,13 +420,22 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     };
     let end_flag = if args.duration.is_some() { "--end-time-s" } else { "--end-cycles" };
     let mut coord: Vec<&str> = vec!["--scenario", &scen, "--tick-hz", &tick_hz_s, end_flag, &end_s];
+    let coord_cpu = place.coordinator.map(|c| c.to_string());
+    let peer_cpu = place.peers.map(|c| c.to_string());
+    let (coord_prio, bridge_prio, monitor_prio) =
+        (COORDINATOR_PRIORITY.to_string(), BRIDGE_PRIORITY.to_string(), MONITOR_PRIORITY.to_string());
     if args.lockstep {
         coord.extend(["--lockstep", "--priority", "0", "--no-mlock"]);
     } else {
         coord.extend(["--time-scale", &scale]);
         if args.no_rt {
             coord.extend(["--priority", "0", "--no-mlock"]);
+        } else {
+            coord.extend(["--priority", &coord_prio]);
         }
+    }
+    if let Some(c) = &coord_cpu {
+        coord.extend(["--cpu", c]);
     }
     let hardware_s =
         args.hardware.as_ref().map(|p| std::path::absolute(p).unwrap_or_else(|_| p.clone()).display().to_string());
@@ -397,9 +453,16 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
     }
     // The bridge and the monitor are on the control path: real time like the coordinator,
     // except in lockstep (ticks have no deadline) or with --no-rt.
-    if args.lockstep || args.no_rt {
+    if rt {
+        bridge.extend(["--priority", &bridge_prio]);
+        monitor.extend(["--priority", &monitor_prio]);
+    } else {
         bridge.extend(["--priority", "0", "--no-mlock"]);
         monitor.extend(["--priority", "0", "--no-mlock"]);
+    }
+    if let Some(c) = &peer_cpu {
+        bridge.extend(["--cpu", c]);
+        monitor.extend(["--cpu", c]);
     }
     // Each process's settings go into the recording's header (replay starts the same).
     let settings_path = std::env::temp_dir().join(format!("wavecrab-{instance}-settings.json"));
@@ -670,6 +733,29 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_coordinator_gets_a_cpu_of_its_own_and_the_peers_share_another() {
+        let p = |allowed: &[usize], cpu| placement(allowed, cpu);
+        assert_eq!(p(&[0, 1], None), Ok(Placement { coordinator: Some(1), peers: Some(0) }));
+        assert_eq!(p(&[0, 1, 2, 3], Some(0)), Ok(Placement { coordinator: Some(0), peers: Some(1) }));
+        // A cpuset that leaves out CPU 0 and 1.
+        assert_eq!(p(&[2, 5, 7], None), Ok(Placement { coordinator: Some(7), peers: Some(2) }));
+        // One CPU: nothing pinned unless asked; asked, the peers cannot go elsewhere.
+        assert_eq!(p(&[3], None), Ok(Placement { coordinator: None, peers: None }));
+        assert_eq!(p(&[3], Some(3)), Ok(Placement { coordinator: Some(3), peers: None }));
+        let e = p(&[0, 1], Some(4)).unwrap_err();
+        assert!(e.contains("--cpu 4") && e.contains("[0, 1]"), "{e}");
+    }
+
+    #[test]
+    fn the_deployed_priorities_put_the_bridge_above_the_coordinator_and_the_monitor_below() {
+        let conf: toml::Table = include_str!("../../deploy/etc/wavecrab.toml").parse().unwrap();
+        let prio = |t: &str| conf[t]["priority"].as_integer().unwrap() as i32;
+        assert_eq!(prio("coordinator"), COORDINATOR_PRIORITY);
+        assert_eq!(prio("servo-bridge"), BRIDGE_PRIORITY);
+        assert_eq!(prio("contact-monitor"), MONITOR_PRIORITY);
+    }
 
     fn summary(process: u8, misses: Option<u64>) -> ProcessSummary {
         let t = misses.map(|_| 12.0);

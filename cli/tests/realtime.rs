@@ -7,7 +7,7 @@ use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
 mod common;
-use common::{inst, scenario, service_exe};
+use common::{inst, pid_of, run_flat, scenario, service_exe, tmp};
 
 /// `chrt -p ID` and `taskset -p ID`: (policy line, priority, affinity mask).
 fn sched_of(id: i32) -> (String, i32, u64) {
@@ -113,23 +113,67 @@ fn control_path_is_real_time() {
     drop(procs);
 }
 
+/// `wavecrab run` starts the loops as deployed (deploy/etc/wavecrab.toml): the bridge one
+/// priority above the coordinator and the monitor one below, the coordinator on the last CPU
+/// and the other two on the first. With one priority for all three and no pinning, a loop
+/// that woke where another ran waited for it (FIFO threads of one priority do not preempt
+/// each other).
+fn run_places_loops_as_deployed() {
+    let instance = inst("rt-run");
+    let run = run_flat(&["--duration-s", "600", "--instance", &instance], &tmp("rt-run.mcap"))
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let _stop = Stop(vec![run]);
+    let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let last = cpus - 1;
+    let plan = [("servo-bridge", 81, 0), ("contact-monitor", 79, 0), ("coordinator", 80, last)];
+    let start = Instant::now();
+    let pids: Vec<i32> = loop {
+        let pids: Vec<Option<i32>> = plan.iter().map(|(s, _, _)| pid_of(&instance, &format!("wavecrab-{s}"))).collect();
+        if pids.iter().all(|p| p.is_some_and(|p| thread_named(p, "supervisor").is_some())) {
+            break pids.into_iter().flatten().collect();
+        }
+        assert!(start.elapsed() < Duration::from_secs(60), "the stack did not start: {pids:?}");
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    std::thread::sleep(Duration::from_millis(500));
+    for ((service, prio, cpu), pid) in plan.iter().zip(&pids) {
+        let (policy, p, mask) = sched_of(*pid);
+        assert!(policy.contains("SCHED_FIFO"), "{service}: {policy}");
+        assert_eq!(p, *prio, "{service}: priority");
+        if cpus > 1 {
+            assert_eq!(mask, 1 << cpu, "{service}: pinned to CPU {cpu}");
+        }
+    }
+}
+
 /// Runs the test, or lists it as ignored with the reason where it cannot run (not root: no
 /// SCHED_FIFO). Under CI (`CI` set) that is a failure: CI runs as root.
 fn main() {
     let args = libtest_mimic::Arguments::from_args();
-    const NAME: &str = "the_control_path_runs_fifo_on_its_cores_and_supervisors_do_not";
     // SAFETY: geteuid() has no preconditions.
     let root = unsafe { libc::geteuid() } == 0;
-    let trial = if root {
-        libtest_mimic::Trial::test(NAME, || {
-            control_path_is_real_time();
-            Ok(())
+    let tests: [(&'static str, fn()); 2] = [
+        ("the_control_path_runs_fifo_on_its_cores_and_supervisors_do_not", control_path_is_real_time),
+        ("wavecrab_run_gives_the_loops_the_deployed_priorities_and_cores", run_places_loops_as_deployed),
+    ];
+    let trials = tests
+        .into_iter()
+        .map(|(name, f)| {
+            if root {
+                libtest_mimic::Trial::test(name, move || {
+                    f();
+                    Ok(())
+                })
+            } else if std::env::var_os("CI").is_some() {
+                libtest_mimic::Trial::test(name, || Err("CI must run this test as root (SCHED_FIFO)".into()))
+            } else {
+                libtest_mimic::Trial::test(format!("{name} -- NOT RUN: SCHED_FIFO needs root"), || Ok(()))
+                    .with_ignored_flag(true)
+            }
         })
-    } else if std::env::var_os("CI").is_some() {
-        libtest_mimic::Trial::test(NAME, || Err("CI must run this test as root (SCHED_FIFO)".into()))
-    } else {
-        libtest_mimic::Trial::test(format!("{NAME} -- NOT RUN: SCHED_FIFO needs root"), || Ok(()))
-            .with_ignored_flag(true)
-    };
-    libtest_mimic::run(&args, vec![trial]).exit();
+        .collect();
+    libtest_mimic::run(&args, trials).exit();
 }

@@ -175,8 +175,7 @@ pub(super) fn stack_run(
     // the monitor one below, both on another core than the coordinator's, so that none of them
     // waits behind the coordinator's spin (SCHED_FIFO threads of one priority do not preempt
     // each other) and the coordinator never waits behind them.
-    let cores = wavecrab_rt::fingerprint().cores;
-    let other = if cores > 1 { Some(if cpu == 0 { 1 } else { 0 }) } else { None };
+    let other = crate::run::placement(&wavecrab_rt::allowed_cpus(), Some(cpu)).map_err(anyhow::Error::msg)?.peers;
     let other_s = other.map(|c| c.to_string());
     let peer = |offset: i32| -> Vec<String> {
         let prio = if args.priority > 0 { (args.priority + offset).clamp(1, 99) } else { 0 };

@@ -93,6 +93,13 @@ impl fmt::Display for RtReport {
     }
 }
 
+/// The CPUs the calling thread may run on (its affinity mask), ascending.
+pub fn allowed_cpus() -> Vec<usize> {
+    let mut ids: Vec<usize> = core_affinity::get_core_ids().unwrap_or_default().iter().map(|c| c.id).collect();
+    ids.sort_unstable();
+    ids
+}
+
 /// Applies `req` to the calling thread and process and reports what was granted.
 pub fn preflight(req: &RtRequest) -> RtReport {
     let mut r = RtReport::default();
