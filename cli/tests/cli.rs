@@ -125,6 +125,7 @@ fn negative_and_out_of_range_numbers_get_the_range_error() {
         // The offline simulator models the contact monitor's debounce over the monitor's range.
         (vec!["sim", "--debounce", "0"], "--debounce must be from 1 to 50 samples, got 0"),
         (vec!["run", "--debounce", "51"], "--debounce must be from 1 to 50 samples, got 51"),
+        (vec!["run", "--cpu", "4096"], "--cpu 4096: this process may run on CPUs"),
     ] {
         let mut c = wavecrab();
         c.args(&args).current_dir(temp(&dir, ""));
