@@ -43,6 +43,17 @@ fn thread_named(pid: i32, name: &str) -> Option<i32> {
     })
 }
 
+/// The loop of `service` (process `pid`) runs SCHED_FIFO at `prio`, pinned to `cpu` when
+/// one is given.
+fn assert_loop(service: &str, pid: i32, prio: i32, cpu: Option<usize>) {
+    let (policy, p, mask) = sched_of(pid);
+    assert!(policy.contains("SCHED_FIFO"), "{service}: {policy}");
+    assert_eq!(p, prio, "{service}: priority");
+    if let Some(cpu) = cpu {
+        assert_eq!(mask, 1 << cpu, "{service}: pinned to CPU {cpu}");
+    }
+}
+
 struct Stop(Vec<Child>);
 
 impl Drop for Stop {
@@ -97,10 +108,7 @@ fn control_path_is_real_time() {
     }
     std::thread::sleep(Duration::from_millis(500));
     for ((service, prio, cpu), pid) in plan.iter().zip(&pids) {
-        let (policy, p, mask) = sched_of(*pid);
-        assert!(policy.contains("SCHED_FIFO"), "{service}: {policy}");
-        assert_eq!(p, *prio, "{service}: priority");
-        assert_eq!(mask, 1 << cpu, "{service}: pinned to CPU {cpu}");
+        assert_loop(service, *pid, *prio, Some(*cpu));
         let tid = thread_named(*pid, "supervisor").expect("a supervisor thread");
         let (policy, p, mask) = sched_of(tid);
         assert!(policy.contains("SCHED_OTHER"), "{service} supervisor: {policy}");
@@ -126,9 +134,11 @@ fn run_places_loops_as_deployed() {
         .spawn()
         .unwrap();
     let _stop = Stop(vec![run]);
-    let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    let last = cpus - 1;
-    let plan = [("servo-bridge", 81, 0), ("contact-monitor", 79, 0), ("coordinator", 80, last)];
+    // The CPUs this test may use (a cpuset may leave some out): the run's are the same.
+    let (_, _, allowed) = sched_of(std::process::id() as i32);
+    let (first, last) = (allowed.trailing_zeros() as usize, 63 - allowed.leading_zeros() as usize);
+    let pinned = first != last;
+    let plan = [("servo-bridge", 81, first), ("contact-monitor", 79, first), ("coordinator", 80, last)];
     let start = Instant::now();
     let pids: Vec<i32> = loop {
         let pids: Vec<Option<i32>> = plan.iter().map(|(s, _, _)| pid_of(&instance, &format!("wavecrab-{s}"))).collect();
@@ -140,12 +150,7 @@ fn run_places_loops_as_deployed() {
     };
     std::thread::sleep(Duration::from_millis(500));
     for ((service, prio, cpu), pid) in plan.iter().zip(&pids) {
-        let (policy, p, mask) = sched_of(*pid);
-        assert!(policy.contains("SCHED_FIFO"), "{service}: {policy}");
-        assert_eq!(p, *prio, "{service}: priority");
-        if cpus > 1 {
-            assert_eq!(mask, 1 << cpu, "{service}: pinned to CPU {cpu}");
-        }
+        assert_loop(service, *pid, *prio, pinned.then_some(*cpu));
     }
 }
 
