@@ -100,9 +100,12 @@ fn report(out: &Output) -> Value {
 struct Served(Child);
 
 impl Served {
-    fn start(instance: &str, listen: &str) -> Self {
+    /// `wavecrab-telemetry` on `listen`, with `extra` arguments.
+    fn start(instance: &str, listen: &str, extra: &[&str]) -> Self {
         let child = Command::new(common::service_exe("telemetry"))
-            .args(["--instance", instance, "--listen", listen, "--scenario"])
+            .args(["--instance", instance, "--listen", listen])
+            .args(extra)
+            .arg("--scenario")
             .arg(scenario("flat"))
             .stdout(Stdio::null())
             .stderr(Stdio::null())
@@ -239,7 +242,7 @@ fn every_channel_with_its_schema_at_its_rate() {
         assert!(TcpStream::connect(&addr).is_err(), "the killed service no longer listens on {addr}");
         if round < 7 {
             addr = format!("127.0.0.1:{}", free_port());
-            served = Some(Served::start(&stack_run.instance, &addr));
+            served = Some(Served::start(&stack_run.instance, &addr, &[]));
             stack_run.reachable(&addr);
             std::thread::sleep(Duration::from_millis(250));
             from = h.coordinator_past(from.tick);
@@ -269,12 +272,7 @@ fn commands_only_when_offered() {
     // With --allow-commands: stop brings the robot to a four-leg stance, as `wavecrab ctl stop`.
     let port2 = free_port();
     let addr2 = format!("127.0.0.1:{port2}");
-    let mut served = Command::new(common::service_exe("telemetry"))
-        .args(["--instance", &stack_run.instance, "--allow-commands", "--listen", &addr2, "--scenario"])
-        .arg(scenario("flat"))
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
+    let served = Served::start(&stack_run.instance, &addr2, &["--allow-commands"]);
     stack_run.reachable(&addr2);
     let stack = Stack::open_with(&stack_run.instance, "telemetry-cmd-test", false).unwrap();
     let sps = stack.observer::<Setpoints>(Topic::Setpoints).unwrap();
@@ -297,8 +295,7 @@ fn commands_only_when_offered() {
         assert!(start.elapsed() < Duration::from_secs(60), "no four-leg halt after the stop service");
         std::thread::sleep(Duration::from_millis(50));
     }
-    let _ = served.kill();
-    let _ = served.wait();
+    drop(served);
     stack_run.stop();
 }
 
