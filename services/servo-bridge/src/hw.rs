@@ -336,8 +336,13 @@ fn spawn_dxl_emulator(
     let stop = Arc::new(AtomicBool::new(false));
     let st = stop.clone();
     master.set_timeout(Duration::from_millis(50)).map_err(|e| bus_err(&b.name, e))?;
+    // The housekeeping stack size (a locked process keeps every stack resident), but the
+    // policy and CPUs of the thread that opens the bus: the wire probe stamps the bytes when
+    // the emulator reads them, and a wake-up on another core would add tens of us to the
+    // bench's setpoint-to-wire figure that a real device on a UART does not.
     let h = std::thread::Builder::new()
         .name("dxl-emulator".into())
+        .stack_size(wavecrab_rt::HOUSEKEEPING_STACK_BYTES)
         .spawn(move || {
             bus.serve(master, st);
         })

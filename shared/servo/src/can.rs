@@ -304,7 +304,7 @@ impl<T: CanTransport> Logged<T> {
         let file = std::fs::OpenOptions::new().write(true).create_new(true).open(path)?;
         let (tx, rx) = crossbeam_channel::bounded::<(u64, Direction, Frame)>(65_536);
         let iface = inner.name().to_owned();
-        let writer = std::thread::Builder::new().name("candump-log".into()).spawn(move || -> std::io::Result<()> {
+        let writer = wavecrab_rt::spawn_housekeeping("candump-log", move || -> std::io::Result<()> {
             let mut w = std::io::BufWriter::new(file);
             while let Ok((t, d, f)) = rx.recv() {
                 writeln!(w, "{}", candump_line(t, &iface, &f, d))?;
