@@ -315,21 +315,21 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
         }
     }
     assert!(ratios.contains_key("loop lateness p99, std::thread::sleep loop / bare loop"), "{ratios:?}");
-    // The coordinator beside the bare loop: --quick's eight stack runs of three groups of 1.5 s,
+    // The coordinator beside the bare loop: --quick's 48 stack runs of one group of 1.5 s,
     // judged on their range. At the default 500 Hz each group holds 750 of the bare loop's
     // periods (fewer only by the periods an overrun skipped).
     let k = "loop lateness p99, coordinator / bare loop";
     let r = &ratios[k];
-    assert_eq!(r["blocks"], 24, "{k}: {r}");
+    assert_eq!(r["blocks"], 48, "{k}: {r}");
     let bare_n = metrics["loop.bare_beside_coordinator"]["samples"].as_u64().unwrap();
-    assert!((16_200..=18_000).contains(&bare_n), "the bare loop beside the coordinator: {bare_n} periods");
+    assert!((32_400..=36_000).contains(&bare_n), "the bare loop beside the coordinator: {bare_n} periods");
     let t = targets.iter().find(|t| t["what"] == k).unwrap_or_else(|| panic!("target {k}"));
     assert_eq!(t["interval"], serde_json::json!([r["q25"], r["q75"]]), "{k}: {t}");
-    // Every message of every round arrived and was measured: --quick sends 16 groups of 1500
+    // Every message of every round arrived and was measured: --quick sends 32 groups of 1500
     // per transport and mode, and a round that lost one fails the run instead.
     for t in ["wavecrab", "iceoryx2", "uds"] {
         for m in ["event", "poll"] {
-            assert_eq!(metrics[&format!("delivery.{t}.{m}")]["samples"], 24_000, "delivery.{t}.{m}");
+            assert_eq!(metrics[&format!("delivery.{t}.{m}")]["samples"], 48_000, "delivery.{t}.{m}");
         }
     }
     // The spin margin is judged in microseconds per group, with its range.

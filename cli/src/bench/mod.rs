@@ -315,9 +315,9 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     // of each pacing in each) for the in-process loops.
     let (loop_s, compute_n) = if args.quick { (4.0, 20_000) } else { (30.0, 200_000) };
     let (blocks, block_n, loop_blocks, loop_block_s) =
-        if args.quick { (16, 1500, 24, 0.5) } else { (20, 2000, 20, 1.5) };
+        if args.quick { (32, 1500, 24, 0.5) } else { (32, 2000, 20, 1.5) };
     // The coordinator beside the bare loop: (stack runs, groups per run, s per group).
-    let (coord_runs, coord_groups, coord_group_s) = if args.quick { (8, 3, 1.5) } else { (8, 8, 3.0) };
+    let (coord_runs, coord_groups, coord_group_s) = if args.quick { (48, 1, 1.5) } else { (48, 2, 2.0) };
     let req = RtRequest {
         fifo_priority: (args.priority > 0).then_some(args.priority),
         cpu: Some(cpu),
