@@ -314,7 +314,10 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
             assert!(labels.iter().any(|l| l.starts_with(&format!("{k}: "))), "{k} in the plot: {labels:?}");
         }
     }
-    assert!(ratios.contains_key("loop lateness p99, std::thread::sleep loop / bare loop"), "{ratios:?}");
+    // The in-process loops: one group before each of the 48 stack runs, so their ratios
+    // sample the machine over the whole run.
+    let k = "loop lateness p99, std::thread::sleep loop / bare loop";
+    assert_eq!(ratios.get(k).map(|r| r["blocks"].clone()), Some(serde_json::json!(48)), "{k}: {ratios:?}");
     // The coordinator beside the bare loop: --quick's 48 stack runs of one group of 1.5 s,
     // judged on their range. At the default 500 Hz each group holds 750 of the bare loop's
     // periods (fewer only by the periods an overrun skipped).
@@ -340,6 +343,17 @@ fn bench_quick_reports_every_metric_with_samples_as_json() {
     let r = spin["interval"].as_array().unwrap();
     assert!(r[0].as_f64().unwrap() <= spin["measured"].as_f64().unwrap(), "{spin}");
     assert_eq!(spin["limit"], 60.0, "{spin}");
+    // What the spinning costs, per group beside the bare loop's lateness: a 200 us margin of
+    // a 2 ms period spins at most a tenth of the time, and less the later the timer wakes.
+    // It compares nothing, so it is not among the ratios.
+    let per_group = v["per_group"].as_object().unwrap();
+    let share = &per_group["CPU share spun by the spin-margin loop"];
+    let (lo, med, hi) =
+        (share["q25"].as_f64().unwrap(), share["median"].as_f64().unwrap(), share["q75"].as_f64().unwrap());
+    assert!(0.0 < lo && lo <= med && med <= hi && hi <= 0.1 + 1e-9, "{share}");
+    assert_eq!(share["blocks"], per_group["bare loop lateness p50 beside it, us"]["blocks"], "{per_group:?}");
+    assert!(!ratios.keys().any(|k| k.contains("CPU share")), "{ratios:?}");
+    assert!(labels.iter().any(|l| l.starts_with("per group: CPU share spun")), "the cost in the plot: {labels:?}");
 }
 
 #[test]

@@ -407,7 +407,8 @@ pub(super) fn stack_run(
 /// kernel tick, the other processes' timers) from start to end, so the runs' phases are
 /// chosen, spread evenly over the period (the coordinator's `--tick-phase-us`): run r ticks
 /// r/runs of a period into each period of the monotonic clock, and every bench measures the
-/// same phases. The runs' other figures are merged ([`StackRun::absorb`]).
+/// same phases. The runs' other figures are merged ([`StackRun::absorb`]). `before_each(r)`
+/// runs before stack run r (the bench measures its in-process loops there).
 pub(super) fn coordinator_interleaved(
     args: &BenchArgs,
     runs: usize,
@@ -415,6 +416,7 @@ pub(super) fn coordinator_interleaved(
     group_s: f64,
     cpu: usize,
     req: &RtRequest,
+    before_each: &mut dyn FnMut(usize),
 ) -> anyhow::Result<CoordinatorPairs> {
     let mut merged: Option<StackRun> = None;
     let mut per_run = Vec::new();
@@ -422,6 +424,7 @@ pub(super) fn coordinator_interleaved(
     let mut bare = Vec::new();
     let period_us = 1e6 / args.tick_hz;
     for r in 0..runs {
+        before_each(r);
         let tick_phase_us = (period_us * r as f64 / runs as f64) as u64;
         let (run, c, b) = coordinator_beside_bare(args, groups, group_s, cpu, req, tick_phase_us)?;
         per_run.push(run.coordinator.clone());
@@ -529,7 +532,13 @@ fn bare_beside(hz: f64, phase: &AtomicU64, done: &AtomicBool, req: &RtRequest, c
         first_ns += (soonest - first_ns).div_ceil(period) * period;
     }
     let mut rate = rate.starting_at(first_ns);
+    // Written through before the first period, so that no page of it is first touched (a
+    // page fault, on a VM an exit to the hypervisor) inside the loop the coordinator, locked
+    // in memory, is compared with.
     let mut out = Vec::with_capacity(capacity);
+    out.resize(capacity, (u64::MAX, u64::MAX));
+    std::hint::black_box(&mut out);
+    out.clear();
     while !done.load(Ordering::Acquire) {
         let late = rate.wait();
         out.push((rate.last_deadline_ns(), late));
@@ -605,14 +614,33 @@ pub(super) struct Loops {
     pub(super) rt: wavecrab_rt::RtReport,
 }
 
+impl Loops {
+    /// Adds the groups of a later call (the first call's real-time report is kept).
+    pub(super) fn absorb(&mut self, later: Loops) {
+        self.bare.extend(later.bare);
+        self.sleep.extend(later.sleep);
+        self.spin.extend(later.spin);
+        self.spin_share.extend(later.spin_share);
+    }
+}
+
 /// Three ways of pacing one fixed-rate loop at `hz`, interleaved period by period on one
 /// thread and one chain of absolute deadlines (same rate, priority and core): the bare
 /// `clock_nanosleep` loop, a `std::thread::sleep` loop, and `clock_nanosleep` with a spin
 /// margin of `spin_us` before the deadline. The period's pacing goes A B C C B A ..., so
 /// whatever a shared machine does (another tenant, a timer storm, frequency) hits the three
-/// alike within milliseconds. `groups` groups, each of `group_s` seconds of every pacing,
-/// group g with its deadlines g/groups of a period into each period of the monotonic clock.
-pub(super) fn interleaved_loops(hz: f64, groups: usize, group_s: f64, spin_us: u64, req: &RtRequest) -> Loops {
+/// alike within milliseconds. Groups `groups` of `of`, each of `group_s` seconds of every
+/// pacing, group g with its deadlines g/of of a period into each period of the monotonic
+/// clock. A run measures its groups a few at a time between its stack runs
+/// ([`coordinator_interleaved`]), so that they sample the machine over the whole run.
+pub(super) fn interleaved_loops(
+    hz: f64,
+    groups: std::ops::Range<usize>,
+    of: usize,
+    group_s: f64,
+    spin_us: u64,
+    req: &RtRequest,
+) -> Loops {
     let req = *req;
     std::thread::scope(|s| {
         s.spawn(move || {
@@ -624,12 +652,12 @@ pub(super) fn interleaved_loops(hz: f64, groups: usize, group_s: f64, spin_us: u
             const ORDER: [Pacing; 6] =
                 [Pacing::Bare, Pacing::Sleep, Pacing::Spin, Pacing::Spin, Pacing::Sleep, Pacing::Bare];
             let mut next_ns = now_ns() + period_ns;
-            for g in 0..groups {
+            for g in groups {
                 // Each group at its own phase to the monotonic clock, spread evenly over the
                 // period: the loops' lateness depends on where their deadlines fall against
                 // the machine's periodic work (the kernel's tick), which a free-running start
                 // would leave to chance.
-                let phase_ns = period_ns * g as u64 / groups.max(1) as u64;
+                let phase_ns = period_ns * g as u64 / of.max(1) as u64;
                 next_ns = wavecrab_rt::next_at_phase_ns(next_ns.max(now_ns() + period_ns), period_ns, phase_ns);
                 let (mut bare, mut sleep, mut spin) = (histogram(), histogram(), histogram());
                 let mut spun_ns = 0;
@@ -736,7 +764,8 @@ mod tests {
     fn the_interleaved_loops_give_every_pacing_the_same_periods_in_every_group() {
         let req = RtRequest { fifo_priority: None, cpu: None, lock_memory: false, prefault_stack_bytes: 0 };
         // 1 kHz, 3 groups of 20 ms of each pacing: 20 periods each per group.
-        let l = interleaved_loops(1000.0, 3, 0.02, 200, &req);
+        let mut l = interleaved_loops(1000.0, 0..1, 3, 0.02, 200, &req);
+        l.absorb(interleaved_loops(1000.0, 1..3, 3, 0.02, 200, &req));
         assert_eq!((l.bare.len(), l.sleep.len(), l.spin.len(), l.spin_share.len()), (3, 3, 3, 3));
         for g in 0..3 {
             assert_eq!((l.bare[g].len(), l.sleep[g].len(), l.spin[g].len()), (20, 20, 20), "group {g}");

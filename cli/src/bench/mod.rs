@@ -268,6 +268,10 @@ pub struct Results {
     pub metrics: BTreeMap<String, Stats>,
     /// Ratios between measurements over interleaved blocks, by name.
     pub ratios: BTreeMap<String, Spread>,
+    /// Figures measured per group that compare nothing (a cost, and what it follows): their
+    /// median and interquartile range over the groups, by name. They follow the machine
+    /// (its timer's lateness) from run to run, so they are read beside the ratios, not as one.
+    pub per_group: BTreeMap<String, Spread>,
     /// Per process of the stack run.
     pub processes: BTreeMap<String, ProcessFigures>,
     /// The targets of the project and how this run did.
@@ -314,10 +318,12 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     // Interleaved groups: (groups, messages per transport in each) for delivery, (groups, s
     // of each pacing in each) for the in-process loops.
     let (loop_s, compute_n) = if args.quick { (4.0, 20_000) } else { (30.0, 200_000) };
-    let (blocks, block_n, loop_blocks, loop_block_s) =
-        if args.quick { (32, 1500, 24, 0.5) } else { (32, 2000, 20, 1.5) };
+    // The in-process loops' groups are measured one before each stack run of the
+    // coordinator, so that their ratios sample the machine over minutes, not one stretch.
+    let (blocks, block_n, loop_block_s) = if args.quick { (32, 1500, 0.5) } else { (32, 2000, 1.0) };
     // The coordinator beside the bare loop: (stack runs, groups per run, s per group).
     let (coord_runs, coord_groups, coord_group_s) = if args.quick { (48, 1, 1.5) } else { (48, 2, 2.0) };
+    let loop_blocks = coord_runs;
     let req = RtRequest {
         fifo_priority: (args.priority > 0).then_some(args.priority),
         cpu: Some(cpu),
@@ -330,10 +336,22 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     eprintln!("wavecrab bench: engine tick ({compute_n} ticks)");
     metrics.insert("compute.engine_tick".to_owned(), Stats::of(&engine_tick(compute_n)));
     eprintln!(
-        "wavecrab bench: bare clock_nanosleep, std::thread::sleep and a {SPIN_US} us spin margin, interleaved period by period, {loop_blocks} groups of {loop_block_s} s each at {} Hz on CPU {cpu}",
+        "wavecrab bench: bare clock_nanosleep, std::thread::sleep and a {SPIN_US} us spin margin, interleaved period by period, {loop_blocks} groups of {loop_block_s} s each at {} Hz on CPU {cpu}, one before each stack run below",
         args.tick_hz
     );
-    let loops = interleaved_loops(args.tick_hz, loop_blocks, loop_block_s, SPIN_US, &req);
+    eprintln!(
+        "wavecrab bench: the coordinator's loop with the stack beside the bare loop, half a period apart, {coord_runs} stack runs of {coord_groups} groups of {coord_group_s} s"
+    );
+    let mut loops: Option<measure::Loops> = None;
+    let mut loop_group = |r: usize| {
+        let got = interleaved_loops(args.tick_hz, r..r + 1, loop_blocks, loop_block_s, SPIN_US, &req);
+        match &mut loops {
+            Some(l) => l.absorb(got),
+            None => loops = Some(got),
+        }
+    };
+    let pairs = coordinator_interleaved(args, coord_runs, coord_groups, coord_group_s, cpu, &req, &mut loop_group)?;
+    let loops = loops.context("no loop group")?;
     let rt = loops.rt.clone();
     metrics.insert("loop.bare".to_owned(), Stats::of(&merged(&loops.bare)));
     metrics.insert("loop.sleep".to_owned(), Stats::of(&merged(&loops.sleep)));
@@ -347,13 +365,16 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
     // loop's tens of microseconds is the clock's granularity; it is judged in microseconds,
     // per group, against the 60 us target.
     let spin_p99_us: Vec<f64> = loops.spin.iter().map(|h| h.value_at_quantile(0.99) as f64 / 1e3).collect();
+    // What the spinning costs is what the timer's wake-up leaves of the margin: the bare
+    // loop's lateness of the same groups is printed beside it.
+    let mut per_group = BTreeMap::new();
     if let Some(sp) = Spread::of(&loops.spin_share) {
-        ratios.insert("CPU share spun by the spin-margin loop".to_owned(), sp);
+        per_group.insert("CPU share spun by the spin-margin loop".to_owned(), sp);
     }
-    eprintln!(
-        "wavecrab bench: the coordinator's loop with the stack beside the bare loop, half a period apart, {coord_runs} stack runs of {coord_groups} groups of {coord_group_s} s"
-    );
-    let pairs = coordinator_interleaved(args, coord_runs, coord_groups, coord_group_s, cpu, &req)?;
+    let bare_p50_us: Vec<f64> = loops.bare.iter().map(|h| h.value_at_quantile(0.5) as f64 / 1e3).collect();
+    if let Some(sp) = Spread::of(&bare_p50_us) {
+        per_group.insert("bare loop lateness p50 beside it, us".to_owned(), sp);
+    }
     metrics.insert("loop.bare_beside_coordinator".to_owned(), Stats::of(&merged(&pairs.bare)));
     for (q, name) in [(0.5, "p50"), (0.99, "p99")] {
         if let Some(sp) = quantile_ratios(&pairs.coordinator, &pairs.bare, q) {
@@ -492,6 +513,7 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         steal_share: measure::steal_share(steal_start, measure::steal_ticks()),
         metrics,
         ratios,
+        per_group,
         processes: stack.processes,
         targets,
         soak: Vec::new(),
@@ -547,6 +569,7 @@ fn soak(args: &BenchArgs, minutes: f64) -> anyhow::Result<Results> {
         steal_share: measure::steal_share(steal_start, measure::steal_ticks()),
         metrics,
         ratios: BTreeMap::new(),
+        per_group: BTreeMap::new(),
         processes: run.processes,
         targets,
         soak: run.soak,

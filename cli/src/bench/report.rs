@@ -73,6 +73,12 @@ pub fn table(r: &Results) -> String {
             let _ = writeln!(s, "  {:<66} {:>7.3} [{:.3}, {:.3}] n={}", k, v.median, v.q25, v.q75, v.blocks);
         }
     }
+    if !r.per_group.is_empty() {
+        let _ = writeln!(s, "per group, not comparisons (median [interquartile range], groups):");
+        for (k, v) in &r.per_group {
+            let _ = writeln!(s, "  {:<66} {:>7.3} [{:.3}, {:.3}] n={}", k, v.median, v.q25, v.q75, v.blocks);
+        }
+    }
     let _ = writeln!(s, "targets:");
     for t in &r.targets {
         let interval = match t.interval {
@@ -174,6 +180,11 @@ where
         let y = y0 + (y1 - y0) * (i as f64 + 0.5) / n;
         let text = format!("{k}: {:.2} [{:.2}, {:.2}]", s.median, s.q25, s.q75);
         labels.draw(&Text::new(text, (8, y as i32 - 6), ("sans-serif", 11)))?;
+    }
+    // The figures per group that compare nothing, below the names.
+    for (i, (k, s)) in r.per_group.iter().take(2).enumerate() {
+        let text = format!("per group: {k}: {:.3} [{:.3}, {:.3}]", s.median, s.q25, s.q75);
+        labels.draw(&Text::new(text, (8, (y1 + 8.0 + 14.0 * i as f64) as i32), ("sans-serif", 11)))?;
     }
     Ok(())
 }
