@@ -23,6 +23,15 @@ fn with_faults(name: &str, extra: &str) -> PathBuf {
     p
 }
 
+/// One `[[emulator.fault]]` table: `kind` on `device` of `bus`, from its exchange `after`
+/// on, `count` times (`None`: every time after), with the fault's own `keys` (TOML lines).
+fn fault(bus: &str, device: u8, kind: &str, keys: &str, after: u64, count: Option<u32>) -> String {
+    let count = count.map(|c| format!("count = {c}\n")).unwrap_or_default();
+    format!(
+        "[[emulator.fault]]\nbus = \"{bus}\"\ndevice = {device}\nkind = \"{kind}\"\n{keys}after = {after}\n{count}\n"
+    )
+}
+
 /// `wavecrab run --lockstep` on the O-type scenario with the bridge on `hw`'s emulated buses.
 fn run(hw: &Path, instance: &str) -> (Output, Option<Value>) {
     let json = tmp(&format!("{instance}.json"));
@@ -69,21 +78,7 @@ fn dynamixel_servos_on_a_pty_walk_o_type_with_the_fake_controls_and_count_bad_re
     // limit of five failed cycles in a row: each is counted, retried, and changes nothing.
     let hw = with_faults(
         "rimho-dynamixel",
-        r#"
-[[emulator.fault]]
-bus = "rs485"
-device = 5
-kind = "corrupt-crc"
-after = 3000
-count = 3
-
-[[emulator.fault]]
-bus = "rs485"
-device = 9
-kind = "drop-reply"
-after = 20000
-count = 2
-"#,
+        &(fault("rs485", 5, "corrupt-crc", "", 3000, Some(3)) + &fault("rs485", 9, "drop-reply", "", 20_000, Some(2))),
     );
     let (o, v) = run(&hw, &inst("t-dxl"));
     let b = walks_like_the_fake(&o, &v, "dynamixel");
@@ -96,16 +91,7 @@ count = 2
 
 #[test]
 fn a_dynamixel_servo_that_keeps_failing_ends_in_safe_hold_and_is_named() {
-    let hw = with_faults(
-        "rimho-dynamixel",
-        r#"
-[[emulator.fault]]
-bus = "rs485"
-device = 7
-kind = "corrupt-crc"
-after = 2000
-"#,
-    );
+    let hw = with_faults("rimho-dynamixel", &fault("rs485", 7, "corrupt-crc", "", 2000, None));
     let instance = inst("t-dxl-hold");
     let (o, v) = run(&hw, &instance);
     let log = stderr(&o);
@@ -140,18 +126,7 @@ after = 2000
 fn cia_402_drives_on_can_walk_o_type_and_a_drive_fault_is_recovered() {
     // Drive 2 on can0 (leg 1's hip, in support at that time) faults with an over-current
     // EMCY; the bridge resets it and enables it again within a few cycles.
-    let hw = with_faults(
-        "revolute-canopen",
-        r#"
-[[emulator.fault]]
-bus = "can0"
-device = 2
-kind = "drive-fault"
-emcy-code = 0x2310
-after = 20000
-count = 1
-"#,
-    );
+    let hw = with_faults("revolute-canopen", &fault("can0", 2, "drive-fault", "emcy-code = 0x2310\n", 20_000, Some(1)));
     let (o, v) = run(&hw, &inst("t-cia402"));
     let b = walks_like_the_fake(&o, &v, "canopen");
     assert_eq!(b["bus_errors"], 1, "the fault, counted once: {b}");

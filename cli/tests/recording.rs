@@ -8,7 +8,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{inst, pid_of, scenario, tmp, wait_for_stack, wavecrab};
+use common::{inst, pid_of, run_flat, scenario, tmp, wait_for_stack, wavecrab};
 
 /// A lockstep run of `name` for `duration_s` of gait time, recorded.
 fn record(name: &str, duration_s: &str, instance: &str) -> PathBuf {
@@ -28,17 +28,24 @@ fn text(out: &std::process::Output) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr)
 }
 
+/// What `tests/python/SCRIPT` says of `file` (JSON); it fails the test unless `reader` (a
+/// package of `tests/python/requirements.txt`) read the file.
+fn python_reads(script: &str, file: &Path, reader: &str) -> Value {
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python").join(script);
+    let out = Command::new("python3").arg(&script).arg(file).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{reader} (tests/python/requirements.txt) must read {}: {}",
+        file.display(),
+        text(&out)
+    );
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
 #[test]
 fn the_mcap_python_package_reads_and_validates_every_message() {
     let rec = record("flat", "6", &inst("r-py"));
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python/check_mcap.py");
-    let out = Command::new("python3").arg(&script).arg(&rec).output().unwrap();
-    assert!(
-        out.status.success(),
-        "the mcap package (tests/python/requirements.txt) must read the file: {}",
-        text(&out)
-    );
-    let theirs: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let theirs = python_reads("check_mcap.py", &rec, "the mcap package");
     let ours = wavecrab_recording::read(&rec).unwrap();
     assert_eq!(theirs["messages"].as_u64().unwrap(), ours.messages.len() as u64);
     for topic in ["header", "setpoints", "feedback", "contacts", "gait_events", "health", "config", "logger_drops"] {
@@ -57,14 +64,7 @@ fn an_o_type_recording_exported_for_foxglove_holds_the_scene_with_foxgloves_sche
     // Never over an existing file.
     let again = wavecrab().args(["log", "export", "--foxglove", "--out"]).arg(&fox).arg(&rec).output().unwrap();
     assert_eq!(again.status.code(), Some(2), "{}", text(&again));
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/python/check_foxglove.py");
-    let out = Command::new("python3").arg(&script).arg(&fox).output().unwrap();
-    assert!(
-        out.status.success(),
-        "Foxglove's own SceneUpdate (tests/python/requirements.txt) must read it: {}",
-        text(&out)
-    );
-    let v: Value = serde_json::from_slice(&out.stdout).unwrap();
+    let v = python_reads("check_foxglove.py", &fox, "Foxglove's own SceneUpdate");
     // One scene per 40 ms of gait time, with the scenario's four legs, and a transform each.
     let ticks = wavecrab_recording::read(&rec).unwrap().of("setpoints").count() as f64;
     let expected = ticks * 0.002 / 0.04;
@@ -271,11 +271,7 @@ struct KilledRun {
 /// `after`, and waits for the front door to exit.
 fn kill_during_run(name: &str, rec: &Path, binary: &str, after: Duration) -> KilledRun {
     let instance = &inst(name);
-    let mut child = wavecrab()
-        .args(["run", "--no-rt", "--instance", instance, "--record"])
-        .arg(rec)
-        .arg("--scenario")
-        .arg(scenario("flat"))
+    let mut child = run_flat(&["--no-rt", "--instance", instance], rec)
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()

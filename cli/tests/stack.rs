@@ -579,13 +579,7 @@ fn an_existing_recording_is_never_overwritten() {
 fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     let _turn = paced();
     let instance = &inst("t-kill");
-    let mut child = wavecrab()
-        .args(["run", "--no-rt", "--instance", instance, "--record"])
-        .arg(tmp("t-kill-1.mcap"))
-        .arg("--scenario")
-        .arg(scenario("flat"))
-        .spawn()
-        .unwrap();
+    let mut child = run_flat(&["--no-rt", "--instance", instance], &tmp("t-kill-1.mcap")).spawn().unwrap();
     wait_for_stack(instance);
     // kill -9 the front door and every process of the stack.
     // SAFETY: kill() with our child's pid and a valid signal.
@@ -605,11 +599,7 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     drop(turn);
     let _turn = paced();
     // SIGTERM to a running stack: everything exits and nothing is left.
-    let child = wavecrab()
-        .args(["run", "--no-rt", "--instance", instance, "--record"])
-        .arg(tmp("t-kill-3.mcap"))
-        .arg("--scenario")
-        .arg(scenario("flat"))
+    let child = run_flat(&["--no-rt", "--instance", instance], &tmp("t-kill-3.mcap"))
         .stdout(std::process::Stdio::piped())
         .spawn()
         .unwrap();
@@ -636,11 +626,7 @@ fn top_tick(screen: &str) -> Option<u64> {
 fn top_shows_a_running_stack_in_a_terminal_and_updates() {
     let _turn = paced();
     let instance = &inst("t-top");
-    let mut child = wavecrab()
-        .args(["run", "--no-rt", "--instance", instance, "--record"])
-        .arg(tmp("t-top.mcap"))
-        .arg("--scenario")
-        .arg(scenario("flat"))
+    let mut child = run_flat(&["--no-rt", "--instance", instance], &tmp("t-top.mcap"))
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null())
         .spawn()

@@ -4,15 +4,12 @@ use std::process::Command;
 
 #[test]
 fn a_malformed_scenario_exits_2_naming_file_line_and_key() {
-    let dir = wavecrab_testkit::scratch();
-    let bad = wavecrab_testkit::write(dir.path(), "bad.toml", "[gait]\nspeed-mm-s = -3\n");
-    let out = Command::new(env!("CARGO_BIN_EXE_wavecrab-coordinator"))
-        .args(["--instance", "coord-input-test", "--scenario"])
-        .arg(&bad)
-        .output()
-        .unwrap();
-    let at = format!("{}:2:14: gait.speed-mm-s", bad.display());
-    wavecrab_testkit::assert_refused(&out, &at, "coord-input-test");
+    wavecrab_testkit::assert_scenario_refused(
+        env!("CARGO_BIN_EXE_wavecrab-coordinator"),
+        "coord-input-test",
+        "[gait]\nspeed-mm-s = -3\n",
+        "2:14: gait.speed-mm-s",
+    );
 }
 
 #[test]

@@ -17,6 +17,16 @@ fn setpoints(tick: u64) -> Setpoints {
     Setpoints { tick, t_s: tick as f64 * 0.002, lsm_mm: 12.5 + tick as f64 * 1e-3, ..Setpoints::default() }
 }
 
+/// Writes the setpoints of `ticks` (each stamped with its tick) as one chunk and flushes it:
+/// the file's length after the flush.
+fn chunk(w: &mut Writer, ticks: std::ops::RangeInclusive<u64>, p: &std::path::Path) -> u64 {
+    for t in ticks {
+        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
+    }
+    w.flush().unwrap();
+    std::fs::metadata(p).unwrap().len()
+}
+
 #[test]
 fn messages_round_trip_exactly_with_header_and_schema() {
     let dir = wavecrab_testkit::scratch();
@@ -51,15 +61,8 @@ fn a_truncated_file_gives_back_every_flushed_chunk() {
     let dir = wavecrab_testkit::scratch();
     let p = tmp(&dir, "cut.mcap");
     let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
-    for t in 1..=50 {
-        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
-    }
-    w.flush().unwrap();
-    let flushed = std::fs::metadata(&p).unwrap().len();
-    for t in 51..=80 {
-        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
-    }
-    w.flush().unwrap();
+    let flushed = chunk(&mut w, 1..=50, &p);
+    chunk(&mut w, 51..=80, &p);
     // A crash part-way through the second chunk: the file ends inside it.
     std::mem::forget(w);
     let full = std::fs::read(&p).unwrap();
@@ -81,16 +84,8 @@ fn a_corrupted_chunk_is_found_by_its_checksum_and_nothing_after_it_is_read() {
     let dir = wavecrab_testkit::scratch();
     let p = tmp(&dir, "bad.mcap");
     let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
-    for t in 1..=50 {
-        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
-    }
-    w.flush().unwrap();
-    let first = std::fs::metadata(&p).unwrap().len() as usize;
-    for t in 51..=100 {
-        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
-    }
-    w.flush().unwrap();
-    let second = std::fs::metadata(&p).unwrap().len() as usize;
+    let first = chunk(&mut w, 1..=50, &p) as usize;
+    let second = chunk(&mut w, 51..=100, &p) as usize;
     w.finish().unwrap();
     let good = read(&p).unwrap();
     let (mut detected, mut same, mut altered) = (0, 0, 0);
@@ -124,10 +119,7 @@ fn with_fsync_every_flushed_message_is_in_the_file_while_the_writer_lives() {
     let p = tmp(&dir, "synced.mcap");
     let mut w = Writer::create(&p, header(), Rotation::default()).unwrap();
     w.fsync_every_flush(true).unwrap();
-    for t in 1..=30 {
-        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
-    }
-    w.flush().unwrap();
+    chunk(&mut w, 1..=30, &p);
     // Read while the writer is still open (as after a power loss, nothing was finished).
     let r = read(&p).unwrap();
     assert!(r.truncated.is_some());
@@ -145,11 +137,8 @@ fn rotation_starts_self_contained_parts() {
             .unwrap();
     // A channel declared up front and never written is in every part too.
     w.declare::<Setpoints>("quiet").unwrap();
-    for t in 1..=60 {
-        w.write("setpoints", Some(t), t, t, &setpoints(t)).unwrap();
-        if t % 10 == 0 {
-            w.flush().unwrap();
-        }
+    for c in 0..6 {
+        chunk(&mut w, c * 10 + 1..=c * 10 + 10, &p);
     }
     let files = w.finish().unwrap();
     assert!(files.len() > 1, "{files:?}");

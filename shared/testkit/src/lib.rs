@@ -40,6 +40,20 @@ pub fn assert_refused(out: &Output, at: &str, instance: &str) {
     assert!(wavecrab_messages::ipc::nodes_of(instance).is_empty(), "a refused start opened IPC nodes of `{instance}`");
 }
 
+/// Starts `bin --instance INSTANCE --scenario FILE` on a scenario file holding `text` and
+/// asserts it was refused ([`assert_refused`]) with an error naming `FILE:` then `at`
+/// (`LINE:COL: table.key`).
+pub fn assert_scenario_refused(bin: &str, instance: &str, text: &str, at: &str) {
+    let dir = scratch();
+    let bad = write(dir.path(), "bad.toml", text);
+    let out = std::process::Command::new(bin)
+        .args(["--instance", instance, "--scenario"])
+        .arg(&bad)
+        .output()
+        .unwrap_or_else(|e| panic!("{bin}: {e}"));
+    assert_refused(&out, &format!("{}:{at}", bad.display()), instance);
+}
+
 /// What is wrong with an SVG plot's text, one line per problem: two text boxes that overlap,
 /// and a box that leaves the canvas. A box is estimated from the element's position, anchor,
 /// `dy`, font size and rotation, at 0.55 em a character and 0.9 em high (a sans-serif font's
