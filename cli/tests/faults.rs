@@ -900,10 +900,12 @@ fn a_bouncing_sensor_changes_nothing_and_a_stuck_one_is_found_and_worked_around(
 /// A coordinator of this test's own that stands in the Section 7 initial pose: each
 /// [`Stand::send`] publishes the setpoints of one tick (500 Hz gait time).
 struct Stand {
-    stack: Stack,
     publisher: wavecrab_messages::ipc::Pub<Setpoints>,
     pose: Vec<wavecrab_gait::Vec3>,
     run_id: u64,
+    /// After the port: fields drop in order, and a node dropped before its ports leaves
+    /// its directory under the iceoryx2 root.
+    stack: Stack,
 }
 
 impl Stand {

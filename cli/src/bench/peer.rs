@@ -268,19 +268,20 @@ fn raw_services(
 pub enum Sender {
     /// wavecrab's IPC layer.
     Wavecrab {
-        /// Keeps the node alive.
-        _stack: Stack,
         /// The publisher.
         publisher: wavecrab_messages::ipc::Pub<Setpoints>,
+        /// Keeps the node alive; dropped after the port (fields drop in order: a node
+        /// dropped before its ports leaves its directory under the iceoryx2 root).
+        _stack: Stack,
     },
     /// iceoryx2 directly.
     Raw {
-        /// Keeps the node alive.
-        _node: Node<ipc::Service>,
         /// The publisher.
         publisher: RawPub,
         /// Its wake-up.
         notifier: iceoryx2::port::notifier::Notifier<ipc::Service>,
+        /// Keeps the node alive; dropped after the ports, as above.
+        _node: Node<ipc::Service>,
     },
     /// A Unix datagram socket.
     Uds(UnixDatagram, PathBuf),
@@ -332,8 +333,10 @@ impl Sender {
 
 /// The receiving end of one transport.
 enum Receiver {
-    Wavecrab { _stack: Stack, sub: wavecrab_messages::ipc::Sub<Setpoints> },
-    Raw { _node: Node<ipc::Service>, sub: RawSub, listener: Option<iceoryx2::port::listener::Listener<ipc::Service>> },
+    // The node last: fields drop in order, and a node dropped before its ports leaves its
+    // directory under the iceoryx2 root.
+    Wavecrab { sub: wavecrab_messages::ipc::Sub<Setpoints>, _stack: Stack },
+    Raw { sub: RawSub, listener: Option<iceoryx2::port::listener::Listener<ipc::Service>>, _node: Node<ipc::Service> },
     Uds(UnixDatagram, PathBuf),
 }
 
