@@ -631,7 +631,7 @@ impl Loops {
 /// whatever a shared machine does (another tenant, a timer storm, frequency) hits the three
 /// alike within milliseconds. Groups `groups` of `of`, each of `group_s` seconds of every
 /// pacing, group g with its deadlines g/of of a period into each period of the monotonic
-/// clock. A run measures its groups a few at a time between its stack runs
+/// clock. A run measures its groups one at a time between its stack runs
 /// ([`coordinator_interleaved`]), so that they sample the machine over the whole run.
 pub(super) fn interleaved_loops(
     hz: f64,

@@ -315,8 +315,8 @@ pub fn run(args: &BenchArgs) -> anyhow::Result<Results> {
         bail!("--cpu {cpu}: this machine has {cores} CPUs");
     }
     let send_cpu = if cores > 1 { (cpu + cores - 1) % cores } else { 0 };
-    // Interleaved groups: (groups, messages per transport in each) for delivery, (groups, s
-    // of each pacing in each) for the in-process loops.
+    // Interleaved groups: (groups, messages per transport in each) for delivery, and the s
+    // of each pacing in each of the in-process loops' groups (one per stack run, below).
     let (loop_s, compute_n) = if args.quick { (4.0, 20_000) } else { (30.0, 200_000) };
     // The in-process loops' groups are measured one before each stack run of the
     // coordinator, so that their ratios sample the machine over minutes, not one stretch.
