@@ -63,9 +63,6 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     if !(args.tracking_mm.is_finite() && args.tracking_mm >= 0.0) {
         return wavecrab_service::usage(format!("--tracking-mm must be 0 (off) or positive, got {}", args.tracking_mm));
     }
-    if let Some(code) = wavecrab_service::validated("contact-monitor") {
-        return Ok(code);
-    }
     let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "contact-monitor")?;
     let feedback_sub = stack.subscriber::<Feedback>(Topic::Feedback)?;
     let setpoints_sub = stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?;

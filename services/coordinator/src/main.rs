@@ -145,9 +145,6 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             args.tick_hz * args.time_scale
         ));
     }
-    if let Some(code) = wavecrab_service::validated("coordinator") {
-        return Ok(code);
-    }
     let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "coordinator")?;
     let setpoints_pub = stack.publisher::<Setpoints>(Topic::Setpoints)?;
     let events_pub = stack.publisher::<GaitEvent>(Topic::GaitEvents)?;

@@ -245,9 +245,6 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
     if record != args.record {
         tracing::info!("{} exists: recording to {} instead", args.record.display(), record.display());
     }
-    if let Some(code) = wavecrab_service::validated("logger") {
-        return Ok(code);
-    }
     let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "logger")?;
     let setpoints = stack.subscriber::<Setpoints>(Topic::Setpoints)?;
     let feedback = stack.polled_subscriber::<Feedback>(Topic::Feedback)?;

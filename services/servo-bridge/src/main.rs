@@ -238,9 +238,6 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
             }
         }
     };
-    if let Some(code) = wavecrab_service::validated("servo-bridge") {
-        return Ok(code);
-    }
     let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "servo-bridge")?;
     let setpoints_sub = if args.busy_poll {
         stack.polled_subscriber::<Setpoints>(Topic::Setpoints)?

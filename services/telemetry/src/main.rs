@@ -180,9 +180,6 @@ fn run(args: Args) -> anyhow::Result<ExitCode> {
         Ok(s) => s,
         Err(e) => return wavecrab_service::usage(e),
     };
-    if let Some(code) = wavecrab_service::validated("telemetry") {
-        return Ok(code);
-    }
     let geometry = Geometry::of(&scenario.params);
     let wavecrab_service::Started { stop, stack } = wavecrab_service::open(&args.common.instance, "telemetry")?;
     let setpoints = stack.observer::<Setpoints>(Topic::Setpoints)?;

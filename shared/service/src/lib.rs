@@ -74,8 +74,10 @@ pub struct Started {
 }
 
 /// Sets up the termination flag and opens process `name`'s IPC node of `instance`. Under
-/// `--check-config` this is never reached: a service calls [`validated`] first (and the
-/// process exits here if it did not, before anything is opened).
+/// `--check-config` the process instead prints `name: configuration ok` and exits 0 here,
+/// before any IPC is opened: a service calls this once every check of its start has run.
+/// (A service that opens something else first, as the servo bridge opens its buses, calls
+/// [`validated`] before that.)
 pub fn open(instance: &str, name: &str) -> anyhow::Result<Started> {
     if let Some(code) = validated(name) {
         std::process::exit(if code == ExitCode::SUCCESS { 0 } else { 1 });
