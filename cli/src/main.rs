@@ -224,36 +224,12 @@ fn main() -> ExitCode {
                 ExitCode::FAILURE
             }
         },
-        Command::Bench(args) => match bench::command(&args) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("wavecrab bench: {e:#}");
-                ExitCode::FAILURE
-            }
-        },
+        Command::Bench(args) => done("bench", bench::command(&args)),
         Command::BenchPeer { transport, mode, instance, cpu, priority } => {
-            match bench::peer::run(&transport, &mode, &instance, cpu, priority) {
-                Ok(()) => ExitCode::SUCCESS,
-                Err(e) => {
-                    eprintln!("wavecrab bench-peer: {e:#}");
-                    ExitCode::FAILURE
-                }
-            }
+            done("bench-peer", bench::peer::run(&transport, &mode, &instance, cpu, priority))
         }
-        Command::BenchSender(d) => match bench::peer::run_sender(&d) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("wavecrab bench-sender: {e:#}");
-                ExitCode::FAILURE
-            }
-        },
-        Command::Top(args) => match top::run(&args) {
-            Ok(()) => ExitCode::SUCCESS,
-            Err(e) => {
-                eprintln!("wavecrab top: {e:#}");
-                ExitCode::FAILURE
-            }
-        },
+        Command::BenchSender(d) => done("bench-sender", bench::peer::run_sender(&d)),
+        Command::Top(args) => done("top", top::run(&args)),
         Command::Log { what } => {
             let r = match what {
                 Log::Info { file: Some(file), json } => log::info_command(&file, json.as_deref()).map(|_| true),
@@ -348,6 +324,27 @@ fn main() -> ExitCode {
     }
 }
 
+/// A command's exit: success, or its error under the command's name and failure.
+fn done(command: &str, r: anyhow::Result<()>) -> ExitCode {
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("wavecrab {command}: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Prints a command's human-readable text: on standard output, or on standard error when
+/// `json` is `-` (standard output then holds the JSON).
+pub(crate) fn print_human(json: Option<&str>, text: &str) {
+    if json == Some("-") {
+        eprint!("{text}");
+    } else {
+        print!("{text}");
+    }
+}
+
 /// Writes `value` as pretty JSON to the file `dest`, or to standard output for `-`.
 pub(crate) fn write_json(dest: &str, value: &impl serde::Serialize) -> anyhow::Result<()> {
     let json = serde_json::to_string_pretty(value).context("encoding JSON")?;
@@ -407,12 +404,7 @@ fn sim(
     let debounce = run::checked_debounce(debounce).map_err(SimError::Input)?;
     let report = run(&scenario, RunOptions { tick_hz, cycles, debounce });
     let to_stdout = json.as_deref() == Some("-");
-    let summary = human_summary(&report);
-    if to_stdout {
-        eprint!("{summary}");
-    } else {
-        print!("{summary}");
-    }
+    print_human(json.as_deref(), &human_summary(&report));
     // Every file written is named (on standard error when standard output holds the JSON).
     let say = |what: &str, path: &std::path::Path| {
         if to_stdout {

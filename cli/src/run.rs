@@ -710,12 +710,7 @@ pub fn run(args: RunArgs) -> anyhow::Result<ExitCode> {
         ));
     }
     human.push_str(&format!("  recording: {record_s}\n"));
-    let to_stdout = args.json.as_deref() == Some("-");
-    if to_stdout {
-        eprint!("{human}");
-    } else {
-        print!("{human}");
-    }
+    crate::print_human(args.json.as_deref(), &human);
     if let Some(dest) = &args.json {
         crate::write_json(dest, &summary)?;
     }

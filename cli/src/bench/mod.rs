@@ -588,13 +588,7 @@ pub fn command(args: &BenchArgs) -> anyhow::Result<()> {
         Some(m) => soak(args, m)?,
         None => run(args)?,
     };
-    let text = table(&r);
-    let json_stdout = args.json.as_deref() == Some("-");
-    if json_stdout {
-        eprint!("{text}");
-    } else {
-        print!("{text}");
-    }
+    crate::print_human(args.json.as_deref(), &table(&r));
     if let Some(dest) = &args.json {
         crate::write_json(dest, &r)?;
     }
