@@ -16,7 +16,7 @@ use anyhow::Context;
 use plotters::prelude::*;
 use wavecrab_messages::{contact_kind, ContactBatch, EventCode, Feedback, GaitEvent, Setpoints};
 use wavecrab_recording::{read, Recording};
-use wavecrab_sim::plot::layout::{self, Mark, Placer, Rect, LEGEND_W};
+use wavecrab_sim::plot::layout::{self, Frame, Mark, Placer, Rect, LEGEND_W};
 use wavecrab_sim::runner::{build_report, End};
 use wavecrab_sim::Scenario;
 
@@ -67,54 +67,6 @@ fn range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
 type Res<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
 
 /// The x and y ranges of a chart.
-type Ranges = ((f64, f64), (f64, f64));
-
-/// A chart's caption and label areas: one layout for the chart and for its dry run.
-#[derive(Clone, Copy)]
-struct Frame<'a> {
-    caption: &'a str,
-    caption_px: u32,
-    x_label_px: u32,
-    y_label_px: u32,
-}
-
-type Chart<'b, DB> =
-    ChartContext<'b, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
-
-impl Frame<'_> {
-    /// The chart of ranges `x`, `y` on `area`.
-    fn build<'b, DB: DrawingBackend>(
-        &self,
-        area: &'b DrawingArea<DB, plotters::coord::Shift>,
-        x: (f64, f64),
-        y: (f64, f64),
-    ) -> Result<Chart<'b, DB>, DrawingAreaErrorKind<DB::ErrorType>> {
-        ChartBuilder::on(area)
-            .caption(self.caption, ("sans-serif", self.caption_px))
-            .margin(10)
-            .x_label_area_size(self.x_label_px)
-            .y_label_area_size(self.y_label_px)
-            .build_cartesian_2d(x.0..x.1, y.0..y.1)
-    }
-
-    /// Ranges `x`, `y` widened to equal axes (a top view keeps the true shape) on an area of
-    /// `area_px` pixels: the plotting area's size comes from a dry run of the same layout.
-    fn equal_axes<E: std::error::Error + Send + Sync>(
-        &self,
-        area_px: (u32, u32),
-        x: (f64, f64),
-        y: (f64, f64),
-    ) -> Result<Ranges, DrawingAreaErrorKind<E>> {
-        let mut dry = String::new();
-        let px = {
-            let scratch = SVGBackend::with_string(&mut dry, area_px).into_drawing_area();
-            let probe = self.build(&scratch, x, y).map_err(|_| DrawingAreaErrorKind::LayoutError)?;
-            probe.plotting_area().dim_in_pixel()
-        };
-        Ok(layout::equal_scale(x, y, px))
-    }
-}
-
 fn adaptation(e: &GaitEvent) -> Option<(&'static str, RGBColor)> {
     match e.kind {
         k if k == EventCode::HollowControl as u8 => Some(("hollow", GREEN)),
@@ -136,12 +88,13 @@ fn lsm<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &D
     let lo = lo.min(0.0);
     // A band above the curve for the adaptations' labels, so that none sits on the data.
     let top = hi + (hi - lo) * 0.6;
-    let mut c = ChartBuilder::on(&plot)
-        .caption(format!("{}: longitudinal stability margin", d.name), ("sans-serif", 20))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0.0..t_end, lo..top)?;
+    let mut c = Frame {
+        caption: &format!("{}: longitudinal stability margin", d.name),
+        caption_px: 20,
+        x_label_px: 35,
+        y_label_px: 60,
+    }
+    .build(&plot, (0.0, t_end), (lo, top))?;
     c.configure_mesh().x_desc("time (s)").y_desc("LSM (mm)").draw()?;
     c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.lsm_mm)), &BLUE))?;
     c.draw_series(LineSeries::new([(0.0, 0.0), (t_end, 0.0)], BLACK.mix(0.4)))?;
@@ -196,12 +149,8 @@ fn gait<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
             ("extra-transfer".to_owned(), Mark::Bar(RED, 3)),
         ],
     )?;
-    let mut c = ChartBuilder::on(&plot)
-        .caption(format!("{}: gait diagram", d.name), ("sans-serif", 18))
-        .margin(10)
-        .x_label_area_size(35)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0.0..t_end, 0.0..(legs as f64 + 1.0))?;
+    let mut c = Frame { caption: &format!("{}: gait diagram", d.name), caption_px: 18, x_label_px: 35, y_label_px: 60 }
+        .build(&plot, (0.0, t_end), (0.0, legs as f64 + 1.0))?;
     c.configure_mesh()
         .x_desc("time (s)")
         .y_desc("leg")
@@ -281,21 +230,16 @@ fn stroke_speed<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shif
     let t_end = d.setpoints.last().map(|s| s.t_s).unwrap_or(1.0).max(1e-3);
     let (upper, lower) = plots.split_vertically(H / 2);
     let (s0, s1) = range(d.setpoints.iter().map(|s| s.stroke_mm));
-    let mut c = ChartBuilder::on(&upper)
-        .caption(format!("{}: stroke", d.name), ("sans-serif", 18))
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0.0..t_end, s0..s1)?;
+    let mut c = Frame { caption: &format!("{}: stroke", d.name), caption_px: 18, x_label_px: 30, y_label_px: 60 }
+        .build(&upper, (0.0, t_end), (s0, s1))?;
     c.configure_mesh().x_desc("time (s)").y_desc("stroke (mm)").draw()?;
     c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.stroke_mm)), &BLUE))?;
     let (v0, v1) = range(d.setpoints.iter().map(|s| s.speed_mm_s));
-    let mut c = ChartBuilder::on(&lower)
-        .caption("body speed", ("sans-serif", 18))
-        .margin(10)
-        .x_label_area_size(30)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0.0..t_end, v0.min(0.0)..v1)?;
+    let mut c = Frame { caption: "body speed", caption_px: 18, x_label_px: 30, y_label_px: 60 }.build(
+        &lower,
+        (0.0, t_end),
+        (v0.min(0.0), v1),
+    )?;
     c.configure_mesh().x_desc("time (s)").y_desc("speed (mm/s)").draw()?;
     c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.speed_mm_s)), &RED))?;
     layout::legend(

@@ -195,6 +195,60 @@ pub fn equal_scale(x: (f64, f64), y: (f64, f64), px: (u32, u32)) -> ((f64, f64),
     }
 }
 
+/// An x range and a y range.
+pub type Ranges = ((f64, f64), (f64, f64));
+
+/// A chart's caption and label areas: one layout for the chart and for its dry run.
+#[derive(Clone, Copy)]
+pub struct Frame<'a> {
+    /// The caption above the chart.
+    pub caption: &'a str,
+    /// Its font size.
+    pub caption_px: u32,
+    /// Height of the x axis' label area, pixels.
+    pub x_label_px: u32,
+    /// Width of the y axis' label area, pixels.
+    pub y_label_px: u32,
+}
+
+/// A chart of f64 axes.
+pub type Chart<'b, DB> =
+    ChartContext<'b, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
+
+impl Frame<'_> {
+    /// The chart of ranges `x`, `y` on `area`.
+    pub fn build<'b, DB: DrawingBackend>(
+        &self,
+        area: &'b DrawingArea<DB, Shift>,
+        x: (f64, f64),
+        y: (f64, f64),
+    ) -> Result<Chart<'b, DB>, DrawingAreaErrorKind<DB::ErrorType>> {
+        ChartBuilder::on(area)
+            .caption(self.caption, ("sans-serif", self.caption_px))
+            .margin(10)
+            .x_label_area_size(self.x_label_px)
+            .y_label_area_size(self.y_label_px)
+            .build_cartesian_2d(x.0..x.1, y.0..y.1)
+    }
+
+    /// Ranges `x`, `y` widened to equal axes (a top view keeps the true shape) on an area of
+    /// `area_px` pixels: the plotting area's size comes from a dry run of the same layout.
+    pub fn equal_axes<E: std::error::Error + Send + Sync>(
+        &self,
+        area_px: (u32, u32),
+        x: (f64, f64),
+        y: (f64, f64),
+    ) -> Result<Ranges, DrawingAreaErrorKind<E>> {
+        let mut dry = String::new();
+        let px = {
+            let scratch = SVGBackend::with_string(&mut dry, area_px).into_drawing_area();
+            let probe = self.build(&scratch, x, y).map_err(|_| DrawingAreaErrorKind::LayoutError)?;
+            probe.plotting_area().dim_in_pixel()
+        };
+        Ok(equal_scale(x, y, px))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
