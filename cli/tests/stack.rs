@@ -591,11 +591,17 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     let _ = child.wait();
     std::thread::sleep(Duration::from_millis(200));
     assert!(!wavecrab_messages::ipc::nodes_of(instance).is_empty(), "kill -9 leaves dead nodes behind");
+    let dirs = wavecrab_messages::ipc::node_dirs_of(instance);
+    assert!(!dirs.is_empty() && dirs.iter().all(|d| d.is_dir()), "the dead nodes' directories: {dirs:?}");
     // A second run on the same instance cleans them up and walks (in lockstep: on its turn).
     drop(_turn);
     let turn = flat_out();
     let (_, v, _) = run(&["--lockstep", "--cycles", "1", "--scenario", scenario("flat").to_str().unwrap()], instance);
     assert!(v["summary"]["completed"].as_bool().unwrap());
+    // Nothing of the killed stack is left under the iceoryx2 root: a directory left per
+    // process grows every later process's memory.
+    let left: Vec<_> = dirs.iter().filter(|d| d.exists()).collect();
+    assert!(left.is_empty(), "the killed processes' node directories are left: {left:?}");
     drop(turn);
     let _turn = paced();
     // SIGTERM to a running stack: everything exits and nothing is left.
@@ -604,6 +610,8 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
         .spawn()
         .unwrap();
     wait_for_stack(instance);
+    let dirs = wavecrab_messages::ipc::node_dirs_of(instance);
+    assert!(!dirs.is_empty() && dirs.iter().all(|d| d.is_dir()), "the running nodes' directories: {dirs:?}");
     // SAFETY: kill() with our child's pid and a valid signal.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let out = child.wait_with_output().unwrap();
@@ -611,6 +619,8 @@ fn sigterm_stops_cleanly_and_a_run_after_kill_9_starts_fine() {
     assert!(String::from_utf8_lossy(&out.stdout).contains("coordinator"), "a summary was printed");
     assert!(pids_of(instance).is_empty(), "every process exited");
     assert!(wavecrab_messages::ipc::nodes_of(instance).is_empty(), "no stale iceoryx2 nodes");
+    let left: Vec<_> = dirs.iter().filter(|d| d.exists()).collect();
+    assert!(left.is_empty(), "a clean stop leaves its node directories: {left:?}");
 }
 
 /// The coordinator's tick on a `wavecrab top` screen.

@@ -454,6 +454,31 @@ pub fn nodes_of(instance: &str) -> Vec<(String, bool)> {
     out
 }
 
+/// The directories under the iceoryx2 root that hold the nodes of stack `instance`, alive or
+/// dead (a node's id in hexadecimal is its directory's name in decimal). A killed process's
+/// directory is removed with its dead node by the next [`Stack::open`].
+pub fn node_dirs_of(instance: &str) -> Vec<std::path::PathBuf> {
+    quiet_iceoryx2();
+    let prefix = format!("wavecrab-{instance}-");
+    let root = std::path::PathBuf::from(String::from_utf8_lossy(&Config::global_config().global.node_dir()).as_ref());
+    let mut out = Vec::new();
+    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
+        let details = match &state {
+            NodeState::Alive(v) => v.details().clone(),
+            NodeState::Dead(v) => v.details().clone(),
+            _ => None,
+        };
+        let id = u128::from_str_radix(&state.node_id().to_string(), 16);
+        if let (Some(d), Ok(id)) = (details, id) {
+            if d.name().as_str().starts_with(&prefix) {
+                out.push(root.join(id.to_string()));
+            }
+        }
+        CallbackProgression::Continue
+    });
+    out
+}
+
 /// Sends an operator command to the coordinator of `instance` and waits up to `timeout`
 /// for its reply.
 pub fn command(instance: &str, cmd: crate::Command, timeout: Duration) -> Result<crate::CommandReply, IpcError> {
