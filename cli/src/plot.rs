@@ -88,13 +88,11 @@ fn lsm<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &D
     let lo = lo.min(0.0);
     // A band above the curve for the adaptations' labels, so that none sits on the data.
     let top = hi + (hi - lo) * 0.6;
-    let mut c = Frame {
-        caption: &format!("{}: longitudinal stability margin", d.name),
-        caption_px: 20,
-        x_label_px: 35,
-        y_label_px: 60,
-    }
-    .build(&plot, (0.0, t_end), (lo, top))?;
+    let mut c = Frame::titled(&format!("{}: longitudinal stability margin", d.name), 20).build(
+        &plot,
+        (0.0, t_end),
+        (lo, top),
+    )?;
     c.configure_mesh().x_desc("time (s)").y_desc("LSM (mm)").draw()?;
     c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.lsm_mm)), &BLUE))?;
     c.draw_series(LineSeries::new([(0.0, 0.0), (t_end, 0.0)], BLACK.mix(0.4)))?;
@@ -149,8 +147,8 @@ fn gait<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
             ("extra-transfer".to_owned(), Mark::Bar(RED, 3)),
         ],
     )?;
-    let mut c = Frame { caption: &format!("{}: gait diagram", d.name), caption_px: 18, x_label_px: 35, y_label_px: 60 }
-        .build(&plot, (0.0, t_end), (0.0, legs as f64 + 1.0))?;
+    let mut c =
+        Frame::titled(&format!("{}: gait diagram", d.name), 18).build(&plot, (0.0, t_end), (0.0, legs as f64 + 1.0))?;
     c.configure_mesh()
         .x_desc("time (s)")
         .y_desc("leg")
@@ -198,7 +196,7 @@ fn feet<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
     let (z0, z1) =
         range(all().map(|p| p.z).chain(d.feedback.iter().flat_map(|f| f.foot_mm[..d.legs].iter().map(|p| p.z))));
     for (area, title, vertical) in [(&side_view, "side view (x, z)", true), (&top_view, "top view (x, y)", false)] {
-        let frame = Frame { caption: title, caption_px: 14, x_label_px: 35, y_label_px: 55 };
+        let frame = Frame::titled(title, 14).labels(35, 55);
         let (xr, vr) =
             if vertical { ((x0, x1), (z0, z1)) } else { frame.equal_axes(area.dim_in_pixel(), (x0, x1), (y0, y1))? };
         let mut c = frame.build(area, xr, vr)?;
@@ -230,16 +228,12 @@ fn stroke_speed<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shif
     let t_end = d.setpoints.last().map(|s| s.t_s).unwrap_or(1.0).max(1e-3);
     let (upper, lower) = plots.split_vertically(H / 2);
     let (s0, s1) = range(d.setpoints.iter().map(|s| s.stroke_mm));
-    let mut c = Frame { caption: &format!("{}: stroke", d.name), caption_px: 18, x_label_px: 30, y_label_px: 60 }
-        .build(&upper, (0.0, t_end), (s0, s1))?;
+    let mut c =
+        Frame::titled(&format!("{}: stroke", d.name), 18).labels(30, 60).build(&upper, (0.0, t_end), (s0, s1))?;
     c.configure_mesh().x_desc("time (s)").y_desc("stroke (mm)").draw()?;
     c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.stroke_mm)), &BLUE))?;
     let (v0, v1) = range(d.setpoints.iter().map(|s| s.speed_mm_s));
-    let mut c = Frame { caption: "body speed", caption_px: 18, x_label_px: 30, y_label_px: 60 }.build(
-        &lower,
-        (0.0, t_end),
-        (v0.min(0.0), v1),
-    )?;
+    let mut c = Frame::titled("body speed", 18).labels(30, 60).build(&lower, (0.0, t_end), (v0.min(0.0), v1))?;
     c.configure_mesh().x_desc("time (s)").y_desc("speed (mm/s)").draw()?;
     c.draw_series(LineSeries::new(thin(&d.setpoints).map(|s| (s.t_s, s.speed_mm_s)), &RED))?;
     layout::legend(
@@ -291,7 +285,7 @@ fn terrain<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d
     let (y0, y1) = range(f.iter().map(|p| p.y_mm));
     let (z0, z1) = range(f.iter().filter(|p| !p.hole).map(|p| p.z_mm));
     let caption = format!("{}: terrain found by the feet (world frame)", d.name);
-    let frame = Frame { caption: &caption, caption_px: 18, x_label_px: 35, y_label_px: 60 };
+    let frame = Frame::titled(&caption, 18);
     let (xr, yr) = frame.equal_axes(plot.dim_in_pixel(), (x0, x1), (y0, y1))?;
     let mut c = frame.build(&plot, xr, yr)?;
     c.configure_mesh().x_desc("x (mm)").y_desc("y (mm)").draw()?;

@@ -38,13 +38,11 @@ fn draw<DB: DrawingBackend>(
     let t_end = r.summary.duration_s.max(1.0);
     let (lo, hi) = r.lsm.iter().fold((0.0f64, 1.0f64), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
     let (y0, y1) = (lo - 10.0 - (hi - lo) * 0.05, hi * 1.08);
-    let mut lsm = Frame {
-        caption: &format!("{}: longitudinal stability margin", r.scenario),
-        caption_px: 20,
-        x_label_px: 35,
-        y_label_px: 60,
-    }
-    .build(&top, (0.0, t_end), (y0, y1))?;
+    let mut lsm = Frame::titled(&format!("{}: longitudinal stability margin", r.scenario), 20).build(
+        &top,
+        (0.0, t_end),
+        (y0, y1),
+    )?;
     lsm.configure_mesh().x_desc("time (s)").y_desc("LSM (mm)").draw()?;
     lsm.draw_series(LineSeries::new(r.lsm.iter().map(|p| (p[0], p[1])), &BLUE))?;
     lsm.draw_series(LineSeries::new([(0.0, 0.0), (t_end, 0.0)], BLACK.mix(0.4)))?;
@@ -85,11 +83,7 @@ fn draw<DB: DrawingBackend>(
     }
 
     let legs = r.params.legs as u32;
-    let mut diagram = Frame { caption: "gait diagram", caption_px: 16, x_label_px: 35, y_label_px: 60 }.build(
-        &bottom,
-        (0.0, t_end),
-        (0.0, legs as f64 + 1.0),
-    )?;
+    let mut diagram = Frame::titled("gait diagram", 16).build(&bottom, (0.0, t_end), (0.0, legs as f64 + 1.0))?;
     diagram
         .configure_mesh()
         .x_desc("time (s)")
@@ -162,11 +156,7 @@ fn draw_measured<DB: DrawingBackend>(
     let v0 = r.summary.commanded_speed_mm_s;
     let (lo, hi) = m.velocity.iter().fold((0.0f64, v0 * 1.5), |(lo, hi), p| (lo.min(p[1]), hi.max(p[1])));
     let caption = format!("{}: body velocity (median of 41, every {} s)", r.scenario, m.sample_period_s);
-    let mut v = Frame { caption: &caption, caption_px: 20, x_label_px: 35, y_label_px: 60 }.build(
-        &top,
-        (0.0, t_end),
-        (lo, hi * 1.1),
-    )?;
+    let mut v = Frame::titled(&caption, 20).build(&top, (0.0, t_end), (lo, hi * 1.1))?;
     v.configure_mesh().x_desc("time (s)").y_desc("velocity (mm/s)").draw()?;
     v.draw_series(LineSeries::new(m.velocity.iter().map(|p| (p[0], p[1])), &BLUE))?;
     let mean = m.mean_velocity_mm_s;
@@ -177,13 +167,11 @@ fn draw_measured<DB: DrawingBackend>(
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p[1]).min(p[2]), hi.max(p[1]).max(p[2])));
     let pad = ((zhi - zlo) * 0.05).max(10.0);
-    let mut z = Frame {
-        caption: "body height and the base plane under it (world z)",
-        caption_px: 18,
-        x_label_px: 35,
-        y_label_px: 60,
-    }
-    .build(&bottom, (0.0, t_end), (zlo - pad, zhi + pad))?;
+    let mut z = Frame::titled("body height and the base plane under it (world z)", 18).build(
+        &bottom,
+        (0.0, t_end),
+        (zlo - pad, zhi + pad),
+    )?;
     z.configure_mesh().x_desc("time (s)").y_desc("z (mm)").draw()?;
     z.draw_series(LineSeries::new(m.body_height.iter().map(|p| (p[0], p[1])), &BLUE))?;
     z.draw_series(LineSeries::new(m.body_height.iter().map(|p| (p[0], p[2])), &GREEN))?;

@@ -215,7 +215,18 @@ pub struct Frame<'a> {
 pub type Chart<'b, DB> =
     ChartContext<'b, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>;
 
-impl Frame<'_> {
+impl<'a> Frame<'a> {
+    /// A frame with caption `caption` in `caption_px` type and the plots' usual label areas
+    /// (35 px under the x axis, 60 px beside the y axis).
+    pub fn titled(caption: &'a str, caption_px: u32) -> Self {
+        Frame { caption, caption_px, x_label_px: 35, y_label_px: 60 }
+    }
+
+    /// The same frame with label areas of `x_label_px` and `y_label_px`.
+    pub fn labels(self, x_label_px: u32, y_label_px: u32) -> Self {
+        Frame { x_label_px, y_label_px, ..self }
+    }
+
     /// The chart of ranges `x`, `y` on `area`.
     pub fn build<'b, DB: DrawingBackend>(
         &self,
