@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use plotters::prelude::*;
+use wavecrab_gait::LegState;
 use wavecrab_messages::{contact_kind, ContactBatch, EventCode, Feedback, GaitEvent, Setpoints};
 use wavecrab_recording::{read, Recording};
 use wavecrab_sim::plot::layout::{self, Frame, Mark, Placer, Rect, LEGEND_W};
@@ -147,40 +148,26 @@ fn gait<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
             ("extra-transfer".to_owned(), Mark::Bar(RED, 3)),
         ],
     )?;
-    let mut c =
-        Frame::titled(&format!("{}: gait diagram", d.name), 18).build(&plot, (0.0, t_end), (0.0, legs as f64 + 1.0))?;
-    c.configure_mesh()
-        .x_desc("time (s)")
-        .y_desc("leg")
-        .y_labels(legs + 2)
-        .y_label_formatter(&|y| {
-            let leg = legs as f64 + 1.0 - *y;
-            if (leg - leg.round()).abs() < 1e-9 && leg >= 1.0 && leg <= legs as f64 {
-                format!("leg {}", leg.round())
-            } else {
-                String::new()
-            }
-        })
-        .draw()?;
+    // Each leg's spans of one state, from the recorded leg states.
+    let mut phases = Vec::new();
     for leg in 0..legs {
-        let y = legs as f64 - leg as f64;
         let mut start = 0usize;
         for i in 1..=d.setpoints.len() {
-            let end_of_span =
-                i == d.setpoints.len() || d.setpoints[i].leg_state[leg] != d.setpoints[start].leg_state[leg];
-            if !end_of_span {
+            let state = d.setpoints[start].leg_state[leg];
+            if i < d.setpoints.len() && d.setpoints[i].leg_state[leg] == state {
                 continue;
             }
-            let (from, to) = (d.setpoints[start].t_s, d.setpoints[i - 1].t_s);
-            let (h, color) = match d.setpoints[start].leg_state[leg] {
-                0 => (0.3, BLACK.filled()),
-                1 => (0.05, BLUE.filled()),
-                _ => (0.15, RED.filled()),
+            let state = match state {
+                0 => LegState::Support,
+                1 => LegState::Transfer,
+                _ => LegState::ExtraTransfer,
             };
-            c.draw_series([Rectangle::new([(from, y - h), (to, y + h)], color)])?;
+            phases.push((leg + 1, state, d.setpoints[start].t_s, d.setpoints[i - 1].t_s));
             start = i;
         }
     }
+    let caption = format!("{}: gait diagram", d.name);
+    layout::gait_diagram(&plot, Frame::titled(&caption, 18), t_end, legs, phases)?;
     Ok(())
 }
 

@@ -2,7 +2,6 @@
 //! paper's Figs 16-18) above a gait diagram (support and transfer bars per leg).
 
 use plotters::prelude::*;
-use wavecrab_gait::LegState;
 
 use crate::runner::Report;
 
@@ -82,31 +81,8 @@ fn draw<DB: DrawingBackend>(
         lsm.draw_series(LineSeries::new([(c.t_s, y0), (c.t_s, y1)], color.mix(0.5)))?;
     }
 
-    let legs = r.params.legs as u32;
-    let mut diagram = Frame::titled("gait diagram", 16).build(&bottom, (0.0, t_end), (0.0, legs as f64 + 1.0))?;
-    diagram
-        .configure_mesh()
-        .x_desc("time (s)")
-        .y_desc("leg")
-        .y_labels(legs as usize + 2)
-        .y_label_formatter(&|y| {
-            let leg = legs as f64 + 1.0 - *y;
-            if (leg - leg.round()).abs() < 1e-9 && leg >= 1.0 && leg <= legs as f64 {
-                format!("{}", leg.round())
-            } else {
-                String::new()
-            }
-        })
-        .draw()?;
-    for p in &r.phases {
-        let y = legs as f64 + 1.0 - p.leg as f64;
-        let (h, color) = match p.state {
-            LegState::Support => (0.3, BLACK.filled()),
-            LegState::Transfer => (0.05, BLUE.filled()),
-            LegState::ExtraTransfer => (0.15, RED.filled()),
-        };
-        diagram.draw_series([Rectangle::new([(p.from_s, y - h), (p.to_s, y + h)], color)])?;
-    }
+    let phases = r.phases.iter().map(|p| (p.leg as usize, p.state, p.from_s, p.to_s));
+    layout::gait_diagram(&bottom, Frame::titled("gait diagram", 16), t_end, r.params.legs, phases)?;
     let mut entries = vec![
         ("LSM".to_owned(), Mark::Line(BLUE)),
         ("LSM = 0: stability limit".to_owned(), Mark::Faint(BLACK)),

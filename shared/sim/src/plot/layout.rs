@@ -260,6 +260,44 @@ impl<'a> Frame<'a> {
     }
 }
 
+/// Draws a gait diagram in `frame` on `area`: a row per leg (`leg 1` at the top), and a bar per
+/// phase `(leg from 1, state, from_s, to_s)`: support thick and black, transfer thin and
+/// blue, extra-transfer (a hollow search) medium and red.
+pub fn gait_diagram<DB: DrawingBackend>(
+    area: &DrawingArea<DB, Shift>,
+    frame: Frame,
+    t_end_s: f64,
+    legs: usize,
+    phases: impl IntoIterator<Item = (usize, wavecrab_gait::LegState, f64, f64)>,
+) -> Result<(), DrawingAreaErrorKind<DB::ErrorType>> {
+    use wavecrab_gait::LegState;
+    let rows = legs as f64 + 1.0;
+    let mut c = frame.build(area, (0.0, t_end_s), (0.0, rows))?;
+    c.configure_mesh()
+        .x_desc("time (s)")
+        .y_desc("leg")
+        .y_labels(legs + 2)
+        .y_label_formatter(&|y| {
+            let leg = rows - *y;
+            if (leg - leg.round()).abs() < 1e-9 && leg >= 1.0 && leg <= legs as f64 {
+                format!("leg {}", leg.round())
+            } else {
+                String::new()
+            }
+        })
+        .draw()?;
+    for (leg, state, from_s, to_s) in phases {
+        let y = rows - leg as f64;
+        let (h, color) = match state {
+            LegState::Support => (0.3, BLACK.filled()),
+            LegState::Transfer => (0.05, BLUE.filled()),
+            LegState::ExtraTransfer => (0.15, RED.filled()),
+        };
+        c.draw_series([Rectangle::new([(from_s, y - h), (to_s, y + h)], color)])?;
+    }
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
