@@ -434,6 +434,20 @@ pub fn quiet_iceoryx2() {
 /// The nodes of stack `instance` registered with iceoryx2: `(name, alive)`. Dead ones are
 /// what a killed process left behind (removed by the next [`Stack::open`]).
 pub fn nodes_of(instance: &str) -> Vec<(String, bool)> {
+    stack_nodes(instance).into_iter().map(|(name, alive, _)| (name, alive)).collect()
+}
+
+/// The directories under the iceoryx2 root that hold the nodes of stack `instance`, alive or
+/// dead. A killed process's directory is removed with its dead node by the next
+/// [`Stack::open`].
+pub fn node_dirs_of(instance: &str) -> Vec<std::path::PathBuf> {
+    let root = std::path::PathBuf::from(String::from_utf8_lossy(&Config::global_config().global.node_dir()).as_ref());
+    stack_nodes(instance).into_iter().filter_map(|(_, _, id)| Some(root.join(id?.to_string()))).collect()
+}
+
+/// `(name, alive, id)` of each node of stack `instance`. The id is the one its directory is
+/// named by (iceoryx2 prints it in hexadecimal and names the directory in decimal).
+fn stack_nodes(instance: &str) -> Vec<(String, bool, Option<u128>)> {
     quiet_iceoryx2();
     let prefix = format!("wavecrab-{instance}-");
     let mut out = Vec::new();
@@ -446,32 +460,7 @@ pub fn nodes_of(instance: &str) -> Vec<(String, bool)> {
         if let Some(d) = details {
             let name = d.name().as_str().to_owned();
             if name.starts_with(&prefix) {
-                out.push((name, alive));
-            }
-        }
-        CallbackProgression::Continue
-    });
-    out
-}
-
-/// The directories under the iceoryx2 root that hold the nodes of stack `instance`, alive or
-/// dead (a node's id in hexadecimal is its directory's name in decimal). A killed process's
-/// directory is removed with its dead node by the next [`Stack::open`].
-pub fn node_dirs_of(instance: &str) -> Vec<std::path::PathBuf> {
-    quiet_iceoryx2();
-    let prefix = format!("wavecrab-{instance}-");
-    let root = std::path::PathBuf::from(String::from_utf8_lossy(&Config::global_config().global.node_dir()).as_ref());
-    let mut out = Vec::new();
-    let _ = Node::<ipc::Service>::list(Config::global_config(), |state| {
-        let details = match &state {
-            NodeState::Alive(v) => v.details().clone(),
-            NodeState::Dead(v) => v.details().clone(),
-            _ => None,
-        };
-        let id = u128::from_str_radix(&state.node_id().to_string(), 16);
-        if let (Some(d), Ok(id)) = (details, id) {
-            if d.name().as_str().starts_with(&prefix) {
-                out.push(root.join(id.to_string()));
+                out.push((name, alive, u128::from_str_radix(&state.node_id().to_string(), 16).ok()));
             }
         }
         CallbackProgression::Continue
