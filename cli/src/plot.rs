@@ -14,7 +14,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use plotters::prelude::*;
-use wavecrab_gait::LegState;
 use wavecrab_messages::{contact_kind, ContactBatch, EventCode, Feedback, GaitEvent, Setpoints};
 use wavecrab_recording::{read, Recording};
 use wavecrab_sim::plot::layout::{self, Frame, Mark, Placer, Rect, LEGEND_W};
@@ -67,7 +66,7 @@ fn range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
 
 type Res<DB> = Result<(), DrawingAreaErrorKind<<DB as DrawingBackend>::ErrorType>>;
 
-/// The x and y ranges of a chart.
+/// The label and colour of an adaptation or a stop on the LSM plot; `None` for other events.
 fn adaptation(e: &GaitEvent) -> Option<(&'static str, RGBColor)> {
     match e.kind {
         k if k == EventCode::HollowControl as u8 => Some(("hollow", GREEN)),
@@ -157,12 +156,10 @@ fn gait<DB: DrawingBackend>(root: &DrawingArea<DB, plotters::coord::Shift>, d: &
             if i < d.setpoints.len() && d.setpoints[i].leg_state[leg] == state {
                 continue;
             }
-            let state = match state {
-                0 => LegState::Support,
-                1 => LegState::Transfer,
-                _ => LegState::ExtraTransfer,
-            };
-            phases.push((leg + 1, state, d.setpoints[start].t_s, d.setpoints[i - 1].t_s));
+            // A code no version writes draws no bar.
+            if let Some(state) = wavecrab_messages::leg_state_of(state) {
+                phases.push((leg + 1, state, d.setpoints[start].t_s, d.setpoints[i - 1].t_s));
+            }
             start = i;
         }
     }

@@ -305,6 +305,17 @@ pub fn leg_state_code(s: LegState) -> u8 {
     }
 }
 
+/// The leg state of a wire code ([`leg_state_code`]'s inverse); `None` for a code no
+/// version writes.
+pub fn leg_state_of(code: u8) -> Option<LegState> {
+    match code {
+        0 => Some(LegState::Support),
+        1 => Some(LegState::Transfer),
+        2 => Some(LegState::ExtraTransfer),
+        _ => None,
+    }
+}
+
 /// Gait mode code.
 pub fn mode_code(m: GaitMode) -> u8 {
     match m {

@@ -164,6 +164,15 @@ mod tests {
     }
 
     #[test]
+    fn a_leg_state_code_reads_back_as_its_state() {
+        use wavecrab_gait::LegState;
+        for s in [LegState::Support, LegState::Transfer, LegState::ExtraTransfer] {
+            assert_eq!(leg_state_of(leg_state_code(s)), Some(s));
+        }
+        assert_eq!(leg_state_of(3), None, "a code no version writes");
+    }
+
+    #[test]
     fn service_names_carry_the_instance() {
         assert_eq!(Topic::Setpoints.service("sim-1"), "wavecrab/sim-1/setpoints");
         assert!(check_instance("robot_a").is_ok());

@@ -1,5 +1,6 @@
-//! Text placement for the plots: labels that never overprint each other or leave the canvas,
-//! legends drawn beside the data instead of on it, and axis ranges of equal scale.
+//! Layout for the plots: chart frames, labels that never overprint each other or leave the
+//! canvas, legends drawn beside the data instead of on it, axis ranges of equal scale, and the
+//! gait diagram both plotters draw.
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -195,7 +196,7 @@ pub fn equal_scale(x: (f64, f64), y: (f64, f64), px: (u32, u32)) -> ((f64, f64),
     }
 }
 
-/// An x range and a y range.
+/// The x and y ranges of a chart.
 pub type Ranges = ((f64, f64), (f64, f64));
 
 /// A chart's caption and label areas: one layout for the chart and for its dry run.
